@@ -1,0 +1,341 @@
+"""Leaf tracking across weekly scans on a truth-known toy plant (fixed seeds)."""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from service.core.tracking import (
+    LeafDetection,
+    TrackingParams,
+    TrackState,
+    estimate_rigid_transform,
+    rotation_angle_deg,
+    track_scan,
+    updated_tracks,
+)
+from service.core.types import LeafMeasurement
+
+# ----------------------------------------------------------------------------------------------------
+# truth-like generator: leaves on a stem (phyllotaxis), logistic growth, pose jitter, pruning, misses
+
+
+def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
+    a = axis / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    th = math.radians(deg)
+    return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
+
+
+@dataclass
+class ToyScan:
+    week: int
+    detections: list[LeafDetection]
+    truth: list[int]  # true leaf id per detection (same order)
+    pose: np.ndarray  # (4, 4) true world -> scan frame jitter
+
+
+def toy_season(
+    seed: int,
+    *,
+    weeks: int = 10,
+    n_leaves: int = 14,
+    jitter_mm: float = 10.0,
+    jitter_deg: float = 2.0,
+    pivot_mm: tuple[float, float, float] = (0.0, -450.0, 300.0),
+    miss_rate: float = 0.03,
+    prune: dict[int, list[int]] | None = None,
+    force_miss: dict[int, list[int]] | None = None,
+    pos_noise_mm: float = 1.5,
+    size_noise: float = 0.03,
+    internode_mm: float = 20.0,
+) -> Iterator[ToyScan]:
+    """Weekly scans of one plant. Leaf k emerges at week 0.8 k; lengths grow logistically to 60-140 mm;
+    leaves sit on a growing stem at 137.5 degree steps and move outward/upward as they grow. Each scan
+    is seen through an independent rigid pose jitter (uniform +-jitter_mm per axis, +-jitter_deg about
+    a random axis through ``pivot_mm``, e.g. the camera). ``prune`` {week: [leaf ids]} removes leaves
+    from that week on; ``force_miss`` {week: [leaf ids]} hides them in that week only."""
+    rng = np.random.default_rng(seed)
+    lmax = rng.uniform(60, 140, n_leaves)
+    emerge = 0.8 * np.arange(n_leaves) - 3.0  # some leaves exist at week 0
+    az0 = np.radians(137.5) * np.arange(n_leaves) + rng.normal(0, 0.1, n_leaves)
+    tilt = np.radians(rng.uniform(25, 50, n_leaves))
+    pruned: set[int] = set()
+    pivot = np.array(pivot_mm)
+    for week in range(weeks):
+        for k in (prune or {}).get(week, []):
+            pruned.add(k)
+        R = _rot(rng.normal(size=3), rng.uniform(-jitter_deg, jitter_deg))
+        t = rng.uniform(-jitter_mm, jitter_mm, 3)
+        pose = np.eye(4)
+        pose[:3, :3] = R
+        pose[:3, 3] = pivot - R @ pivot + t
+        dets: list[LeafDetection] = []
+        truth: list[int] = []
+        order = rng.permutation(n_leaves)  # detection order carries no identity
+        for k in order.tolist():
+            age = week - emerge[k]
+            if age < 0 or k in pruned:
+                continue
+            length = lmax[k] / (1 + math.exp(-0.9 * (age - 2.5)))
+            if length < 12:
+                continue
+            if k in (force_miss or {}).get(week, []) or rng.random() < miss_rate:
+                continue
+            z = internode_mm * k + 2.0 * min(age, 4.0) + 0.15 * length
+            r = 8 + 0.45 * length
+            az = az0[k]
+            c = np.array([r * math.cos(az), r * math.sin(az), z])
+            n = np.array(
+                [math.sin(tilt[k]) * math.cos(az), math.sin(tilt[k]) * math.sin(az), math.cos(tilt[k])]
+            )
+            c_obs = pose[:3, :3] @ c + pose[:3, 3] + rng.normal(0, pos_noise_mm, 3)
+            n_obs = pose[:3, :3] @ (n + rng.normal(0, 0.06, 3))
+            n_obs /= np.linalg.norm(n_obs)
+            if rng.random() < 0.5:
+                n_obs = -n_obs  # plane normals have no meaningful sign
+            L = length * (1 + rng.normal(0, size_noise))
+            W = 0.6 * length * (1 + rng.normal(0, size_noise))
+            dets.append(
+                LeafDetection(
+                    index=len(dets),
+                    centroid_mm=(float(c_obs[0]), float(c_obs[1]), float(c_obs[2])),
+                    normal=(float(n_obs[0]), float(n_obs[1]), float(n_obs[2])),
+                    length_mm=float(L),
+                    width_mm=float(W),
+                    valid=True,
+                )
+            )
+            truth.append(k)
+        yield ToyScan(week, dets, truth, pose)
+
+
+@dataclass
+class SeasonRun:
+    link_accuracy: float
+    purity_accuracy: float
+    n_obs: int
+    tracks: list[TrackState]
+    track_truth: dict[str, list[int]]  # track id -> true leaf ids of its observations
+    results: list
+
+
+def run_season(scans: Iterator[ToyScan], params: TrackingParams | None = None) -> SeasonRun:
+    """Track a whole season; score links (each observation joins the track whose previous observation
+    was the same true leaf, or starts a new track when the leaf is new) and majority purity."""
+    counter = itertools.count()
+    tracks: list[TrackState] = []
+    last_truth: dict[str, int] = {}
+    seen_leaves: set[int] = set()
+    track_truth: dict[str, list[int]] = {}
+    good = total = 0
+    results = []
+    for s_i, scan in enumerate(scans):
+        res = track_scan(tracks, scan.detections, scan_index=s_i, params=params)
+        results.append(res)
+        tracks = updated_tracks(tracks, scan.detections, res, new_id=lambda: f"t{next(counter)}")
+        # new tracks are appended in assignment order
+        new_ids = iter(
+            t.track_id for t in tracks[len(tracks) - sum(a.track_id is None for a in res.assignments) :]
+        )
+        for a in res.assignments:
+            true_leaf = scan.truth[a.detection_index]
+            tid = a.track_id if a.track_id is not None else next(new_ids)
+            if s_i > 0:
+                total += 1
+                if a.track_id is None:
+                    good += true_leaf not in seen_leaves
+                else:
+                    good += last_truth.get(a.track_id) == true_leaf
+            last_truth[tid] = true_leaf
+            track_truth.setdefault(tid, []).append(true_leaf)
+            seen_leaves.add(true_leaf)
+    pure = sum(max(v.count(x) for x in set(v)) for v in track_truth.values())
+    n_obs = sum(len(v) for v in track_truth.values())
+    return SeasonRun(good / max(total, 1), pure / max(n_obs, 1), n_obs, tracks, track_truth, results)
+
+
+# ----------------------------------------------------------------------------------------------------
+
+
+def test_identities_kept_under_jitter_and_growth() -> None:
+    accs = []
+    for seed in range(3):
+        run = run_season(toy_season(seed, jitter_mm=10, jitter_deg=2, miss_rate=0.0))
+        accs.append(run.link_accuracy)
+        # one track per true leaf: no duplicates, no merges
+        assert sorted(v[0] for v in run.track_truth.values()) == sorted(
+            {x for v in run.track_truth.values() for x in v}
+        )
+    assert min(accs) >= 0.97, accs
+
+
+def test_jitter_hard_mode_still_mostly_right() -> None:
+    run = run_season(toy_season(7, jitter_mm=15, jitter_deg=3, miss_rate=0.03))
+    assert run.link_accuracy >= 0.93
+    assert run.purity_accuracy >= 0.93
+
+
+def test_estimated_transform_recovers_pose_jitter() -> None:
+    scans = list(toy_season(3, weeks=6, jitter_mm=12, jitter_deg=2.5, miss_rate=0.0, pos_noise_mm=0.5))
+    a, b = scans[4], scans[5]
+    common = sorted(set(a.truth) & set(b.truth))
+    src = np.array([a.detections[a.truth.index(k)].centroid_mm for k in common])
+    dst = np.array([b.detections[b.truth.index(k)].centroid_mm for k in common])
+    # shuffle the detections: correspondences are not given
+    perm = np.random.default_rng(0).permutation(len(dst))
+    T, n_in = estimate_rigid_transform(src, dst[perm])
+    true_rel = b.pose @ np.linalg.inv(a.pose)
+    assert rotation_angle_deg(T[:3, :3] @ true_rel[:3, :3].T) < 1.5
+    # displacement error at the plant (growth between weeks is not rigid: allow a few mm)
+    err = np.linalg.norm(
+        (src @ T[:3, :3].T + T[:3, 3]) - (src @ true_rel[:3, :3].T + true_rel[:3, 3]), axis=1
+    )
+    assert np.median(err) < 4.0
+    assert n_in >= len(common) - 2
+
+
+def test_new_leaves_start_new_tracks_and_pruned_become_inactive() -> None:
+    run = run_season(toy_season(11, weeks=10, miss_rate=0.0, prune={6: [0, 1, 2]}))
+    assert run.link_accuracy >= 0.97
+    by_leaf = {v[0]: tid for tid, v in run.track_truth.items()}
+    final = {t.track_id: t for t in run.tracks}
+    for k in (0, 1, 2):
+        t = final[by_leaf[k]]
+        assert t.status == "inactive"
+        assert t.last_seen_scan == 5
+        assert run.track_truth[by_leaf[k]] == [k] * len(run.track_truth[by_leaf[k]])  # never re-used
+    assert all(final[by_leaf[k]].status == "active" for k in by_leaf if k >= 3 and k in by_leaf)
+
+
+def test_single_missed_detection_stays_active_and_relinks() -> None:
+    scans = list(toy_season(5, weeks=8, miss_rate=0.0, force_miss={4: [3]}))
+    counter = itertools.count()
+    tracks: list[TrackState] = []
+    tid_of_3 = None
+    for i, scan in enumerate(scans):
+        res = track_scan(tracks, scan.detections, scan_index=i)
+        tracks = updated_tracks(tracks, scan.detections, res, new_id=lambda: f"t{next(counter)}")
+        if i == 3:
+            tid_of_3 = res.track_of(scan.truth.index(3))
+        if i == 4:
+            assert tid_of_3 in res.unmatched_tracks
+            st = {t.track_id: t for t in tracks}[tid_of_3]
+            assert st.status == "active" and st.last_seen_scan == 3
+        if i == 5:
+            assert res.track_of(scan.truth.index(3)) == tid_of_3
+    assert tid_of_3 is not None
+
+
+def test_reactivation_after_long_absence() -> None:
+    scans = list(toy_season(9, weeks=9, miss_rate=0.0, force_miss={3: [4], 4: [4], 5: [4]}))
+    counter = itertools.count()
+    tracks: list[TrackState] = []
+    tid = None
+    for i, scan in enumerate(scans):
+        res = track_scan(tracks, scan.detections, scan_index=i)
+        tracks = updated_tracks(tracks, scan.detections, res, new_id=lambda: f"t{next(counter)}")
+        st = {t.track_id: t for t in tracks}
+        if i == 2:
+            tid = res.track_of(scan.truth.index(4))
+        if i == 5:
+            assert st[tid].status == "inactive"
+        if i == 6:
+            assert res.track_of(scan.truth.index(4)) == tid
+            assert st[tid].status == "active" and st[tid].last_seen_scan == 6
+    assert tid is not None
+
+
+def test_detection_order_carries_no_identity() -> None:
+    scans = list(toy_season(2, weeks=5, miss_rate=0.0))
+    counter = itertools.count()
+    tracks: list[TrackState] = []
+    for i, scan in enumerate(scans[:4]):
+        res = track_scan(tracks, scan.detections, scan_index=i)
+        tracks = updated_tracks(tracks, scan.detections, res, new_id=lambda: f"t{next(counter)}")
+    last = scans[4]
+    res1 = track_scan(tracks, last.detections, scan_index=4)
+    rev = [
+        LeafDetection(100 + d.index, d.centroid_mm, d.normal, d.length_mm, d.width_mm)
+        for d in last.detections[::-1]
+    ]
+    res2 = track_scan(tracks, rev, scan_index=4)
+    m1 = {a.detection_index: a.track_id for a in res1.assignments}
+    m2 = {a.detection_index - 100: a.track_id for a in res2.assignments}
+    assert m1 == m2
+
+
+def test_confidence_drops_for_ambiguous_leaves() -> None:
+    mk = lambda tid, c, L=80.0: TrackState(tid, c, (0.0, 0.0, 1.0), L, 48.0, 0)  # noqa: E731
+    tracks = [mk("a", (0.0, 0.0, 100.0)), mk("b", (14.0, 0.0, 100.0)), mk("c", (0.0, 200.0, 100.0))]
+    dets = [
+        LeafDetection(0, (5.0, 0.0, 100.0), (0.0, 0.0, 1.0), 82.0, 49.0),
+        LeafDetection(1, (0.0, 201.0, 100.0), (0.0, 0.0, 1.0), 82.0, 49.0),
+    ]
+    res = track_scan(tracks, dets, scan_index=1, params=TrackingParams(estimate_transform=False))
+    conf = {a.detection_index: a for a in res.assignments}
+    assert conf[0].track_id == "a" and conf[1].track_id == "c"
+    assert conf[1].confidence > 0.9
+    assert conf[0].confidence < 0.75
+    assert res.unmatched_tracks == ["b"]
+
+
+def test_edge_cases_empty_and_invalid() -> None:
+    d = [LeafDetection(0, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 50.0, 30.0)]
+    res = track_scan([], d, scan_index=0)
+    assert [a.track_id for a in res.assignments] == [None]
+    assert np.allclose(res.transform, np.eye(4))
+    tracks = updated_tracks([], d, res, new_id=lambda: "x")
+    assert tracks[0].track_id == "x" and tracks[0].status == "active"
+    res = track_scan(tracks, [], scan_index=1)
+    assert res.unmatched_tracks == ["x"] and res.assignments == []
+    # unmeasured detection: no centroid -> skipped; far away -> no new track; near -> continues the track
+    nan3 = (math.nan, math.nan, math.nan)
+    dets = [
+        LeafDetection(0, nan3, nan3, math.nan, math.nan, valid=False),
+        LeafDetection(1, (500.0, 0.0, 0.0), nan3, math.nan, math.nan, valid=False),
+        LeafDetection(2, (2.0, 1.0, 0.0), nan3, math.nan, math.nan, valid=False),
+    ]
+    res = track_scan(tracks, dets, scan_index=1)
+    assert res.skipped_detections == [0, 1]
+    assert [(a.detection_index, a.track_id) for a in res.assignments] == [(2, "x")]
+    t2 = updated_tracks(tracks, dets, res, new_id=lambda: "y")
+    assert len(t2) == 1 and t2[0].length_mm == 50.0 and t2[0].centroid_mm == (2.0, 1.0, 0.0)
+
+
+def test_occluded_smaller_leaf_still_matches_and_keeps_size() -> None:
+    t = [TrackState("a", (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 100.0, 60.0, 0)]
+    d = [LeafDetection(0, (3.0, 0.0, 0.0), (0.0, 0.0, 1.0), 35.0, 30.0, valid=True, flags=("occluded",))]
+    res = track_scan(t, d, scan_index=1)
+    assert res.assignments[0].track_id == "a"
+    assert updated_tracks(t, d, res, new_id=lambda: "n")[0].length_mm == 100.0
+    # the same small size unflagged is a different (new) leaf
+    d2 = [LeafDetection(0, (3.0, 0.0, 0.0), (0.0, 0.0, 1.0), 35.0, 30.0)]
+    assert track_scan(t, d2, scan_index=1).assignments[0].track_id is None
+
+
+def test_round_trips_and_from_measurement() -> None:
+    t = TrackState("t1", (1.0, 2.0, 3.0), (0.0, 0.0, 1.0), 50.0, math.nan, 4, "inactive")
+    back = TrackState.from_dict(t.to_dict())
+    assert back.track_id == "t1" and back.centroid_mm == (1.0, 2.0, 3.0) and math.isnan(back.width_mm)
+    assert back.status == "inactive" and back.last_seen_scan == 4
+    p = TrackingParams(gate_mm=33.0)
+    assert TrackingParams.from_dict(p.to_dict()) == p
+    m = LeafMeasurement(
+        label=7, length_mm=40.0, width_mm=20.0, surface_length_mm=41.0, area_mm2=600.0,
+        projected_area_mm2=590.0, centroid_mm=(1.0, 2.0, 3.0), normal=(0.0, 1.0, 0.0), n_points=500,
+        inlier_ratio=0.9, rms_mm=0.5, length_sigma_mm=1.0, width_sigma_mm=1.0, flags=("border",),
+    )  # fmt: skip
+    d = LeafDetection.from_measurement(3, m)
+    assert d.index == 3 and d.valid and d.flags == ("border",) and not d.size_reliable
+
+
+@pytest.mark.parametrize("pivot", [(0.0, 0.0, 0.0), (0.0, -450.0, 300.0)])
+def test_rotation_pivot_does_not_matter(pivot: tuple[float, float, float]) -> None:
+    run = run_season(toy_season(21, jitter_mm=10, jitter_deg=2, pivot_mm=pivot, miss_rate=0.0))
+    assert run.link_accuracy >= 0.97
