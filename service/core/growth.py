@@ -1,0 +1,244 @@
+"""Growth models for one leaf's (or plant's) size series (pure: numpy/scipy/pandas).
+
+``fit_logistic`` fits size(t) = final_size / (1 + exp(-rate_per_day * (t - inflection_day))) with
+``scipy.optimize.curve_fit`` (bounded, several starting points) and returns a :class:`LogisticModel`,
+or a falsy :class:`GrowthFitFailure` with fewer than 4 usable points or when no start converges.
+``weekly_growth_rate`` is a robust recent slope (Theil-Sen) in mm per week. Helpers convert UTC
+timestamps to days and build pandas series for the API/CSV layer.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import OptimizeWarning, curve_fit
+from scipy.stats import theilslopes
+
+MIN_POINTS = 4
+
+
+def logistic(t: np.ndarray, final_size: float, rate_per_day: float, inflection_day: float) -> np.ndarray:
+    """Logistic curve at times ``t`` (N,) days; output (N,) in the units of ``final_size``."""
+    z = np.clip(-rate_per_day * (np.asarray(t, dtype=float) - inflection_day), -500.0, 500.0)
+    out: np.ndarray = final_size / (1.0 + np.exp(z))
+    return out
+
+
+@dataclass(frozen=True)
+class GrowthFitFailure:
+    """Falsy result of a failed fit; ``reason`` says why."""
+
+    reason: str
+    n: int = 0
+
+    def __bool__(self) -> bool:
+        return False
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"model": "logistic", "ok": False, "reason": self.reason, "n": self.n}
+
+
+@dataclass(frozen=True)
+class LogisticModel:
+    """A fitted logistic growth curve. Times are days on the caller's axis (see :func:`days_since`).
+
+    final_size : asymptote (e.g. mm); rate_per_day : 1/day; inflection_day : day of fastest growth;
+    rmse : residual root-mean-square (same units as final_size); n : points used;
+    cov : (3, 3) parameter covariance as nested tuples (NaN when unknown).
+    """
+
+    final_size: float
+    rate_per_day: float
+    inflection_day: float
+    rmse: float
+    n: int
+    cov: tuple[tuple[float, ...], ...] = ()
+
+    def __bool__(self) -> bool:
+        return True
+
+    def predict(self, t: np.ndarray | float) -> np.ndarray:
+        """Model value at ``t`` (scalar or (N,)) days -> (N,) array."""
+        return logistic(np.atleast_1d(np.asarray(t, dtype=float)), *self.params)
+
+    @property
+    def params(self) -> tuple[float, float, float]:
+        return (self.final_size, self.rate_per_day, self.inflection_day)
+
+    def prediction_sd(self, t: np.ndarray | float, sigma: np.ndarray | float | None = None) -> np.ndarray:
+        """Standard deviation (N,) of a new observation at ``t``: residual scale, parameter
+        uncertainty (delta method on ``cov``) and the new observation's own ``sigma`` when given."""
+        tt = np.atleast_1d(np.asarray(t, dtype=float))
+        var = np.full(tt.shape, self.rmse**2)
+        if self.cov:
+            C = np.asarray(self.cov, dtype=float)
+            if np.isfinite(C).all():
+                J = _jacobian(tt, *self.params)  # (N, 3)
+                var = var + np.einsum("ni,ij,nj->n", J, C, J)
+        if sigma is not None:
+            var = var + np.broadcast_to(np.asarray(sigma, dtype=float) ** 2, tt.shape)
+        out: np.ndarray = np.sqrt(var)
+        return out
+
+    def prediction_band(
+        self, t: np.ndarray | float, k: float = 3.0, *, sigma: np.ndarray | float | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi), each (N,): prediction +- k standard deviations (see :meth:`prediction_sd`)."""
+        mu = self.predict(t)
+        sd = self.prediction_sd(t, sigma)
+        return mu - k * sd, mu + k * sd
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "model": "logistic",
+            "ok": True,
+            "final_size": self.final_size,
+            "rate_per_day": self.rate_per_day,
+            "inflection_day": self.inflection_day,
+            "rmse": self.rmse,
+            "n": self.n,
+            "cov": [list(r) for r in self.cov],
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> LogisticModel:
+        return cls(
+            final_size=float(d["final_size"]),
+            rate_per_day=float(d["rate_per_day"]),
+            inflection_day=float(d["inflection_day"]),
+            rmse=float(d["rmse"]),
+            n=int(d["n"]),
+            cov=tuple(tuple(float(x) for x in r) for r in d.get("cov", [])),
+        )
+
+
+def _jacobian(t: np.ndarray, K: float, r: float, t0: float) -> np.ndarray:
+    z = np.clip(-r * (t - t0), -500.0, 500.0)
+    e = np.exp(z)
+    s = 1.0 / (1.0 + e)
+    ds = s * s * e  # d s / d(-z)
+    return np.stack([s, K * ds * (t - t0), -K * ds * r], axis=1)
+
+
+def fit_logistic(
+    t_days: np.ndarray | Sequence[float],
+    values: np.ndarray | Sequence[float],
+    *,
+    sigma: np.ndarray | Sequence[float] | None = None,
+) -> LogisticModel | GrowthFitFailure:
+    """Fit a logistic growth curve to ``values`` (N,) observed at ``t_days`` (N,).
+
+    sigma : (N,) per-observation standard deviations (weights; non-finite/<=0 ones are replaced by
+    the median). Non-finite points are dropped. Bounds: 0 < final_size <= 20 * max(values),
+    1e-3 <= rate <= 5 per day, inflection within 3 spans of the data. Returns GrowthFitFailure
+    ("too_few_points", "no_spread", "not_converged") instead of raising.
+    """
+    t = np.asarray(t_days, dtype=float).ravel()
+    y = np.asarray(values, dtype=float).ravel()
+    if t.shape != y.shape:
+        raise ValueError("t_days and values must have the same length")
+    s = None if sigma is None else np.asarray(sigma, dtype=float).ravel()
+    ok = np.isfinite(t) & np.isfinite(y)
+    t, y = t[ok], y[ok]
+    if s is not None:
+        s = s[ok]
+    n = int(len(t))
+    if n < MIN_POINTS:
+        return GrowthFitFailure("too_few_points", n)
+    span = float(t.max() - t.min())
+    ymax = float(y.max())
+    if span <= 0 or ymax <= 0:
+        return GrowthFitFailure("no_spread", n)
+    if s is not None:
+        good = np.isfinite(s) & (s > 0)
+        fill = float(np.median(s[good])) if good.any() else 1.0
+        s = np.where(good, s, fill)
+    lower = [1e-9, 1e-3, float(t.min()) - 3 * span]
+    upper = [20.0 * ymax, 5.0, float(t.max()) + 3 * span]
+    # starting points: plateau near the data max or well above it, inflection at the half-height time
+    order = np.argsort(t)
+    ts, ys = t[order], y[order]
+    starts = []
+    for kf in (1.05, 1.5, 3.0):
+        K0 = kf * ymax
+        half = K0 / 2
+        idx = int(np.argmin(np.abs(ys - half)))
+        t0 = float(ts[idx]) if kf < 2 else float(ts[-1])
+        for r0 in (4.0 / span, 8.0 / span, 1.0 / span):
+            starts.append([K0, min(max(r0, 1.1e-3), 4.9), min(max(t0, lower[2] + 1e-6), upper[2] - 1e-6)])
+    best: tuple[float, np.ndarray, np.ndarray] | None = None
+    for p0 in starts:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", OptimizeWarning)
+                warnings.simplefilter("ignore", RuntimeWarning)
+                popt, pcov = curve_fit(
+                    logistic, t, y, p0=p0, sigma=s, absolute_sigma=False, bounds=(lower, upper), maxfev=4000
+                )
+        except (RuntimeError, ValueError):
+            continue
+        res = y - logistic(t, *popt)
+        w = 1.0 if s is None else 1.0 / s**2
+        score = float(np.sum(w * res**2))
+        if np.isfinite(score) and (best is None or score < best[0] - 1e-12):
+            best = (score, popt, pcov)
+    if best is None:
+        return GrowthFitFailure("not_converged", n)
+    _, popt, pcov = best
+    rmse = float(np.sqrt(np.mean((y - logistic(t, *popt)) ** 2)))
+    cov = tuple(tuple(float(x) for x in row) for row in np.asarray(pcov, dtype=float))
+    return LogisticModel(float(popt[0]), float(popt[1]), float(popt[2]), rmse, n, cov)
+
+
+def weekly_growth_rate(
+    t_days: np.ndarray | Sequence[float], values: np.ndarray | Sequence[float], *, window: int = 4
+) -> float:
+    """Robust recent growth rate in units per week (mm/week for mm): Theil-Sen slope over the last
+    ``window`` finite observations (by time). NaN with fewer than 2 points or no time spread."""
+    t = np.asarray(t_days, dtype=float).ravel()
+    y = np.asarray(values, dtype=float).ravel()
+    ok = np.isfinite(t) & np.isfinite(y)
+    t, y = t[ok], y[ok]
+    order = np.argsort(t, kind="stable")
+    t, y = t[order][-window:], y[order][-window:]
+    if len(t) < 2 or float(t.max() - t.min()) <= 0:
+        return math.nan
+    if len(t) == 2:
+        return float((y[1] - y[0]) / (t[1] - t[0]) * 7.0)
+    slope = theilslopes(y, t)[0]
+    return float(slope * 7.0)
+
+
+def as_utc(ts: datetime) -> datetime:
+    """Timezone-aware UTC datetime (naive ones are taken as UTC)."""
+    return ts.replace(tzinfo=UTC) if ts.tzinfo is None else ts.astimezone(UTC)
+
+
+def days_since(times: Sequence[datetime], origin: datetime | None = None) -> np.ndarray:
+    """(N,) float days from ``origin`` (default: the earliest time) to each UTC timestamp."""
+    if not times:
+        return np.zeros(0)
+    tt = [as_utc(x) for x in times]
+    o = as_utc(origin) if origin is not None else min(tt)
+    return np.array([(x - o).total_seconds() / 86400.0 for x in tt])
+
+
+def growth_series(times: Sequence[datetime], values: Sequence[float], name: str = "value_mm") -> pd.Series:
+    """A pandas Series of ``values`` indexed by a sorted UTC DatetimeIndex (duplicates keep the last)."""
+    idx = pd.DatetimeIndex([as_utc(x) for x in times], name="captured_at")
+    s = pd.Series(np.asarray(values, dtype=float), index=idx, name=name).sort_index()
+    return s[~s.index.duplicated(keep="last")]
+
+
+def weekly_table(series: pd.Series) -> pd.DataFrame:
+    """Weekly (Monday-anchored, UTC) last value and growth per week of a size ``series``:
+    columns ``value`` and ``growth_per_week`` (difference to the previous week with data)."""
+    wk = series.resample("W-MON", label="left", closed="left").last().dropna()
+    return pd.DataFrame({"value": wk, "growth_per_week": wk.diff()})

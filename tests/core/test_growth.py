@@ -1,0 +1,101 @@
+"""Growth models: known-parameter recovery, bands, failures, robust weekly rate (fixed seeds)."""
+
+from __future__ import annotations
+
+import math
+from datetime import UTC, datetime, timedelta
+
+import numpy as np
+import pytest
+
+from service.core.growth import (
+    GrowthFitFailure,
+    LogisticModel,
+    days_since,
+    fit_logistic,
+    growth_series,
+    logistic,
+    weekly_growth_rate,
+    weekly_table,
+)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_logistic_fit_recovers_known_parameters(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    t = np.arange(0, 71, 7.0)  # weekly scans, 11 points
+    y = logistic(t, 120.0, 0.12, 30.0) + rng.normal(0, 1.0, t.size)
+    m = fit_logistic(t, y, sigma=np.full(t.size, 1.0))
+    assert isinstance(m, LogisticModel) and m
+    assert m.final_size == pytest.approx(120.0, rel=0.03)
+    assert m.rate_per_day == pytest.approx(0.12, rel=0.15)
+    assert m.inflection_day == pytest.approx(30.0, abs=2.0)
+    assert 0.4 < m.rmse < 1.6 and m.n == 11
+
+
+def test_fit_from_early_part_only_and_far_guess() -> None:
+    # only the first, accelerating half of the curve, on a different time origin
+    t = np.linspace(100, 130, 7)
+    y = logistic(t, 80.0, 0.2, 128.0)
+    m = fit_logistic(t, y)
+    assert isinstance(m, LogisticModel)
+    assert np.allclose(m.predict(t), y, atol=0.2)
+
+
+def test_band_covers_noise_and_excludes_a_real_drop() -> None:
+    rng = np.random.default_rng(4)
+    t = np.arange(0, 64, 7.0)
+    y = logistic(t, 100.0, 0.15, 25.0) + rng.normal(0, 1.5, t.size)
+    m = fit_logistic(t, y, sigma=np.full(t.size, 1.5))
+    assert isinstance(m, LogisticModel)
+    lo, hi = m.prediction_band(t, k=3.0, sigma=1.5)
+    assert np.all((y >= lo) & (y <= hi))
+    t_next = 70.0
+    truth = float(logistic(np.array([t_next]), 100.0, 0.15, 25.0)[0])
+    lo1, hi1 = m.prediction_band(t_next, k=3.0, sigma=1.5)
+    assert lo1[0] < truth < hi1[0]
+    assert 0.85 * truth < lo1[0]  # a 15 % shrink falls below the band
+    assert hi1[0] - lo1[0] < 0.2 * truth
+
+
+def test_failures_are_falsy_not_exceptions() -> None:
+    r = fit_logistic([0, 7, 14], [10, 20, 30])
+    assert isinstance(r, GrowthFitFailure) and not r and r.reason == "too_few_points" and r.n == 3
+    r = fit_logistic([0, 7, 14, 21, math.nan], [10, 20, math.nan, 30, 40])
+    assert not r and r.n == 3
+    r = fit_logistic([5, 5, 5, 5], [1, 2, 3, 4])
+    assert not r and r.reason == "no_spread"
+    assert r.to_dict()["ok"] is False
+
+
+def test_model_round_trip() -> None:
+    t = np.arange(0, 50, 5.0)
+    m = fit_logistic(t, logistic(t, 50.0, 0.3, 20.0) + np.random.default_rng(0).normal(0, 0.3, t.size))
+    assert isinstance(m, LogisticModel)
+    back = LogisticModel.from_dict(m.to_dict())
+    assert back == m
+    assert np.allclose(back.prediction_band(10.0)[0], m.prediction_band(10.0)[0])
+
+
+def test_weekly_growth_rate_is_robust() -> None:
+    t = np.arange(0, 42, 7.0)
+    y = 10.0 + 2.0 * t  # 14 mm per week
+    assert weekly_growth_rate(t, y) == pytest.approx(14.0)
+    y2 = y.copy()
+    y2[-2] = 5.0  # one occluded/garbage value among the last four
+    assert weekly_growth_rate(t, y2, window=5) == pytest.approx(14.0, rel=0.1)
+    assert math.isnan(weekly_growth_rate([0.0], [1.0]))
+    assert weekly_growth_rate([0.0, 7.0], [1.0, 4.0]) == pytest.approx(3.0)
+
+
+def test_time_helpers() -> None:
+    t0 = datetime(2026, 3, 2, 8, 0, tzinfo=UTC)  # a Monday
+    times = [t0 + timedelta(days=7 * i, hours=i) for i in range(4)]
+    d = days_since(times)
+    assert d[0] == 0.0 and d[1] == pytest.approx(7 + 1 / 24)
+    naive = [x.replace(tzinfo=None) for x in times]
+    assert np.allclose(days_since(naive), d)
+    s = growth_series(times[::-1], [40.0, 30.0, 20.0, 10.0])
+    assert list(s.values) == [10.0, 20.0, 30.0, 40.0] and str(s.index.tz) == "UTC"
+    tab = weekly_table(s)
+    assert len(tab) == 4 and tab["growth_per_week"].iloc[1:].tolist() == [10.0, 10.0, 10.0]
