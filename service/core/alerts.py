@@ -1,0 +1,335 @@
+"""Alert rules on leaf and plant series (pure: numpy/scipy via service.core.growth).
+
+Rules (thresholds in :class:`AlertRules`, stored per farm as ``to_dict()`` JSON):
+
+``leaf_shrink``
+    Between the two newest VALID observations of a leaf (valid: finite value and none of the flags
+    ``border``, ``occluded``, ``too_few_points``, ``fit_failed``; invalid ones in between are skipped),
+    the size dropped by more than ``max(min_drop_fraction * previous, sigma_factor * sqrt(s1^2 + s2^2))``
+    (rule ``"drop"``); or, with ``use_model_band`` and at least ``band_min_points`` earlier valid
+    observations, the newest value lies below the ``sigma_factor`` prediction band of a logistic model
+    fitted to the earlier valid observations AND is lower than the previous valid value by more than
+    ``band_min_drop_sigmas`` combined sigmas (rule ``"below_band"``; the second condition keeps a leaf
+    that merely grows slower than predicted, or stays at an already-alerted low size, from raising).
+    An occluded or truncated (border) observation never raises an alert: a drop whose newer point is
+    flagged is ignored, and a flagged point is never the "previous" value either.
+``height_drop``
+    The plant height dropped between the two newest valid points by more than
+    ``max(height_drop_fraction * previous, sigma_factor * sqrt(s1^2 + s2^2))``.
+``leaf_disappeared``
+    A track has not been seen for ``disappear_after_scans`` scans (matches the tracker's
+    ``inactive_after_scans``).
+``overdue_scan``
+    No scan of the plant for more than ``overdue_days`` days.
+
+The functions only *propose* candidates about the newest point (``newest_only=True``, the worker's
+use), or about every point of a series (``newest_only=False``, for benchmarks and back-fills). They keep
+no state: flicker control -- at most one OPEN alert per (leaf or plant, kind), a new candidate while one
+is open only updates its evidence, closing when the condition clears -- belongs to the database layer.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, fields
+from datetime import datetime
+from typing import Any, Literal
+
+import numpy as np
+
+from service.core.growth import LogisticModel, as_utc, days_since, fit_logistic
+
+AlertKind = Literal["leaf_shrink", "height_drop", "leaf_disappeared", "overdue_scan"]
+INVALID_FLAGS = frozenset({"border", "occluded", "too_few_points", "fit_failed"})
+
+
+@dataclass(frozen=True)
+class AlertRules:
+    """Thresholds of the alert rules (see the module docstring). Stored per farm."""
+
+    min_drop_fraction: float = 0.10
+    sigma_factor: float = 3.0
+    use_model_band: bool = True
+    height_drop_fraction: float = 0.10
+    disappear_after_scans: int = 2
+    overdue_days: float = 8.0
+    band_min_points: int = 5  # earlier valid observations needed before the model band is used
+    band_min_drop_sigmas: float = 1.0  # a below-band value must also drop by this many sigmas
+    min_sigma_mm: float = 0.5  # floor for missing/zero per-observation sigmas
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.min_drop_fraction < 1.0 and 0.0 <= self.height_drop_fraction < 1.0):
+            raise ValueError("drop fractions must be in [0, 1)")
+        if self.sigma_factor < 0 or self.band_min_drop_sigmas < 0 or self.min_sigma_mm < 0:
+            raise ValueError("sigma factors must be >= 0")
+        if self.disappear_after_scans < 1 or self.band_min_points < 4:
+            raise ValueError("disappear_after_scans >= 1 and band_min_points >= 4 required")
+        if self.overdue_days <= 0:
+            raise ValueError("overdue_days must be > 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> AlertRules:
+        """Build from stored JSON; unknown keys are ignored, missing ones take the defaults."""
+        kw: dict[str, Any] = {}
+        for f in fields(cls):
+            if f.name in d and d[f.name] is not None:
+                v = d[f.name]
+                if f.type in ("bool", bool):
+                    if not isinstance(v, bool):
+                        raise ValueError(f"{f.name} must be a boolean")
+                    kw[f.name] = v
+                elif f.type in ("int", int):
+                    kw[f.name] = int(v)
+                else:
+                    kw[f.name] = float(v)
+        return cls(**kw)
+
+
+@dataclass(frozen=True)
+class SeriesPoint:
+    """One observation of a leaf size or plant height. captured_at: UTC; sigma_mm: 1-sigma uncertainty."""
+
+    scan_id: str
+    captured_at: datetime
+    value_mm: float
+    sigma_mm: float
+    flags: tuple[str, ...] = ()
+
+    @property
+    def valid(self) -> bool:
+        return math.isfinite(self.value_mm) and not (INVALID_FLAGS & set(self.flags))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "scan_id": self.scan_id,
+            "captured_at": as_utc(self.captured_at).isoformat(),
+            "value_mm": self.value_mm if math.isfinite(self.value_mm) else None,
+            "sigma_mm": self.sigma_mm if math.isfinite(self.sigma_mm) else None,
+            "flags": list(self.flags),
+        }
+
+
+@dataclass(frozen=True)
+class AlertCandidate:
+    """A proposed alert. ``evidence`` is JSON-ready (values, ISO dates, scan ids, sigmas, threshold)."""
+
+    kind: AlertKind
+    message: str
+    evidence: dict[str, Any] = field(default_factory=dict)
+    scan_id: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "message": self.message,
+            "evidence": self.evidence,
+            "scan_id": self.scan_id,
+        }
+
+
+# ----------------------------------------------------------------------------------------------------
+
+
+def _sigma(p: SeriesPoint, rules: AlertRules) -> float:
+    s = p.sigma_mm
+    return max(s, rules.min_sigma_mm) if math.isfinite(s) else rules.min_sigma_mm
+
+
+def _sorted(points: Sequence[SeriesPoint]) -> list[SeriesPoint]:
+    return sorted(points, key=lambda p: as_utc(p.captured_at))
+
+
+def _point_ev(p: SeriesPoint, rules: AlertRules) -> dict[str, Any]:
+    return {
+        "scan_id": p.scan_id,
+        "captured_at": as_utc(p.captured_at).isoformat(),
+        "value_mm": round(float(p.value_mm), 3),
+        "sigma_mm": round(_sigma(p, rules), 3),
+        "flags": list(p.flags),
+    }
+
+
+def _drop_check(
+    prev: SeriesPoint, cur: SeriesPoint, fraction: float, rules: AlertRules
+) -> tuple[bool, float, float, float]:
+    """(raised, drop_mm, threshold_mm, combined_sigma_mm)."""
+    s = math.hypot(_sigma(prev, rules), _sigma(cur, rules))
+    thr = max(fraction * prev.value_mm, rules.sigma_factor * s)
+    drop = prev.value_mm - cur.value_mm
+    return drop > thr, drop, thr, s
+
+
+def _iter_targets(pts: list[SeriesPoint], newest_only: bool) -> range:
+    return range(len(pts) - 1, len(pts)) if newest_only else range(len(pts))
+
+
+def _fmt_date(p: SeriesPoint) -> str:
+    return as_utc(p.captured_at).date().isoformat()
+
+
+def evaluate_leaf(
+    points: Sequence[SeriesPoint], rules: AlertRules | None = None, *, newest_only: bool = True
+) -> list[AlertCandidate]:
+    """``leaf_shrink`` candidates for one leaf's size series (any order; sorted by ``captured_at``).
+
+    newest_only : only judge the newest point (the alert is about the latest scan); False judges every
+    point against the points before it (benchmarks). At most one candidate per judged point.
+    """
+    r = rules or AlertRules()
+    pts = _sorted(points)
+    out: list[AlertCandidate] = []
+    for i in _iter_targets(pts, newest_only):
+        cur = pts[i]
+        if not cur.valid:
+            continue
+        earlier = [p for p in pts[:i] if p.valid]
+        if not earlier:
+            continue
+        prev = earlier[-1]
+        skipped = [
+            p.scan_id for p in pts[:i] if not p.valid and as_utc(p.captured_at) > as_utc(prev.captured_at)
+        ]
+        raised, drop, thr, s = _drop_check(prev, cur, r.min_drop_fraction, r)
+        base: dict[str, Any] = {
+            "previous": _point_ev(prev, r),
+            "current": _point_ev(cur, r),
+            "drop_mm": round(drop, 3),
+            "drop_fraction": round(drop / prev.value_mm, 4) if prev.value_mm > 0 else None,
+            "threshold_mm": round(thr, 3),
+            "combined_sigma_mm": round(s, 3),
+            "min_drop_fraction": r.min_drop_fraction,
+            "sigma_factor": r.sigma_factor,
+            "skipped_invalid_scans": skipped,
+        }
+        if raised:
+            msg = (
+                f"Leaf shrank from {prev.value_mm:.1f} mm ({_fmt_date(prev)}) to {cur.value_mm:.1f} mm "
+                f"({_fmt_date(cur)}): -{drop:.1f} mm ({100 * drop / max(prev.value_mm, 1e-9):.0f} %), "
+                f"threshold {thr:.1f} mm"
+            )
+            out.append(AlertCandidate("leaf_shrink", msg, {"rule": "drop", **base}, cur.scan_id))
+            continue
+        if not r.use_model_band or len(earlier) < r.band_min_points:
+            continue
+        if drop <= r.band_min_drop_sigmas * s:
+            continue
+        t = days_since([p.captured_at for p in earlier] + [cur.captured_at])
+        model = fit_logistic(t[:-1], [p.value_mm for p in earlier], sigma=[_sigma(p, r) for p in earlier])
+        if not isinstance(model, LogisticModel):
+            continue
+        lo, hi = model.prediction_band(t[-1], k=r.sigma_factor, sigma=_sigma(cur, r))
+        if cur.value_mm < float(lo[0]):
+            pred = float(model.predict(t[-1])[0])
+            msg = (
+                f"Leaf measured {cur.value_mm:.1f} mm on {_fmt_date(cur)}, below the growth model's band "
+                f"({float(lo[0]):.1f}-{float(hi[0]):.1f} mm, expected {pred:.1f} mm) and "
+                f"{drop:.1f} mm below the previous scan"
+            )
+            ev = {
+                "rule": "below_band",
+                **base,
+                "band": {
+                    "lo_mm": round(float(lo[0]), 3),
+                    "hi_mm": round(float(hi[0]), 3),
+                    "predicted_mm": round(pred, 3),
+                    "k": r.sigma_factor,
+                },
+                "model": model.to_dict(),
+            }
+            out.append(AlertCandidate("leaf_shrink", msg, ev, cur.scan_id))
+    return out
+
+
+def evaluate_height(
+    points: Sequence[SeriesPoint], rules: AlertRules | None = None, *, newest_only: bool = True
+) -> list[AlertCandidate]:
+    """``height_drop`` candidates for a plant-height series (same validity and drop rule as leaves,
+    with ``height_drop_fraction``)."""
+    r = rules or AlertRules()
+    pts = _sorted(points)
+    out: list[AlertCandidate] = []
+    for i in _iter_targets(pts, newest_only):
+        cur = pts[i]
+        if not cur.valid:
+            continue
+        earlier = [p for p in pts[:i] if p.valid]
+        if not earlier:
+            continue
+        prev = earlier[-1]
+        raised, drop, thr, s = _drop_check(prev, cur, r.height_drop_fraction, r)
+        if raised:
+            msg = (
+                f"Plant height dropped from {prev.value_mm:.1f} mm ({_fmt_date(prev)}) to "
+                f"{cur.value_mm:.1f} mm ({_fmt_date(cur)}): -{drop:.1f} mm, threshold {thr:.1f} mm"
+            )
+            ev = {
+                "rule": "drop",
+                "previous": _point_ev(prev, r),
+                "current": _point_ev(cur, r),
+                "drop_mm": round(drop, 3),
+                "threshold_mm": round(thr, 3),
+                "combined_sigma_mm": round(s, 3),
+                "height_drop_fraction": r.height_drop_fraction,
+                "sigma_factor": r.sigma_factor,
+            }
+            out.append(AlertCandidate("height_drop", msg, ev, cur.scan_id))
+    return out
+
+
+def evaluate_disappearance(
+    track_last_seen_scan_index: int,
+    current_scan_index: int,
+    rules: AlertRules | None = None,
+    *,
+    scan_id: str | None = None,
+    track_id: str | None = None,
+) -> list[AlertCandidate]:
+    """``leaf_disappeared`` when the track was unseen in the last ``disappear_after_scans`` scans
+    (``current - last_seen >= disappear_after_scans``). Indices are positions in the plant's scan
+    sequence; ``scan_id`` (the current scan) and ``track_id`` only go into the evidence."""
+    r = rules or AlertRules()
+    missed = int(current_scan_index) - int(track_last_seen_scan_index)
+    if missed < r.disappear_after_scans:
+        return []
+    who = f"Leaf {track_id}" if track_id else "A leaf"
+    msg = f"{who} has not been seen for {missed} scans"
+    ev = {
+        "track_id": track_id,
+        "last_seen_scan_index": int(track_last_seen_scan_index),
+        "current_scan_index": int(current_scan_index),
+        "missed_scans": missed,
+        "threshold_scans": r.disappear_after_scans,
+    }
+    return [AlertCandidate("leaf_disappeared", msg, ev, scan_id)]
+
+
+def evaluate_overdue(
+    last_captured_at: datetime | None, now: datetime, rules: AlertRules | None = None
+) -> list[AlertCandidate]:
+    """``overdue_scan`` when the plant's newest scan is older than ``overdue_days`` at ``now`` (UTC;
+    naive datetimes are taken as UTC). A plant never scanned yields nothing."""
+    r = rules or AlertRules()
+    if last_captured_at is None:
+        return []
+    last, nw = as_utc(last_captured_at), as_utc(now)
+    days = (nw - last).total_seconds() / 86400.0
+    if days <= r.overdue_days:
+        return []
+    msg = f"No scan for {days:.1f} days (last {last.date().isoformat()}, allowed {r.overdue_days:g})"
+    ev = {
+        "last_captured_at": last.isoformat(),
+        "now": nw.isoformat(),
+        "days_since_last": round(days, 3),
+        "overdue_days": r.overdue_days,
+    }
+    return [AlertCandidate("overdue_scan", msg, ev, None)]
+
+
+def valid_values(points: Sequence[SeriesPoint]) -> tuple[np.ndarray, np.ndarray]:
+    """(days since first point, values) of the valid points, sorted by time: input for growth fits."""
+    pts = [p for p in _sorted(points) if p.valid]
+    return days_since([p.captured_at for p in pts]), np.array([p.value_mm for p in pts], dtype=float)

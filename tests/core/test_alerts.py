@@ -1,0 +1,138 @@
+"""Alert rules on crafted series with known answers."""
+
+from __future__ import annotations
+
+import json
+from datetime import UTC, datetime, timedelta
+
+import numpy as np
+import pytest
+
+from service.core.alerts import (
+    AlertRules,
+    SeriesPoint,
+    evaluate_disappearance,
+    evaluate_height,
+    evaluate_leaf,
+    evaluate_overdue,
+    valid_values,
+)
+from service.core.growth import logistic
+
+T0 = datetime(2026, 3, 2, 9, 0, tzinfo=UTC)
+
+
+def series(
+    values: list[float], sigma: float = 1.0, flags: dict[int, tuple[str, ...]] | None = None
+) -> list[SeriesPoint]:
+    return [
+        SeriesPoint(f"s{i}", T0 + timedelta(days=7 * i), float(v), sigma, (flags or {}).get(i, ()))
+        for i, v in enumerate(values)
+    ]
+
+
+def test_clean_shrink_raises_with_evidence() -> None:
+    pts = series([40, 60, 80, 95, 100, 82])
+    (a,) = evaluate_leaf(pts)
+    assert a.kind == "leaf_shrink" and a.scan_id == "s5"
+    ev = a.evidence
+    assert ev["rule"] == "drop"
+    assert ev["previous"]["scan_id"] == "s4" and ev["current"]["value_mm"] == 82.0
+    assert ev["drop_mm"] == pytest.approx(18.0) and ev["threshold_mm"] == pytest.approx(10.0)
+    assert ev["current"]["captured_at"].startswith("2026-04-06")
+    json.dumps(a.to_dict())  # JSON-ready
+    assert "100.0" in a.message and "82.0" in a.message
+
+
+def test_noise_sized_drop_does_not_raise() -> None:
+    # 8 % drop < 10 %: no alert; a 12 % drop with huge sigmas: under 3 sigma, no alert
+    assert evaluate_leaf(series([50, 80, 100, 92], sigma=1.0), AlertRules(use_model_band=False)) == []
+    assert evaluate_leaf(series([10, 20, 25, 22], sigma=2.0)) == []  # 3 mm drop vs 3*2.83 mm
+    # growing leaf with measurement noise: never raises
+    rng = np.random.default_rng(0)
+    t = np.arange(12) * 7.0
+    v = logistic(t, 110.0, 0.12, 30.0) + rng.normal(0, 1.5, t.size)
+    assert evaluate_leaf(series(list(v), sigma=1.5), newest_only=False) == []
+
+
+def test_occluded_or_border_drop_does_not_raise() -> None:
+    for flag in ("occluded", "border", "too_few_points", "fit_failed"):
+        pts = series([60, 80, 100, 55], flags={3: (flag,)})
+        assert evaluate_leaf(pts) == []
+    # the flagged point is also never the "previous": 100 -> (occluded 55) -> 101: nothing
+    pts = series([60, 80, 100, 55, 101], flags={3: ("occluded",)})
+    assert evaluate_leaf(pts) == []
+    # ... and a real shrink after a flagged point compares with the last valid one
+    pts = series([60, 80, 100, 55, 85], flags={3: ("occluded",)})
+    (a,) = evaluate_leaf(pts)
+    assert a.evidence["previous"]["scan_id"] == "s2" and a.evidence["skipped_invalid_scans"] == ["s3"]
+    # NaN value is invalid too
+    assert evaluate_leaf(series([60, 80, 100, float("nan")])) == []
+
+
+def test_below_band_raises_when_drop_under_ten_percent() -> None:
+    t = np.arange(8) * 7.0
+    v = list(logistic(t, 100.0, 0.15, 20.0) + np.random.default_rng(1).normal(0, 0.5, t.size))
+    prev = v[-1]
+    v.append(prev * 0.93)  # 7 % shrink: below the 10 % rule, far below the model band
+    pts = series(v, sigma=0.5)
+    (a,) = evaluate_leaf(pts)
+    assert a.evidence["rule"] == "below_band"
+    assert a.evidence["band"]["lo_mm"] > v[-1]
+    assert a.evidence["band"]["predicted_mm"] == pytest.approx(100.0, abs=2.0)
+    assert evaluate_leaf(pts, AlertRules(use_model_band=False)) == []
+    # too few earlier points for a model: nothing
+    assert evaluate_leaf(pts[-4:]) == []
+
+
+def test_below_band_needs_an_actual_drop() -> None:
+    # a leaf that stalls (grows slower than the model predicts) is not a shrink
+    t = np.arange(7) * 7.0
+    v = list(logistic(t, 120.0, 0.15, 25.0))
+    v.append(v[-1] + 0.2)
+    assert evaluate_leaf(series(v, sigma=0.5)) == []
+
+
+def test_whole_series_mode_finds_each_event_once() -> None:
+    v = [30, 50, 70, 85, 95, 80, 80, 81, 60]
+    got = evaluate_leaf(series(v), newest_only=False)
+    assert [a.scan_id for a in got] == ["s5", "s8"]
+    assert evaluate_leaf(series(v))[0].scan_id == "s8"
+
+
+def test_height_drop() -> None:
+    (a,) = evaluate_height(series([300, 350, 400, 340], sigma=3.0))
+    assert a.kind == "height_drop" and a.evidence["threshold_mm"] == pytest.approx(40.0)
+    assert evaluate_height(series([300, 350, 400, 370], sigma=3.0)) == []
+    assert evaluate_height(series([300, 350, 400, 300], sigma=3.0, flags={3: ("border",)})) == []
+
+
+def test_disappearance_and_overdue() -> None:
+    assert evaluate_disappearance(5, 6) == []
+    (a,) = evaluate_disappearance(5, 7, scan_id="s7", track_id="L3")
+    assert a.kind == "leaf_disappeared" and a.scan_id == "s7" and a.evidence["missed_scans"] == 2
+    assert evaluate_disappearance(5, 7, AlertRules(disappear_after_scans=3)) == []
+    last = T0
+    assert evaluate_overdue(last, T0 + timedelta(days=8)) == []
+    (o,) = evaluate_overdue(last, T0 + timedelta(days=8, hours=1))
+    assert o.kind == "overdue_scan" and o.evidence["days_since_last"] == pytest.approx(8 + 1 / 24, abs=1e-3)
+    # naive datetimes are UTC
+    assert evaluate_overdue(last.replace(tzinfo=None), (T0 + timedelta(days=9)).replace(tzinfo=None))
+    assert evaluate_overdue(None, T0) == []
+
+
+def test_rules_round_trip_and_validation() -> None:
+    r = AlertRules(min_drop_fraction=0.15, sigma_factor=2.5, use_model_band=False, overdue_days=10)
+    d = json.loads(json.dumps(r.to_dict()))
+    assert AlertRules.from_dict(d) == r
+    assert AlertRules.from_dict({}) == AlertRules()
+    assert AlertRules.from_dict({"sigma_factor": 4, "unknown": 1}).sigma_factor == 4.0
+    with pytest.raises(ValueError):
+        AlertRules.from_dict({"min_drop_fraction": 1.5})
+    with pytest.raises(ValueError):
+        AlertRules.from_dict({"use_model_band": "yes"})
+
+
+def test_valid_values_helper() -> None:
+    t, v = valid_values(series([1, 2, 3], flags={1: ("occluded",)}))
+    assert list(v) == [1.0, 3.0] and list(t) == [0.0, 14.0]
