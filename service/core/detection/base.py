@@ -30,9 +30,9 @@ def masks_to_boxes(masks: np.ndarray) -> np.ndarray:
     boxes = np.zeros((n, 4), dtype=np.float64)
     if n == 0:
         return boxes
-    inside = masks > 0
-    rows = inside.any(axis=2)  # (N, H)
-    cols = inside.any(axis=1)  # (N, W)
+    inside: np.ndarray = np.asarray(masks > 0)
+    rows: np.ndarray = np.asarray(inside.any(axis=2))  # (N, H)
+    cols: np.ndarray = np.asarray(inside.any(axis=1))  # (N, W)
     nonempty = rows.any(axis=1)
     h, w = masks.shape[1], masks.shape[2]
     r0 = np.argmax(rows, axis=1)
