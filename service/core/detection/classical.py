@@ -43,7 +43,7 @@ class ClassicalParams:
     sat_min: float = 0.15
     val_min: float = 0.12
     hole_area_px: int = 30  # holes smaller than this inside the vegetation mask are filled
-    stem_width_mm: float = 6.0  # structures thinner than this are stems/petioles (with a cloud)
+    stem_width_mm: float = 8.0  # structures thinner than this are stems/petioles (with a cloud)
     stem_width_px: float = 6.0  # the same without a cloud, in working pixels
     depth_jump_mm: float = 4.0  # neighbouring 3D points farther apart than max(this, ratio * pitch) ...
     depth_jump_ratio: float = 5.0  # ... are on different surfaces
@@ -54,6 +54,8 @@ class ClassicalParams:
     split_min_px: float = 2.0  # ... and >= this many pixels
     min_area_px: int = 150  # minimum instance area at the working resolution
     max_elongation: float = 8.0  # major/minor axis ratio above which a region is a stem piece
+    min_width_factor: float = 1.5  # a leaf's widest inscribed disk is >= this x the stem width
+    min_core_fraction: float = 0.6  # >= this share of a leaf's pixels survive the stem-removing opening
     nms_iou: float = 0.5
     max_detections: int = 200
 
@@ -255,7 +257,7 @@ class ClassicalDetector:
         # give the boundary/edge pixels to the nearest instance, inside the leafy mask only
         lab = np.where(leafy, expand_labels(lab, distance=2.0 + 1.0), 0).astype(np.int32)
         # reject thin/elongated pieces and tiny ones
-        keep_ids, scores = _accept_regions(lab, radius, p, area_scale)
+        keep_ids, scores = _accept_regions(lab, opened, radius, p, area_scale)
         if not keep_ids:
             return empty
         # upsample to full resolution and refine with the full-resolution vegetation mask
@@ -291,7 +293,7 @@ def _big_holes(mask: np.ndarray, max_hole: int) -> np.ndarray:
 
 
 def _accept_regions(
-    lab: np.ndarray, stem_radius: float, p: ClassicalParams, area_scale: float
+    lab: np.ndarray, opened: np.ndarray, stem_radius: float, p: ClassicalParams, area_scale: float
 ) -> tuple[list[int], list[float]]:
     """Region ids that look like leaves, with a confidence score each."""
     ids: list[int] = []
@@ -307,6 +309,8 @@ def _accept_regions(
         area = int(m.sum())
         if area < p.min_area_px * area_scale:
             continue
+        if np.count_nonzero(m & opened[sl]) < p.min_core_fraction * area:
+            continue  # mostly stem stubs around a small junction blob
         rr, cc = np.nonzero(m)
         cov = np.cov(np.stack([rr, cc]).astype(np.float64)) if area > 2 else np.eye(2)
         ev = np.sort(np.linalg.eigvalsh(cov))
@@ -314,7 +318,7 @@ def _accept_regions(
         if elong > p.max_elongation:
             continue
         thick = float(ndi.distance_transform_edt(np.pad(m, 1))[1:-1, 1:-1].max())
-        if thick < stem_radius + 0.5:
+        if thick < p.min_width_factor * stem_radius + 0.5:
             continue
         # confidence: how well the region fills its inertia ellipse (leaves are compact, debris is not)
         ellipse_area = 4.0 * np.pi * np.sqrt(max(ev[0], 1e-9) * ev[1])

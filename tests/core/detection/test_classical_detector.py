@@ -1,0 +1,94 @@
+"""The classical colour + 3D detector on synthetic scenes with known instances."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from detection_scene import Leaf, Stem, demo_scene, render
+
+from service.core.detection import ClassicalDetector, match_detections, recall_precision
+from service.core.types import ScanCloud
+
+
+@pytest.fixture(scope="module")
+def scene():  # type: ignore[no-untyped-def]
+    return demo_scene(h=300, w=480, seed=3)
+
+
+def test_demo_scene_all_leaves_found_with_cloud(scene) -> None:  # type: ignore[no-untyped-def]
+    det = ClassicalDetector().detect(scene.image, scene.cloud)
+    rp = recall_precision(det, scene.labels, iou_threshold=0.5)
+    assert rp.n_truth == 7
+    assert rp.recall == 1.0 and rp.precision == 1.0
+    m = match_detections(det, scene.labels, iou_threshold=0.5)
+    assert m.ious.min() > 0.85  # masks are tight, not just overlapping
+    assert det.masks.shape == (len(det), 300, 480) and det.masks.dtype == bool
+    assert np.all((det.scores > 0) & (det.scores <= 1)) and np.all(det.labels == 1)
+    assert det.info()["name"] == "classical"
+
+
+def test_overlapping_pair_at_different_depths_is_split(scene) -> None:  # type: ignore[no-untyped-def]
+    # leaves 3 and 4 (labels) overlap in the image; the front one is 40 mm closer
+    det = ClassicalDetector().detect(scene.image, scene.cloud)
+    t2d = match_detections(det, scene.labels).truth_to_detection()
+    assert 3 in t2d and 4 in t2d and t2d[3] != t2d[4]
+
+
+def test_overlapping_same_colour_needs_the_cloud() -> None:
+    # two leaves of identical colour, one on top of the other, forming one blob without a neck in 2D
+    leaves = [Leaf(200, 150, 160, 70, 0.0, 850.0), Leaf(235, 150, 160, 70, 0.0, 800.0)]
+    sc = render(leaves, h=300, w=480, seed=1)
+    with_cloud = ClassicalDetector().detect(sc.image, sc.cloud)
+    assert len(with_cloud) == 2
+    assert recall_precision(with_cloud, sc.labels).recall == 1.0
+    rgb_only = ClassicalDetector().detect(sc.image, None)
+    assert len(rgb_only) == 1  # colour alone cannot separate them
+
+
+def test_stems_are_rejected() -> None:
+    stems = [Stem(40, 150, 440, 150, 4, 900.0), Stem(240, 20, 240, 280, 3, 900.0), Stem(60, 40, 400, 260, 5, 900.0)]
+    sc = render([], stems, h=300, w=480, seed=2)
+    assert len(ClassicalDetector().detect(sc.image, sc.cloud)) == 0
+    assert len(ClassicalDetector().detect(sc.image, None)) == 0
+    # a leaf with a stem attached: one detection whose mask does not run along the stem
+    sc2 = render([Leaf(150, 150, 120, 50, 0.0, 800.0)], [Stem(210, 150, 460, 150, 4, 800.0)], h=300, w=480)
+    det = ClassicalDetector().detect(sc2.image, sc2.cloud)
+    assert len(det) == 1
+    assert det.masks[0][:, 240:].sum() == 0
+    assert recall_precision(det, sc2.labels).recall == 1.0
+
+
+def test_empty_and_background_scenes() -> None:
+    blank = np.zeros((120, 160, 3), np.uint8)
+    assert len(ClassicalDetector().detect(blank)) == 0
+    soil = render([], h=120, w=160, seed=4)
+    det = ClassicalDetector().detect(soil.image, soil.cloud)
+    assert len(det) == 0 and det.masks.shape == (0, 120, 160)
+    # an all-NaN cloud (nothing measured) does not break the colour path
+    sc = render([Leaf(80, 60, 80, 36, 0.3, 800.0)], h=120, w=160)
+    nan_cloud = ScanCloud(xyz=np.full((120, 160, 3), np.nan, np.float32))
+    assert len(ClassicalDetector().detect(sc.image, nan_cloud)) == 1
+
+
+def test_leaf_cut_by_the_border() -> None:
+    sc = render([Leaf(10, 150, 140, 60, 0.0, 800.0), Leaf(300, 295, 140, 60, 0.2, 820.0)], h=300, w=480)
+    det = ClassicalDetector().detect(sc.image, sc.cloud)
+    rp = recall_precision(det, sc.labels)
+    assert rp.recall == 1.0 and rp.precision == 1.0
+    assert det.masks[:, :, 0].any()  # touches the left border
+
+
+def test_full_resolution_masks_match_working_resolution() -> None:
+    sc = demo_scene(h=1200, w=1920, seed=5)
+    det = ClassicalDetector().detect(sc.image, sc.cloud)
+    rp = recall_precision(det, sc.labels)
+    assert rp.recall == 1.0 and rp.precision == 1.0
+    assert match_detections(det, sc.labels).ious.min() > 0.85
+
+
+def test_bad_inputs() -> None:
+    with pytest.raises(ValueError, match="image must be"):
+        ClassicalDetector().detect(np.zeros((10, 10), np.uint8))
+    sc = render([], h=50, w=60)
+    with pytest.raises(ValueError, match="does not match"):
+        ClassicalDetector().detect(np.zeros((40, 60, 3), np.uint8), sc.cloud)
