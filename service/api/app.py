@@ -1,0 +1,91 @@
+"""The FastAPI application: ``create_app(settings)``; ``uvicorn service.api.app:app`` for the default."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from service.adapters.storage import LocalStorage
+from service.api.deps import AppState
+from service.api.errors import install_error_handlers
+from service.config import Settings, get_settings
+from service.usecases.dispatch import get_dispatcher, shutdown_dispatcher
+
+log = logging.getLogger("leafgrow.api")
+API_PREFIX = "/api/v1"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        stop = threading.Event()
+        sweeper = None
+        if not settings.broker_url:
+            # Embedded mode: recover scans left queued/processing by a previous run, then keep sweeping.
+            sweeper = threading.Thread(target=_sweep_loop, args=(settings, stop), daemon=True, name="sweeper")
+            sweeper.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            shutdown_dispatcher(settings)  # graceful: finish running tasks
+
+    app = FastAPI(
+        title="leafgrow",
+        version="0.1.0",
+        summary="3D leaf growth monitoring for greenhouse crops",
+        lifespan=lifespan,
+        docs_url="/docs",
+    )
+    app.state.leafgrow = AppState(
+        settings=settings,
+        storage=LocalStorage(settings.resolved_storage_dir),
+        dispatcher=get_dispatcher(settings),
+    )
+    install_error_handlers(app)
+
+    from service.api.routers import health, plants, scans
+
+    app.include_router(health.router)
+    for r in (plants.router, scans.router):
+        app.include_router(r, prefix=API_PREFIX)
+    for optional in ("growth", "alerts", "webhooks"):
+        try:
+            module = __import__(f"service.api.routers.{optional}", fromlist=["router"])
+        except ModuleNotFoundError as exc:
+            if exc.name != f"service.api.routers.{optional}":
+                raise
+            continue
+        app.include_router(module.router, prefix=API_PREFIX)
+    try:
+        from service.web import mount_dashboard
+    except ImportError:
+        pass
+    else:
+        mount_dashboard(app)
+    return app
+
+
+def _sweep_loop(settings: Settings, stop: threading.Event) -> None:
+    from service.usecases import maintenance
+
+    first = True
+    while not stop.is_set():
+        try:
+            maintenance.sweep(settings=settings, older_than_s=0 if first else None)
+        except Exception:  # noqa: BLE001
+            log.exception("sweeper failed")
+        first = False
+        stop.wait(60.0)
+
+
+def __getattr__(name: str) -> object:
+    if name == "app":  # `uvicorn service.api.app:app`
+        return create_app()
+    raise AttributeError(name)

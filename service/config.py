@@ -1,0 +1,61 @@
+"""Settings, from ``LEAFGROW_*`` environment variables (pydantic-settings).
+
+The embedded default needs nothing: SQLite and local file storage under ``./var`` and tasks run
+in-process. Setting ``LEAFGROW_BROKER_URL`` (e.g. ``redis://localhost:6379/0``) switches to Celery workers.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="LEAFGROW_", env_file=None, extra="ignore")
+
+    data_dir: Path = Field(Path("var"), description="base folder for the embedded database and storage")
+    database_url: str | None = Field(None, description="SQLAlchemy URL; default sqlite:///<data_dir>/leafgrow.db")
+    storage_dir: Path | None = Field(None, description="where uploaded scan files live; default <data_dir>/scans")
+    broker_url: str | None = Field(None, description="Celery broker (Redis); absent = tasks run in-process")
+    inprocess_workers: int = Field(1, ge=1, le=16, description="background threads for in-process tasks")
+
+    max_upload_mb: float = Field(200.0, gt=0, description="largest accepted file per upload field")
+    upload_rate_per_minute: int = Field(120, ge=1, description="uploads per API key per minute")
+    detector: str = Field("classical", description="leaf detector: classical | maskrcnn")
+    detector_weights: Path | None = Field(None, description="local Mask R-CNN checkpoint for detector=maskrcnn")
+    method: str = Field("leafgrow", description="plane fitting method used by the pipeline")
+    seed: int = Field(0, description="seed for every random choice of the pipeline")
+
+    task_soft_time_limit_s: int = Field(540, ge=10)
+    task_time_limit_s: int = Field(600, ge=10)
+    visibility_timeout_s: int = Field(3600, ge=60)
+    sweep_stuck_after_s: int = Field(900, ge=10, description="re-enqueue scans queued/processing this long")
+    overdue_scan_days: int = Field(8, ge=1)
+
+    log_json: bool = Field(False, description="structured JSON logs")
+
+    @property
+    def resolved_database_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'leafgrow.db').resolve()}"
+
+    @property
+    def resolved_storage_dir(self) -> Path:
+        return (self.storage_dir or (self.data_dir / "scans")).resolve()
+
+    @property
+    def max_upload_bytes(self) -> int:
+        return int(self.max_upload_mb * 1024 * 1024)
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    return Settings()
+
+
+def reset_settings_cache() -> None:
+    get_settings.cache_clear()

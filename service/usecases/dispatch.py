@@ -1,0 +1,135 @@
+"""Sending background jobs: to Celery (Redis) when a broker is configured, else to an in-process pool.
+
+Both run the very same functions (``service.usecases.tasks.TASKS``); the Celery tasks in ``workers/`` are
+thin wrappers around them. Jobs raised during a request are buffered and sent only after the database
+commit (dropped on rollback), so a worker never sees a scan row that does not exist yet.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from service.config import Settings
+
+log = logging.getLogger("leafgrow.dispatch")
+
+QUEUES = {
+    "scans.process": "scans",
+    "webhooks.deliver": "webhooks",
+    "maintenance.sweep": "scans",
+    "maintenance.overdue": "scans",
+    "maintenance.digest": "scans",
+}
+
+
+class Dispatcher(Protocol):
+    def send(self, name: str, *args: Any, queue: str | None = None) -> None: ...
+
+    def shutdown(self) -> None: ...
+
+
+class TransientError(Exception):
+    """Retry later (database or storage unavailable)."""
+
+
+class InProcessDispatcher:
+    """Runs task functions in a background thread pool, with the same retry policy as the workers."""
+
+    def __init__(self, settings: Settings, *, max_retries: int = 5) -> None:
+        self.settings = settings
+        self.max_retries = max_retries
+        self._pool = ThreadPoolExecutor(max_workers=settings.inprocess_workers, thread_name_prefix="leafgrow-task")
+        self._lock = threading.Lock()
+        self._closed = False
+        self._inflight: set[tuple[str, tuple[Any, ...]]] = set()
+
+    def send(self, name: str, *args: Any, queue: str | None = None) -> None:
+        with self._lock:
+            if self._closed:
+                log.warning("dispatcher closed; dropping %s%s (the sweeper will pick it up)", name, args)
+                return
+            self._pool.submit(self._run, name, args)
+
+    def _run(self, name: str, args: tuple[Any, ...]) -> None:
+        from service.usecases.tasks import TASKS, is_transient
+
+        fn = TASKS[name]
+        for attempt in range(self.max_retries + 1):
+            try:
+                fn(*args, settings=self.settings)
+                return
+            except Exception as exc:  # noqa: BLE001
+                if is_transient(exc) and attempt < self.max_retries and not self._closed:
+                    delay = min(2.0**attempt, 30.0)
+                    log.warning("%s%s failed (%s); retry in %.0fs", name, args, exc, delay)
+                    time.sleep(delay)
+                    continue
+                log.exception("task %s%s failed", name, args)
+                return
+
+    def shutdown(self) -> None:
+        with self._lock:
+            self._closed = True
+        self._pool.shutdown(wait=True, cancel_futures=False)
+
+
+class CeleryDispatcher:
+    """Sends tasks by name; does not import the worker module or its heavy dependencies."""
+
+    def __init__(self, settings: Settings) -> None:
+        from celery import Celery
+
+        self.app = Celery("leafgrow-client", broker=settings.broker_url)
+        self.app.conf.broker_transport_options = {"visibility_timeout": settings.visibility_timeout_s}
+        self.app.conf.broker_connection_retry_on_startup = True
+
+    def send(self, name: str, *args: Any, queue: str | None = None) -> None:
+        self.app.send_task(name, args=list(args), queue=queue or QUEUES.get(name, "scans"))
+
+    def shutdown(self) -> None:
+        self.app.close()
+
+
+_dispatchers: dict[int, Dispatcher] = {}
+_dlock = threading.Lock()
+
+
+def get_dispatcher(settings: Settings) -> Dispatcher:
+    with _dlock:
+        key = id(settings)
+        if key not in _dispatchers:
+            _dispatchers[key] = CeleryDispatcher(settings) if settings.broker_url else InProcessDispatcher(settings)
+        return _dispatchers[key]
+
+
+def shutdown_dispatcher(settings: Settings) -> None:
+    with _dlock:
+        d = _dispatchers.pop(id(settings), None)
+    if d is not None:
+        d.shutdown()
+
+
+@dataclass
+class JobBuffer:
+    """Jobs queued during a unit of work; flushed after commit."""
+
+    jobs: list[tuple[str, tuple[Any, ...]]] = field(default_factory=list)
+
+    def add(self, name: str, *args: Any) -> None:
+        self.jobs.append((name, args))
+
+    def flush(self, dispatcher: Dispatcher) -> None:
+        jobs, self.jobs = self.jobs, []
+        for name, args in jobs:
+            try:
+                dispatcher.send(name, *args)
+            except Exception:  # noqa: BLE001 - the row is committed; the sweeper re-enqueues it
+                log.exception("could not enqueue %s%s; the sweeper will retry", name, args)
+
+    def clear(self) -> None:
+        self.jobs.clear()

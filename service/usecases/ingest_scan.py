@@ -1,0 +1,194 @@
+"""Accepting a scan upload: validate every file, store it durably, create the ``queued`` scan row.
+
+Order matters for "no lost scans, no partial writes": files are streamed to temp files (multipart.py),
+validated, renamed under their final keys, then the row is committed; if anything fails before the commit
+the stored files are deleted again. The job is enqueued only after the commit (JobBuffer).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.adapters.storage import LocalStorage
+from service.db.models import Farm, Plant, Scan, ScanFile
+from service.usecases.dispatch import JobBuffer
+from service.usecases.multipart import ReceivedForm
+
+FILE_FIELDS = {"cloud", "image", "masks", "depth", "camera"}
+EXTENSIONS = {"cloud": "ply", "image": None, "masks": "png", "depth": "png", "camera": "json"}
+
+
+class UploadError(ValueError):
+    """A client error with an HTTP status (415 unknown type, 422 invalid content, 404 unknown plant)."""
+
+    def __init__(self, status: int, message: str, *, field: str | None = None) -> None:
+        super().__init__(message)
+        self.status = status
+        self.field = field
+
+
+def parse_captured_at(value: str | None) -> datetime:
+    if not value:
+        raise UploadError(422, "captured_at: required (ISO 8601, e.g. 2026-03-02T08:00:00Z)", field="captured_at")
+    try:
+        dt = datetime.fromisoformat(value.strip().replace("Z", "+00:00").replace("z", "+00:00"))
+    except ValueError as exc:
+        raise UploadError(422, f"captured_at: not an ISO 8601 date-time: {value!r}", field="captured_at") from exc
+    if dt.tzinfo is None:
+        dt = dt.replace(tzinfo=UTC)  # documented: naive times are UTC
+    return dt.astimezone(UTC)
+
+
+def sniff(field: str, path: Path) -> tuple[str, str]:
+    """Content type from the file's first bytes (never from the client's headers). 415 for unknown types."""
+    with open(path, "rb") as fh:
+        head = fh.read(16)
+    if field == "cloud":
+        if head.startswith(b"ply"):
+            return "application/x-ply", "ply"
+        raise UploadError(415, "cloud: unsupported file type (expected a PLY point cloud)", field=field)
+    if field in {"image", "masks", "depth"}:
+        if head.startswith(b"\x89PNG\r\n\x1a\n"):
+            return "image/png", "png"
+        if head.startswith(b"\xff\xd8\xff") and field == "image":
+            return "image/jpeg", "jpg"
+        expected = "PNG or JPEG" if field == "image" else "16-bit PNG"
+        raise UploadError(415, f"{field}: unsupported file type (expected {expected})", field=field)
+    if field == "camera":
+        if head.lstrip()[:1] in (b"{",):
+            return "application/json", "json"
+        raise UploadError(415, "camera: unsupported file type (expected a JSON object)", field=field)
+    raise UploadError(422, f"{field}: unexpected field", field=field)
+
+
+@dataclass(frozen=True)
+class ValidatedScan:
+    camera: dict | None
+    units: str
+
+
+def validate(form: ReceivedForm) -> ValidatedScan:
+    """Check every uploaded file with the real readers (cheap header checks). Raises UploadError."""
+    from service.adapters import scan_io
+    from service.adapters.errors import ScanFormatError
+
+    files = form.files
+    units = (form.fields.get("units") or "mm").strip()
+    if units not in {"mm", "m"}:
+        raise UploadError(422, f"units: must be 'mm' or 'm', got {units!r}", field="units")
+    if "cloud" not in files and "depth" not in files:
+        raise UploadError(422, "cloud: required (a PLY point cloud), or depth + camera + image", field="cloud")
+    for field, upload in files.items():
+        if upload.size_bytes == 0:
+            raise UploadError(422, f"{field}: empty file", field=field)
+        sniff(field, upload.path)
+    try:
+        camera = scan_io.validate_camera(files["camera"].path) if "camera" in files else None
+        image_size = scan_io.validate_image(files["image"].path) if "image" in files else None
+        masks_size = scan_io.validate_masks(files["masks"].path) if "masks" in files else None
+        if "cloud" in files:
+            info = scan_io.validate_cloud(files["cloud"].path)
+            if info.organized is False and camera is None:
+                raise UploadError(
+                    422, "camera: required for an unorganized point cloud (intrinsics to project it)", field="camera"
+                )
+            if image_size is None and not info.has_color and camera is None:
+                raise UploadError(422, "image: required when the point cloud has no colour", field="image")
+            if info.organized and image_size and (info.width, info.height) != tuple(image_size):
+                raise UploadError(
+                    422,
+                    f"image: size {image_size[0]}x{image_size[1]} does not match the organized cloud "
+                    f"{info.width}x{info.height}",
+                    field="image",
+                )
+            grid = (info.width, info.height) if info.organized else (camera.width, camera.height) if camera else None
+        else:
+            if camera is None or image_size is None:
+                raise UploadError(422, "depth: needs camera (intrinsics JSON) and image as well", field="depth")
+            depth_size = scan_io.validate_masks(files["depth"].path)
+            if tuple(depth_size) != tuple(image_size):
+                raise UploadError(422, "depth: size does not match the image", field="depth")
+            grid = tuple(image_size)
+        if masks_size is not None and grid is not None and tuple(masks_size) != tuple(grid):
+            raise UploadError(
+                422, f"masks: size {masks_size[0]}x{masks_size[1]} does not match the scan {grid[0]}x{grid[1]}",
+                field="masks",
+            )
+    except ScanFormatError as exc:
+        raise UploadError(422, str(exc), field=exc.field) from exc
+    return ValidatedScan(camera=camera.to_dict() if camera is not None else None, units=units)
+
+
+def content_hash(form: ReceivedForm, captured_at: datetime) -> str:
+    h = hashlib.sha256()
+    for field in sorted(form.files):
+        h.update(f"{field}:{form.files[field].sha256};".encode())
+    h.update(captured_at.isoformat().encode())
+    h.update(json.dumps({k: form.fields[k] for k in sorted(form.fields) if k == "units"}).encode())
+    return h.hexdigest()
+
+
+def find_existing(session: Session, farm: Farm, plant: Plant, digest: str, idempotency_key: str | None) -> Scan | None:
+    if idempotency_key:
+        found = session.scalar(select(Scan).where(Scan.farm_id == farm.id, Scan.idempotency_key == idempotency_key))
+        if found is not None:
+            return found
+    return session.scalar(select(Scan).where(Scan.plant_id == plant.id, Scan.content_sha256 == digest))
+
+
+def create_scan(
+    session: Session,
+    storage: LocalStorage,
+    jobs: JobBuffer,
+    *,
+    farm: Farm,
+    plant: Plant,
+    form: ReceivedForm,
+    idempotency_key: str | None,
+) -> tuple[Scan, bool]:
+    """Returns (scan, created). ``created`` is False for an identical re-upload or a repeated key."""
+    captured_at = parse_captured_at(form.fields.get("captured_at"))
+    digest = content_hash(form, captured_at)
+    existing = find_existing(session, farm, plant, digest, idempotency_key)
+    if existing is not None:
+        return existing, False
+    validated = validate(form)
+    scan = Scan(
+        farm_id=farm.id,
+        plant_id=plant.id,
+        captured_at=captured_at,
+        status="queued",
+        stage="queued",
+        progress=0.0,
+        content_sha256=digest,
+        idempotency_key=idempotency_key or None,
+        camera=validated.camera,
+        units=validated.units,
+    )
+    session.add(scan)
+    session.flush()
+    stored: list[str] = []
+    try:
+        for field, upload in sorted(form.files.items()):
+            ctype, ext = sniff(field, upload.path)
+            key = f"{farm.id}/{scan.id}/{field}.{ext}"
+            storage.commit(upload, key)
+            stored.append(key)
+            scan.files.append(
+                ScanFile(kind=field, storage_key=key, sha256=upload.sha256, size_bytes=upload.size_bytes,
+                         content_type=ctype)
+            )
+        session.flush()
+    except BaseException:
+        storage.delete_prefix(f"{farm.id}/{scan.id}")
+        raise
+    session.info.setdefault("on_rollback_delete", []).append(f"{farm.id}/{scan.id}")
+    jobs.add("scans.process", scan.id)
+    return scan, True

@@ -1,0 +1,280 @@
+"""Writing a scan's results: leaf tracking, observations, plant height, alerts, webhook deliveries.
+
+One short transaction with the plant's row locked (``SELECT ... FOR UPDATE`` on PostgreSQL; SQLite
+serialises writers), so two workers finishing the same scan, or two scans of one plant, cannot interleave.
+"""
+
+from __future__ import annotations
+
+import logging
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import delete, select
+from sqlalchemy.orm import Session
+
+from service.config import Settings
+from service.core import alerts as alert_rules
+from service.core.tracking import LeafDetection, TrackState, track_scan, updated_tracks
+from service.core.types import PIPELINE_VERSION, LeafMeasurement, ScanMeasurement
+from service.db.base import utcnow
+from service.db.models import (
+    Alert,
+    Farm,
+    Leaf,
+    LeafObservation,
+    Plant,
+    PlantObservation,
+    Scan,
+    ScanFile,
+    Webhook,
+    WebhookDelivery,
+)
+from service.db.session import session_scope
+from service.usecases.dispatch import JobBuffer, get_dispatcher
+
+log = logging.getLogger("leafgrow.pipeline")
+
+
+def _f(x: float | None) -> float | None:
+    import math
+
+    return None if x is None or not math.isfinite(float(x)) else float(x)
+
+
+def persist_results(
+    url: str,
+    scan_id: str,
+    result: ScanMeasurement,
+    *,
+    detector_info: dict[str, Any],
+    labels_key: str,
+    labels_sha: str,
+    labels_size: int,
+    timer: Any,
+    settings: Settings,
+) -> str:
+    jobs = JobBuffer()
+    with session_scope(url) as s:
+        scan = s.get(Scan, scan_id)
+        if scan is None:
+            return "missing"
+        plant = s.execute(select(Plant).where(Plant.id == scan.plant_id).with_for_update()).scalar_one()
+        s.refresh(scan)
+        if scan.status == "done" and scan.pipeline_version == PIPELINE_VERSION:
+            return "skipped"  # a concurrent duplicate of this task finished first
+        farm = s.get(Farm, scan.farm_id)
+        assert farm is not None
+        rules = alert_rules.AlertRules.from_dict(farm.alert_rules or {})
+
+        # Replace any earlier results of this scan (reprocess, redelivery).
+        s.execute(delete(LeafObservation).where(LeafObservation.scan_id == scan.id))
+        s.execute(delete(PlantObservation).where(PlantObservation.scan_id == scan.id))
+        s.flush()
+
+        assignments = _track(s, plant, scan, result)
+        for idx, leaf in enumerate(result.leaves):
+            track_id, conf = assignments.get(idx, (None, None))
+            s.add(_observation(scan, leaf, track_id, conf, result))
+        s.add(
+            PlantObservation(
+                farm_id=scan.farm_id, plant_id=plant.id, scan_id=scan.id, captured_at=scan.captured_at,
+                height_mm=_f(result.plant_height_mm), leaf_count=len(result.leaves), pipeline_version=result.version,
+            )
+        )
+        s.flush()
+        _drop_empty_tracks(s, plant.id)
+
+        timer.start("alerts")
+        new_alerts = _alerts(s, farm, plant, scan, rules, assignments)
+        for alert in new_alerts:
+            for hook in s.scalars(select(Webhook).where(Webhook.farm_id == farm.id, Webhook.active.is_(True))):
+                d = WebhookDelivery(farm_id=farm.id, webhook_id=hook.id, alert_id=alert.id)
+                s.add(d)
+                s.flush()
+                jobs.add("webhooks.deliver", d.id)
+
+        old = next((f for f in scan.files if f.kind == "labels"), None)
+        if old is None:
+            scan.files.append(ScanFile(kind="labels", storage_key=labels_key, sha256=labels_sha,
+                                       size_bytes=labels_size, content_type="image/png"))
+        else:
+            old.sha256, old.size_bytes = labels_sha, labels_size
+        timer.start("done")
+        scan.status = "done"
+        scan.stage = "done"
+        scan.progress = 100.0
+        scan.error = None
+        scan.leaf_count = len(result.leaves)
+        scan.plant_height_mm = _f(result.plant_height_mm)
+        scan.pipeline_version = result.version
+        scan.method = result.method
+        scan.params = result.params
+        scan.detector = detector_info
+        scan.stage_seconds = dict(timer.seconds)
+        scan.finished_at = utcnow()
+    jobs.flush(get_dispatcher(settings))
+    return "done"
+
+
+def _observation(scan: Scan, m: LeafMeasurement, leaf_id: str | None, conf: float | None,
+                 result: ScanMeasurement) -> LeafObservation:
+    return LeafObservation(
+        farm_id=scan.farm_id, plant_id=scan.plant_id, scan_id=scan.id, leaf_id=leaf_id,
+        captured_at=scan.captured_at, label=int(m.label), length_mm=_f(m.length_mm), width_mm=_f(m.width_mm),
+        surface_length_mm=_f(m.surface_length_mm), area_mm2=_f(m.area_mm2),
+        projected_area_mm2=_f(m.projected_area_mm2), length_sigma_mm=_f(m.length_sigma_mm),
+        width_sigma_mm=_f(m.width_sigma_mm), centroid_mm=[_f(c) for c in m.centroid_mm],
+        normal=[_f(c) for c in m.normal], n_points=int(m.n_points), inlier_ratio=_f(m.inlier_ratio),
+        rms_mm=_f(m.rms_mm), flags=list(m.flags), match_confidence=conf, method=result.method,
+        pipeline_version=result.version,
+    )
+
+
+def _track(s: Session, plant: Plant, scan: Scan, result: ScanMeasurement) -> dict[int, tuple[str, float]]:
+    """Assign each valid detection to a leaf track; create new tracks. Returns index -> (leaf id, confidence)."""
+    from service.usecases.process_scan import plant_scan_index
+
+    scan_index = plant_scan_index(s, plant.id, scan.captured_at)
+    leaves = list(s.scalars(select(Leaf).where(Leaf.plant_id == plant.id, Leaf.status != "merged")))
+    tracks = [
+        TrackState(
+            track_id=lf.id, centroid_mm=tuple(lf.centroid_mm or (0.0, 0.0, 0.0)),  # type: ignore[arg-type]
+            normal=tuple(lf.normal or (0.0, 0.0, 1.0)),  # type: ignore[arg-type]
+            length_mm=float(lf.length_mm or 0.0), width_mm=float(lf.width_mm or 0.0),
+            last_seen_scan=lf.last_seen_scan_index, status=lf.status if lf.status in ("active", "inactive") else "inactive",
+        )
+        for lf in leaves
+        if lf.centroid_mm is not None
+    ]
+    detections = [LeafDetection.from_measurement(i, m) for i, m in enumerate(result.leaves)]
+    outcome = track_scan(tracks, detections, scan_index=scan_index)
+    by_id = {lf.id: lf for lf in leaves}
+    created: list[Leaf] = []
+
+    def new_id() -> str:
+        leaf = Leaf(farm_id=plant.farm_id, plant_id=plant.id, number=plant.next_leaf_number, status="active",
+                    first_seen_at=scan.captured_at)
+        plant.next_leaf_number += 1
+        s.add(leaf)
+        s.flush()
+        by_id[leaf.id] = leaf
+        created.append(leaf)
+        return leaf.id
+
+    new_states = updated_tracks(tracks, detections, outcome, new_id)
+    out: dict[int, tuple[str, float]] = {}
+    state_by_id = {t.track_id: t for t in new_states}
+    # updated_tracks allocated ids for new tracks in assignment order; map detections to them
+    new_iter = iter(created)
+    for a in outcome.assignments:
+        tid = a.track_id if a.track_id is not None else next(new_iter).id
+        out[a.detection_index] = (tid, float(a.confidence))
+    for tid, st in state_by_id.items():
+        lf = by_id.get(tid)
+        if lf is None:
+            continue
+        lf.status = st.status
+        lf.centroid_mm = [float(c) for c in st.centroid_mm]
+        lf.normal = [float(c) for c in st.normal]
+        lf.length_mm = float(st.length_mm)
+        lf.width_mm = float(st.width_mm)
+        lf.last_seen_scan_index = int(st.last_seen_scan)
+    for tid, _conf in out.values():
+        lf = by_id[tid]
+        if lf.first_seen_at is None or lf.first_seen_at > scan.captured_at:
+            lf.first_seen_at = scan.captured_at
+        if lf.last_seen_at is None or lf.last_seen_at < scan.captured_at:
+            lf.last_seen_at = scan.captured_at
+    return out
+
+
+def _drop_empty_tracks(s: Session, plant_id: str) -> None:
+    """Tracks whose every observation was replaced by a reprocess are removed (no ghost leaves)."""
+    has_obs = select(LeafObservation.id).where(LeafObservation.leaf_id == Leaf.id).exists()
+    for leaf in s.scalars(select(Leaf).where(Leaf.plant_id == plant_id, ~has_obs, Leaf.status != "merged")):
+        s.delete(leaf)
+    s.flush()
+
+
+def series_for_leaf(s: Session, leaf_id: str, metric: str = "length_mm") -> list[alert_rules.SeriesPoint]:
+    sigma_col = "width_sigma_mm" if metric == "width_mm" else "length_sigma_mm"
+    rows = s.scalars(
+        select(LeafObservation).where(LeafObservation.leaf_id == leaf_id).order_by(LeafObservation.captured_at)
+    )
+    return [
+        alert_rules.SeriesPoint(
+            scan_id=o.scan_id, captured_at=o.captured_at,
+            value_mm=float("nan") if getattr(o, metric) is None else float(getattr(o, metric)),
+            sigma_mm=float(getattr(o, sigma_col) or 0.0), flags=tuple(o.flags or ()),
+        )
+        for o in rows
+    ]
+
+
+def open_alert(s: Session, *, farm_id: str, plant_id: str | None, leaf_id: str | None, scan_id: str | None,
+               cand: Any) -> Alert | None:
+    """Create an alert unless one is already open for the same leaf (or plant) and kind (no flicker)."""
+    key = f"{cand.kind}:{leaf_id or plant_id or farm_id}"
+    exists = s.scalar(select(Alert.id).where(Alert.farm_id == farm_id, Alert.dedupe_key == key,
+                                             Alert.status == "open"))
+    if exists is not None:
+        return None
+    alert = Alert(farm_id=farm_id, plant_id=plant_id, leaf_id=leaf_id, scan_id=scan_id or cand.scan_id,
+                  kind=cand.kind, dedupe_key=key, status="open", message=cand.message,
+                  evidence=_jsonable(cand.evidence))
+    s.add(alert)
+    s.flush()
+    return alert
+
+
+def _jsonable(obj: Any) -> Any:
+    import math
+
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, datetime):
+        return obj.isoformat()
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if hasattr(obj, "item"):
+        return _jsonable(obj.item())
+    return obj
+
+
+def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
+            assignments: dict[int, tuple[str, float]]) -> list[Alert]:
+    from service.usecases.process_scan import plant_scan_index
+
+    created: list[Alert] = []
+    for leaf_id in sorted({tid for tid, _ in assignments.values()}):
+        for cand in alert_rules.evaluate_leaf(series_for_leaf(s, leaf_id), rules):
+            if cand.scan_id != scan.id:
+                continue  # only alerts about this scan's observation
+            a = open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=leaf_id, scan_id=scan.id, cand=cand)
+            if a:
+                created.append(a)
+    heights = [
+        alert_rules.SeriesPoint(scan_id=o.scan_id, captured_at=o.captured_at,
+                                value_mm=float("nan") if o.height_mm is None else o.height_mm, sigma_mm=2.0, flags=())
+        for o in s.scalars(select(PlantObservation).where(PlantObservation.plant_id == plant.id)
+                           .order_by(PlantObservation.captured_at))
+    ]
+    for cand in alert_rules.evaluate_height(heights, rules):
+        if cand.scan_id == scan.id:
+            a = open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=None, scan_id=scan.id, cand=cand)
+            if a:
+                created.append(a)
+    current = plant_scan_index(s, plant.id, scan.captured_at)
+    latest = current >= plant_scan_index(s, plant.id, utcnow()) - 1
+    if latest:
+        for leaf in s.scalars(select(Leaf).where(Leaf.plant_id == plant.id, Leaf.status != "merged")):
+            if leaf.id in {tid for tid, _ in assignments.values()}:
+                continue
+            for cand in alert_rules.evaluate_disappearance(leaf.last_seen_scan_index, current, rules):
+                a = open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=leaf.id, scan_id=scan.id, cand=cand)
+                if a:
+                    created.append(a)
+    return created

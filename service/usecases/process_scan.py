@@ -1,0 +1,230 @@
+"""The scan pipeline: read -> detect -> measure -> track -> growth & alerts -> persist.
+
+Called by the Celery task ``scans.process`` and by the in-process pool with the same arguments. Safe to
+run twice (at-least-once delivery): a scan already done at this pipeline version is a no-op, results are
+replaced inside one transaction that holds the plant's row lock, so a redelivered or duplicated task
+never duplicates observations or leaf tracks. No database session is held while detecting and fitting.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from sqlalchemy import func, select
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session
+
+from service.adapters.storage import LocalStorage, StorageError
+from service.config import Settings
+from service.core.types import PIPELINE_VERSION, ScanMeasurement
+from service.db.base import utcnow
+from service.db.models import Scan
+from service.db.session import session_scope
+
+log = logging.getLogger("leafgrow.pipeline")
+
+STAGES = {  # stage -> progress percent when it starts
+    "reading": 5.0,
+    "detecting": 20.0,
+    "measuring": 50.0,
+    "tracking": 80.0,
+    "alerts": 90.0,
+    "done": 100.0,
+}
+
+
+class BadScan(ValueError):
+    """The scan's files cannot be processed: permanent failure, never retried."""
+
+
+@dataclass
+class Timer:
+    seconds: dict[str, float] = field(default_factory=dict)
+    _t: float = field(default_factory=time.perf_counter)
+    _stage: str | None = None
+
+    def start(self, stage: str) -> None:
+        now = time.perf_counter()
+        if self._stage is not None:
+            self.seconds[self._stage] = round(self.seconds.get(self._stage, 0.0) + now - self._t, 4)
+        self._stage, self._t = stage, now
+
+
+def mark_for_reprocess(scan: Scan) -> None:
+    scan.status = "queued"
+    scan.stage = "queued"
+    scan.progress = 0.0
+    scan.error = None
+    scan.updated_at = utcnow()
+
+
+def _set_stage(url: str, scan_id: str, stage: str) -> None:
+    with session_scope(url) as s:
+        scan = s.get(Scan, scan_id)
+        if scan is not None:
+            scan.stage = stage
+            scan.progress = STAGES.get(stage, scan.progress)
+            scan.updated_at = utcnow()
+
+
+def run(scan_id: str, force: bool = False, *, settings: Settings) -> str:
+    """Process one scan. Returns the final status ('done', 'failed', 'skipped' or 'missing')."""
+    url = settings.resolved_database_url
+    storage = LocalStorage(settings.resolved_storage_dir)
+    with session_scope(url) as s:
+        scan = s.get(Scan, scan_id)
+        if scan is None:
+            log.info("scan %s no longer exists; nothing to do", scan_id)
+            return "missing"
+        if scan.status == "done" and scan.pipeline_version == PIPELINE_VERSION and not force:
+            return "skipped"
+        if scan.status == "failed" and not force:
+            return "skipped"
+        scan.status = "processing"
+        scan.stage = "reading"
+        scan.progress = STAGES["reading"]
+        scan.error = None
+        scan.attempts += 1
+        scan.started_at = utcnow()
+        files = {f.kind: storage.path(f.storage_key) for f in scan.files}
+        units, camera, farm_id = scan.units, scan.camera, scan.farm_id
+    timer = Timer()
+    timer.start("reading")
+    try:
+        result, labels, detector_info = _compute(scan_id, files, units, camera, settings, timer)
+    except BadScan as exc:
+        _fail(url, scan_id, str(exc))
+        return "failed"
+    except Exception as exc:
+        if is_transient(exc):
+            raise  # retried with backoff by the caller; the sweeper is the last resort
+        _fail(url, scan_id, f"internal error ({type(exc).__name__}): {exc}")
+        raise
+    timer.start("tracking")
+    _set_stage(url, scan_id, "tracking")
+    labels_key = f"{farm_id}/{scan_id}/labels.png"
+    storage.put_bytes(labels_key, _png16(labels))
+    from service.usecases.persist import persist_results
+
+    status = persist_results(
+        url, scan_id, result, detector_info=detector_info, labels_key=labels_key,
+        labels_sha=_sha(storage.path(labels_key)), labels_size=storage.path(labels_key).stat().st_size,
+        timer=timer, settings=settings,
+    )
+    return status
+
+
+def _compute(
+    scan_id: str, files: dict[str, Any], units: str, camera: dict[str, Any] | None, settings: Settings, timer: Timer
+) -> tuple[ScanMeasurement, np.ndarray, dict[str, Any]]:
+    from service.adapters import scan_io
+    from service.adapters.errors import ScanFormatError
+
+    url = settings.resolved_database_url
+    cam_path = files.get("camera")
+    try:
+        cloud = scan_io.load_scan(
+            files.get("cloud"), image_path=files.get("image"), depth_path=files.get("depth"),
+            camera_path=cam_path, units=units,
+        )
+    except ScanFormatError as exc:
+        raise BadScan(str(exc)) from exc
+    except FileNotFoundError as exc:
+        raise StorageError(f"storage: scan file missing: {exc}") from exc
+    timer.start("detecting")
+    _set_stage(url, scan_id, "detecting")
+    detector_info: dict[str, Any]
+    if "masks" in files:
+        try:
+            labels = scan_io.load_labels(files["masks"], height=cloud.height, width=cloud.width)
+        except ScanFormatError as exc:
+            raise BadScan(str(exc)) from exc
+        detector_info = {"name": "uploaded-masks", "version": None, "weights_sha256": None}
+    else:
+        labels = None
+        if files.get("cloud") is not None:
+            try:
+                if scan_io.ply_point_labels(files["cloud"]) is not None:
+                    cloud, labels = scan_io.load_scan_with_point_labels(
+                        files["cloud"], image_path=files.get("image"), camera_path=cam_path, units=units
+                    )
+            except ScanFormatError as exc:
+                raise BadScan(str(exc)) from exc
+        if labels is not None:
+            detector_info = {"name": "point-labels", "version": None, "weights_sha256": None}
+        else:
+            labels, detector_info = _detect(cloud, settings)
+    timer.start("measuring")
+    _set_stage(url, scan_id, "measuring")
+    from service.adapters.fitters import measure
+
+    result = measure(cloud, labels, method=settings.method, seed=settings.seed)
+    return result, labels, detector_info
+
+
+def _detect(cloud: Any, settings: Settings) -> tuple[np.ndarray, dict[str, Any]]:
+    if cloud.rgb is None:
+        raise BadScan("image: no colour image and no colour in the cloud: cannot detect leaves")
+    detector = _cached_detector(settings.detector, str(settings.detector_weights or ""))
+    detections = detector.detect(cloud.rgb, cloud)
+    return detections.to_label_image(), detections.info()
+
+
+_DETECTORS: dict[tuple[str, str], Any] = {}
+
+
+def _cached_detector(name: str, weights: str) -> Any:
+    from service.adapters.detectors import get_detector
+
+    key = (name, weights)
+    if key not in _DETECTORS:
+        _DETECTORS[key] = get_detector(name, weights or None)
+    return _DETECTORS[key]
+
+
+def _fail(url: str, scan_id: str, message: str) -> None:
+    with session_scope(url) as s:
+        scan = s.get(Scan, scan_id)
+        if scan is not None:
+            scan.status = "failed"
+            scan.stage = "failed"
+            scan.error = message[:2000]
+            scan.finished_at = utcnow()
+    log.warning("scan %s failed: %s", scan_id, message)
+
+
+def _png16(labels: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(labels).astype(np.uint16)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _sha(path: Any) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def is_transient(exc: BaseException) -> bool:
+    return isinstance(exc, OperationalError | StorageError | ConnectionError | TimeoutError)
+
+
+def plant_scan_index(s: Session, plant_id: str, captured_at: Any) -> int:
+    """0-based index of a scan in its plant's chronological sequence."""
+    return int(
+        s.scalar(select(func.count()).select_from(Scan).where(Scan.plant_id == plant_id,
+                                                              Scan.captured_at < captured_at)) or 0
+    )
+
+

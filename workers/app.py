@@ -1,0 +1,45 @@
+"""The Celery app: Redis broker from settings, queues ``scans``, ``webhooks`` and ``gpu``, beat schedule.
+
+Delivery is at-least-once done right: ``acks_late`` + ``task_reject_on_worker_lost`` (a killed worker's
+task goes back to the queue), prefetch 1, time limits below the Redis visibility timeout. Every task is
+idempotent (see service/usecases/process_scan.py), so a redelivery is harmless.
+"""
+
+from __future__ import annotations
+
+from celery import Celery
+from celery.schedules import crontab
+from kombu import Queue
+
+from service.config import get_settings
+
+settings = get_settings()
+if not settings.broker_url:
+    raise RuntimeError("LEAFGROW_BROKER_URL is not set: Celery workers need a Redis broker "
+                       "(without one, `leafgrow serve` runs tasks in-process)")
+
+app = Celery("leafgrow", broker=settings.broker_url, include=["workers.tasks"])
+app.conf.update(
+    task_acks_late=True,
+    task_reject_on_worker_lost=True,
+    task_acks_on_failure_or_timeout=True,
+    worker_prefetch_multiplier=1,
+    task_soft_time_limit=settings.task_soft_time_limit_s,
+    task_time_limit=settings.task_time_limit_s,
+    broker_transport_options={"visibility_timeout": settings.visibility_timeout_s},
+    broker_connection_retry_on_startup=True,
+    task_ignore_result=True,
+    task_default_queue="scans",
+    task_queues=(Queue("scans"), Queue("webhooks"), Queue("gpu")),
+    task_routes={"webhooks.*": {"queue": "webhooks"}},
+    worker_cancel_long_running_tasks_on_connection_loss=False,
+    timezone="UTC",
+    beat_schedule={
+        "sweep-stuck-scans": {"task": "maintenance.sweep", "schedule": 300.0},
+        "overdue-scan-check": {"task": "maintenance.overdue", "schedule": crontab(minute=0, hour=6)},
+        "weekly-digest": {"task": "maintenance.digest", "schedule": crontab(minute=0, hour=7, day_of_week=1)},
+    },
+)
+assert settings.task_time_limit_s < settings.visibility_timeout_s, "time limit must be below the visibility timeout"
+
+from workers import signals  # noqa: E402,F401  (engine disposal in prefork children)

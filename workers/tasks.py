@@ -1,0 +1,46 @@
+"""Thin Celery tasks: they take ids, call the use case, and classify errors for retry."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from service.config import get_settings
+from service.usecases.tasks import TASKS, is_transient
+from workers.app import app
+
+RETRY = {"max_retries": 8}
+
+
+def _call(task: Any, name: str, *args: Any) -> Any:
+    try:
+        return TASKS[name](*args, settings=get_settings())
+    except Exception as exc:
+        if is_transient(exc):
+            delay = min(2 ** task.request.retries * 5, 300)
+            raise task.retry(exc=exc, countdown=delay) from exc
+        raise
+
+
+@app.task(name="scans.process", bind=True, acks_late=True, reject_on_worker_lost=True, **RETRY)
+def process_scan(self: Any, scan_id: str, force: bool = False) -> Any:
+    return _call(self, "scans.process", scan_id, force)
+
+
+@app.task(name="webhooks.deliver", bind=True, acks_late=True, reject_on_worker_lost=True, **RETRY)
+def deliver_webhook(self: Any, delivery_id: str) -> Any:
+    return _call(self, "webhooks.deliver", delivery_id)
+
+
+@app.task(name="maintenance.sweep", bind=True)
+def sweep(self: Any) -> Any:
+    return _call(self, "maintenance.sweep")
+
+
+@app.task(name="maintenance.overdue", bind=True)
+def overdue(self: Any) -> Any:
+    return _call(self, "maintenance.overdue")
+
+
+@app.task(name="maintenance.digest", bind=True)
+def digest(self: Any) -> Any:
+    return _call(self, "maintenance.digest")
