@@ -1,0 +1,690 @@
+"""Render one plant state as a Zivid-like scan: organized point cloud, colour image, instance labels.
+
+Rasterization is a vectorized numpy z-buffer: every triangle's bounding box is expanded into candidate
+pixels (chunked), barycentric coordinates decide coverage, 1/z is interpolated linearly in screen
+space (exact for planar triangles), ``np.minimum.at`` keeps the nearest fragment per pixel. Large
+flat background objects (bench, wall, floor) are intersected analytically per pixel.
+
+Frames: the cloud is in the WORLD frame (z up, origin at the pot's soil centre, mm);
+``SimScan.camera.pose`` maps camera coordinates (OpenCV: x right, y down, z forward) to the world.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from datetime import datetime
+from typing import Any
+
+import numpy as np
+
+from service.core.types import CameraModel, ScanCloud
+
+from .camera import camera_model, jittered_pose, noise_sigma_mm
+from .config import SimConfig
+from .geometry import (
+    MAT_LEAF,
+    MAT_PETIOLE,
+    MAT_POT,
+    MAT_SOIL,
+    MAT_STEM,
+    MAT_TARGET,
+    Mesh,
+    grid_faces,
+    leaflet_halfwidth,
+    serration,
+    tube_mesh,
+)
+from .plant import PlantState, PotSpec
+
+MAT_BENCH = 10
+MAT_WALL = 11
+MAT_FLOOR = 12
+
+
+@dataclass
+class SimScan:
+    """One simulated scan with its ground truth.
+
+    cloud.xyz : (H, W, 3) float32 mm, WORLD frame, NaN where missing; cloud.rgb = image.
+    image : (H, W, 3) uint8. labels : (H, W) uint16 instance mask (0 background; values per scan are a
+    shuffled order, ``truth["label_to_leaf_id"]`` maps them to leaf ids).
+    depth_mm : (H, W) float32 camera-frame z of the (noisy) points, NaN where missing.
+    """
+
+    plant_id: str
+    week: int
+    captured_at: datetime
+    cloud: ScanCloud
+    image: np.ndarray
+    labels: np.ndarray
+    camera: CameraModel
+    truth: dict[str, Any]
+    depth_mm: np.ndarray | None = None
+    plant_code: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class _Plane:
+    origin: np.ndarray
+    a1: np.ndarray
+    a2: np.ndarray
+    h1: float
+    h2: float
+    material: int
+
+
+# ----------------------------------------------------------------------------------------------
+# scene construction
+# ----------------------------------------------------------------------------------------------
+
+
+def _pot_meshes(pot: PotSpec, segments: int = 56) -> list[Mesh]:
+    cxy = np.array([pot.centre[0], pot.centre[1], 0.0])
+    top_z, bot_z = pot.rim_mm, -pot.depth_mm
+    slope = (pot.radius_top_mm - pot.radius_bottom_mm) / (top_z - bot_z)
+    ang = np.linspace(0, 2 * np.pi, segments + 1)
+    ca, sa = np.cos(ang), np.sin(ang)
+
+    def ring_grid(zs: np.ndarray, rs: np.ndarray) -> np.ndarray:
+        return np.stack(
+            [
+                cxy[0] + rs[:, None] * ca[None, :],
+                cxy[1] + rs[:, None] * sa[None, :],
+                np.repeat(zs[:, None], len(ang), 1),
+            ],
+            -1,
+        ).reshape(-1, 3)
+
+    meshes = []
+    zs = np.linspace(bot_z, top_z, 8)
+    rs = pot.radius_bottom_mm + slope * (zs - bot_z)
+    v = ring_grid(zs, rs)
+    uv = np.stack([np.tile(ang, len(zs)), np.repeat(zs, len(ang))], 1)
+    meshes.append(Mesh(v, grid_faces(len(zs), len(ang)), uv, MAT_POT))
+    # rim top (flat ring, 3 mm wall) and inner wall down to the soil
+    wall = 3.0
+    r_out = pot.radius_top_mm
+    r_in = r_out - wall
+    v = ring_grid(np.array([top_z, top_z]), np.array([r_out, r_in]))
+    meshes.append(Mesh(v, grid_faces(2, len(ang)), np.zeros((len(v), 2)), MAT_POT))
+    zs = np.linspace(top_z, -1.0, 3)
+    rs = r_in - slope * (top_z - zs)
+    v = ring_grid(zs, rs)
+    meshes.append(Mesh(v, grid_faces(len(zs), len(ang)), np.zeros((len(v), 2)), MAT_POT))
+    # soil disk at z = 0
+    r_soil = r_in - slope * top_z
+    rr = np.linspace(0.0, r_soil, 9)
+    v = ring_grid(np.zeros(len(rr)), rr)
+    uv = v[:, :2] - cxy[:2]
+    meshes.append(Mesh(v, grid_faces(len(rr), len(ang)), uv, MAT_SOIL))
+    return meshes
+
+
+def build_meshes(state: PlantState) -> list[Mesh]:
+    """All triangle meshes of a scene (world frame)."""
+    meshes: list[Mesh] = []
+    for i, leaf in enumerate(state.leaves):
+        g = leaf.geometry
+        nu = int(np.clip(g.length_mm / 2.2, 14, 40))
+        v, f, uv = g.mesh(nu, 9)
+        meshes.append(
+            Mesh(
+                v,
+                f,
+                uv,
+                MAT_LEAF,
+                leaf_index=i,
+                params={
+                    "teeth": g.teeth,
+                    "depth": g.tooth_depth,
+                    "length": g.length_mm,
+                    "width": g.width_mm,
+                    "tint": leaf.tint,
+                },
+            )
+        )
+    if state.stem_path is not None:
+        v, f = tube_mesh(
+            state.stem_path, state.stem_radius if state.stem_radius is not None else 3.0, sides=10
+        )
+        uv = np.zeros((len(v), 2))
+        uv[:, 1] = v[:, 2]
+        meshes.append(Mesh(v, f, uv, MAT_STEM))
+    for path, rad in state.petioles:
+        v, f = tube_mesh(path, rad, sides=6)
+        meshes.append(Mesh(v, f, np.zeros((len(v), 2)), MAT_PETIOLE))
+    for pot in (state.pot, state.neighbour_pot):
+        if pot is not None:
+            meshes.extend(_pot_meshes(pot))
+    meshes.extend(state.props)
+    return meshes
+
+
+def _background_planes(state: PlantState) -> list[_Plane]:
+    if not state.background:
+        return []
+    depth = state.pot.depth_mm if state.pot is not None else 110.0
+    ex, ey, ez = np.eye(3)
+    return [
+        _Plane(np.array([0.0, -80.0, -depth]), ex, ey, 750.0, 470.0, MAT_BENCH),  # bench top
+        _Plane(np.array([0.0, 390.0, 300.0]), ex, ez, 2000.0, 1300.0, MAT_WALL),  # wall behind
+        _Plane(np.array([0.0, 0.0, -850.0]), ex, ey, 3000.0, 3000.0, MAT_FLOOR),  # floor
+    ]
+
+
+# ----------------------------------------------------------------------------------------------
+# rasterization
+# ----------------------------------------------------------------------------------------------
+
+
+def _rasterize(
+    sx: np.ndarray,
+    sy: np.ndarray,
+    iz: np.ndarray,
+    faces: np.ndarray,
+    x_lo: int,
+    x_hi: int,
+    y_lo: int,
+    y_hi: int,
+    alpha: Any = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Fragments of triangles over the pixel window [x_lo, x_hi] x [y_lo, y_hi] (pixel centres).
+
+    Scan-line spans: for every (triangle, pixel row) the covered x-range is solved from the three
+    barycentric half-planes, so only covered pixels are expanded.
+
+    sx, sy : (N,) screen coordinates of the vertices; iz : (N,) 1/z. faces : (M, 3).
+    alpha : optional callable(tri, b1, b2, iz) -> keep mask (per-pixel cut-out, e.g. leaf serration).
+    Returns (px, py, z, tri, (b1, b2) stacked (2, n)) for covered pixels.
+    """
+    x0, x1, x2 = sx[faces[:, 0]], sx[faces[:, 1]], sx[faces[:, 2]]
+    y0, y1, y2 = sy[faces[:, 0]], sy[faces[:, 1]], sy[faces[:, 2]]
+    area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+    xmin = np.maximum(np.ceil(np.minimum(np.minimum(x0, x1), x2)), x_lo)
+    xmax = np.minimum(np.floor(np.maximum(np.maximum(x0, x1), x2)), x_hi)
+    ymin = np.maximum(np.ceil(np.minimum(np.minimum(y0, y1), y2)), y_lo)
+    ymax = np.minimum(np.floor(np.maximum(np.maximum(y0, y1), y2)), y_hi)
+    ok = (np.abs(area) > 1e-12) & (xmax >= xmin) & (ymax >= ymin) & np.isfinite(area)
+    tri_ids = np.nonzero(ok)[0]
+    empty = np.zeros(0, np.int64)
+    if len(tri_ids) == 0:
+        return empty, empty, np.zeros(0), empty, np.zeros((2, 0))
+    a = area[tri_ids]
+    xs0, ys0 = x0[tri_ids], y0[tri_ids]
+    # barycentrics are linear in the pixel: b_k = A_k px + B_k py + C_k
+    A1 = (y2[tri_ids] - ys0) / a
+    B1 = -(x2[tri_ids] - xs0) / a
+    C1 = -(A1 * xs0 + B1 * ys0)
+    A2 = -(y1[tri_ids] - ys0) / a
+    B2 = (x1[tri_ids] - xs0) / a
+    C2 = -(A2 * xs0 + B2 * ys0)
+    A0, B0, C0 = -A1 - A2, -B1 - B2, 1.0 - C1 - C2
+    f = faces[tri_ids]
+    iz0 = iz[f[:, 0]]
+    d1 = iz[f[:, 1]] - iz0
+    d2 = iz[f[:, 2]] - iz0
+    Az = A1 * d1 + A2 * d2
+    Bz = B1 * d1 + B2 * d2
+    Cz = iz0 + C1 * d1 + C2 * d2
+    # (triangle, row) pairs
+    ny = (ymax[tri_ids] - ymin[tri_ids] + 1).astype(np.int64)
+    rt = np.repeat(np.arange(len(tri_ids)), ny)
+    rpy = ymin[tri_ids][rt] + (np.arange(len(rt)) - np.repeat(np.cumsum(ny) - ny, ny))
+    lo = xmin[tri_ids][rt].copy()
+    hi = xmax[tri_ids][rt].copy()
+    eps = 1e-7
+    cs = []
+    for A, B, C in ((A0, B0, C0), (A1, B1, C1), (A2, B2, C2)):
+        Ar = A[rt]
+        c = B[rt] * rpy + C[rt]
+        cs.append(c)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xb = (-eps - c) / Ar
+        pos = Ar > 0
+        neg = Ar < 0
+        lo = np.where(pos, np.maximum(lo, np.ceil(xb)), lo)
+        hi = np.where(neg, np.minimum(hi, np.floor(xb)), hi)
+        flat_out = (Ar == 0) & (c < -eps)
+        hi = np.where(flat_out, lo - 1, hi)
+    cnt = np.maximum(hi - lo + 1, 0).astype(np.int64)
+    keep_rows = cnt > 0
+    rt, rpy, lo, cnt = rt[keep_rows], rpy[keep_rows], lo[keep_rows], cnt[keep_rows]
+    c1, c2 = cs[1][keep_rows], cs[2][keep_rows]
+    cz = Bz[rt] * rpy + Cz[rt]
+    fr = np.repeat(np.arange(len(rt)), cnt)
+    off = np.arange(len(fr)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    pxf = lo[fr] + off
+    tloc = rt[fr]
+    b1 = A1[tloc] * pxf + c1[fr]
+    b2 = A2[tloc] * pxf + c2[fr]
+    izf = Az[tloc] * pxf + cz[fr]
+    px = pxf.astype(np.int64)
+    py = rpy[fr].astype(np.int64)
+    tri = tri_ids[tloc]
+    keep = izf > 0
+    if alpha is not None:
+        keep &= alpha(tri, b1, b2, izf)
+    return px[keep], py[keep], 1.0 / izf[keep], tri[keep], np.stack([b1[keep], b2[keep]])
+
+
+def _interp_uv(
+    tri: np.ndarray, b1: np.ndarray, b2: np.ndarray, izf: np.ndarray, faces: np.ndarray, uvz: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Perspective-correct interpolation of per-vertex (u, v) (uvz = uv * (1/z) per vertex)."""
+    f = faces[tri]
+    b0 = 1.0 - b1 - b2
+    u = (b0 * uvz[f[:, 0], 0] + b1 * uvz[f[:, 1], 0] + b2 * uvz[f[:, 2], 0]) / izf
+    v = (b0 * uvz[f[:, 0], 1] + b1 * uvz[f[:, 1], 1] + b2 * uvz[f[:, 2], 1]) / izf
+    return u, v
+
+
+# ----------------------------------------------------------------------------------------------
+# shading
+# ----------------------------------------------------------------------------------------------
+
+
+def _hash_noise(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Deterministic pseudo-random values in [0, 1) from two coordinates (procedural texture)."""
+    h = np.sin(a * 12.9898 + b * 78.233) * 43758.5453
+    return h - np.floor(h)
+
+
+def _value_noise(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Smooth 2D value noise in [0, 1) (bilinear between hashed lattice values)."""
+    xi, yi = np.floor(x), np.floor(y)
+    fx, fy = x - xi, y - yi
+    fx = fx * fx * (3 - 2 * fx)
+    fy = fy * fy * (3 - 2 * fy)
+    n00 = _hash_noise(xi, yi)
+    n10 = _hash_noise(xi + 1, yi)
+    n01 = _hash_noise(xi, yi + 1)
+    n11 = _hash_noise(xi + 1, yi + 1)
+    return (n00 * (1 - fx) + n10 * fx) * (1 - fy) + (n01 * (1 - fx) + n11 * fx) * fy
+
+
+_BASE_COLOUR = {
+    MAT_STEM: (0.30, 0.40, 0.15),
+    MAT_PETIOLE: (0.27, 0.47, 0.16),
+    MAT_SOIL: (0.25, 0.17, 0.10),
+    MAT_POT: (0.07, 0.07, 0.08),
+    MAT_BENCH: (0.55, 0.55, 0.53),
+    MAT_WALL: (0.80, 0.80, 0.78),
+    MAT_FLOOR: (0.35, 0.34, 0.32),
+    MAT_TARGET: (0.88, 0.88, 0.86),
+}
+
+
+def _leaf_albedo(u: np.ndarray, v: np.ndarray, par: np.ndarray, backside: np.ndarray) -> np.ndarray:
+    """(n, 3) float32 leaf colour from leaf parameters u (along), v (across) and par (n, 4):
+    length, width, tint, texture offset. Midrib and secondary veins lighter; underside paler."""
+    length, width, tint, toff = par[:, 0], par[:, 1], par[:, 2], par[:, 3]
+    half = 0.5 * width * leaflet_halfwidth(u)
+    y_mm = np.abs(v) * half
+    base = np.array([0.22, 0.45, 0.13], np.float32)
+    dark = np.array([0.15, 0.32, 0.10], np.float32)
+    pale = np.array([0.40, 0.52, 0.15], np.float32)
+    t = tint[:, None].astype(np.float32)
+    col = base + np.where(t > 0, t * (dark - base), -t * (pale - base))
+    rib_w = 0.5 + 0.9 * (1 - u)
+    rib = np.clip(1.2 - y_mm / rib_w, 0, 1)
+    spacing = np.maximum(length / 7.5, 2.0)
+    q = (u * length - 0.8 * y_mm) / spacing
+    d = np.abs(q - np.round(q)) * spacing
+    vein = (
+        np.clip(1.0 - d / 0.45, 0, 1)
+        * np.clip(1 - y_mm / np.maximum(half, 1e-3), 0, 1)
+        * ((u > 0.04) & (u < 0.93))
+    )
+    vein_col = np.array([0.42, 0.62, 0.30], np.float32)
+    w1 = (0.85 * rib)[:, None]
+    col = col * (1 - w1) + vein_col * w1
+    w2 = (0.45 * vein)[:, None]
+    col = col * (1 - w2) + vein_col * w2
+    mottle = _value_noise(u * 9 + toff, v * 3) - 0.5
+    col = col * (1 + 0.12 * mottle[:, None])
+    col[backside] = col[backside] * 0.75 + np.array([0.12, 0.16, 0.08], np.float32)
+    return col.astype(np.float32)
+
+
+def _flying_neighbour(zf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel: the largest depth jump to a 4-neighbour and that neighbour's depth. zf (H, W) float32."""
+    best_d = np.zeros_like(zf)
+    best_z = zf.copy()
+    for dst, src in (
+        ((slice(None), slice(0, -1)), (slice(None), slice(1, None))),
+        ((slice(None), slice(1, None)), (slice(None), slice(0, -1))),
+        ((slice(0, -1), slice(None)), (slice(1, None), slice(None))),
+        ((slice(1, None), slice(None)), (slice(0, -1), slice(None))),
+    ):
+        nb = zf[src]
+        d = np.abs(nb - zf[dst])
+        better = d > best_d[dst]
+        np.copyto(best_d[dst], d, where=better)
+        np.copyto(best_z[dst], nb, where=better)
+    return best_d, best_z
+
+
+# ----------------------------------------------------------------------------------------------
+# main entry point
+# ----------------------------------------------------------------------------------------------
+
+
+def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, seed: int) -> SimScan:
+    """Render ``plant_state`` as one scan (see module docstring for frames and conventions).
+
+    seed : drives the camera jitter, lighting, noise, dropouts, flying pixels and the label order.
+    """
+    from .truth import leaf_truth
+
+    cfg = config or SimConfig()
+    rng = np.random.default_rng(seed)
+    W, H = int(cfg.width), int(cfg.height)
+    P = W * H
+    f32 = np.float32
+    pose, jitter = jittered_pose(cfg, rng)
+    cam = camera_model(cfg, pose)
+    R, t = pose[:3, :3], pose[:3, 3]
+    fx, fy, cx, cy = cfg.fx, cfg.fy, cfg.cx, cfg.cy
+
+    meshes = build_meshes(plant_state)
+    planes = _background_planes(plant_state)
+    n_leaves = len(plant_state.leaves)
+
+    # --- concatenate meshes
+    if meshes:
+        offs = np.cumsum([0] + [len(m.vertices) for m in meshes])
+        V = np.concatenate([m.vertices for m in meshes])
+        UV = np.concatenate([m.uv for m in meshes])
+        F = np.concatenate([m.faces + o for m, o in zip(meshes, offs[:-1], strict=True)])
+        tri_obj = np.concatenate([np.full(len(m.faces), i) for i, m in enumerate(meshes)])
+    else:
+        V, UV, F, tri_obj = (
+            np.zeros((0, 3)),
+            np.zeros((0, 2)),
+            np.zeros((0, 3), np.int64),
+            np.zeros(0, np.int64),
+        )
+    obj_mat = np.array([m.material for m in meshes], dtype=np.int64)
+    obj_leaf = np.array([m.leaf_index for m in meshes], dtype=np.int64)
+    lpar = np.array(
+        [
+            [
+                lf.geometry.teeth,
+                lf.geometry.tooth_depth,
+                lf.geometry.length_mm,
+                lf.geometry.width_mm,
+                lf.tint,
+                17.0 * i,
+            ]
+            for i, lf in enumerate(plant_state.leaves)
+        ]
+    ).reshape(-1, 6)
+
+    Vc = (V - t) @ R  # world -> camera
+    zc = Vc[:, 2]
+    front = zc > 1.0
+    zsafe = np.where(front, zc, 1.0)
+    sx = fx * Vc[:, 0] / zsafe + cx
+    sy = fy * Vc[:, 1] / zsafe + cy
+    iz = np.where(front, 1.0 / zsafe, -1.0)
+    faces_ok = front[F].all(axis=1)
+    F_used = F[faces_ok]
+    tri_used = np.nonzero(faces_ok)[0]
+    uvz = UV * iz[:, None]
+    tri_o = tri_obj[tri_used] if len(tri_used) else np.zeros(0, np.int64)
+    tri_leaf = obj_leaf[tri_o] if len(tri_o) else np.zeros(0, np.int64)
+
+    def alpha(tri_local: np.ndarray, b1: np.ndarray, b2: np.ndarray, izf: np.ndarray) -> np.ndarray:
+        li = tri_leaf[tri_local]
+        keep = np.ones(len(tri_local), dtype=bool)
+        m = li >= 0
+        if m.any():
+            u, v = _interp_uv(tri_local[m], b1[m], b2[m], izf[m], F_used, uvz)
+            keep[m] = np.abs(v) <= serration(u, lpar[li[m], 0], lpar[li[m], 1])
+        return keep
+
+    padx, pady = W // 2, H // 2
+    px, py, zf, trl, bb = _rasterize(sx, sy, iz, F_used, -padx, W - 1 + padx, -pady, H - 1 + pady, alpha)
+    inimg = (px >= 0) & (px < W) & (py >= 0) & (py < H)
+
+    # unoccluded coverage per leaf (padded canvas) and "extends beyond the image"
+    fl = tri_leaf[trl]
+    lm = fl >= 0
+    PW, PH = W + 2 * padx, H + 2 * pady
+    key = fl[lm] * (PW * PH) + (py[lm] + pady) * PW + (px[lm] + padx)
+    unocc = np.bincount(np.unique(key) // (PW * PH), minlength=n_leaves)
+    outside = np.bincount(fl[lm & ~inimg], minlength=n_leaves) > 0
+
+    # --- per-pixel rays (camera: r = (rx, ry, 1); world direction dw = R r)
+    rx = ((np.arange(W) - cx) / fx).astype(f32)[None, :]
+    ry = ((np.arange(H) - cy) / fy).astype(f32)[:, None]
+    dw = [(R[k, 0] * rx + R[k, 1] * ry + R[k, 2]).astype(f32).ravel() for k in range(3)]
+    inv_len = (1.0 / np.sqrt(rx * rx + ry * ry + 1.0)).astype(f32).ravel()
+
+    # --- z-buffer: analytic background planes first
+    n_tri = len(F_used)
+    zbuf = np.full(P, np.inf, dtype=f32)
+    sid = np.full(P, -1, dtype=np.int64)  # surface id: triangle index, or n_tri + plane index
+    t32 = t.astype(f32)
+    for k, pl in enumerate(planes):
+        n_w = np.cross(pl.a1, pl.a2)
+        # world point p = t + z dw on the plane n.(p - o) = 0
+        num = f32(n_w @ (pl.origin - t))
+        denom = n_w[0] * dw[0] + n_w[1] * dw[1] + n_w[2] * dw[2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            zp = num / denom
+        cand = (zp > 1.0) & (zp < zbuf)
+        idx = np.nonzero(cand)[0]
+        zq = zp[idx]
+        hit = np.ones(len(idx), dtype=bool)
+        for a, h in ((pl.a1, pl.h1), (pl.a2, pl.h2)):
+            s = zq * (a[0] * dw[0][idx] + a[1] * dw[1][idx] + a[2] * dw[2][idx]) + f32(a @ (t - pl.origin))
+            hit &= np.abs(s) <= h
+        idx = idx[hit]
+        zbuf[idx] = zq[hit]
+        sid[idx] = n_tri + k
+
+    # --- triangles
+    pix = py[inimg] * W + px[inimg]
+    zi = zf[inimg].astype(f32)
+    np.minimum.at(zbuf, pix, zi)
+    win = zi == zbuf[pix]
+    wp = pix[win]
+    sid[wp] = trl[inimg][win]
+    bsel = bb[:, inimg][:, win].astype(f32)
+    bbuf = np.zeros((2, P), dtype=f32)
+    bbuf[:, wp] = bsel
+
+    # surface tables: normal (oriented: leaves to the adaxial side), material, leaf index
+    if n_tri:
+        fv = V[F_used]
+        fn = np.cross(fv[:, 1] - fv[:, 0], fv[:, 2] - fv[:, 0])
+        fn /= np.linalg.norm(fn, axis=1, keepdims=True) + 1e-12
+        if n_leaves:
+            frames_z = np.array([lf.geometry.frame[:, 2] for lf in plant_state.leaves])
+            isl = tri_leaf >= 0
+            s = (fn[isl] * frames_z[tri_leaf[isl]]).sum(1)
+            fn[np.nonzero(isl)[0][s < 0]] *= -1
+    else:
+        fn = np.zeros((0, 3))
+    pn = np.array([np.cross(p.a1, p.a2) for p in planes]).reshape(-1, 3)
+    NT = np.concatenate([fn, pn, np.zeros((1, 3))]).astype(f32)  # last row: empty pixel
+    MT = np.concatenate(
+        [obj_mat[tri_o] if n_tri else np.zeros(0, np.int64), [p.material for p in planes], [0]]
+    ).astype(np.int64)
+    LT = np.concatenate([tri_leaf, np.full(len(planes) + 1, -1)]).astype(np.int64)
+    sidx = np.where(sid >= 0, sid, len(NT) - 1)
+    valid = sid >= 0
+    mat = MT[sidx]
+    leafpix = LT[sidx]
+    z = np.where(valid, zbuf, f32(1.0))
+    nx, ny, nz = NT[sidx, 0], NT[sidx, 1], NT[sidx, 2]
+    ndotd = (nx * dw[0] + ny * dw[1] + nz * dw[2]) * inv_len
+    cos_inc = np.abs(ndotd)
+    seen_back = ndotd > 0  # the ray runs along the normal: we see the surface's back
+    pwx, pwy, pwz = (t32[k] + z * dw[k] for k in range(3))
+
+    # --- colour
+    alb = np.zeros((P, 3), dtype=f32)
+    for mcode, colr in _BASE_COLOUR.items():
+        m = mat == mcode
+        if m.any():
+            alb[m] = colr
+    li_idx = np.nonzero(leafpix >= 0)[0]
+    if len(li_idx):
+        tl = sid[li_idx]
+        u, v = _interp_uv(
+            tl,
+            bbuf[0, li_idx].astype(float),
+            bbuf[1, li_idx].astype(float),
+            1.0 / z[li_idx].astype(float),
+            F_used,
+            uvz,
+        )
+        par = lpar[leafpix[li_idx]][:, [2, 3, 4, 5]]
+        alb[li_idx] = _leaf_albedo(u, v, par, seen_back[li_idx])
+    for mcode in (MAT_SOIL, MAT_STEM, MAT_BENCH):
+        ix = np.nonzero(mat == mcode)[0]
+        if not len(ix):
+            continue
+        if mcode == MAT_SOIL:
+            x, y = pwx[ix], pwy[ix]
+            nzv = 0.6 * _value_noise(x / 5, y / 5) + 0.4 * _hash_noise(np.round(x * 3), np.round(y * 3))
+            alb[ix] *= (0.55 + 0.9 * nzv)[:, None]
+        elif mcode == MAT_STEM:
+            w = np.clip(pwz[ix] / 200.0, 0, 1)[:, None]
+            alb[ix] = np.array([0.34, 0.34, 0.17], f32) * (1 - w) + np.array([0.24, 0.42, 0.14], f32) * w
+        else:
+            y = pwy[ix]
+            slat = np.mod(y + 80.0, 60.0) < 3.0
+            grain = 0.94 + 0.06 * np.sin(pwx[ix] * 0.05 + 3.0 * np.sin(y * 0.02))
+            alb[ix] *= np.where(slat, 0.45, grain)[:, None]
+    light = np.array([0.35, -0.55, 1.0]) + rng.normal(0, 0.08, 3)
+    light /= np.linalg.norm(light)
+    bright = 1.0 + rng.uniform(-1, 1) * cfg.brightness_jitter
+    nL = nx * f32(light[0]) + ny * f32(light[1]) + nz * f32(light[2])
+    nL = np.where(seen_back, -nL, nL)  # normal facing the camera
+    shade = 0.28 + 0.55 * np.maximum(nL, 0) + 0.35 * cos_inc
+    if len(li_idx):
+        nLl = nL[li_idx]
+        shade[li_idx] += 0.25 * np.maximum(-nLl, 0)  # light through the leaf
+    vig = (1.0 - 0.25 * ((rx / (W / fx)) ** 2 + (ry / (H / fy)) ** 2)).astype(f32).ravel()
+    shade *= f32(bright) * vig
+    if cfg.noise:
+        shade *= 1.0 + rng.standard_normal(P, dtype=f32) * f32(0.02)
+    col = alb * shade[:, None]
+    if len(li_idx):
+        hx, hy, hz = (f32(light[k]) - dw[k][li_idx] * inv_len[li_idx] for k in range(3))
+        hn = np.sqrt(hx * hx + hy * hy + hz * hz)
+        sgn = np.where(seen_back[li_idx], -1.0, 1.0)
+        nh = sgn * (nx[li_idx] * hx + ny[li_idx] * hy + nz[li_idx] * hz) / hn
+        col[li_idx] += (0.10 * np.clip(nh, 0, 1) ** 24)[:, None]
+    col *= 255.0
+    col += 0.5
+    np.clip(col, 0, 255, out=col)
+    img = col.astype(np.uint8)
+    img[~valid] = 0
+    image = img.reshape(H, W, 3)
+
+    # --- labels (shuffled per scan)
+    vis_count = np.bincount(leafpix[li_idx], minlength=n_leaves)
+    visible = np.nonzero(vis_count > 0)[0]
+    perm = rng.permutation(len(visible)) + 1
+    label_of = np.zeros(n_leaves + 1, dtype=np.int64)
+    label_of[visible] = perm
+    labels = np.zeros(P, dtype=np.uint16)
+    labels[li_idx] = label_of[leafpix[li_idx]]
+    labels = labels.reshape(H, W)
+
+    # --- 3D artefacts
+    keep = valid.copy()
+    zn = z.copy()
+    if cfg.noise:
+        g0 = cfg.grazing_cos
+        p_drop = np.clip((g0 + 0.15 - cos_inc) * f32(1 / 0.15), cfg.dropout_rate, 1.0)
+        p_drop[mat == MAT_POT] = np.maximum(p_drop[mat == MAT_POT], 0.03)
+        keep &= rng.random(P, dtype=f32) >= p_drop
+        sig = noise_sigma_mm(z, cfg).astype(f32)
+        zn = z + rng.standard_normal(P, dtype=f32) * sig * inv_len  # range noise along the ray
+        zfar = np.where(valid, z, f32(1e5)).reshape(H, W)
+        best_d, best_z = _flying_neighbour(zfar)
+        edge = best_d.ravel() > cfg.depth_edge_mm
+        ie = np.nonzero(edge & valid)[0]
+        fly = ie[rng.random(len(ie)) < cfg.flying_pixel_rate]
+        other = best_z.ravel()[fly]
+        far = other > 5e4
+        keep[fly[far]] = False
+        mix = fly[~far]
+        a = rng.uniform(0.15, 0.85, len(mix)).astype(f32)
+        zn[mix] = zn[mix] + a * (other[~far] - z[mix])
+    xyz = np.empty((P, 3), dtype=f32)
+    for k in range(3):
+        xyz[:, k] = t32[k] + zn * dw[k]
+    xyz[~keep] = np.nan
+    xyz = xyz.reshape(H, W, 3)
+    depth = np.where(keep, zn, np.nan).astype(f32).reshape(H, W)
+
+    # --- ground truth
+    lp = leafpix[li_idx]
+    nvalid = np.bincount(lp, weights=keep[li_idx], minlength=n_leaves)
+    rows, cols = li_idx // W, li_idx % W
+    border = (rows == 0) | (rows == H - 1) | (cols == 0) | (cols == W - 1)
+    touches = np.bincount(lp, weights=border, minlength=n_leaves) > 0
+    csum = [np.bincount(lp, weights=c[li_idx].astype(float), minlength=n_leaves) for c in (pwx, pwy, pwz)]
+    truth_leaves = []
+    for li in visible:
+        lf = plant_state.leaves[li]
+        d = leaf_truth(lf)
+        d.update(
+            {
+                "label": int(label_of[li]),
+                "plant_id": plant_state.plant_id,
+                "visible_pixels": int(vis_count[li]),
+                "unoccluded_pixels": int(unocc[li]),
+                "visible_fraction": round(float(vis_count[li] / max(unocc[li], 1)), 5),
+                "n_valid_points": int(nvalid[li]),
+                "truncated": bool(touches[li] or outside[li]),
+                "visible_centroid_mm": [round(float(c[li] / vis_count[li]), 3) for c in csum],
+            }
+        )
+        truth_leaves.append(d)
+    truth_leaves.sort(key=lambda d: d["label"])
+    truth: dict[str, Any] = {
+        "plant_id": plant_state.plant_id,
+        "plant_code": plant_state.plant_code,
+        "week": int(plant_state.week),
+        "captured_at": plant_state.captured_at.strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "frame": "world: z up, origin at the centre of the pot's soil surface, mm; cloud and centroids in this frame",
+        "soil_plane": {"normal": [0.0, 0.0, 1.0], "offset_mm": 0.0},
+        "plant": {
+            "plant_id": plant_state.plant_id,
+            "height_mm": round(plant_state.height_mm(), 3),
+            "stem_height_mm": round(plant_state.stem_height_mm(), 3),
+            "n_leaves": n_leaves,
+            "n_leaves_visible": len(truth_leaves),
+        },
+        "camera": {**cam.to_dict(), "view": cfg.view, "distance_mm": cfg.distance_mm, "jitter": jitter},
+        "lighting": {"brightness": round(float(bright), 5), "light_dir": [round(float(c), 5) for c in light]},
+        "noise": {
+            "enabled": bool(cfg.noise),
+            "sigma_300_mm": cfg.noise_sigma_300_mm,
+            "sigma_600_mm": cfg.noise_sigma_600_mm,
+        },
+        "leaves": truth_leaves,
+        "hidden_leaf_ids": [plant_state.leaves[i].leaf_id for i in range(n_leaves) if vis_count[i] == 0],
+        "label_to_leaf_id": {str(d["label"]): d["leaf_id"] for d in truth_leaves},
+        "events": plant_state.events,
+    }
+    return SimScan(
+        plant_id=plant_state.plant_id,
+        week=int(plant_state.week),
+        captured_at=plant_state.captured_at,
+        cloud=ScanCloud(xyz=xyz, rgb=image, camera=cam),
+        image=image,
+        labels=labels,
+        camera=cam,
+        truth=truth,
+        depth_mm=depth,
+        plant_code=plant_state.plant_code,
+    )
