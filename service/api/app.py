@@ -49,6 +49,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         dispatcher=get_dispatcher(settings),
     )
     install_error_handlers(app)
+    try:
+        from service.api.observability import install_observability
+    except ImportError:
+        pass
+    else:
+        install_observability(app)
 
     from service.api.routers import health, plants, scans
 

@@ -1,0 +1,173 @@
+"""``leafgrow demo``: the main job on the embedded default, end to end, as a grower would run it.
+
+Creates a farm and an API key, simulates a small greenhouse season (with a shrinking leaf), uploads every
+scan over HTTP to a running leafgrow service, waits for the in-process workers, prints a summary, and keeps
+serving the API and dashboard until Ctrl-C (or exits with ``--no-serve``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import socket
+import threading
+import time
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--plants", type=int, default=3)
+    parser.add_argument("--weeks", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--width", type=int, default=960, help="camera width in pixels (full Zivid: 1920)")
+    parser.add_argument("--height", type=int, default=600, help="camera height in pixels (full Zivid: 1200)")
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=8000)
+    parser.add_argument("--data-dir", type=Path, default=Path("var/demo"),
+                        help="where the demo's database, scans and simulated files go (wiped first)")
+    parser.add_argument("--with-masks", action="store_true",
+                        help="upload the simulator's masks instead of running the leaf detector")
+    parser.add_argument("--no-serve", action="store_true", help="print the summary and exit")
+
+
+def _port_free(host: str, port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def run(args: argparse.Namespace) -> int:
+    import httpx
+    import uvicorn
+    from tqdm import tqdm
+
+    from service.api.app import create_app
+    from service.config import Settings
+    from service.db.migrate import upgrade
+    from service.db.session import session_scope
+    from service.logging import configure_logging
+    from service.synthetic import SimConfig, simulate_season, write_scan
+    from service.usecases.farms import create_farm
+
+    if not _port_free(args.host, args.port):
+        print(f"error: port {args.port} on {args.host} is in use; pick another with --port")
+        return 2
+    data_dir = args.data_dir.resolve()
+    if data_dir.exists():
+        shutil.rmtree(data_dir)
+    settings = Settings(data_dir=data_dir, broker_url=None)
+    configure_logging(settings)
+    upgrade(settings.resolved_database_url)
+    with session_scope(settings.resolved_database_url) as s:
+        farm, key = create_farm(s, "Demo greenhouse")
+    print(f"farm {farm.name!r} created; admin API key (shown once):\n  {key.key}\n")
+
+    app = create_app(settings)
+    server = uvicorn.Server(uvicorn.Config(app, host=args.host, port=args.port, log_level="warning",
+                                           timeout_graceful_shutdown=30))
+    thread = threading.Thread(target=server.run, daemon=True, name="uvicorn")
+    thread.start()
+    base = f"http://{args.host}:{args.port}"
+    for _ in range(200):
+        if server.started:
+            break
+        time.sleep(0.05)
+    print(f"leafgrow is serving on {base} (API docs: {base}/docs)")
+    headers = {"Authorization": f"Bearer {key.key}"}
+    sim_dir = data_dir / "simulated"
+    config = SimConfig(width=args.width, height=args.height)
+    scan_ids: list[str] = []
+    with httpx.Client(base_url=base, headers=headers, timeout=120) as http:
+        plants: dict[str, str] = {}
+        total = args.plants * args.weeks
+        bar = tqdm(total=total, desc="simulate + upload", unit="scan")
+        for scan in simulate_season(args.plants, args.weeks, seed=args.seed, config=config):
+            code = str(scan.plant_id)
+            if code not in plants:
+                r = http.post("/api/v1/plants", json={"code": code, "cultivar": "simulated tomato"})
+                r.raise_for_status()
+                plants[code] = r.json()["id"]
+            out = sim_dir / code / f"week{scan.week:02d}"
+            files = write_scan(scan, out)
+            kinds = ["cloud", "image"] + (["masks"] if args.with_masks else [])
+            handles = {k: open(out / files[k], "rb") for k in kinds}  # noqa: SIM115
+            try:
+                r = http.post(f"/api/v1/plants/{plants[code]}/scans",
+                              files={k: (Path(files[k]).name, fh) for k, fh in handles.items()},
+                              data={"captured_at": scan.captured_at.isoformat()})
+            finally:
+                for fh in handles.values():
+                    fh.close()
+            if r.status_code not in (200, 202):
+                print(f"upload failed: HTTP {r.status_code}: {r.text}")
+                return 1
+            scan_ids.append(r.json()["id"])
+            bar.update(1)
+        bar.close()
+        _wait(http, scan_ids)
+        _summary(http, plants)
+    if args.no_serve:
+        server.should_exit = True
+        thread.join(timeout=60)
+        return 0
+    print(f"\nOpen {base}/ in a browser and sign in with the API key above. Ctrl-C to stop.")
+    try:
+        while thread.is_alive():
+            thread.join(timeout=0.5)
+    except KeyboardInterrupt:
+        server.should_exit = True
+        thread.join(timeout=60)
+    return 0
+
+
+def _wait(http: object, scan_ids: list[str]) -> None:
+    from tqdm import tqdm
+
+    pending = set(scan_ids)
+    bar = tqdm(total=len(scan_ids), desc="processing", unit="scan")
+    failed = []
+    while pending:
+        for sid in sorted(pending):
+            body = http.get(f"/api/v1/scans/{sid}").json()  # type: ignore[attr-defined]
+            if body["status"] in ("done", "failed"):
+                pending.discard(sid)
+                bar.update(1)
+                if body["status"] == "failed":
+                    failed.append((sid, body.get("error")))
+            else:
+                bar.set_postfix_str(f"{body['stage']} {body['progress']:.0f}%")
+        time.sleep(0.2)
+    bar.close()
+    for sid, err in failed:
+        print(f"scan {sid} failed: {err}")
+
+
+def _summary(http: object, plants: dict[str, str]) -> None:
+    print("\nSummary")
+    for code, pid in plants.items():
+        g = http.get(f"/api/v1/plants/{pid}/growth", params={"metric": "length_mm"})  # type: ignore[attr-defined]
+        if g.status_code != 200:
+            scans = http.get(f"/api/v1/plants/{pid}/scans").json()["items"]  # type: ignore[attr-defined]
+            print(f"  plant {code}: {len(scans)} scans")
+            continue
+        body = g.json()
+        leaves = body["leaves"]
+        heights = [h["height_mm"] for h in body.get("height", []) if h.get("height_mm") is not None]
+        h_txt = f"height {heights[0]:.0f} -> {heights[-1]:.0f} mm" if heights else "height n/a"
+        print(f"  plant {code}: {len(leaves)} leaves tracked, {h_txt}")
+        for leaf in leaves[:6]:
+            vals = [o["length_mm"] for o in leaf["observations"] if o.get("length_mm") is not None]
+            if vals:
+                print(f"    leaf {leaf['leaf_id'][:8]} ({leaf['status']}): length {vals[0]:.1f} -> {vals[-1]:.1f} mm"
+                      f" over {len(vals)} scans")
+        if len(leaves) > 6:
+            print(f"    ... and {len(leaves) - 6} more")
+    a = http.get("/api/v1/alerts", params={"status": "open"})  # type: ignore[attr-defined]
+    if a.status_code == 200:
+        items = a.json()["items"]
+        print(f"\n  open alerts: {len(items)}")
+        for al in items[:10]:
+            print(f"    [{al['kind']}] {al['message']}")
