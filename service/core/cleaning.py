@@ -1,0 +1,159 @@
+"""Leaf point cleaning and along-ray denoising (pure numpy/scipy).
+
+Organized leaves (a pixel grid is known):
+
+* ``clean_grid(P, keep)``: 4-neighbour graph of the valid pixels; an edge is kept when the two 3D
+  points are closer than ``jump_factor`` x the median neighbour distance (depth discontinuities, flying
+  pixels and outliers break edges). Connected components are computed on that graph and the main
+  one(s) are kept: the largest and any other holding at least ``min_fraction`` of its size (a leaf cut
+  in two by a thin stem in front stays whole; stray clusters go).
+* ``local_range_fit(d, weights)``: per-pixel weighted least-squares fit of the range (distance to the
+  camera along the pixel's ray) with a plane in pixel coordinates over a ``window`` x ``window``
+  neighbourhood (normalized convolution of order 1). Depth noise of time-of-flight/structured-light
+  cameras lies along the ray, so moving each point along its own ray to the fitted range removes most
+  of it (noise / ~sqrt(window^2)) without shrinking the leaf outline; one-sided windows at the mask
+  edge stay unbiased for locally linear surfaces.
+
+Unorganized leaves: ``clean_points`` = statistical outlier removal (mean distance to the k nearest
+neighbours > mean + std_ratio * std) followed by the same main-component rule on a radius graph
+(radius = ``radius_factor`` x median nearest-neighbour distance).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+
+def _main_components(n: int, a: np.ndarray, b: np.ndarray, min_fraction: float) -> np.ndarray:
+    """(n,) bool: nodes in the largest component and in components >= min_fraction of it."""
+    if n == 0:
+        return np.zeros(0, dtype=bool)
+    g = coo_matrix((np.ones(a.shape[0], dtype=np.int8), (a, b)), shape=(n, n))
+    _, comp = connected_components(g, directed=False)
+    sizes = np.bincount(comp)
+    good = sizes >= max(1, min_fraction * sizes.max())
+    return good[comp]
+
+
+def neighbour_spacing(points_grid: np.ndarray, mask: np.ndarray) -> float:
+    """Median 3D distance (mm) between 4-neighbouring pixels both in ``mask``."""
+    dh = np.linalg.norm(points_grid[:, 1:] - points_grid[:, :-1], axis=2)[mask[:, 1:] & mask[:, :-1]]
+    dv = np.linalg.norm(points_grid[1:] - points_grid[:-1], axis=2)[mask[1:] & mask[:-1]]
+    d = np.concatenate([dh, dv])
+    return float(np.median(d)) if d.size else float("nan")
+
+
+def clean_grid(
+    points_grid: np.ndarray, mask: np.ndarray, *, jump_factor: float = 4.0, min_jump_mm: float = 3.0,
+    min_fraction: float = 0.2,
+) -> np.ndarray:  # fmt: skip
+    """Keep-mask (h, w) bool of the main surface part of the leaf pixels ``mask`` (see module).
+
+    points_grid : (h, w, 3) float, mm; NaN outside ``mask``.
+    """
+    h, w = mask.shape
+    idx = np.full((h, w), -1, dtype=np.int64)
+    n = int(mask.sum())
+    idx[mask] = np.arange(n)
+    if n == 0:
+        return mask.copy()
+    dh = np.linalg.norm(points_grid[:, 1:] - points_grid[:, :-1], axis=2)
+    dv = np.linalg.norm(points_grid[1:] - points_grid[:-1], axis=2)
+    mh = mask[:, 1:] & mask[:, :-1]
+    mv = mask[1:] & mask[:-1]
+    all_d = np.concatenate([dh[mh], dv[mv]])
+    if all_d.size == 0:
+        return mask.copy()
+    jump = max(jump_factor * float(np.median(all_d)), min_jump_mm)
+    eh = mh & (dh < jump)
+    ev = mv & (dv < jump)
+    a = np.concatenate([idx[:, :-1][eh], idx[:-1][ev]])
+    b = np.concatenate([idx[:, 1:][eh], idx[1:][ev]])
+    keep_nodes = _main_components(n, a, b, min_fraction)
+    out = np.zeros_like(mask)
+    out[mask] = keep_nodes
+    return out
+
+
+def clean_points(
+    points: np.ndarray, *, k: int = 8, std_ratio: float = 2.5, radius_factor: float = 3.0,
+    min_fraction: float = 0.2,
+) -> np.ndarray:  # fmt: skip
+    """Keep-mask (N,) bool for an unorganized leaf point set (N, 3) mm (see module)."""
+    p = np.asarray(points, dtype=np.float64)
+    n = p.shape[0]
+    if n <= k + 1:
+        return np.ones(n, dtype=bool)
+    tree = cKDTree(p)
+    dist, _ = tree.query(p, k=k + 1)
+    mean_d = dist[:, 1:].mean(axis=1)
+    keep = mean_d <= mean_d.mean() + std_ratio * mean_d.std()
+    sub = np.flatnonzero(keep)
+    q = p[sub]
+    r = radius_factor * float(np.median(dist[sub, 1]))
+    pairs = cKDTree(q).query_pairs(r, output_type="ndarray")
+    main = _main_components(q.shape[0], pairs[:, 0], pairs[:, 1], min_fraction)
+    out = np.zeros(n, dtype=bool)
+    out[sub[main]] = True
+    return out
+
+
+def local_range_fit(
+    d: np.ndarray, weights: np.ndarray, *, window: int = 9, where: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-pixel local linear fit of the range image ``d`` (h, w) mm over pixels with ``weights`` True.
+
+    Returns (fit, d_dcol, d_drow, support): the fitted range at every pixel centre (NaN where the
+    window holds fewer than 4 weighted pixels or is degenerate), its derivatives per pixel step along
+    columns and rows, and the number of supporting pixels. ``where`` (h, w) bool limits the solve.
+    """
+    wgt = weights.astype(np.float64)
+    dd = np.where(weights, d, 0.0)
+    ref = float(np.median(d[weights])) if weights.any() else 0.0
+    dd = np.where(weights, dd - ref, 0.0)
+    h, w = d.shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+
+    def box(a: np.ndarray) -> np.ndarray:
+        return ndimage.uniform_filter(a, size=window, mode="constant", cval=0.0)
+
+    s_w = box(wgt)
+    s_x, s_y = box(wgt * xx), box(wgt * yy)
+    s_xx, s_yy, s_xy = box(wgt * xx * xx), box(wgt * yy * yy), box(wgt * xx * yy)
+    s_d, s_xd, s_yd = box(dd), box(dd * xx), box(dd * yy)
+    support = s_w * window * window
+    sel = (support >= 4.0 - 1e-6) if where is None else (where & (support >= 4.0 - 1e-6))
+    fit = np.full((h, w), np.nan)
+    gx = np.full((h, w), np.nan)
+    gy = np.full((h, w), np.nan)
+    if not sel.any():
+        return fit, gx, gy, support
+    x, y = xx[sel], yy[sel]
+    sw_, sx_, sy_ = s_w[sel], s_x[sel], s_y[sel]
+    # moments centred on each pixel
+    a01 = sx_ - x * sw_
+    a02 = sy_ - y * sw_
+    a11 = s_xx[sel] - 2 * x * sx_ + x * x * sw_
+    a22 = s_yy[sel] - 2 * y * sy_ + y * y * sw_
+    a12 = s_xy[sel] - x * sy_ - y * sx_ + x * y * sw_
+    sd_ = s_d[sel]
+    b1 = s_xd[sel] - x * sd_
+    b2 = s_yd[sel] - y * sd_
+    # Cramer's rule on the symmetric 3x3 system [[sw, a01, a02], [a01, a11, a12], [a02, a12, a22]]
+    c00 = a11 * a22 - a12 * a12
+    c01 = a02 * a12 - a01 * a22
+    c02 = a01 * a12 - a02 * a11
+    det = sw_ * c00 + a01 * c01 + a02 * c02
+    ok = np.abs(det) > 1e-6 * np.maximum(sw_, 1e-12) ** 3
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), np.nan)
+    c11 = sw_ * a22 - a02 * a02
+    c12 = a01 * a02 - sw_ * a12
+    c22 = sw_ * a11 - a01 * a01
+    fit[sel] = (c00 * sd_ + c01 * b1 + c02 * b2) * inv + ref
+    gx[sel] = (c01 * sd_ + c11 * b1 + c12 * b2) * inv
+    gy[sel] = (c02 * sd_ + c12 * b1 + c22 * b2) * inv
+    return fit, gx, gy, support

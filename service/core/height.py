@@ -1,0 +1,79 @@
+"""Plant height above the soil / pot / bench plane (pure numpy).
+
+Assumptions: the scan sees the plant and, around it, the surface it stands on; that support surface
+is the largest plane (MSAC, ``threshold_mm``) among the non-plant points. Non-plant points are the
+valid pixels outside ``plant_mask`` (or, without a mask, the non-green pixels: excess green
+2G - R - B <= 20). The plane's normal is oriented towards the plant (the side holding most plant
+points), i.e. against gravity for an upright plant. Plant points without a mask are the green pixels,
+or, without colour, every point more than ``threshold_mm`` above the plane.
+
+height = maximum signed distance of the plant points above that plane (mm); NaN when no support plane
+with at least ``min_ground_points`` inliers (and ``min_ground_fraction`` of the candidates) exists or
+there are no plant points above it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.core.plane import PlaneFit, fit_plane
+from service.core.types import ScanCloud
+
+
+def plant_height(
+    cloud: ScanCloud,
+    plant_mask: np.ndarray | None = None,
+    *,
+    rng: np.random.Generator,
+    threshold_mm: float = 5.0,
+    min_ground_points: int = 200,
+    min_ground_fraction: float = 0.15,
+    max_points: int = 20000,
+) -> float:
+    """Plant height in mm (see module). plant_mask : (H, W) bool or None."""
+    valid = cloud.valid
+    xyz = cloud.xyz
+    green = None
+    if cloud.rgb is not None:
+        rgb = cloud.rgb.astype(np.int16)
+        green = (2 * rgb[..., 1] - rgb[..., 0] - rgb[..., 2]) > 20
+    if plant_mask is not None:
+        plant = np.asarray(plant_mask, dtype=bool) & valid
+        ground_cand = valid & ~np.asarray(plant_mask, dtype=bool)
+        if green is not None:
+            ground_cand &= ~green
+    elif green is not None:
+        plant = green & valid
+        ground_cand = valid & ~green
+    else:
+        plant = None
+        ground_cand = valid
+    cand_idx = np.flatnonzero(ground_cand)
+    if cand_idx.size < min_ground_points:
+        return float("nan")
+    if cand_idx.size > max_points:
+        cand_idx = rng.choice(cand_idx, size=max_points, replace=False)
+    cand = xyz.reshape(-1, 3)[cand_idx].astype(np.float64)
+    fit = fit_plane(cand, threshold_mm=threshold_mm, rng=rng, max_iterations=500)
+    if not isinstance(fit, PlaneFit):
+        return float("nan")
+    n_in = int(fit.inliers.sum())
+    if n_in < min(min_ground_points, cand.shape[0]) or n_in < min_ground_fraction * cand.shape[0]:
+        return float("nan")
+    if plant is not None:
+        pp = xyz[plant].astype(np.float64)
+        if pp.shape[0] == 0:
+            return float("nan")
+        d = pp @ fit.normal + fit.offset_mm
+        if np.median(d) < 0:
+            d = -d
+    else:
+        allp = xyz[valid].astype(np.float64)
+        d = allp @ fit.normal + fit.offset_mm
+        above, below = int((d > threshold_mm).sum()), int((d < -threshold_mm).sum())
+        if below > above:
+            d = -d
+        d = d[d > threshold_mm]
+    if d.size == 0 or d.max() <= 0:
+        return float("nan")
+    return float(d.max())

@@ -1,0 +1,205 @@
+"""Leaf size from cleaned leaf points and a plane (pure numpy/scipy).
+
+Definitions (all in mm, computed on the cleaned, along-ray denoised leaf points):
+
+* Projection: points are projected orthogonally on the fitted plane and expressed in an orthonormal
+  in-plane basis (e1, e2). ``height`` = signed distance to the plane.
+* Main axis: first principal axis of the projected points (PCA in the plane). For a leaf (leaflet)
+  longer than wide and roughly symmetric about its midrib this is the midrib direction.
+* length = extent of the projected points along the main axis (max - min), plus half a pixel
+  footprint at each end (the outermost pixel centre lies on average half a pixel inside the true
+  outline) for organized scans, or half the median point spacing for unorganized ones.
+  No percentile trimming: strays are removed beforehand (``cleaning``), so a thin curled tip is kept.
+* width = the same extent perpendicular to the main axis, in the plane.
+* surface_length = midrib arc length: the height over the plane of a strip along the midrib is binned
+  along the main axis (bin medians), smoothed with a weighted least-squares cubic spline (knots every ~5 bins), extended linearly to the
+  length's ends and integrated, L = integral of sqrt(1 + h'(s)^2) ds. This is what a caliper reads on the
+  leaf flattened along its midrib (assumes the midrib is straight in the plane and the leaf does not fold
+  back over itself along the axis).
+* area (one-sided, curvature-aware) = sum over leaf pixels of the 3D footprint |dP/du x dP/dv| of the
+  denoised surface at the pixel (organized scans; pixel counting is unbiased at the outline), or the
+  area of a Delaunay triangulation of the projected points lifted back to 3D plus half a spacing
+  along its boundary (unorganized).
+* projected_area = the same footprints projected on the plane (|(dP/du x dP/dv) . n|).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import Delaunay
+
+
+def plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Orthonormal in-plane basis (e1, e2) for a unit ``normal`` (3,)."""
+    n = np.asarray(normal, dtype=np.float64)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(n, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    return e1, e2
+
+
+def project_on_plane(
+    points: np.ndarray, normal: np.ndarray, offset_mm: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(uv (N, 2) in-plane coordinates, height (N,) signed distance, basis (2, 3))."""
+    p = np.asarray(points, dtype=np.float64)
+    e1, e2 = plane_basis(normal)
+    basis = np.stack([e1, e2])
+    return p @ basis.T, p @ np.asarray(normal, dtype=np.float64) + offset_mm, basis
+
+
+def main_axes(uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Principal axes of 2D points: (centre (2,), axes (2, 2) rows = [main, perpendicular])."""
+    c = uv.mean(axis=0)
+    q = uv - c
+    cov = q.T @ q / max(1, q.shape[0] - 1)
+    w, v = np.linalg.eigh(cov)
+    main = v[:, 1]
+    if main[np.argmax(np.abs(main))] < 0:
+        main = -main
+    perp = np.array([-main[1], main[0]])
+    return c, np.stack([main, perp])
+
+
+def extent(values: np.ndarray) -> tuple[float, float, int, int]:
+    """(min, max, argmin, argmax) of 1D values."""
+    i, j = int(np.argmin(values)), int(np.argmax(values))
+    return float(values[i]), float(values[j]), i, j
+
+
+def step_along(jac: np.ndarray, direction: np.ndarray) -> float:
+    """In-plane length (mm) of one pixel step in the image direction that maps to ``direction``.
+
+    jac : (2, 2) columns = in-plane displacement per column step and per row step.
+    """
+    try:
+        g = np.linalg.solve(jac, direction)
+    except np.linalg.LinAlgError:
+        return float("nan")
+    ng = float(np.linalg.norm(g))
+    return 1.0 / ng if ng > 0 else float("nan")
+
+
+def surface_length(
+    s: np.ndarray, t: np.ndarray, h: np.ndarray, s_lo: float, s_hi: float, *, spacing: float
+) -> float:
+    """Midrib arc length (mm) from axis coordinate ``s``, perpendicular ``t`` and height ``h`` (N,)."""
+    span = s_hi - s_lo
+    if not np.isfinite(span) or span <= 0 or s.size < 5:
+        return float("nan")
+    n_bins = int(np.clip(span / max(3.0 * spacing, span / 150.0), 6, 150))
+    edges = np.linspace(float(s.min()), float(s.max()), n_bins + 1)
+    b = np.clip(np.searchsorted(edges, s, side="right") - 1, 0, n_bins - 1)
+    bins = np.arange(n_bins)
+    # per-bin median of t (vectorized: sort by (bin, t), take the middle element)
+    o = np.lexsort((t, b))
+    bs, ts = b[o], t[o]
+    starts = np.searchsorted(bs, bins)
+    counts = np.searchsorted(bs, bins, side="right") - starts
+    have = counts >= 2
+    mid = starts + counts // 2
+    t_med = np.where(have, ts[np.minimum(mid, ts.size - 1)], np.nan)
+    t_lo = np.where(have, ts[np.minimum(starts, ts.size - 1)], np.nan)
+    t_hi = np.where(have, ts[np.minimum(starts + counts - 1, ts.size - 1)], np.nan)
+    half = np.maximum(0.15 * (t_hi - t_lo), 1.5 * spacing)
+    strip = np.abs(t - t_med[b]) <= half[b]
+    bb, ss_, hh = b[strip], s[strip], h[strip]
+    o2 = np.lexsort((hh, bb))
+    bb, hh = bb[o2], hh[o2]
+    ss_ = ss_[o2]
+    st2 = np.searchsorted(bb, bins)
+    cn2 = np.searchsorted(bb, bins, side="right") - st2
+    use = cn2 >= 1
+    h_med = hh[np.minimum(st2 + cn2 // 2, max(hh.size - 1, 0))] if hh.size else np.zeros(n_bins)
+    s_mean = np.bincount(bb, weights=ss_, minlength=n_bins) / np.maximum(cn2, 1)
+    sb, hb, wb = s_mean[use], h_med[use], cn2[use].astype(float)
+    sb_a, hb_a, wb_a = np.array(sb), np.array(hb), np.sqrt(np.array(wb))
+    grid = np.linspace(s_lo, s_hi, 1001)
+    inner = (grid >= sb_a[0]) & (grid <= sb_a[-1])
+    hg = np.empty_like(grid)
+    try:
+        from scipy.interpolate import LSQUnivariateSpline
+
+        n_knots = int(np.clip(len(sb_a) // 5, 1, 12))
+        knots = np.linspace(sb_a[0], sb_a[-1], n_knots + 2)[1:-1]
+        spl = LSQUnivariateSpline(sb_a, hb_a, knots, w=wb_a, k=3)
+        hg[inner] = spl(grid[inner])
+        d0, d1 = float(spl.derivative()(sb_a[0])), float(spl.derivative()(sb_a[-1]))
+        h0, h1 = float(spl(sb_a[0])), float(spl(sb_a[-1]))
+    except ValueError:
+        coef = np.polyfit(sb_a, hb_a, min(3, len(sb_a) - 1), w=wb_a)
+        hg[inner] = np.polyval(coef, grid[inner])
+        dcoef = np.polyder(coef)
+        d0, d1 = float(np.polyval(dcoef, sb_a[0])), float(np.polyval(dcoef, sb_a[-1]))
+        h0, h1 = float(np.polyval(coef, sb_a[0])), float(np.polyval(coef, sb_a[-1]))
+    lo = grid < sb_a[0]
+    hi = grid > sb_a[-1]
+    hg[lo] = h0 + d0 * (grid[lo] - sb_a[0])
+    hg[hi] = h1 + d1 * (grid[hi] - sb_a[-1])
+    return float(np.sum(np.hypot(np.diff(grid), np.diff(hg))))
+
+
+def grid_tangents(
+    rays: np.ndarray, rng_fit: np.ndarray, d_dcol: np.ndarray, d_drow: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Surface tangents per column/row step (h, w, 3) of P = c + d * ray on ``mask`` pixels.
+
+    rays : (h, w, 3) unit ray directions (NaN where unknown); rng_fit : fitted range (h, w).
+    Ray derivatives use central differences between valid neighbours, one-sided at the edges.
+    """
+
+    def deriv(axis: int) -> np.ndarray:
+        r = rays
+        fwd = np.full_like(r, np.nan)
+        bwd = np.full_like(r, np.nan)
+        if axis == 1:
+            fwd[:, :-1] = r[:, 1:] - r[:, :-1]
+            bwd[:, 1:] = r[:, 1:] - r[:, :-1]
+        else:
+            fwd[:-1] = r[1:] - r[:-1]
+            bwd[1:] = r[1:] - r[:-1]
+        both = np.isfinite(fwd[..., 0]) & np.isfinite(bwd[..., 0])
+        out = np.where(both[..., None], 0.5 * (fwd + bwd), np.where(np.isfinite(fwd), fwd, bwd))
+        bad = ~np.isfinite(out[..., 0]) & mask
+        if bad.any():
+            good = np.isfinite(out[..., 0]) & mask
+            fill = np.median(out[good], axis=0) if good.any() else np.zeros(3)
+            out[bad] = fill
+        return out
+
+    ru, rv = deriv(1), deriv(0)
+    pu = d_dcol[..., None] * rays + rng_fit[..., None] * ru
+    pv = d_drow[..., None] * rays + rng_fit[..., None] * rv
+    return pu, pv
+
+
+def delaunay_area(uv: np.ndarray, points: np.ndarray, *, spacing: float) -> tuple[float, float]:
+    """(surface area, projected area) mm^2 of an unorganized leaf: Delaunay on the projection ``uv``
+    (N, 2), triangles with an edge longer than 4 x ``spacing`` dropped, lifted to ``points`` (N, 3);
+    plus a half-spacing band along the triangulation's boundary."""
+    if uv.shape[0] < 3:
+        return float("nan"), float("nan")
+    try:
+        tri = Delaunay(uv).simplices
+    except Exception:  # scipy raises QhullError for degenerate input
+        return float("nan"), float("nan")
+    a, b, c = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
+    e = np.stack(
+        [np.linalg.norm(b - a, axis=1), np.linalg.norm(c - b, axis=1), np.linalg.norm(a - c, axis=1)], 1
+    )
+    keep = e.max(axis=1) <= 4.0 * spacing
+    tri = tri[keep]
+    if tri.shape[0] == 0:
+        return float("nan"), float("nan")
+    a, b, c = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
+    proj = 0.5 * np.abs((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+    p0, p1, p2 = points[tri[:, 0]], points[tri[:, 1]], points[tri[:, 2]]
+    surf = 0.5 * np.linalg.norm(np.cross(p1 - p0, p2 - p0), axis=1)
+    edges = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+    _, inv, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+    boundary = counts[inv.ravel()] == 1
+    be = edges[boundary]
+    perim = float(np.linalg.norm(uv[be[:, 0]] - uv[be[:, 1]], axis=1).sum())
+    band = 0.5 * spacing * perim
+    return float(surf.sum() + band), float(proj.sum() + band)

@@ -1,0 +1,91 @@
+"""Instance masks -> leaf point sets, without full-image work per leaf.
+
+* ``leaf_regions(labels)``: (label, bounding-box slices) for every label > 0 (scipy.ndimage.find_objects,
+  one pass over the image).
+* ``extract_leaf(xyz, labels, label, box)``: the leaf's points (N, 3) (NaN kept, so the mask outline is
+  known), their global pixel coordinates (N, 2) (row, col), and the context flags:
+  - ``border``: the mask touches the image border (the leaf may be cut off);
+  - ``occluded``: within ``ring_px`` pixels outside the mask there are at least ``min_pixels`` pixels of
+    another label, or valid pixels nearer to the camera than the nearest leaf pixel by more than
+    ``margin_mm`` (something in front hides part of the leaf).
+* ``erode(mask, px)``: pixels whose Euclidean distance to the outside exceeds ``px``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+
+@dataclass(frozen=True)
+class LeafPixels:
+    label: int
+    points: np.ndarray  # (N, 3) float, mm, NaN where the camera saw nothing
+    pixels: np.ndarray  # (N, 2) int, (row, col) in the full image
+    flags: tuple[str, ...]
+
+
+def leaf_regions(labels: np.ndarray) -> list[tuple[int, tuple[slice, slice]]]:
+    """[(label, (row slice, col slice))] for each label > 0 present in ``labels`` (H, W) int."""
+    lab = np.asarray(labels)
+    if lab.size == 0:
+        return []
+    if lab.dtype.kind not in "iu":
+        lab = lab.astype(np.int64)
+    if lab.min() < 0:
+        lab = np.where(lab < 0, 0, lab)
+    objs = ndimage.find_objects(lab)
+    return [(i + 1, s) for i, s in enumerate(objs) if s is not None]
+
+
+def erode(mask: np.ndarray, px: float) -> np.ndarray:
+    """Mask pixels farther than ``px`` pixels (Euclidean) from any pixel outside the mask."""
+    if px <= 0:
+        return mask.copy()
+    padded = np.pad(mask, 1)
+    dt = ndimage.distance_transform_edt(padded)
+    return np.asarray(dt[1:-1, 1:-1] > px)
+
+
+def extract_leaf(
+    xyz: np.ndarray,
+    labels: np.ndarray,
+    label: int,
+    box: tuple[slice, slice],
+    *,
+    camera_center: np.ndarray | None = None,
+    ring_px: int = 2,
+    min_pixels: int = 3,
+    margin_mm: float = 10.0,
+) -> LeafPixels:
+    """Points, pixels and context flags of one label (see module). xyz : (H, W, 3) mm."""
+    h_img, w_img = labels.shape
+    r0, r1 = max(box[0].start - ring_px, 0), min(box[0].stop + ring_px, h_img)
+    c0, c1 = max(box[1].start - ring_px, 0), min(box[1].stop + ring_px, w_img)
+    lab = labels[r0:r1, c0:c1]
+    own = lab == label
+    pts_crop = xyz[r0:r1, c0:c1]
+    rows, cols = np.nonzero(own)
+    points = pts_crop[rows, cols].astype(np.float64)
+    pixels = np.stack([rows + r0, cols + c0], axis=1)
+    flags: list[str] = []
+    if box[0].start == 0 or box[1].start == 0 or box[0].stop == h_img or box[1].stop == w_img:
+        flags.append("border")
+    ring = ndimage.binary_dilation(own, structure=np.ones((3, 3), bool), iterations=ring_px) & ~own
+    other = ring & (lab != 0) & (lab != label)
+    occluded = int(other.sum()) >= min_pixels
+    if not occluded and ring.any():
+        c = np.zeros(3) if camera_center is None else np.asarray(camera_center, dtype=np.float64)
+        rng_crop = np.linalg.norm(pts_crop.astype(np.float64) - c, axis=2)
+        own_valid = own & np.isfinite(rng_crop)
+        cand = ring & np.isfinite(rng_crop) & (lab == 0)
+        if own_valid.any() and cand.any():
+            _, (ir, ic) = ndimage.distance_transform_edt(~own_valid, return_indices=True)
+            near = rng_crop[ir[cand], ic[cand]]
+            closer = near - rng_crop[cand] > margin_mm
+            occluded = int(closer.sum()) >= min_pixels
+    if occluded:
+        flags.append("occluded")
+    return LeafPixels(label=int(label), points=points, pixels=pixels, flags=tuple(flags))

@@ -1,0 +1,392 @@
+"""Per-leaf and per-scan measurement: mask -> 3D points -> clean -> plane -> project -> sizes.
+
+Pipeline for one leaf (``measure_leaf``), after Xing et al. ("Look how they have grown"):
+
+1. Points of the mask; NaN (missing) pixels dropped. With the pixel grid (organized scans) the mask
+   border is eroded by ``erosion_px`` (Euclidean) for the plane fit and cleaning: border pixels carry
+   mixed depths and detector mask errors.
+2. Cleaning (``cleaning``): depth-jump graph on the pixel grid (or kNN statistics + radius graph for
+   unorganized points); the main connected part is kept.
+3. Plane: the chosen ``PlaneFitter`` on the cleaned interior points (at most ``max_fit_points``, a
+   random subset). The normal is oriented towards the camera.
+4. Along-ray denoising (organized only): a local linear fit of the range in a ``denoise_window``
+   window moves every point along its own camera ray. Eroded border pixels whose range agrees with
+   the local fit (within ``ring_accept_sigma`` x noise) are put back so the outline is not lost.
+5. Sizes (``leaf_size``): length/width = extents along/perpendicular to the main axis of the projection
+   (+ half a pixel per end), surface length along the midrib, areas from pixel footprints.
+
+Quality values:
+
+* ``inlier_ratio`` = fraction of the cleaned points within ``threshold_mm`` of the final plane (the same
+  definition for every fitter); ``rms_mm`` = RMS distance of the cleaned points to it (noise plus
+  leaf curvature). Flags: see ``types.LEAF_FLAGS``; 'low_inliers' when inlier_ratio < ``low_inlier_ratio``.
+* ``length_sigma_mm`` / ``width_sigma_mm``: 1-sigma uncertainty of the extent from its two end points,
+  each combining (a) pixel quantization of the outline, step/sqrt(12) with step = the in-plane size of
+  one pixel along the axis at that end, (b) mask placement, ``mask_sigma_px`` x step, and (c) residual
+  depth noise after denoising moved into the plane, sigma_range x sqrt(8 / (w (w + 1))) x sin(view angle);
+  sigma_L = sqrt(2 x per-end variance). For unorganized points step = the median point spacing and (c)
+  uses the plane rms. It does not cover occlusion or truncation (see flags).
+
+Degenerate input (no, too few, collinear or NaN points) gives a LeafMeasurement of NaNs with
+'too_few_points' or 'fit_failed', never an exception.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from functools import partial
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from service.core import cleaning, leaf_size
+from service.core.masks import erode, extract_leaf, leaf_regions
+from service.core.plane import PlaneFit, PlaneFitter, fit_leaf_plane, fit_plane_pca
+from service.core.types import PIPELINE_VERSION, LeafMeasurement, ScanCloud, ScanMeasurement
+
+NAN = float("nan")
+
+
+@dataclass(frozen=True)
+class MeasureParams:
+    erosion_px: float = 2.0  # mask border erosion before fitting (pixels, Euclidean)
+    threshold_mm: float = 2.0  # plane inlier threshold
+    min_points: int = 50  # fewer valid points -> 'too_few_points'
+    jump_factor: float = 4.0  # grid cleaning: edge cut when > jump_factor x median neighbour distance
+    min_jump_mm: float = 3.0  # ... but never below this
+    min_component_fraction: float = 0.2  # keep components >= this fraction of the largest
+    outlier_k: int = 8  # unorganized: kNN statistical outlier removal
+    outlier_std_ratio: float = 2.5
+    cluster_radius_factor: float = 3.0  # unorganized: radius graph = factor x median NN distance
+    denoise: bool = True  # along-ray local linear range fit (organized only)
+    denoise_window: int = 9
+    gradient_window: int = 21  # window of the slope fit used for pixel footprints (areas, pads)
+    ring_grow_iterations: int = 4  # passes putting consistent eroded border pixels back
+    ring_accept_sigma: float = 4.0  # eroded border pixels put back when within this many sigma
+    max_fit_points: int = 5000
+    mask_sigma_px: float = 0.5  # mask outline uncertainty per end, pixels
+    low_inlier_ratio: float = 0.5
+    occlusion_ring_px: int = 2
+    occlusion_margin_mm: float = 10.0
+    max_iterations: int = 1000
+    confidence: float = 0.999
+    plant_height: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def core_fitters(params: MeasureParams | None = None) -> dict[str, PlaneFitter]:
+    """The core's own fitters: 'leafgrow' (MSAC + adaptive LS) and 'pca' (least squares)."""
+    p = params or MeasureParams()
+    return {
+        "leafgrow": partial(fit_leaf_plane, max_iterations=p.max_iterations, confidence=p.confidence),
+        "pca": fit_plane_pca,
+    }
+
+
+def _nan_leaf(label: int, n: int, flags: Sequence[str], centroid: np.ndarray | None = None) -> LeafMeasurement:
+    c = tuple(float(x) for x in centroid) if centroid is not None else (NAN, NAN, NAN)
+    return LeafMeasurement(
+        label=int(label), length_mm=NAN, width_mm=NAN, surface_length_mm=NAN, area_mm2=NAN,
+        projected_area_mm2=NAN, centroid_mm=c, normal=(NAN, NAN, NAN),  # type: ignore[arg-type]
+        n_points=int(n), inlier_ratio=NAN, rms_mm=NAN, length_sigma_mm=NAN, width_sigma_mm=NAN,
+        flags=tuple(dict.fromkeys(flags)),
+    )  # fmt: skip
+
+
+@dataclass
+class _Extent:
+    length: float
+    width: float
+    s: np.ndarray
+    t: np.ndarray
+    h: np.ndarray
+    s_lo: float
+    s_hi: float
+    step_len: float
+    step_wid: float
+
+
+def _end_steps(
+    axis3: np.ndarray, perp3: np.ndarray, pu: np.ndarray, pv: np.ndarray, idx: np.ndarray, direction: int
+) -> float:
+    """Median in-plane pixel step along axis (direction 0) or perpendicular (1) at pixels ``idx``."""
+    jac = np.stack(
+        [
+            np.stack([pu[idx] @ axis3, pv[idx] @ axis3], -1),
+            np.stack([pu[idx] @ perp3, pv[idx] @ perp3], -1),
+        ],
+        -2,
+    )  # (k, 2, 2)
+    e = np.zeros(2)
+    e[direction] = 1.0
+    steps = [leaf_size.step_along(j, e) for j in jac]
+    steps_a = np.array([x for x in steps if np.isfinite(x)])
+    return float(np.median(steps_a)) if steps_a.size else NAN
+
+
+def _extent(
+    pts: np.ndarray, plane: PlaneFit, *, spacing: float, pu: np.ndarray | None, pv: np.ndarray | None
+) -> _Extent:
+    uv, h, basis = leaf_size.project_on_plane(pts, plane.normal, plane.offset_mm)
+    centre, axes = leaf_size.main_axes(uv)
+    q = uv - centre
+    s = q @ axes[0]
+    t = q @ axes[1]
+    k = min(5, s.size)
+    if pu is not None and pv is not None:
+        axis3, perp3 = axes[0] @ basis, axes[1] @ basis
+        o_s = np.argsort(s)
+        o_t = np.argsort(t)
+        pads = [
+            0.5 * _end_steps(axis3, perp3, pu, pv, o_s[:k], 0),
+            0.5 * _end_steps(axis3, perp3, pu, pv, o_s[-k:], 0),
+            0.5 * _end_steps(axis3, perp3, pu, pv, o_t[:k], 1),
+            0.5 * _end_steps(axis3, perp3, pu, pv, o_t[-k:], 1),
+        ]
+        pads = [p if np.isfinite(p) else 0.5 * spacing for p in pads]
+    else:
+        pads = [0.5 * spacing] * 4
+    s_lo, s_hi = float(s.min()) - pads[0], float(s.max()) + pads[1]
+    t_lo, t_hi = float(t.min()) - pads[2], float(t.max()) + pads[3]
+    return _Extent(
+        length=s_hi - s_lo, width=t_hi - t_lo, s=s, t=t, h=h, s_lo=s_lo, s_hi=s_hi,
+        step_len=pads[0] + pads[1], step_wid=pads[2] + pads[3],
+    )  # fmt: skip
+
+
+def _oriented(plane: PlaneFit, centre: np.ndarray, cam: np.ndarray) -> PlaneFit:
+    if plane.normal @ (cam - centre) < 0:
+        return PlaneFit(-plane.normal, -plane.offset_mm, plane.inliers, plane.rms_mm, plane.n_iterations, plane.method)
+    return plane
+
+
+def measure_leaf(
+    points: np.ndarray,
+    *,
+    fitter: PlaneFitter,
+    params: MeasureParams,
+    rng: np.random.Generator,
+    length_fitter: PlaneFitter | None = None,
+    width_fitter: PlaneFitter | None = None,
+    pixels: np.ndarray | None = None,
+    camera_center: np.ndarray | None = None,
+    label: int = 0,
+    flags: Sequence[str] = (),
+) -> LeafMeasurement:
+    """Measure one leaf.
+
+    points : (N, 3) float, mm, may contain NaN rows (missing pixels).
+    pixels : (N, 2) int (row, col) image coordinates of the points, for organized scans (enables border
+        erosion, grid cleaning, along-ray denoising and pixel-footprint areas); None for unorganized.
+    camera_center : (3,) mm, the camera centre in the cloud's frame (default: the origin).
+    fitter gives the plane for width/area/normal; ``length_fitter`` / ``width_fitter`` optionally give
+    other planes for the length and the width (method "paper").
+    """
+    flags = list(flags)
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    cam = np.zeros(3) if camera_center is None else np.asarray(camera_center, dtype=np.float64)
+    finite = np.isfinite(pts).all(axis=1)
+    n_valid = int(finite.sum())
+    min_pts = max(3, int(params.min_points))
+    if n_valid < min_pts:
+        return _nan_leaf(label, n_valid, [*flags, "too_few_points"])
+    organized = pixels is not None and len(pixels) == len(pts)
+    pu = pv = None
+    if organized:
+        assert pixels is not None
+        pix = np.asarray(pixels, dtype=np.int64)
+        r0, c0 = pix.min(axis=0)
+        rr, cc = pix[:, 0] - r0, pix[:, 1] - c0
+        hh, ww = int(rr.max()) + 1, int(cc.max()) + 1
+        mask = np.zeros((hh, ww), dtype=bool)
+        mask[rr, cc] = True
+        valid = np.zeros((hh, ww), dtype=bool)
+        valid[rr[finite], cc[finite]] = True
+        grid = np.full((hh, ww, 3), np.nan)
+        grid[rr[finite], cc[finite]] = pts[finite]
+        core = erode(mask, params.erosion_px) & valid
+        if core.sum() < min_pts:
+            core = valid
+        keep = cleaning.clean_grid(
+            grid, core, jump_factor=params.jump_factor, min_jump_mm=params.min_jump_mm,
+            min_fraction=params.min_component_fraction,
+        )  # fmt: skip
+        core_pts = grid[keep]
+    else:
+        pts_f = pts[finite]
+        keep_f = cleaning.clean_points(
+            pts_f, k=params.outlier_k, std_ratio=params.outlier_std_ratio,
+            radius_factor=params.cluster_radius_factor, min_fraction=params.min_component_fraction,
+        )  # fmt: skip
+        core_pts = pts_f[keep_f]
+    n_core = int(core_pts.shape[0])
+    if n_core < min_pts:
+        return _nan_leaf(label, n_core, [*flags, "too_few_points"])
+    if n_core > params.max_fit_points:
+        fit_pts = core_pts[rng.choice(n_core, size=params.max_fit_points, replace=False)]
+    else:
+        fit_pts = core_pts
+    centre = core_pts.mean(axis=0)
+    planes: dict[str, PlaneFit] = {}
+    for key, f in (("main", fitter), ("length", length_fitter), ("width", width_fitter)):
+        if f is None:
+            continue
+        res = f(fit_pts, threshold_mm=params.threshold_mm, rng=rng)
+        if not res or not isinstance(res, PlaneFit) or not np.isfinite(res.normal).all():
+            return _nan_leaf(label, n_core, [*flags, "fit_failed"], centroid=centre)
+        planes[key] = _oriented(res, centre, cam)
+    main = planes["main"]
+    dist = core_pts @ main.normal + main.offset_mm
+    inlier_ratio = float(np.mean(np.abs(dist) <= params.threshold_mm))
+    rms = float(np.sqrt(np.mean(dist**2)))
+    if inlier_ratio < params.low_inlier_ratio:
+        flags.append("low_inliers")
+
+    if organized:
+        diff = grid - cam
+        rng_img = np.linalg.norm(diff, axis=2)
+        rays = diff / rng_img[..., None]
+        win = int(params.denoise_window) if params.denoise else 3
+        fit, gx, gy, _ = cleaning.local_range_fit(rng_img, keep, window=win, where=mask & valid)
+        res_r = (rng_img - fit)[keep]
+        res_r = res_r[np.isfinite(res_r)]
+        sigma_r = 1.4826 * float(np.median(np.abs(res_r - np.median(res_r)))) if res_r.size else 0.0
+        tol = max(params.ring_accept_sigma * sigma_r, 0.5 * params.threshold_mm)
+        # put eroded border pixels back where their range agrees with the local surface of the kept
+        # ones, growing outwards (tips lose erosion / sin(half tip angle) pixels, more than one window)
+        ext = keep.copy()
+        fit_c = fit
+        for _ in range(params.ring_grow_iterations):
+            cand = mask & valid & ~ext & np.isfinite(fit_c)
+            accept = cand & (np.abs(rng_img - fit_c) <= tol)
+            if not accept.any():
+                break
+            ext |= accept
+            fit_c, _, _, _ = cleaning.local_range_fit(rng_img, ext, window=win, where=mask & valid & ~ext)
+        if ext.sum() > keep.sum():
+            fit, gx, gy, _ = cleaning.local_range_fit(rng_img, ext, window=win, where=ext)
+        good = ext & np.isfinite(fit)
+        d_hat = np.where(good, fit, rng_img) if params.denoise else rng_img
+        # surface slopes for the areas from a wider window (slope noise inflates areas)
+        gwin = max(win, int(params.gradient_window))
+        gfit, gx, gy, _ = cleaning.local_range_fit(d_hat, ext, window=gwin, where=ext)
+        okg = ext & np.isfinite(gx) & np.isfinite(gy)
+        gx = np.where(okg, gx, 0.0)
+        gy = np.where(okg, gy, 0.0)
+        pd_grid = cam + d_hat[..., None] * rays
+        ext_pts = pd_grid[ext]
+        spacing = cleaning.neighbour_spacing(pd_grid, ext)
+        pu_g, pv_g = leaf_size.grid_tangents(rays, d_hat, gx, gy, ext)
+        pu, pv = pu_g[ext], pv_g[ext]
+        cr = np.cross(pu, pv)
+        area = float(np.linalg.norm(cr, axis=1).sum())
+        proj_area = float(np.abs(cr @ main.normal).sum())
+        r_ext = rays[ext]
+        lev = float(np.sqrt(8.0 / (win * (win + 1)))) if params.denoise else 1.0
+        noise_end = sigma_r * lev
+        mask_sigma = params.mask_sigma_px
+    else:
+        ext_pts = core_pts
+        d1, _ = cKDTree(ext_pts).query(ext_pts, k=2)
+        spacing = float(np.median(d1[:, 1]))
+        r_ext = ext_pts - cam
+        r_ext = r_ext / np.linalg.norm(r_ext, axis=1, keepdims=True)
+        noise_end = main.rms_mm
+        mask_sigma = 0.0
+    if not np.isfinite(spacing) or spacing <= 0:
+        spacing = 1.0
+    ex_main = _extent(ext_pts, main, spacing=spacing, pu=pu, pv=pv)
+    ex_len = _extent(ext_pts, planes["length"], spacing=spacing, pu=pu, pv=pv) if "length" in planes else ex_main
+    ex_wid = _extent(ext_pts, planes["width"], spacing=spacing, pu=pu, pv=pv) if "width" in planes else ex_main
+    if not organized:
+        uv, _, _ = leaf_size.project_on_plane(ext_pts, main.normal, main.offset_mm)
+        area, proj_area = leaf_size.delaunay_area(uv, ext_pts, spacing=spacing)
+    surf = leaf_size.surface_length(ex_len.s, ex_len.t, ex_len.h, ex_len.s_lo, ex_len.s_hi, spacing=spacing)
+    cos_v = np.clip(np.abs(r_ext @ main.normal), 0.0, 1.0)
+    sin_v = float(np.median(np.sqrt(1.0 - cos_v**2)))
+    noise_in_plane = noise_end * sin_v
+
+    def sigma(step_pair: float) -> float:
+        step = step_pair  # two half-steps = one pixel step per end on average
+        per_end = step**2 / 12.0 + (mask_sigma * step) ** 2 + noise_in_plane**2
+        return float(np.sqrt(2.0 * per_end))
+
+    return LeafMeasurement(
+        label=int(label),
+        length_mm=float(ex_len.length),
+        width_mm=float(ex_wid.width),
+        surface_length_mm=float(max(surf, ex_len.length)) if np.isfinite(surf) else NAN,
+        area_mm2=float(area),
+        projected_area_mm2=float(proj_area),
+        centroid_mm=tuple(float(x) for x in ext_pts.mean(axis=0)),  # type: ignore[arg-type]
+        normal=tuple(float(x) for x in main.normal),  # type: ignore[arg-type]
+        n_points=n_core,
+        inlier_ratio=inlier_ratio,
+        rms_mm=rms,
+        length_sigma_mm=sigma(ex_len.step_len),
+        width_sigma_mm=sigma(ex_wid.step_wid),
+        flags=tuple(dict.fromkeys(flags)),
+    )
+
+
+def _resolve(
+    method: str, fitters: Mapping[str, PlaneFitter]
+) -> tuple[PlaneFitter, PlaneFitter | None, PlaneFitter | None]:
+    if method == "paper":
+        missing = [k for k in ("pyransac3d", "open3d") if k not in fitters]
+        if missing:
+            raise ValueError(f"method 'paper' needs fitters {missing} (pass service.adapters.fitters.get_fitters())")
+        return fitters["pyransac3d"], None, fitters["open3d"]
+    if method not in fitters:
+        raise ValueError(f"unknown method {method!r}; available: {sorted(fitters)} (+ 'paper' with adapters)")
+    return fitters[method], None, None
+
+
+def measure_scan(
+    cloud: ScanCloud,
+    labels: np.ndarray,
+    *,
+    method: str = "leafgrow",
+    fitters: Mapping[str, PlaneFitter] | None = None,
+    params: MeasureParams | None = None,
+    seed: int = 0,
+) -> ScanMeasurement:
+    """Measure every labelled leaf of an organized scan.
+
+    labels : (H, W) int, 0 = background, one value per leaf (same size as ``cloud``).
+    fitters : name -> PlaneFitter; None = the core's ('leafgrow', 'pca'). Each leaf gets its own
+        generator ``default_rng([seed, label])``, so results do not depend on leaf order.
+    """
+    params = params or MeasureParams()
+    fitters = dict(fitters) if fitters is not None else core_fitters(params)
+    main, length_f, width_f = _resolve(method, fitters)
+    labels = np.asarray(labels)
+    if labels.shape != (cloud.height, cloud.width):
+        raise ValueError(f"labels are {labels.shape[1]}x{labels.shape[0]} but the cloud is {cloud.width}x{cloud.height}")
+    cam = np.asarray(cloud.camera.pose, dtype=np.float64)[:3, 3] if cloud.camera is not None else np.zeros(3)
+    leaves = []
+    for lab, box in leaf_regions(labels):
+        lp = extract_leaf(
+            cloud.xyz, labels, lab, box, camera_center=cam, ring_px=params.occlusion_ring_px,
+            margin_mm=params.occlusion_margin_mm,
+        )  # fmt: skip
+        leaves.append(
+            measure_leaf(
+                lp.points, fitter=main, params=params, rng=np.random.default_rng([seed, lab]),
+                length_fitter=length_f, width_fitter=width_f, pixels=lp.pixels, camera_center=cam,
+                label=lab, flags=lp.flags,
+            )  # fmt: skip
+        )
+    height = NAN
+    if params.plant_height:
+        from service.core.height import plant_height
+
+        height = plant_height(cloud, labels > 0, rng=np.random.default_rng([seed, 1 << 30]))
+    record = {**params.to_dict(), "method": method, "seed": int(seed), "fitters": sorted(fitters)}
+    return ScanMeasurement(
+        leaves=tuple(leaves), plant_height_mm=float(height), method=method, version=PIPELINE_VERSION, params=record
+    )

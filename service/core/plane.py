@@ -1,0 +1,224 @@
+"""Plane fitting for leaf point sets (pure numpy).
+
+Plane convention: ``normal @ p + offset_mm = 0`` with ``normal`` a unit (3,) vector.
+
+* ``fit_plane``: MSAC (truncated-quadratic cost ``sum(min(r^2, t^2))``) on minimal 3-point samples.
+  Hypotheses are generated and scored in batches (one (M, 3) @ (3, B) matrix product scores B planes
+  on a random scoring subset of M <= 4096 points); the number of iterations adapts to the best inlier
+  ratio w found so far, k = log(1 - confidence) / log(1 - w^3), capped by ``max_iterations``. The best
+  hypothesis is refined by least squares (SVD of the centred inliers, all points), re-selecting inliers
+  three times (LO step).
+* ``fit_leaf_plane``: the method "leafgrow" used for leaves. ``fit_plane`` first (robust to outliers),
+  then iteratively re-weighted least squares with an adaptive band ``max(threshold, 3 * 1.4826 * MAD)``
+  of the residuals, so that a curved leaf keeps all its points and the plane is the leaf's own
+  least-squares plane (its natural-state reference plane), while points far off the leaf stay out.
+* ``fit_plane_pca``: CloudCompare-style best-fit plane: least squares through every point.
+
+Failures (fewer than 3 points, non-finite input, collinear/coincident points) return a falsy
+``FitFailure(reason)``, never raise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PlaneFit:
+    normal: np.ndarray  # (3,) unit vector
+    offset_mm: float  # normal @ p + offset_mm = 0
+    inliers: np.ndarray  # (N,) bool
+    rms_mm: float  # RMS distance of the inliers to the plane
+    n_iterations: int
+    method: str
+
+    def __bool__(self) -> bool:
+        return True
+
+    def distances(self, points: np.ndarray) -> np.ndarray:
+        """Signed distances (N,) in mm of ``points`` (N, 3) to the plane."""
+        return np.asarray(points, dtype=np.float64) @ self.normal + self.offset_mm
+
+    @property
+    def inlier_ratio(self) -> float:
+        return float(self.inliers.mean()) if self.inliers.size else float("nan")
+
+
+@dataclass(frozen=True)
+class FitFailure:
+    reason: str
+
+    def __bool__(self) -> bool:
+        return False
+
+
+class PlaneFitter(Protocol):
+    def __call__(
+        self, points: np.ndarray, *, threshold_mm: float, rng: np.random.Generator
+    ) -> PlaneFit | FitFailure: ...
+
+
+def _check(points: np.ndarray) -> np.ndarray | FitFailure:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        return FitFailure(f"points must be (N, 3), got {p.shape}")
+    if p.shape[0] < 3:
+        return FitFailure(f"need at least 3 points, got {p.shape[0]}")
+    if not np.isfinite(p).all():
+        return FitFailure("points contain NaN or inf")
+    return p
+
+
+def _lsq(p: np.ndarray) -> tuple[np.ndarray, float, np.ndarray] | None:
+    """Least-squares plane (normal, offset, singular values) or None when degenerate."""
+    c = p.mean(axis=0)
+    q = p - c
+    cov = q.T @ q
+    w, v = np.linalg.eigh(cov)  # ascending
+    s = np.sqrt(np.clip(w, 0.0, None))
+    scale = s[2]
+    if not np.isfinite(scale) or scale <= 1e-12 or s[1] <= 1e-6 * scale:
+        return None
+    n = v[:, 0]
+    return n, float(-n @ c), s[::-1]
+
+
+def fit_plane_pca(
+    points: np.ndarray, *, threshold_mm: float = 2.0, rng: np.random.Generator | None = None
+) -> PlaneFit | FitFailure:
+    """Least-squares best-fit plane through all ``points`` (N, 3) mm (CloudCompare 'best fit plane').
+
+    ``inliers`` marks points within ``threshold_mm`` (for reporting only; every point is used).
+    ``rng`` is accepted for the PlaneFitter protocol and unused.
+    """
+    p = _check(points)
+    if isinstance(p, FitFailure):
+        return p
+    res = _lsq(p)
+    if res is None:
+        return FitFailure("degenerate points (collinear or coincident)")
+    n, d, _ = res
+    r = p @ n + d
+    return PlaneFit(n, d, np.abs(r) <= threshold_mm, float(np.sqrt(np.mean(r**2))), 0, "pca")
+
+
+def fit_plane(
+    points: np.ndarray,
+    *,
+    threshold_mm: float = 2.0,
+    rng: np.random.Generator,
+    max_iterations: int = 1000,
+    confidence: float = 0.999,
+    batch: int = 64,
+    max_score_points: int = 4096,
+) -> PlaneFit | FitFailure:
+    """Robust plane through ``points`` (N, 3) mm: batched MSAC + least-squares LO refit (see module)."""
+    p = _check(points)
+    if isinstance(p, FitFailure):
+        return p
+    n_pts = p.shape[0]
+    if _lsq(p) is None:
+        return FitFailure("degenerate points (collinear or coincident)")
+    t2 = float(threshold_mm) ** 2
+    centre = p.mean(axis=0)
+    pc = p - centre  # centred for numerical stability; offsets are converted back at the end
+    if n_pts > max_score_points:
+        score_pts = pc[rng.choice(n_pts, size=max_score_points, replace=False)]
+    else:
+        score_pts = pc
+    m = score_pts.shape[0]
+    best_cost = np.inf
+    best_n = np.zeros(3)
+    best_d = 0.0
+    best_w = 0.0
+    needed = float(max_iterations)
+    done = 0
+    log_fail = math.log(max(1e-12, 1.0 - confidence))
+    while done < min(needed, max_iterations):
+        b = int(min(batch, max_iterations - done))
+        idx = rng.integers(0, m, size=(b, 3))
+        a0, a1, a2 = score_pts[idx[:, 0]], score_pts[idx[:, 1]], score_pts[idx[:, 2]]
+        nrm = np.cross(a1 - a0, a2 - a0)
+        length = np.linalg.norm(nrm, axis=1)
+        ok = length > 1e-9
+        done += b
+        if not ok.any():
+            continue
+        nrm = nrm[ok] / length[ok, None]
+        off = -np.einsum("ij,ij->i", nrm, a0[ok])
+        r = score_pts @ nrm.T + off  # (m, b')
+        r *= r
+        np.minimum(r, t2, out=r)
+        cost = r.sum(axis=0)
+        j = int(np.argmin(cost))
+        if cost[j] < best_cost:
+            best_cost = float(cost[j])
+            best_n, best_d = nrm[j], float(off[j])
+            best_w = float(np.mean(r[:, j] < t2))
+            denom = math.log(max(1e-12, 1.0 - best_w**3)) if best_w < 1.0 else -np.inf
+            needed = 0.0 if denom == -np.inf else min(float(max_iterations), log_fail / denom)
+    if best_cost == np.inf:
+        return FitFailure("no non-degenerate 3-point sample found")
+    n, d = best_n, best_d
+    inl = np.abs(pc @ n + d) <= threshold_mm
+    for _ in range(3):  # LO: least-squares refit on the inliers, re-select
+        if inl.sum() < 3:
+            break
+        res = _lsq(pc[inl])
+        if res is None:
+            break
+        n, d, _ = res
+        new = np.abs(pc @ n + d) <= threshold_mm
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    if inl.sum() < 3:
+        return FitFailure("fewer than 3 inliers")
+    r = pc[inl] @ n + d
+    offset = d - float(n @ centre)
+    return PlaneFit(n, offset, inl, float(np.sqrt(np.mean(r**2))), done, "msac")
+
+
+def fit_leaf_plane(
+    points: np.ndarray,
+    *,
+    threshold_mm: float = 2.0,
+    rng: np.random.Generator,
+    max_iterations: int = 1000,
+    confidence: float = 0.999,
+) -> PlaneFit | FitFailure:
+    """Method "leafgrow": MSAC start, then least squares with an adaptive residual band (see module)."""
+    start = fit_plane(points, threshold_mm=threshold_mm, rng=rng, max_iterations=max_iterations, confidence=confidence)
+    if not start:
+        return start
+    assert isinstance(start, PlaneFit)
+    p = np.asarray(points, dtype=np.float64)
+    centre = p.mean(axis=0)
+    pc = p - centre
+    n = start.normal
+    d = start.offset_mm + float(n @ centre)
+    inl = start.inliers
+    for _ in range(8):
+        r = pc @ n + d
+        med = float(np.median(r[inl]))
+        mad = 1.4826 * float(np.median(np.abs(r[inl] - med)))
+        spread = float(np.sqrt(np.mean((r[inl] - med) ** 2)))
+        band = max(threshold_mm, 3.0 * max(mad, spread))
+        new = np.abs(r - med) <= band
+        if new.sum() < 3:
+            break
+        res = _lsq(pc[new])
+        if res is None:
+            break
+        n, d, _ = res
+        if np.array_equal(new, inl):
+            break
+        inl = new
+    r = pc @ n + d
+    r_in = r[inl]
+    offset = d - float(n @ centre)
+    return PlaneFit(n, offset, inl, float(np.sqrt(np.mean(r_in**2))), start.n_iterations, "leafgrow")
