@@ -2,7 +2,7 @@
 
 Revision ID: 0001
 Revises: 
-Create Date: 2026-12-12 05:53:30.482048
+Create Date: 2026-12-12 06:05:18.227600
 """
 
 from __future__ import annotations
@@ -129,10 +129,10 @@ def upgrade() -> None:
     sa.ForeignKeyConstraint(['farm_id'], ['farms.id'], name=op.f('fk_scans_farm_id_farms'), ondelete='CASCADE'),
     sa.ForeignKeyConstraint(['plant_id'], ['plants.id'], name=op.f('fk_scans_plant_id_plants'), ondelete='CASCADE'),
     sa.PrimaryKeyConstraint('id', name=op.f('pk_scans')),
-    sa.UniqueConstraint('farm_id', 'idempotency_key', name=op.f('uq_scans_farm_id_idempotency_key'))
+    sa.UniqueConstraint('farm_id', 'idempotency_key', name=op.f('uq_scans_farm_id_idempotency_key')),
+    sa.UniqueConstraint('plant_id', 'content_sha256', name=op.f('uq_scans_plant_id_content_sha256'))
     )
     with op.batch_alter_table('scans', schema=None) as batch_op:
-        batch_op.create_index('ix_scans_farm_content', ['farm_id', 'content_sha256'], unique=False)
         batch_op.create_index(batch_op.f('ix_scans_farm_id'), ['farm_id'], unique=False)
         batch_op.create_index('ix_scans_plant_captured', ['plant_id', 'captured_at'], unique=False)
         batch_op.create_index('ix_scans_status_updated', ['status', 'updated_at'], unique=False)
@@ -311,7 +311,6 @@ def downgrade() -> None:
         batch_op.drop_index('ix_scans_status_updated')
         batch_op.drop_index('ix_scans_plant_captured')
         batch_op.drop_index(batch_op.f('ix_scans_farm_id'))
-        batch_op.drop_index('ix_scans_farm_content')
 
     op.drop_table('scans')
     with op.batch_alter_table('leaves', schema=None) as batch_op:
