@@ -378,11 +378,14 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
     from .truth import leaf_truth
 
     cfg = config or SimConfig()
-    rng = np.random.default_rng(seed)
+    # independent streams: switching noise off keeps the pose, lighting and label order
+    rng_pose, rng_light, rng_label, rng = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
+    )
     W, H = int(cfg.width), int(cfg.height)
     P = W * H
     f32 = np.float32
-    pose, jitter = jittered_pose(cfg, rng)
+    pose, jitter = jittered_pose(cfg, rng_pose)
     cam = camera_model(cfg, pose)
     R, t = pose[:3, :3], pose[:3, 3]
     fx, fy, cx, cy = cfg.fx, cfg.fy, cfg.cx, cfg.cy
@@ -560,9 +563,9 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
             slat = np.mod(y + 80.0, 60.0) < 3.0
             grain = 0.94 + 0.06 * np.sin(pwx[ix] * 0.05 + 3.0 * np.sin(y * 0.02))
             alb[ix] *= np.where(slat, 0.45, grain)[:, None]
-    light = np.array([0.35, -0.55, 1.0]) + rng.normal(0, 0.08, 3)
+    light = np.array([0.35, -0.55, 1.0]) + rng_light.normal(0, 0.08, 3)
     light /= np.linalg.norm(light)
-    bright = 1.0 + rng.uniform(-1, 1) * cfg.brightness_jitter
+    bright = 1.0 + rng_light.uniform(-1, 1) * cfg.brightness_jitter
     nL = nx * f32(light[0]) + ny * f32(light[1]) + nz * f32(light[2])
     nL = np.where(seen_back, -nL, nL)  # normal facing the camera
     shade = 0.28 + 0.55 * np.maximum(nL, 0) + 0.35 * cos_inc
@@ -590,7 +593,7 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
     # --- labels (shuffled per scan)
     vis_count = np.bincount(leafpix[li_idx], minlength=n_leaves)
     visible = np.nonzero(vis_count > 0)[0]
-    perm = rng.permutation(len(visible)) + 1
+    perm = rng_label.permutation(len(visible)) + 1
     label_of = np.zeros(n_leaves + 1, dtype=np.int64)
     label_of[visible] = perm
     labels = np.zeros(P, dtype=np.uint16)
