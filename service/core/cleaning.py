@@ -15,7 +15,7 @@ Organized leaves (a pixel grid is known):
   edge stay unbiased for locally linear surfaces.
 
 Unorganized leaves: ``clean_points`` = statistical outlier removal (mean distance to the k nearest
-neighbours > mean + std_ratio * std) followed by the same main-component rule on a radius graph
+neighbours > max(mean + std_ratio * std, 2 x median)) followed by the same main-component rule on a radius graph
 (radius = ``radius_factor`` x median nearest-neighbour distance).
 """
 
@@ -91,7 +91,10 @@ def clean_points(
     tree = cKDTree(p)
     dist, _ = tree.query(p, k=k + 1)
     mean_d = dist[:, 1:].mean(axis=1)
-    keep = mean_d <= mean_d.mean() + std_ratio * mean_d.std()
+    # an outlier must also be far in absolute terms: on regularly sampled leaves std ~ 0 and the
+    # outline points (one-sided neighbourhoods) would otherwise all go
+    med = float(np.median(mean_d))
+    keep = mean_d <= max(mean_d.mean() + std_ratio * mean_d.std(), 2.0 * med)
     sub = np.flatnonzero(keep)
     q = p[sub]
     r = radius_factor * float(np.median(dist[sub, 1]))

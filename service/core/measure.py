@@ -158,6 +158,21 @@ def _extent(
     )  # fmt: skip
 
 
+def _fill_rays(rays: np.ndarray, where: np.ndarray) -> np.ndarray:
+    """Rays for pixels without a point (missing depth): affine fit of the known rays over the crop."""
+    ok = np.isfinite(rays[..., 0])
+    out = rays.copy()
+    if ok.sum() < 3:
+        return out
+    rr, cc = np.nonzero(ok)
+    a = np.c_[np.ones(rr.size), cc, rr]
+    coef, *_ = np.linalg.lstsq(a, rays[ok], rcond=None)
+    r2, c2 = np.nonzero(where & ~ok)
+    v = np.c_[np.ones(r2.size), c2, r2] @ coef
+    out[r2, c2] = v / np.linalg.norm(v, axis=1, keepdims=True)
+    return out
+
+
 def _oriented(plane: PlaneFit, centre: np.ndarray, cam: np.ndarray) -> PlaneFit:
     if plane.normal @ (cam - centre) < 0:
         return PlaneFit(-plane.normal, -plane.offset_mm, plane.inliers, plane.rms_mm, plane.n_iterations, plane.method)
@@ -267,22 +282,28 @@ def measure_leaf(
                 break
             ext |= accept
             fit_c, _, _, _ = cleaning.local_range_fit(rng_img, ext, window=win, where=mask & valid & ~ext)
-        if ext.sum() > keep.sum():
-            fit, gx, gy, _ = cleaning.local_range_fit(rng_img, ext, window=win, where=ext)
+        fit, gx, gy, _ = cleaning.local_range_fit(rng_img, ext, window=win, where=mask)
         good = ext & np.isfinite(fit)
         d_hat = np.where(good, fit, rng_img) if params.denoise else rng_img
         # surface slopes for the areas from a wider window (slope noise inflates areas)
         gwin = max(win, int(params.gradient_window))
-        gfit, gx, gy, _ = cleaning.local_range_fit(d_hat, ext, window=gwin, where=ext)
-        okg = ext & np.isfinite(gx) & np.isfinite(gy)
+        # area pixels: the kept ones plus interior mask pixels whose depth was missing or rejected
+        # (spikes, holes): the mask says leaf there, the local surface fit gives the geometry
+        interior = erode(mask, params.erosion_px) & ~ext & np.isfinite(fit)
+        area_px = ext | interior
+        d_hat = np.where(interior, fit, d_hat)
+        if interior.any():
+            rays = np.where(interior[..., None] & ~np.isfinite(rays), _fill_rays(rays, interior), rays)
+        gfit, gx, gy, _ = cleaning.local_range_fit(d_hat, ext, window=gwin, where=area_px)
+        okg = area_px & np.isfinite(gx) & np.isfinite(gy)
         gx = np.where(okg, gx, 0.0)
         gy = np.where(okg, gy, 0.0)
         pd_grid = cam + d_hat[..., None] * rays
         ext_pts = pd_grid[ext]
         spacing = cleaning.neighbour_spacing(pd_grid, ext)
-        pu_g, pv_g = leaf_size.grid_tangents(rays, d_hat, gx, gy, ext)
+        pu_g, pv_g = leaf_size.grid_tangents(rays, d_hat, gx, gy, area_px)
         pu, pv = pu_g[ext], pv_g[ext]
-        cr = np.cross(pu, pv)
+        cr = np.cross(pu_g[area_px], pv_g[area_px])
         area = float(np.linalg.norm(cr, axis=1).sum())
         proj_area = float(np.abs(cr @ main.normal).sum())
         r_ext = rays[ext]

@@ -1,0 +1,43 @@
+import numpy as np
+
+from service.core.cleaning import clean_grid, clean_points, local_range_fit
+
+
+def test_grid_cleaning_drops_spikes_and_stray_cluster():
+    rng = np.random.default_rng(0)
+    h, w = 60, 80
+    rr, cc = np.mgrid[0:h, 0:w]
+    z = 500 + 0.1 * cc + rng.normal(0, 0.5, (h, w))
+    pts = np.stack([cc * 0.3, rr * 0.3, z], -1)
+    mask = np.ones((h, w), bool)
+    spikes = [(10, 10), (30, 40), (50, 70)]
+    for r, c in spikes:
+        pts[r, c, 2] += 40
+    pts[0:4, 0:4, 2] -= 80  # stray cluster (background bleed) in a corner
+    keep = clean_grid(pts, mask)
+    for r, c in spikes:
+        assert not keep[r, c]
+    assert not keep[0:4, 0:4].any()
+    assert keep.sum() >= h * w - 16 - 3 - 20
+
+
+def test_point_cleaning_drops_far_outliers():
+    rng = np.random.default_rng(1)
+    p = np.c_[rng.uniform(0, 50, (2000, 2)), rng.normal(0, 0.3, 2000)]
+    out = np.array([[25, 25, 40.0], [0, 0, -30], [80, 80, 0]])
+    keep = clean_points(np.vstack([p, out]))
+    assert not keep[-3:].any() and keep[:-3].mean() > 0.98
+
+
+def test_local_range_fit_is_exact_on_linear_ranges_and_reduces_noise():
+    h, w = 30, 40
+    rr, cc = np.mgrid[0:h, 0:w].astype(float)
+    d = 400 + 0.5 * cc - 0.25 * rr
+    m = np.zeros((h, w), bool)
+    m[5:25, 5:35] = True
+    fit, gx, gy, _ = local_range_fit(d, m, window=9, where=m)
+    assert np.allclose(fit[m], d[m], atol=1e-6)  # edges too: one-sided windows stay unbiased
+    assert np.allclose(gx[m], 0.5) and np.allclose(gy[m], -0.25)
+    noisy = d + np.random.default_rng(2).normal(0, 1.0, d.shape)
+    fit, _, _, _ = local_range_fit(noisy, m, window=9, where=m)
+    assert np.std((fit - d)[m]) < 0.3

@@ -1,0 +1,49 @@
+import numpy as np
+
+from service.core.masks import erode, extract_leaf, leaf_regions
+
+
+def _flat_scene(h=40, w=60, z=500.0):
+    rr, cc = np.mgrid[0:h, 0:w]
+    xyz = np.stack([(cc - w / 2) * z / 1000, (rr - h / 2) * z / 1000, np.full((h, w), z)], -1).astype(np.float32)
+    return xyz
+
+
+def test_regions_and_border_flag():
+    labels = np.zeros((40, 60), np.int32)
+    labels[10:20, 10:30] = 3
+    labels[0:5, 40:50] = 7
+    regions = dict(leaf_regions(labels))
+    assert set(regions) == {3, 7}
+    xyz = _flat_scene()
+    inner = extract_leaf(xyz, labels, 3, regions[3])
+    edge = extract_leaf(xyz, labels, 7, regions[7])
+    assert inner.points.shape == (200, 3) and inner.flags == ()
+    assert set(map(tuple, inner.pixels)) == {(r, c) for r in range(10, 20) for c in range(10, 30)}
+    assert "border" in edge.flags
+
+
+def test_occluded_by_neighbour_label_and_by_closer_surface():
+    xyz = _flat_scene()
+    labels = np.zeros((40, 60), np.int32)
+    labels[10:20, 10:30] = 1
+    labels[10:20, 30:40] = 2  # touching neighbour
+    regions = dict(leaf_regions(labels))
+    assert "occluded" in extract_leaf(xyz, labels, 1, regions[1]).flags
+    labels2 = np.zeros_like(labels)
+    labels2[10:20, 10:30] = 1
+    xyz2 = xyz.copy()
+    xyz2[10:20, 30:33, 2] = 450.0  # unlabelled surface 50 mm nearer, right next to the leaf
+    r2 = dict(leaf_regions(labels2))
+    assert "occluded" in extract_leaf(xyz2, labels2, 1, r2[1]).flags
+    xyz3 = xyz.copy()
+    xyz3[10:20, 30:33, 2] = 560.0  # farther background: not an occlusion
+    assert "occluded" not in extract_leaf(xyz3, labels2, 1, r2[1]).flags
+
+
+def test_erode_removes_two_rings():
+    m = np.zeros((20, 20), bool)
+    m[2:18, 2:18] = True
+    e = erode(m, 2)
+    assert e.sum() == 12 * 12 and e[4:16, 4:16].all()
+    assert np.array_equal(erode(m, 0), m)

@@ -1,0 +1,122 @@
+import numpy as np
+import pytest
+
+from service.core.measure import MeasureParams, core_fitters, measure_leaf, measure_scan
+from service.core.types import LEAF_FLAGS, PIPELINE_VERSION, ScanCloud
+from tests.core._synth import LeafSpec, make_scan, render
+
+P = MeasureParams(plant_height=False)
+
+
+def _measure(leaf, method="leafgrow", params=P):
+    m = measure_scan(leaf.cloud(), (leaf.labels == 1).astype(np.int32), method=method, params=params, seed=0)
+    assert len(m.leaves) == 1
+    return m.leaves[0]
+
+
+@pytest.fixture(scope="module")
+def flat_clean():
+    return render(LeafSpec(50, 25, distance=400), rng=np.random.default_rng(0), noise=False)
+
+
+def test_flat_noise_free_leaf_is_exact(flat_clean):
+    lf = _measure(flat_clean)
+    tr = flat_clean.truth
+    assert abs(lf.length_mm - 50) < 0.3 and abs(lf.width_mm - 25) < 0.3
+    assert abs(lf.area_mm2 - tr.area) / tr.area < 0.01
+    assert abs(lf.projected_area_mm2 - tr.area) / tr.area < 0.01
+    assert abs(lf.surface_length_mm - 50) < 0.5
+    assert lf.flags == () and lf.inlier_ratio > 0.99 and lf.rms_mm < 0.05
+    assert abs(abs(lf.normal[2]) - 1) < 1e-3  # frontal leaf: normal along the optical axis...
+    assert lf.normal[2] < 0  # ... oriented towards the camera
+
+
+def test_tilted_noisy_leaf():
+    leaf = render(LeafSpec(60, 30, pitch=0.6, roll=0.3, distance=500), rng=np.random.default_rng(1))
+    lf = _measure(leaf)
+    tr = leaf.truth
+    assert abs(lf.length_mm - tr.length_natural) < 1.5
+    assert abs(lf.width_mm - tr.width_natural) < 1.0
+    assert abs(lf.area_mm2 - tr.area) / tr.area < 0.03
+    assert 0 < lf.length_sigma_mm < 1.5 and 0 < lf.width_sigma_mm < 1.5
+
+
+def test_bent_cupped_leaf_surface_length_and_area():
+    spec = LeafSpec(70, 35, kb=np.deg2rad(70) / 70, kc=0.01, pitch=0.3, distance=450)
+    leaf = render(spec, rng=np.random.default_rng(2))
+    lf = _measure(leaf)
+    tr = leaf.truth
+    assert tr.length_natural < 68  # bending shortens the projected length ...
+    assert abs(lf.length_mm - tr.length_natural) < 1.5
+    assert abs(lf.surface_length_mm - 70) / 70 < 0.03  # ... the midrib arc is recovered
+    assert abs(lf.area_mm2 - tr.area) / tr.area < 0.05
+    assert lf.projected_area_mm2 < lf.area_mm2
+
+
+def test_injected_outliers_do_not_move_the_result():
+    spec = LeafSpec(40, 20, pitch=0.4, distance=450)
+    clean = render(spec, rng=np.random.default_rng(3), outlier_fraction=0.0)
+    dirty = render(spec, rng=np.random.default_rng(3), outlier_fraction=0.03)
+    assert len(dirty.outlier_pixels) > 100
+    a, b = _measure(clean), _measure(dirty)
+    assert abs(a.length_mm - b.length_mm) < 0.5 and abs(a.width_mm - b.width_mm) < 0.5
+    assert abs(b.area_mm2 - a.area_mm2) / a.area_mm2 < 0.02
+    assert abs(b.length_mm - dirty.truth.length_natural) < 1.5
+    # without cleaning the spikes would enter the plane rms; with it the rms stays at the noise level
+    assert b.rms_mm < 2 * dirty.noise_sigma
+
+
+def test_methods_agree_on_flat_leaf(flat_clean):
+    ls = [_measure(flat_clean, m).length_mm for m in ("leafgrow", "pca")]
+    assert abs(ls[0] - ls[1]) < 0.1
+
+
+def test_tiny_and_degenerate_leaves_never_raise():
+    fit = core_fitters()["leafgrow"]
+    rng = np.random.default_rng(0)
+    cases = {
+        "empty": np.zeros((0, 3)),
+        "two": np.array([[0.0, 0, 500], [1, 1, 500]]),
+        "nan": np.full((400, 3), np.nan),
+        "collinear": np.c_[np.arange(100.0), np.arange(100.0), np.full(100, 500.0)],
+    }
+    for name, pts in cases.items():
+        lf = measure_leaf(pts, fitter=fit, params=P, rng=rng)
+        assert np.isnan(lf.length_mm) and np.isnan(lf.width_mm) and not lf.valid, name
+        assert ("fit_failed" in lf.flags) or ("too_few_points" in lf.flags), name
+        assert set(lf.flags) <= set(LEAF_FLAGS)
+    small = render(LeafSpec(3, 1.5, distance=600), rng=rng, noise=False)
+    lf = _measure(small)
+    assert "too_few_points" in lf.flags and np.isnan(lf.length_mm)
+
+
+def test_unorganized_points_measure_like_organized(flat_clean):
+    leaf = render(LeafSpec(50, 25, pitch=0.3, distance=400), rng=np.random.default_rng(4), noise=False)
+    m = leaf.labels == 1
+    pts = leaf.xyz[m].astype(float)
+    lf = measure_leaf(pts, fitter=core_fitters()["leafgrow"], params=P, rng=np.random.default_rng(0))
+    assert abs(lf.length_mm - leaf.truth.length_natural) < 1.0
+    assert abs(lf.width_mm - leaf.truth.width_natural) < 1.0
+    assert abs(lf.area_mm2 - leaf.truth.area) / leaf.truth.area < 0.05
+
+
+def test_scan_of_many_leaves_records_params_and_is_reproducible():
+    cloud, labels = make_scan(6, rng=np.random.default_rng(5), width=640, height=400)
+    a = measure_scan(cloud, labels, seed=3)
+    b = measure_scan(cloud, labels, seed=3)
+    assert [x.label for x in a.leaves] == [1, 2, 3, 4, 5, 6]
+    assert [x.length_mm for x in a.leaves] == [x.length_mm for x in b.leaves]
+    assert a.version == PIPELINE_VERSION and a.method == "leafgrow"
+    assert a.params["method"] == "leafgrow" and a.params["seed"] == 3 and a.params["erosion_px"] == 2.0
+    assert all(x.valid for x in a.leaves)
+    assert 100 < a.plant_height_mm < 250  # soil 150 mm behind the leaves
+    d = a.to_dict()
+    assert d["leaf_count"] == 6 and set(d["leaves"][0]) >= {"length_mm", "width_mm", "flags", "length_sigma_mm"}
+
+
+def test_paper_method_needs_library_fitters_and_labels_must_match():
+    cloud = ScanCloud(xyz=np.zeros((4, 5, 3), np.float32))
+    with pytest.raises(ValueError, match="paper"):
+        measure_scan(cloud, np.zeros((4, 5), int), method="paper")
+    with pytest.raises(ValueError, match="labels"):
+        measure_scan(cloud, np.zeros((5, 4), int))
