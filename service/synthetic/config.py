@@ -34,6 +34,7 @@ class SimConfig:
     dropout_rate: float = 0.002  # random isolated missing pixels
     flying_pixel_rate: float = 0.5  # fraction of depth-edge pixels turned into flying pixels
     depth_edge_mm: float = 8.0  # depth jump that makes a depth edge
+    shadows: bool = True  # cast shadows of the plant and pots from the main (greenhouse) light
     brightness_jitter: float = 0.15  # per-scan brightness factor 1 +- this
     event_rate: float = 1.0  # multiplier of the default shrink / wilt / prune rates (0: none)
     guarantee_shrink: bool = True  # simulate_season forces one shrink event when n_weeks >= 3

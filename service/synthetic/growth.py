@@ -227,7 +227,7 @@ class SimPlant:
             for cg in existing:
                 if cg.compound_id in pruned or cg.compound_id in protected:
                     continue
-                if rate > 0 and rng.random() < 0.02 * rate:
+                if rate > 0 and rng.random() < 0.02 * rate and w - cg.appear_wk >= 3.0:
                     d = int(rng.integers(1, 3))
                     self.events.append(
                         {
@@ -369,8 +369,8 @@ class SimPlant:
                 geo = LeafletGeometry(
                     length_mm=length,
                     width_mm=width,
-                    bend=g.bend + 0.004 * curl + 0.012 * wilt,
-                    cup=g.cup + 0.035 * curl + 0.03 * wilt,
+                    bend=g.bend + 0.004 * curl + 0.022 * wilt,
+                    cup=g.cup + 0.035 * curl + 0.045 * wilt,
                     base=p_att + ex * 3.0,
                     frame=frame,
                     base_exp=g.base_exp,

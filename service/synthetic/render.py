@@ -365,6 +365,58 @@ def _flying_neighbour(zf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return best_d, best_z
 
 
+def _shadow_factor(
+    light: np.ndarray,
+    V: np.ndarray,
+    faces: np.ndarray,
+    pw: tuple[np.ndarray, np.ndarray, np.ndarray],
+    valid: np.ndarray,
+    *,
+    texel_mm: float = 0.7,
+    bias_mm: float = 2.5,
+) -> np.ndarray:
+    """(P,) float32 in [0, 1]: 1 where the pixel's surface point sees the (directional) light.
+
+    Orthographic shadow map along -light from all triangle meshes, 2 x 2 percentage-closer filtering.
+    """
+    lz = -light / np.linalg.norm(light)
+    lx = np.cross(lz, [0.0, 0.0, 1.0] if abs(lz[2]) < 0.9 else [1.0, 0.0, 0.0])
+    lx /= np.linalg.norm(lx)
+    ly = np.cross(lz, lx)
+    a, b, d = V @ lx, V @ ly, V @ lz
+    lim = 450.0
+    a0, b0 = max(a.min(), -lim), max(b.min(), -lim)
+    na = int(np.ceil((min(a.max(), lim) - a0) / texel_mm)) + 2
+    nb = int(np.ceil((min(b.max(), lim) - b0) / texel_mm)) + 2
+    dmax = d.max() + 10.0
+    depth_lin = dmax - d + 10.0  # > 0, larger = closer to the light
+    sxl, syl = (a - a0) / texel_mm, (b - b0) / texel_mm
+    px, py, z, _, _ = _rasterize(sxl, syl, depth_lin, faces, 0, na - 1, 0, nb - 1)
+    smap = np.zeros(na * nb, dtype=np.float32)  # depth_lin of the surface closest to the light (0: none)
+    np.maximum.at(smap, py * na + px, (1.0 / z).astype(np.float32))
+    ap = pw[0] * np.float32(lx[0]) + pw[1] * np.float32(lx[1]) + pw[2] * np.float32(lx[2])
+    bp = pw[0] * np.float32(ly[0]) + pw[1] * np.float32(ly[1]) + pw[2] * np.float32(ly[2])
+    dp = pw[0] * np.float32(lz[0]) + pw[1] * np.float32(lz[1]) + pw[2] * np.float32(lz[2])
+    fa = (ap - np.float32(a0)) / np.float32(texel_mm)  # texel i has its centre at fa = i
+    fb = (bp - np.float32(b0)) / np.float32(texel_mm)
+    ia, ib = np.floor(fa).astype(np.int64), np.floor(fb).astype(np.int64)
+    wa, wb = fa - ia, fb - ib
+    mine = np.float32(dmax + 10.0) - dp + np.float32(bias_mm)  # the pixel's own depth_lin, biased
+    lit = np.zeros(len(ap), dtype=np.float32)
+    for da, db, w in (
+        (0, 0, (1 - wa) * (1 - wb)),
+        (1, 0, wa * (1 - wb)),
+        (0, 1, (1 - wa) * wb),
+        (1, 1, wa * wb),
+    ):
+        ja, jb = ia + da, ib + db
+        inside = (ja >= 0) & (ja < na) & (jb >= 0) & (jb < nb)
+        occ = np.zeros(len(ap), dtype=np.float32)
+        occ[inside] = smap[(jb * na + ja)[inside]]
+        lit += w * ((occ <= mine) | (occ == 0))  # no surface closer to the light than the point (+ bias)
+    return np.where(valid, lit, 1.0).astype(np.float32)
+
+
 # ----------------------------------------------------------------------------------------------
 # main entry point
 # ----------------------------------------------------------------------------------------------
@@ -553,25 +605,33 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
             continue
         if mcode == MAT_SOIL:
             x, y = pwx[ix], pwy[ix]
-            nzv = 0.6 * _value_noise(x / 5, y / 5) + 0.4 * _hash_noise(np.round(x * 3), np.round(y * 3))
-            alb[ix] *= (0.55 + 0.9 * nzv)[:, None]
+            nzv = (
+                0.45 * _value_noise(x / 3.0, y / 3.0)
+                + 0.35 * _value_noise(x / 0.9 + 7.1, y / 0.9)
+                + 0.2 * _hash_noise(np.round(x * 4), np.round(y * 4))
+            )
+            alb[ix] *= (0.5 + 1.0 * nzv)[:, None]
+            crumb = _hash_noise(np.round(x * 1.3) + 0.5, np.round(y * 1.3)) > 0.985
+            alb[ix[crumb]] = (0.42, 0.38, 0.32)  # perlite grains
         elif mcode == MAT_STEM:
             w = np.clip(pwz[ix] / 200.0, 0, 1)[:, None]
             alb[ix] = np.array([0.34, 0.34, 0.17], f32) * (1 - w) + np.array([0.24, 0.42, 0.14], f32) * w
         else:
             y = pwy[ix]
             slat = np.mod(y + 80.0, 60.0) < 3.0
-            grain = 0.94 + 0.06 * np.sin(pwx[ix] * 0.05 + 3.0 * np.sin(y * 0.02))
+            grain = 0.96 + 0.04 * _value_noise(pwx[ix] / 60.0, y / 6.0)
             alb[ix] *= np.where(slat, 0.45, grain)[:, None]
     light = np.array([0.35, -0.55, 1.0]) + rng_light.normal(0, 0.08, 3)
     light /= np.linalg.norm(light)
     bright = 1.0 + rng_light.uniform(-1, 1) * cfg.brightness_jitter
     nL = nx * f32(light[0]) + ny * f32(light[1]) + nz * f32(light[2])
     nL = np.where(seen_back, -nL, nL)  # normal facing the camera
-    shade = 0.28 + 0.55 * np.maximum(nL, 0) + 0.35 * cos_inc
+    direct = np.maximum(nL, 0)
     if len(li_idx):
-        nLl = nL[li_idx]
-        shade[li_idx] += 0.25 * np.maximum(-nLl, 0)  # light through the leaf
+        direct[li_idx] += 0.45 * np.maximum(-nL[li_idx], 0)  # light through the leaf
+    if cfg.shadows and n_tri:
+        direct *= _shadow_factor(light, V, F_used, (pwx, pwy, pwz), valid)
+    shade = 0.28 + 0.55 * direct + 0.35 * cos_inc
     vig = (1.0 - 0.25 * ((rx / (W / fx)) ** 2 + (ry / (H / fy)) ** 2)).astype(f32).ravel()
     shade *= f32(bright) * vig
     if cfg.noise:

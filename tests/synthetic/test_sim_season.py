@@ -221,3 +221,31 @@ def test_cli_simulate(tmp_path):
     assert rc == 0
     m = json.loads((tmp_path / "manifest.json").read_text())
     assert m["config"]["view"] == "top" and m["config"]["width"] == 160 and len(m["scans"]) == 2
+
+
+def test_wilting_droops_without_changing_true_length():
+    from service.synthetic.truth import leaf_truth
+
+    n_events = 0
+    for seed in (7, 1):
+        for p in make_plants(4, 6, seed=seed, config=TINY):
+            for ev in (e for e in p.events if e["type"] == "wilt"):
+                w = ev["start_week"]
+                before = {lf.leaf_id: leaf_truth(lf) for lf in p.state(w - 1).leaves}
+                during = {lf.leaf_id: leaf_truth(lf) for lf in p.state(w).leaves}
+                ratios = []
+                for lid in ev["leaf_ids"]:
+                    if lid in before and lid in during:
+                        b, d = before[lid], during[lid]
+                        assert d["length_mm"] >= b["length_mm"] - 1e-9  # flattened size unchanged (or grows)
+                        assert any(e["type"] == "wilt" and e["active"] for e in d["events"])
+                        ratios.append(
+                            (
+                                b["projected_length_mm"] / b["length_mm"],
+                                d["projected_length_mm"] / d["length_mm"],
+                            )
+                        )
+                r = np.array(ratios)
+                assert r[:, 1].mean() < r[:, 0].mean() - 0.03  # the standing leaf looks shorter
+                n_events += 1
+    assert n_events >= 2
