@@ -24,7 +24,7 @@ class SimConfig:
     elevation_deg: float = 50.0  # oblique view: angle of the optical axis below the horizontal
     azimuth_deg: float = -90.0  # where the camera stands, seen from the plant (-90: on the -y side)
     distance_mm: float = 450.0  # camera centre to the aim point
-    target_z_mm: float = 150.0  # aim point height above the soil
+    target_z_mm: float = 170.0  # aim point height above the soil (frames a 6-week plant with its pot)
     jitter_mm: float = 10.0  # robot pose repeatability: uniform +- per axis
     jitter_deg: float = 2.0  # uniform +- per rotation axis
     noise: bool = True  # False: no depth noise, dropouts, flying pixels or colour noise

@@ -157,3 +157,22 @@ def write_scan(scan: SimScan, out_dir: str | Path) -> dict[str, str]:
         comments=(frame,),
     )
     return files
+
+
+def mask_overlay(image: np.ndarray, labels: np.ndarray, *, alpha: float = 0.55, seed: int = 0) -> np.ndarray:
+    """(H, W, 3) uint8 preview: each instance tinted with its own colour, instance borders in white."""
+    rng = np.random.default_rng(seed)
+    n = int(labels.max()) + 1
+    hue = rng.permutation(n) / max(n, 1)
+    # bright, distinct colours from hue (HSV with s = 0.75, v = 1)
+    k = (np.array([5.0, 3.0, 1.0])[None, :] + hue[:, None] * 6) % 6
+    pal = 1 - 0.75 * np.clip(np.minimum(k, 4 - k), 0, 1)
+    pal = (pal * 255).astype(np.uint8)
+    out = image.astype(np.float32).copy()
+    m = labels > 0
+    out[m] = (1 - alpha) * out[m] + alpha * pal[labels[m]]
+    edge = np.zeros(labels.shape, dtype=bool)
+    edge[:, 1:] |= labels[:, 1:] != labels[:, :-1]
+    edge[1:, :] |= labels[1:, :] != labels[:-1, :]
+    out[edge & (m | np.roll(m, 1, 0) | np.roll(m, 1, 1))] = 255
+    return np.clip(out, 0, 255).astype(np.uint8)

@@ -205,7 +205,7 @@ class SimPlant:
         self.protected = {best[2]}
 
     def _sample_events(self, rng: np.random.Generator, rate: float) -> None:
-        protected = getattr(self, "protected", set())
+        protected: set[str] = getattr(self, "protected", set())
         self.protected = protected
         pruned: set[str] = set()
         busy: set[str] = {ev["leaf_id"] for ev in self.events if ev["type"] == "shrink"}

@@ -656,9 +656,9 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
     perm = rng_label.permutation(len(visible)) + 1
     label_of = np.zeros(n_leaves + 1, dtype=np.int64)
     label_of[visible] = perm
-    labels = np.zeros(P, dtype=np.uint16)
-    labels[li_idx] = label_of[leafpix[li_idx]]
-    labels = labels.reshape(H, W)
+    labels_flat = np.zeros(P, dtype=np.uint16)
+    labels_flat[li_idx] = label_of[leafpix[li_idx]]
+    labels = labels_flat.reshape(H, W)
 
     # --- 3D artefacts
     keep = valid.copy()
@@ -681,11 +681,11 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
         mix = fly[~far]
         a = rng.uniform(0.15, 0.85, len(mix)).astype(f32)
         zn[mix] = zn[mix] + a * (other[~far] - z[mix])
-    xyz = np.empty((P, 3), dtype=f32)
+    xyz_flat = np.empty((P, 3), dtype=f32)
     for k in range(3):
-        xyz[:, k] = t32[k] + zn * dw[k]
-    xyz[~keep] = np.nan
-    xyz = xyz.reshape(H, W, 3)
+        xyz_flat[:, k] = t32[k] + zn * dw[k]
+    xyz_flat[~keep] = np.nan
+    xyz = xyz_flat.reshape(H, W, 3)
     depth = np.where(keep, zn, np.nan).astype(f32).reshape(H, W)
 
     # --- ground truth

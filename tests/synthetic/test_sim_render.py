@@ -29,9 +29,9 @@ def test_scan_shapes_and_frames(ideal_scan):
     assert s.image.shape == (200, 320, 3) and s.image.dtype == np.uint8
     assert s.labels.shape == (200, 320) and s.labels.dtype == np.uint16
     assert s.camera.width == 320 and s.camera.fx == pytest.approx(1700 * 320 / 1920)
-    # the pose maps camera -> world: the camera centre sits ~450 mm from the aim point (0, 0, 150)
+    # the pose maps camera -> world: the camera centre sits ~450 mm from the aim point above the soil centre
     centre = s.camera.pose[:3, 3]
-    assert np.linalg.norm(centre - [0, 0, 150]) == pytest.approx(450, abs=20)
+    assert np.linalg.norm(centre - [0, 0, SMALL.target_z_mm]) == pytest.approx(450, abs=20)
     # re-projecting the world points with the pose gives back their pixels
     xyz = s.cloud.xyz.reshape(-1, 3).astype(float)
     ok = np.isfinite(xyz).all(1)
