@@ -74,7 +74,14 @@ def surface(spec: LeafSpec, u: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, n
 
 
 def _rot(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    cr, sr, cp, sp, cy, sy = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch), np.cos(yaw), np.sin(yaw)
+    cr, sr, cp, sp, cy, sy = (
+        np.cos(roll),
+        np.sin(roll),
+        np.cos(pitch),
+        np.sin(pitch),
+        np.cos(yaw),
+        np.sin(yaw),
+    )
     rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
     ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
     rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
@@ -217,7 +224,9 @@ def render(
         lam += step[:, 2]
     sp, _, _ = surface(spec, uk, wk)
     resid = np.linalg.norm(sp @ R.T + t - lam[:, None] * ray, axis=1)
-    inside = (resid < 1e-4) & (uk >= 0) & (uk <= spec.length) & (np.abs(wk) <= spec.half_width(uk)) & (lam > 0)
+    inside = (
+        (resid < 1e-4) & (uk >= 0) & (uk <= spec.length) & (np.abs(wk) <= spec.half_width(uk)) & (lam > 0)
+    )
     rng_img = np.full((h_img, w_img), np.nan)
     rng_img[rr[inside], cc[inside]] = lam[inside]
     leaf = np.isfinite(rng_img)
@@ -297,7 +306,13 @@ def make_scan(
     cw, ch = width // cols, height // rows
     for i in range(n_leaves):
         spec = random_tomato(rng)
-        spec = LeafSpec(**{**spec.__dict__, "length": min(spec.length, 0.8 * min(cw, ch) * 450 / F_FULL), "distance": 450.0})
+        spec = LeafSpec(
+            **{
+                **spec.__dict__,
+                "length": min(spec.length, 0.8 * min(cw, ch) * 450 / F_FULL),
+                "distance": 450.0,
+            }
+        )
         leaf = render(spec, rng=rng, f=F_FULL, margin_px=2)
         h, w = leaf.labels.shape
         r0 = (i // cols) * ch + max(0, (ch - h) // 2)

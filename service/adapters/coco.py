@@ -48,7 +48,9 @@ def _pick_image(d: dict[str, Any], height: int, width: int, image: str | int | N
         for im in images:
             if isinstance(image, int) and im.get("id") == image:
                 return int(image)
-            if isinstance(image, str) and os.path.basename(str(im.get("file_name", ""))) == os.path.basename(image):
+            if isinstance(image, str) and os.path.basename(str(im.get("file_name", ""))) == os.path.basename(
+                image
+            ):
                 return int(im["id"])
         raise _err(f"no image {image!r} in the COCO file")
     if len(images) == 1:

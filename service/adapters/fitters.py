@@ -68,7 +68,9 @@ def open3d_fitter(
     o3d.utility.random.seed(int(rng.integers(0, 2**31 - 1)))
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
     try:
-        eq, inl = pcd.segment_plane(distance_threshold=float(threshold_mm), ransac_n=3, num_iterations=num_iterations)
+        eq, inl = pcd.segment_plane(
+            distance_threshold=float(threshold_mm), ransac_n=3, num_iterations=num_iterations
+        )
     except RuntimeError as exc:
         return FitFailure(f"open3d: {exc}")
     return _finish(p, eq, inl, "open3d", num_iterations)

@@ -30,12 +30,16 @@ def _open(path: str | os.PathLike[str], field: str):  # type: ignore[no-untyped-
             warnings.simplefilter("error", Image.DecompressionBombWarning)
             im = Image.open(path)
             if im.width * im.height > MAX_PIXELS:
-                raise ScanFormatError(f"{field}: image of {im.width}x{im.height} pixels is too large", field=field)
+                raise ScanFormatError(
+                    f"{field}: image of {im.width}x{im.height} pixels is too large", field=field
+                )
             return im
     except ScanFormatError:
         raise
     except (OSError, ValueError, Image.DecompressionBombWarning, Image.DecompressionBombError) as exc:
-        raise ScanFormatError(f"{field}: cannot read {os.fspath(path)} as an image ({exc})", field=field) from exc
+        raise ScanFormatError(
+            f"{field}: cannot read {os.fspath(path)} as an image ({exc})", field=field
+        ) from exc
 
 
 def _load(im, field: str):  # type: ignore[no-untyped-def]

@@ -267,7 +267,9 @@ def read_vertices(path: str | os.PathLike[str], *, header: PlyHeader | None = No
             cols = [np.asarray(rec[k]) for k in trio]
             if cols[0].dtype.kind == "f":
                 scale = 255.0 if max(float(np.nanmax(c)) if c.size else 0.0 for c in cols) <= 1.0 else 1.0
-                rgb = np.stack([np.clip(np.nan_to_num(c) * scale, 0, 255) for c in cols], axis=1).astype(np.uint8)
+                rgb = np.stack([np.clip(np.nan_to_num(c) * scale, 0, 255) for c in cols], axis=1).astype(
+                    np.uint8
+                )
             else:
                 rgb = np.stack([np.clip(c, 0, 255) for c in cols], axis=1).astype(np.uint8)
             break
@@ -300,7 +302,8 @@ def _read_ascii_vertices(path: str | os.PathLike[str], header: PlyHeader) -> np.
             raise _err(f"PLY ASCII body cannot be parsed: {exc}") from exc
     if len(df) < v.count:
         raise _err(f"PLY header declares {v.count} vertices but the ASCII body has only {len(df)} rows")
-    if df.isna().any().any() and not all(p.dtype.startswith("f") for p in v.properties):
+    int_cols = [p.name for p in v.properties if not p.dtype.startswith("f")]
+    if int_cols and df[int_cols].isna().any().any():
         raise _err("PLY ASCII body has rows with too few values")
     rec = np.empty(v.count, dtype=[(p.name, p.dtype) for p in v.properties])
     for p in v.properties:

@@ -69,7 +69,9 @@ def validate_cloud(path: PathLike) -> CloudInfo:
     names = {p.name for p in v.properties}
     for p in v.properties:
         if p.name in ("x", "y", "z") and not p.dtype.startswith("f"):
-            raise ScanFormatError(f"cloud: vertex property {p.name} must be float, not {p.dtype}", field="cloud")
+            raise ScanFormatError(
+                f"cloud: vertex property {p.name} must be float, not {p.dtype}", field="cloud"
+            )
     w, h = _declared_size(header)
     organized: bool | None = None
     if w is not None and h is not None:
@@ -124,7 +126,9 @@ def _grid_size(
     w, h = _declared_size(header)
     if w is not None and h is not None:
         if w * h != n:
-            raise ScanFormatError(f"cloud: header says {w}x{h} = {w * h} pixels but has {n} vertices", field="cloud")
+            raise ScanFormatError(
+                f"cloud: header says {w}x{h} = {w * h} pixels but has {n} vertices", field="cloud"
+            )
         return w, h
     if image_path is not None:
         iw, ih = validate_image(image_path)
@@ -201,7 +205,9 @@ def load_scan(
     if depth_path is None:
         raise ScanFormatError("cloud: no point cloud and no depth image given", field="cloud")
     if camera is None:
-        raise ScanFormatError("camera: a depth image needs a camera JSON to be turned into points", field="camera")
+        raise ScanFormatError(
+            "camera: a depth image needs a camera JSON to be turned into points", field="camera"
+        )
     depth = _images.read_depth_png(depth_path)
     if depth.shape != (camera.height, camera.width):
         raise ScanFormatError(
@@ -275,7 +281,8 @@ def load_scan_with_point_labels(
     )
     if labels is None:
         raise ScanFormatError(
-            f"cloud: PLY has no per-point label property (looked for {', '.join(LABEL_PROPERTIES)})", field="cloud"
+            f"cloud: PLY has no per-point label property (looked for {', '.join(LABEL_PROPERTIES)})",
+            field="cloud",
         )
     return cloud, labels.astype(np.int32)
 

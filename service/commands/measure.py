@@ -61,7 +61,11 @@ def run(args: argparse.Namespace) -> int:
         from service.adapters import scan_io
 
         cloud = scan_io.load_scan(
-            cloud_path, image_path=args.image, depth_path=args.depth, camera_path=args.camera, units=args.units
+            cloud_path,
+            image_path=args.image,
+            depth_path=args.depth,
+            camera_path=args.camera,
+            units=args.units,
         )
         if args.masks or args.coco:
             labels = scan_io.load_labels(
@@ -73,7 +77,9 @@ def run(args: argparse.Namespace) -> int:
             except ImportError:
                 return _fail("no masks given and no detector available (pass --masks or --coco)")
             if cloud.rgb is None:
-                return _fail("no masks given and no image to detect leaves in (pass --masks, --coco or --image)")
+                return _fail(
+                    "no masks given and no image to detect leaves in (pass --masks, --coco or --image)"
+                )
             try:
                 detector = get_detector("classical")
                 labels = detector.detect(cloud.rgb, cloud).to_label_image()
@@ -99,12 +105,25 @@ def run(args: argparse.Namespace) -> int:
         w = csv.writer(out)
         w.writerow(COLUMNS)
         for leaf in d["leaves"]:
-            w.writerow(["" if leaf[c] is None else ("|".join(leaf[c]) if c == "flags" else leaf[c]) for c in COLUMNS])
+            w.writerow(
+                ["" if leaf[c] is None else ("|".join(leaf[c]) if c == "flags" else leaf[c]) for c in COLUMNS]
+            )
     else:
         leaves = result.leaves
         out.write(f"{len(leaves)} leaves, method {result.method}, pipeline {result.version}, ")
         out.write(f"plant height {_fmt(result.plant_height_mm)} mm\n")
-        head = ("label", "length", "width", "surf_len", "area", "proj_area", "points", "inliers", "rms", "flags")
+        head = (
+            "label",
+            "length",
+            "width",
+            "surf_len",
+            "area",
+            "proj_area",
+            "points",
+            "inliers",
+            "rms",
+            "flags",
+        )
         out.write("  ".join(f"{h:>9}" for h in head) + "\n")
         for lf in leaves:
             row = (lf.label, lf.length_mm, lf.width_mm, lf.surface_length_mm, lf.area_mm2, lf.projected_area_mm2,

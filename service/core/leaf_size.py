@@ -18,8 +18,8 @@ Definitions (all in mm, computed on the cleaned, along-ray denoised leaf points)
   back over itself along the axis).
 * area (one-sided, curvature-aware) = sum over leaf pixels of the 3D footprint |dP/du x dP/dv| of the
   denoised surface at the pixel (organized scans; pixel counting is unbiased at the outline), or the
-  area of a Delaunay triangulation of the projected points lifted back to 3D plus half a spacing
-  along its boundary (unorganized).
+  area of a Delaunay triangulation of the projected points lifted back to 3D (heights smoothed by
+  a local linear fit over 16 neighbours) plus half a spacing along its boundary (unorganized).
 * projected_area = the same footprints projected on the plane (|(dP/du x dP/dv) . n|).
 """
 
@@ -172,6 +172,31 @@ def grid_tangents(
     pu = d_dcol[..., None] * rays + rng_fit[..., None] * ru
     pv = d_drow[..., None] * rays + rng_fit[..., None] * rv
     return pu, pv
+
+
+def smooth_heights(uv: np.ndarray, h: np.ndarray, *, k: int = 16) -> np.ndarray:
+    """Heights (N,) smoothed by a local linear least-squares fit over the k nearest neighbours in the
+    plane (removes the noise that would inflate a lifted triangulation's area)."""
+    from scipy.spatial import cKDTree
+
+    n = uv.shape[0]
+    if n < 4:
+        return h.copy()
+    k = min(k, n)
+    _, nb = cKDTree(uv).query(uv, k=k)
+    x = uv[nb] - uv[:, None, :]  # (N, k, 2)
+    a = np.concatenate([np.ones((n, k, 1)), x], axis=2)  # (N, k, 3)
+    ata = np.einsum("nki,nkj->nij", a, a)
+    atb = np.einsum("nki,nk->ni", a, h[nb])
+    ata += np.eye(3) * 1e-9 * np.trace(ata, axis1=1, axis2=2)[:, None, None]
+    try:
+        sol = np.linalg.solve(ata, atb[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        return h.copy()
+    out = sol[:, 0]
+    bad = ~np.isfinite(out)
+    out[bad] = h[bad]
+    return out
 
 
 def delaunay_area(uv: np.ndarray, points: np.ndarray, *, spacing: float) -> tuple[float, float]:

@@ -87,7 +87,9 @@ def core_fitters(params: MeasureParams | None = None) -> dict[str, PlaneFitter]:
     }
 
 
-def _nan_leaf(label: int, n: int, flags: Sequence[str], centroid: np.ndarray | None = None) -> LeafMeasurement:
+def _nan_leaf(
+    label: int, n: int, flags: Sequence[str], centroid: np.ndarray | None = None
+) -> LeafMeasurement:
     c = tuple(float(x) for x in centroid) if centroid is not None else (NAN, NAN, NAN)
     return LeafMeasurement(
         label=int(label), length_mm=NAN, width_mm=NAN, surface_length_mm=NAN, area_mm2=NAN,
@@ -175,7 +177,9 @@ def _fill_rays(rays: np.ndarray, where: np.ndarray) -> np.ndarray:
 
 def _oriented(plane: PlaneFit, centre: np.ndarray, cam: np.ndarray) -> PlaneFit:
     if plane.normal @ (cam - centre) < 0:
-        return PlaneFit(-plane.normal, -plane.offset_mm, plane.inliers, plane.rms_mm, plane.n_iterations, plane.method)
+        return PlaneFit(
+            -plane.normal, -plane.offset_mm, plane.inliers, plane.rms_mm, plane.n_iterations, plane.method
+        )
     return plane
 
 
@@ -321,11 +325,17 @@ def measure_leaf(
     if not np.isfinite(spacing) or spacing <= 0:
         spacing = 1.0
     ex_main = _extent(ext_pts, main, spacing=spacing, pu=pu, pv=pv)
-    ex_len = _extent(ext_pts, planes["length"], spacing=spacing, pu=pu, pv=pv) if "length" in planes else ex_main
-    ex_wid = _extent(ext_pts, planes["width"], spacing=spacing, pu=pu, pv=pv) if "width" in planes else ex_main
+    ex_len = (
+        _extent(ext_pts, planes["length"], spacing=spacing, pu=pu, pv=pv) if "length" in planes else ex_main
+    )
+    ex_wid = (
+        _extent(ext_pts, planes["width"], spacing=spacing, pu=pu, pv=pv) if "width" in planes else ex_main
+    )
     if not organized:
-        uv, _, _ = leaf_size.project_on_plane(ext_pts, main.normal, main.offset_mm)
-        area, proj_area = leaf_size.delaunay_area(uv, ext_pts, spacing=spacing)
+        uv, h_pl, _ = leaf_size.project_on_plane(ext_pts, main.normal, main.offset_mm)
+        hs = leaf_size.smooth_heights(uv, h_pl)
+        lifted = ext_pts + (hs - h_pl)[:, None] * main.normal  # noise normal to the plane removed
+        area, proj_area = leaf_size.delaunay_area(uv, lifted, spacing=spacing)
     surf = leaf_size.surface_length(ex_len.s, ex_len.t, ex_len.h, ex_len.s_lo, ex_len.s_hi, spacing=spacing)
     cos_v = np.clip(np.abs(r_ext @ main.normal), 0.0, 1.0)
     sin_v = float(np.median(np.sqrt(1.0 - cos_v**2)))
@@ -360,7 +370,9 @@ def _resolve(
     if method == "paper":
         missing = [k for k in ("pyransac3d", "open3d") if k not in fitters]
         if missing:
-            raise ValueError(f"method 'paper' needs fitters {missing} (pass service.adapters.fitters.get_fitters())")
+            raise ValueError(
+                f"method 'paper' needs fitters {missing} (pass service.adapters.fitters.get_fitters())"
+            )
         return fitters["pyransac3d"], None, fitters["open3d"]
     if method not in fitters:
         raise ValueError(f"unknown method {method!r}; available: {sorted(fitters)} (+ 'paper' with adapters)")
@@ -387,7 +399,9 @@ def measure_scan(
     main, length_f, width_f = _resolve(method, fitters)
     labels = np.asarray(labels)
     if labels.shape != (cloud.height, cloud.width):
-        raise ValueError(f"labels are {labels.shape[1]}x{labels.shape[0]} but the cloud is {cloud.width}x{cloud.height}")
+        raise ValueError(
+            f"labels are {labels.shape[1]}x{labels.shape[0]} but the cloud is {cloud.width}x{cloud.height}"
+        )
     cam = np.asarray(cloud.camera.pose, dtype=np.float64)[:3, 3] if cloud.camera is not None else np.zeros(3)
     leaves = []
     for lab, box in leaf_regions(labels):
@@ -397,9 +411,16 @@ def measure_scan(
         )  # fmt: skip
         leaves.append(
             measure_leaf(
-                lp.points, fitter=main, params=params, rng=np.random.default_rng([seed, lab]),
-                length_fitter=length_f, width_fitter=width_f, pixels=lp.pixels, camera_center=cam,
-                label=lab, flags=lp.flags,
+                lp.points,
+                fitter=main,
+                params=params,
+                rng=np.random.default_rng([seed, lab]),
+                length_fitter=length_f,
+                width_fitter=width_f,
+                pixels=lp.pixels,
+                camera_center=cam,
+                label=lab,
+                flags=lp.flags,
             )  # fmt: skip
         )
     height = NAN
@@ -409,5 +430,9 @@ def measure_scan(
         height = plant_height(cloud, labels > 0, rng=np.random.default_rng([seed, 1 << 30]))
     record = {**params.to_dict(), "method": method, "seed": int(seed), "fitters": sorted(fitters)}
     return ScanMeasurement(
-        leaves=tuple(leaves), plant_height_mm=float(height), method=method, version=PIPELINE_VERSION, params=record
+        leaves=tuple(leaves),
+        plant_height_mm=float(height),
+        method=method,
+        version=PIPELINE_VERSION,
+        params=record,
     )

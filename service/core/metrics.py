@@ -58,9 +58,7 @@ def mask_iou_matrix(a_masks: np.ndarray, b_masks: np.ndarray) -> np.ndarray:
     return iou.astype(np.float64)
 
 
-def match_instances(
-    iou: np.ndarray, threshold: float = 0.5
-) -> tuple[list[tuple[int, int]], float, float]:
+def match_instances(iou: np.ndarray, threshold: float = 0.5) -> tuple[list[tuple[int, int]], float, float]:
     """(matched (i_pred, j_true) pairs, precision, recall); see module."""
     iou = np.asarray(iou, dtype=np.float64)
     na, nb = iou.shape

@@ -192,7 +192,9 @@ def fit_leaf_plane(
     confidence: float = 0.999,
 ) -> PlaneFit | FitFailure:
     """Method "leafgrow": MSAC start, then least squares with an adaptive residual band (see module)."""
-    start = fit_plane(points, threshold_mm=threshold_mm, rng=rng, max_iterations=max_iterations, confidence=confidence)
+    start = fit_plane(
+        points, threshold_mm=threshold_mm, rng=rng, max_iterations=max_iterations, confidence=confidence
+    )
     if not start:
         return start
     assert isinstance(start, PlaneFit)

@@ -1,6 +1,13 @@
 import numpy as np
 
-from service.core.leaf_size import delaunay_area, main_axes, plane_basis, project_on_plane, step_along, surface_length
+from service.core.leaf_size import (
+    delaunay_area,
+    main_axes,
+    plane_basis,
+    project_on_plane,
+    step_along,
+    surface_length,
+)
 
 
 def test_projection_basis_and_axes():

@@ -5,7 +5,9 @@ from service.core.masks import erode, extract_leaf, leaf_regions
 
 def _flat_scene(h=40, w=60, z=500.0):
     rr, cc = np.mgrid[0:h, 0:w]
-    xyz = np.stack([(cc - w / 2) * z / 1000, (rr - h / 2) * z / 1000, np.full((h, w), z)], -1).astype(np.float32)
+    xyz = np.stack([(cc - w / 2) * z / 1000, (rr - h / 2) * z / 1000, np.full((h, w), z)], -1).astype(
+        np.float32
+    )
     return xyz
 
 

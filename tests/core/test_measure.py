@@ -111,7 +111,12 @@ def test_scan_of_many_leaves_records_params_and_is_reproducible():
     assert all(x.valid for x in a.leaves)
     assert 100 < a.plant_height_mm < 250  # soil 150 mm behind the leaves
     d = a.to_dict()
-    assert d["leaf_count"] == 6 and set(d["leaves"][0]) >= {"length_mm", "width_mm", "flags", "length_sigma_mm"}
+    assert d["leaf_count"] == 6 and set(d["leaves"][0]) >= {
+        "length_mm",
+        "width_mm",
+        "flags",
+        "length_sigma_mm",
+    }
 
 
 def test_paper_method_needs_library_fitters_and_labels_must_match():
