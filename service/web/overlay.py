@@ -1,0 +1,218 @@
+"""Dashboard API routes (under ``/api/v1``, in the OpenAPI schema with the tag ``dashboard``).
+
+``GET /api/v1/scans/{scan_id}/overlay.png``
+    The scan's colour image with the measured leaf masks drawn over it (translucent fill, outline and the
+    leaf's name "L3", or "#label" for an untracked mask). Without a colour image the masks are drawn on a
+    plain background and the response carries ``X-Leafgrow-Background: none``.
+``GET /api/v1/dashboard/scans``
+    The farm's latest scans by capture time (all plants), optionally only those still queued or processing: the overview's
+    "scans in progress" list, without one request per plant.
+
+Both use ``require("read")`` exactly like the API (Bearer key, scope ``read`` or ``admin``) and only ever
+look at rows of the key's farm: another farm's scan answers 404, like ``GET /scans/{id}``.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, Depends, Query
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import Response
+from PIL import Image, ImageDraw, ImageFont
+from sqlalchemy import select
+
+from service.api.deps import Principal, require
+from service.api.errors import not_found
+from service.api.routers.scans import get_scan, scan_out
+from service.api.schemas import ScanList
+from service.db.models import Leaf, LeafObservation, Plant, Scan
+
+router = APIRouter(tags=["dashboard"])
+ReadKey = Annotated[Principal, Depends(require("read"))]
+
+# The same palette as static/app.js (leaf number -> colour), so a leaf has one colour everywhere.
+PALETTE = [
+    (46, 139, 87),
+    (230, 159, 0),
+    (0, 114, 178),
+    (204, 121, 167),
+    (213, 94, 0),
+    (86, 180, 233),
+    (117, 112, 179),
+    (166, 118, 29),
+    (27, 158, 119),
+    (231, 41, 138),
+    (102, 166, 30),
+    (90, 90, 90),
+]
+BACKGROUND = (236, 240, 234)
+MIN_WIDTH = 720  # small scans are enlarged (nearest neighbour) so outlines and names stay readable
+MAX_WIDTH = 1600
+
+
+def leaf_colour(number: int | None, label: int) -> tuple[int, int, int]:
+    key = number if number is not None else label
+    return PALETTE[(max(key, 1) - 1) % len(PALETTE)]
+
+
+@router.get(
+    "/scans/{scan_id}/overlay.png",
+    response_class=Response,
+    responses={
+        200: {
+            "content": {"image/png": {}},
+            "description": "colour image with the measured leaf masks; header "
+            "X-Leafgrow-Background is 'image' or 'none' (no colour image was uploaded)",
+        },
+        404: {"description": "scan not found, or not measured yet (no label image)"},
+    },
+)
+async def scan_overlay(scan_id: str, p: ReadKey) -> Response:
+    """The scan's colour image with the detected leaf masks, outlines and leaf names drawn over it."""
+    scan = get_scan(p, scan_id)  # 404 for a scan of another farm
+    files = {f.kind: f for f in scan.files}
+    storage = p.uow.state.storage
+    lab_file = files.get("labels")
+    if lab_file is None or not storage.path(lab_file.storage_key).is_file():
+        raise not_found("label image of this scan (it has not been measured yet)")
+    names: dict[int, tuple[str, int | None]] = {}
+    rows = p.session.execute(
+        select(LeafObservation.label, Leaf.number)
+        .outerjoin(Leaf, Leaf.id == LeafObservation.leaf_id)
+        .where(LeafObservation.scan_id == scan.id, LeafObservation.farm_id == p.farm.id)
+    ).all()
+    for label, number in rows:
+        names[int(label)] = (f"L{number}" if number is not None else f"#{label}", number)
+    image_path: Path | None = None
+    img_file = files.get("image")
+    if img_file is not None and storage.path(img_file.storage_key).is_file():
+        image_path = storage.path(img_file.storage_key)
+    png = await run_in_threadpool(render_overlay, storage.path(lab_file.storage_key), image_path, names)
+    return Response(
+        png,
+        media_type="image/png",
+        headers={
+            "Cache-Control": "private, max-age=60",
+            "X-Leafgrow-Background": "image" if image_path is not None else "none",
+        },
+    )
+
+
+def render_overlay(
+    labels_path: Path, image_path: Path | None, names: dict[int, tuple[str, int | None]]
+) -> bytes:
+    """PNG bytes: the colour image (or a plain background) at the label image's aspect, enlarged to at least
+    ``MIN_WIDTH`` px, with each mask filled at 30 % opacity, outlined, and named at its centre."""
+    labels = np.asarray(Image.open(labels_path)).astype(np.int64)
+    if labels.ndim == 3:
+        labels = labels[..., 0]
+    h, w = labels.shape
+    if image_path is not None:
+        with Image.open(image_path) as im:
+            base = im.convert("RGB")
+        if base.size != (w, h):
+            # The labels follow the cloud's grid; bring them to the image's resolution.
+            lab_img = Image.fromarray(labels.astype(np.int32), mode="I").resize(
+                base.size, Image.Resampling.NEAREST
+            )
+            labels = np.asarray(lab_img).astype(np.int64)
+            h, w = labels.shape
+    else:
+        base = Image.new("RGB", (w, h), BACKGROUND)
+    scale = 1
+    if w < MIN_WIDTH:
+        scale = int(np.ceil(MIN_WIDTH / w))
+    elif w > MAX_WIDTH:
+        scale = 0  # shrink below
+    if scale > 1:
+        base = base.resize((w * scale, h * scale), Image.Resampling.BICUBIC)
+        labels = np.kron(labels, np.ones((scale, scale), dtype=np.int64))
+    elif scale == 0:
+        size = (MAX_WIDTH, max(1, round(h * MAX_WIDTH / w)))
+        base = base.resize(size, Image.Resampling.LANCZOS)
+        lab_img = Image.fromarray(labels.astype(np.int32), mode="I").resize(size, Image.Resampling.NEAREST)
+        labels = np.asarray(lab_img).astype(np.int64)
+    H, W = labels.shape
+    rgb = np.asarray(base, dtype=np.float64).copy()
+    edge = np.zeros((H, W), bool)
+    edge[:, 1:] |= labels[:, 1:] != labels[:, :-1]
+    edge[:, :-1] |= labels[:, :-1] != labels[:, 1:]
+    edge[1:, :] |= labels[1:, :] != labels[:-1, :]
+    edge[:-1, :] |= labels[:-1, :] != labels[1:, :]
+    thick = max(2, W // 220)
+    for _ in range(thick - 1):  # grow the outline inwards/outwards by a pixel per step
+        grown = edge.copy()
+        grown[:, 1:] |= edge[:, :-1]
+        grown[:, :-1] |= edge[:, 1:]
+        grown[1:, :] |= edge[:-1, :]
+        grown[:-1, :] |= edge[1:, :]
+        edge = grown
+    present = [int(v) for v in np.unique(labels) if v != 0]
+    centres: list[tuple[int, float, float]] = []
+    for lab in present:
+        m = labels == lab
+        fill = np.array(leaf_colour(names.get(lab, ("", None))[1], lab), dtype=np.float64)
+        rgb[m] = 0.6 * rgb[m] + 0.4 * fill
+        rgb[m & edge] = fill
+        ys, xs = np.nonzero(m)
+        # Name the mask at the member pixel nearest its centroid (a crescent's centroid may lie outside it).
+        cy, cx = ys.mean(), xs.mean()
+        k = int(np.argmin((ys - cy) ** 2 + (xs - cx) ** 2))
+        centres.append((lab, float(xs[k]), float(ys[k])))
+    # Outline of the background side of a mask boundary: white, so outlines read on dark soil.
+    bg_edge = edge & (labels == 0)
+    rgb[bg_edge] = 0.5 * rgb[bg_edge] + 0.5 * 255.0
+    out = Image.fromarray(np.clip(rgb, 0, 255).astype(np.uint8))
+    draw = ImageDraw.Draw(out)
+    font = _font(max(16, W // 30))
+    for lab, x, y in centres:
+        text, number = names.get(lab, (f"#{lab}", None))
+        colour = leaf_colour(number, lab)
+        left, top, right, bottom = draw.textbbox((0, 0), text, font=font)
+        tw, th = right - left, bottom - top
+        pad = max(4, th // 3)
+        x0 = min(max(x - tw / 2 - pad, 0), W - tw - 2 * pad)
+        y0 = min(max(y - th / 2 - pad, 0), H - th - 2 * pad)
+        draw.rounded_rectangle(
+            (x0, y0, x0 + tw + 2 * pad, y0 + th + 2 * pad),
+            radius=pad,
+            fill=(255, 255, 255),
+            outline=colour,
+            width=max(2, thick),
+        )
+        draw.text((x0 + pad - left, y0 + pad - top), text, fill=(30, 40, 30), font=font)
+    buf = io.BytesIO()
+    out.save(buf, format="PNG", optimize=False)
+    return buf.getvalue()
+
+
+def _font(size: int) -> Any:
+    for name in ("DejaVuSans-Bold.ttf", "/usr/share/fonts/truetype/dejavu/DejaVuSans-Bold.ttf"):
+        try:
+            return ImageFont.truetype(name, size)
+        except OSError:
+            continue
+    return ImageFont.load_default(size=size)
+
+
+@router.get("/dashboard/scans", response_model=ScanList)
+def recent_scans(
+    p: ReadKey,
+    active: bool = Query(False, description="only scans still queued or processing"),
+    limit: int = Query(20, ge=1, le=200),
+) -> ScanList:
+    """The farm's newest scans over all plants (latest capture first); ``active=true``: only unfinished ones."""
+    q = (
+        select(Scan, Plant.code)
+        .join(Plant, Plant.id == Scan.plant_id)
+        .where(Scan.farm_id == p.farm.id)
+        .order_by(Scan.captured_at.desc(), Scan.created_at.desc())
+        .limit(limit)
+    )
+    if active:
+        q = q.where(Scan.status.in_(("queued", "processing")))
+    return ScanList(items=[scan_out(s, code) for s, code in p.session.execute(q).all()])
