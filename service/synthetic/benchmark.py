@@ -1,7 +1,8 @@
 """Timing of the simulator: ``python -m service.synthetic.benchmark [--reps 5]``.
 
 Prints the best-of-N wall time of one full-size (1920 x 1200) ``render_scan`` and of ``write_scan``,
-single-threaded numpy (set OMP/OPENBLAS threads to 1 before running for a one-core figure).
+and the process CPU time (the one-core figure on a shared machine). Pin to one core for a strict
+one-core wall time: ``OMP_NUM_THREADS=1 taskset -c 0 python -m service.synthetic.benchmark``.
 """
 
 from __future__ import annotations
@@ -26,12 +27,13 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     state = plant.state(args.week)
     t_state = time.perf_counter() - t0
-    times = []
+    times, cpu = [], []
     scan = None
     for i in range(args.reps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         scan = render_scan(state, cfg, seed=i)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     assert scan is not None
     with tempfile.TemporaryDirectory() as d:
         t0 = time.perf_counter()
@@ -40,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     n_leaves = len(scan.truth["leaves"])
     print(f"plant state (week {args.week}, {len(state.leaves)} leaflets): {t_state * 1000:.1f} ms")
     print(
-        f"render_scan 1920x1200 {args.view}: best {min(times):.3f} s, median {sorted(times)[len(times) // 2]:.3f} s over {args.reps} ({n_leaves} visible leaves)"
+        f"render_scan 1920x1200 {args.view}: best {min(times):.3f} s, median {sorted(times)[len(times) // 2]:.3f} s over {args.reps} ({n_leaves} visible leaves); CPU best {min(cpu):.3f} s"
     )
     print(f"write_scan (all 8 files): {t_write:.3f} s")
     return 0

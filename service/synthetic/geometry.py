@@ -106,11 +106,19 @@ def leaflet_halfwidth(u: np.ndarray, base_exp: float = 0.55, tip_exp: float = 1.
     return (u**base_exp * (1 - u) ** tip_exp) / peak
 
 
-def serration(u: np.ndarray, teeth: float, depth: float) -> np.ndarray:
-    """Fraction (<= 1) of the half-width kept at u: saw-tooth notches cut into the margin."""
-    phase = np.mod(np.asarray(u) * teeth, 1.0)
+def serration(
+    u: np.ndarray, teeth: np.ndarray | float, depth: np.ndarray | float, seed: np.ndarray | float = 0.0
+) -> np.ndarray:
+    """Fraction (<= 1) of the half-width kept at u: saw-tooth notches cut into the margin.
+
+    Each tooth's depth varies irregularly (0.5x .. 1.5x) with a hash of its index and ``seed``.
+    """
+    ut = np.asarray(u) * teeth
+    phase = np.mod(ut, 1.0)
     tooth = np.where(phase < 0.75, phase / 0.75, (1.0 - phase) / 0.25)  # slow rise, fast fall
-    s = 1.0 - depth * (1.0 - tooth)
+    h = np.sin(np.floor(ut) * 12.9898 + np.asarray(seed) * 78.233) * 43758.5453
+    irregular = 0.5 + (h - np.floor(h))
+    s = 1.0 - depth * irregular * (1.0 - tooth)
     # no teeth on the basal 12 % and the last 8 % (smooth base, clean tip)
     fade = np.clip((np.asarray(u) - 0.12) / 0.1, 0, 1) * np.clip((0.92 - np.asarray(u)) / 0.05, 0, 1)
     return 1.0 - fade * (1.0 - s)
@@ -138,6 +146,8 @@ class LeafletGeometry:
     teeth: float = 9.0
     tooth_depth: float = 0.06
     twist: float = 0.0  # radians of roll from base to tip
+    wrinkle_mm: float = 0.0  # amplitude of the puckering between secondary veins
+    tooth_seed: float = 0.0  # irregularity of the serration
 
     def local_points(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Surface points in the leaflet frame for parameters u in [0,1] (along), v in [-1,1] (across).
@@ -166,6 +176,12 @@ class LeafletGeometry:
             mx, mz = x, np.zeros_like(x)
             tx, tz = np.ones_like(x), np.zeros_like(x)
         nx, nz = -tz, tx
+        if self.wrinkle_mm > 0:
+            # blisters between the secondary veins (zero on the midrib and at the margin)
+            spacing = max(self.length_mm / 7.5, 2.0)
+            q = (x - 0.8 * np.abs(y)) / spacing
+            av = np.abs(v)
+            zc = zc + self.wrinkle_mm * np.sin(np.pi * q) ** 2 * 4 * av * (1 - av) * np.sin(np.pi * u)
         # optional twist: rotate the cross-section about the midrib tangent
         if abs(self.twist) > 1e-9:
             a = self.twist * u
@@ -180,7 +196,7 @@ class LeafletGeometry:
         return p @ self.frame.T + self.base
 
     def serration_keep(self, u: np.ndarray) -> np.ndarray:
-        return serration(u, self.teeth, self.tooth_depth)
+        return serration(u, self.teeth, self.tooth_depth, self.tooth_seed)
 
     def mesh(self, nu: int = 30, nv: int = 9) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(vertices (nu*nv, 3) world, faces, uv (nu*nv, 2)): the unserrated envelope.

@@ -45,6 +45,8 @@ class LeafletGene:
     teeth: float
     tooth_depth: float
     tint: float
+    wrinkle_mm: float = 0.0
+    tooth_seed: float = 0.0
 
 
 @dataclass
@@ -131,6 +133,8 @@ class SimPlant:
                             teeth=float(rng.uniform(7, 11)),
                             tooth_depth=float(rng.uniform(0.035, 0.07)),
                             tint=float(rng.uniform(-1, 1)),
+                            wrinkle_mm=float(rng.uniform(0.15, 0.45)),
+                            tooth_seed=float(rng.uniform(0, 100)),
                         )
                     )
             self.compounds.append(cg)
@@ -307,6 +311,7 @@ class SimPlant:
             * (1.0 - 0.5 * np.clip(zs / max(top, 1.0), 0, 1))
             * (0.8 + 0.2 * logistic(t, 0, 0.7))
         )
+        stem_r[-3:] *= np.array([0.8, 0.5, 0.15])  # closed, pointed apex
 
         def stem_at(z: float) -> np.ndarray:
             return np.array([np.interp(z, zs, stem[:, 0]), np.interp(z, zs, stem[:, 1]), z])
@@ -345,6 +350,7 @@ class SimPlant:
                 if length < 6.0:
                     continue
                 shrink_m, curl = self._shrink_factor(g.leaf_id, t)
+                grow = self._leaflet_growth(cg, g, t)
                 if g.position == 0:
                     si = ns - 1
                 else:
@@ -370,7 +376,7 @@ class SimPlant:
                     length_mm=length,
                     width_mm=width,
                     bend=g.bend + 0.004 * curl + 0.022 * wilt,
-                    cup=g.cup + 0.035 * curl + 0.045 * wilt,
+                    cup=g.cup + 0.035 * curl + 0.045 * wilt + 0.06 * (1 - grow) ** 2,  # young leaflets folded
                     base=p_att + ex * 3.0,
                     frame=frame,
                     base_exp=g.base_exp,
@@ -378,6 +384,8 @@ class SimPlant:
                     teeth=g.teeth,
                     tooth_depth=g.tooth_depth,
                     twist=float(mrng.normal(0, 0.08)),
+                    wrinkle_mm=g.wrinkle_mm * (0.3 + 0.7 * grow),
+                    tooth_seed=g.tooth_seed,
                 )
                 tint = float(
                     np.clip(g.tint * 0.6 + 0.8 * (0.5 - logistic(age, 1.0, 1.5)) + 0.6 * wilt, -1, 1)

@@ -126,8 +126,8 @@ def build_meshes(state: PlantState) -> list[Mesh]:
     meshes: list[Mesh] = []
     for i, leaf in enumerate(state.leaves):
         g = leaf.geometry
-        nu = int(np.clip(g.length_mm / 2.2, 14, 40))
-        v, f, uv = g.mesh(nu, 9)
+        nu = int(np.clip(g.length_mm / (1.6 if g.wrinkle_mm > 0 else 2.2), 14, 56))
+        v, f, uv = g.mesh(nu, 11 if g.wrinkle_mm > 0 else 9)
         meshes.append(
             Mesh(
                 v,
@@ -471,10 +471,11 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
                 lf.geometry.width_mm,
                 lf.tint,
                 17.0 * i,
+                lf.geometry.tooth_seed,
             ]
             for i, lf in enumerate(plant_state.leaves)
         ]
-    ).reshape(-1, 6)
+    ).reshape(-1, 7)
 
     Vc = (V - t) @ R  # world -> camera
     zc = Vc[:, 2]
@@ -496,7 +497,7 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
         m = li >= 0
         if m.any():
             u, v = _interp_uv(tri_local[m], b1[m], b2[m], izf[m], F_used, uvz)
-            keep[m] = np.abs(v) <= serration(u, lpar[li[m], 0], lpar[li[m], 1])
+            keep[m] = np.abs(v) <= serration(u, lpar[li[m], 0], lpar[li[m], 1], lpar[li[m], 6])
         return keep
 
     padx, pady = W // 2, H // 2
