@@ -95,35 +95,79 @@ def validate(form: ReceivedForm) -> ValidatedScan:
         masks_size = scan_io.validate_masks(files["masks"].path) if "masks" in files else None
         if "cloud" in files:
             info = scan_io.validate_cloud(files["cloud"].path)
-            if info.organized is False and camera is None:
+            if info.fmt == "ascii":
+                # The header check cannot see a bad ASCII body (binary bodies are checked by size); parse
+                # it now so a garbled ASCII cloud is a 422 here, not a failed scan later.
+                from service.adapters.ply import read_vertices
+
+                read_vertices(files["cloud"].path)
+            # The grid the pipeline will use (scan_io._grid_size): width/height comments, else an image or a
+            # camera whose W*H equals the vertex count, else the cloud is unorganized and needs the camera.
+            n = info.n_points
+            grid: tuple[int, int] | None
+            organized = True
+            if info.organized and info.width is not None and info.height is not None:
+                grid = (info.width, info.height)
+            elif image_size is not None and image_size[0] * image_size[1] == n:
+                grid = (int(image_size[0]), int(image_size[1]))
+            elif camera is not None and camera.width * camera.height == n:
+                grid = (camera.width, camera.height)
+            elif camera is not None:
+                grid, organized = (camera.width, camera.height), False
+            else:
                 raise UploadError(
-                    422, "camera: required for an unorganized point cloud (intrinsics to project it)", field="camera"
+                    422,
+                    f"camera: required for an unorganized point cloud ({n} points without width/height comments "
+                    "or an image of W*H = N pixels): the camera intrinsics project it",
+                    field="camera",
                 )
             if image_size is None and not info.has_color and camera is None:
                 raise UploadError(422, "image: required when the point cloud has no colour", field="image")
-            if info.organized and image_size and (info.width, info.height) != tuple(image_size):
+            what = "the organized cloud" if organized else "the camera"
+            if image_size and tuple(image_size) != grid:
                 raise UploadError(
                     422,
-                    f"image: size {image_size[0]}x{image_size[1]} does not match the organized cloud "
-                    f"{info.width}x{info.height}",
+                    f"image: size {image_size[0]}x{image_size[1]} does not match {what} {grid[0]}x{grid[1]}",
                     field="image",
                 )
-            grid = (info.width, info.height) if info.organized else (camera.width, camera.height) if camera else None
+            if camera is not None and (camera.width, camera.height) != grid:
+                raise UploadError(
+                    422,
+                    f"camera: size {camera.width}x{camera.height} does not match the organized cloud "
+                    f"{grid[0]}x{grid[1]}",
+                    field="camera",
+                )
         else:
             if camera is None or image_size is None:
                 raise UploadError(422, "depth: needs camera (intrinsics JSON) and image as well", field="depth")
-            depth_size = scan_io.validate_masks(files["depth"].path)
-            if tuple(depth_size) != tuple(image_size):
+            from service.adapters.images import read_depth_png
+
+            depth = read_depth_png(files["depth"].path)  # 16-bit only, as the pipeline reads it
+            depth_size = (int(depth.shape[1]), int(depth.shape[0]))
+            del depth
+            if depth_size != tuple(image_size):
                 raise UploadError(422, "depth: size does not match the image", field="depth")
-            grid = tuple(image_size)
+            if depth_size != (camera.width, camera.height):
+                raise UploadError(
+                    422, f"depth: size {depth_size[0]}x{depth_size[1]} does not match the camera "
+                    f"{camera.width}x{camera.height}", field="depth",
+                )  # fmt: skip
+            grid = depth_size
         if masks_size is not None and grid is not None and tuple(masks_size) != tuple(grid):
             raise UploadError(
                 422, f"masks: size {masks_size[0]}x{masks_size[1]} does not match the scan {grid[0]}x{grid[1]}",
                 field="masks",
             )
     except ScanFormatError as exc:
-        raise UploadError(422, str(exc), field=exc.field) from exc
+        raise UploadError(422, _hide_paths(str(exc), form), field=exc.field) from exc
     return ValidatedScan(camera=camera.to_dict() if camera is not None else None, units=units)
+
+
+def _hide_paths(message: str, form: ReceivedForm) -> str:
+    """Reader messages may name the file they read: never show clients our temp paths."""
+    for field, upload in form.files.items():
+        message = message.replace(str(upload.path), f"the uploaded {field} file")
+    return message
 
 
 def content_hash(form: ReceivedForm, captured_at: datetime) -> str:

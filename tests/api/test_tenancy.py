@@ -37,6 +37,8 @@ STATIC_PREFIX = "/static/"
 
 def unlisted_ok(path: str, method: str) -> bool:
     return path in UNLISTED_ALLOWED or (path.startswith(STATIC_PREFIX) and method in ("GET", "HEAD"))
+
+
 PATH_PARAMS = {"plant_id": "plant", "scan_id": "scan1", "leaf_id": "leaf1", "alert_id": "alert",
                "webhook_id": "webhook", "observation_id": "obs_l2_s1", "kind": None}  # fmt: skip
 KIND = "cloud"
@@ -74,7 +76,15 @@ class Seed:
 def seed_farm(settings: Settings, farm_id: str, tmp: Path, tag: str) -> Seed:
     """Insert one of every resource for ``farm_id`` (scans 'done', files really stored)."""
     from service.db.models import (
-        Alert, Leaf, LeafObservation, ManualMeasurement, Plant, PlantObservation, Scan, ScanFile, Webhook,
+        Alert,
+        Leaf,
+        LeafObservation,
+        ManualMeasurement,
+        Plant,
+        PlantObservation,
+        Scan,
+        ScanFile,
+        Webhook,
         WebhookDelivery,
     )  # fmt: skip
     from service.db.session import session_scope
@@ -82,8 +92,13 @@ def seed_farm(settings: Settings, farm_id: str, tmp: Path, tag: str) -> Seed:
     files = write_files(tmp / f"seed-{tag}")
     files["labels"] = files["masks"]  # what the pipeline stores: the 16-bit labels it measured
     ext = {"cloud": "ply", "image": "png", "masks": "png", "camera": "json", "labels": "png"}
-    ctype = {"cloud": "application/x-ply", "image": "image/png", "masks": "image/png", "camera": "application/json",
-             "labels": "image/png"}
+    ctype = {
+        "cloud": "application/x-ply",
+        "image": "image/png",
+        "masks": "image/png",
+        "camera": "application/json",
+        "labels": "image/png",
+    }
     root = settings.resolved_storage_dir
     code = f"{tag}-PLANT-{farm_id[:6]}"
     with session_scope(settings.resolved_database_url) as s:
@@ -159,7 +174,9 @@ def farm_of(settings: Settings, key: str) -> str:
 # --- the route inventory ----------------------------------------------------------------------------
 
 
-def flat_routes(routes: list[Any], prefix: str = "", in_schema: bool = True) -> list[tuple[str, set[str], bool, Any]]:
+def flat_routes(
+    routes: list[Any], prefix: str = "", in_schema: bool = True
+) -> list[tuple[str, set[str], bool, Any]]:
     """(path, methods, include_in_schema, route) for every route, descending into included routers
     (FastAPI 0.16x keeps ``_IncludedRouter`` objects in ``app.routes``)."""
     out: list[tuple[str, set[str], bool, Any]] = []
@@ -305,14 +322,18 @@ def test_no_route_answers_without_a_key(client, seeded, tmp_path):
             r = _call(client, method, path, op, a, headers, tmp_path, "nokey")
             if path in PUBLIC:
                 continue
-            assert r.status_code == 401, f"{method} {path} without a valid key: {r.status_code} {r.text[:200]}"
+            assert r.status_code == 401, (
+                f"{method} {path} without a valid key: {r.status_code} {r.text[:200]}"
+            )
             for secret in a.secrets():
                 assert secret not in r.text
     for path in PUBLIC:
         assert client.get(path).status_code in (200, 503), path  # readyz may be 503, never 401
 
 
-def test_other_farm_cannot_see_or_touch_anything(client, settings, seeded, other_farm_key, farm_key, tmp_path):
+def test_other_farm_cannot_see_or_touch_anything(
+    client, settings, seeded, other_farm_key, farm_key, tmp_path
+):
     a, b = seeded
     before = _snapshot(settings, a)
     r = client.get("/api/v1/plants", params={"code": a.plant_code}, headers=auth(other_farm_key))
