@@ -365,6 +365,26 @@ def _flying_neighbour(zf: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return best_d, best_z
 
 
+def _unique_pixels_per_leaf(leaf: np.ndarray, pix: np.ndarray, n_leaves: int, n_pix: int) -> np.ndarray:
+    """Number of distinct pixels each leaf's fragments cover (fragments arrive grouped by leaf).
+
+    Per leaf: write fragment numbers into a scratch canvas, count the fragments that survived (the
+    last writer of each pixel), so each covered pixel is counted once.
+    """
+    out = np.zeros(n_leaves, dtype=np.int64)
+    if len(leaf) == 0:
+        return out
+    canvas = np.empty(n_pix, dtype=np.int32)
+    starts = np.flatnonzero(np.r_[True, leaf[1:] != leaf[:-1]])
+    ends = np.r_[starts[1:], len(leaf)]
+    for a, b in zip(starts, ends, strict=True):
+        p = pix[a:b]
+        ids = np.arange(b - a, dtype=np.int32)
+        canvas[p] = ids
+        out[leaf[a]] += int((canvas[p] == ids).sum())
+    return out
+
+
 def _shadow_factor(
     light: np.ndarray,
     V: np.ndarray,
@@ -392,29 +412,43 @@ def _shadow_factor(
     depth_lin = dmax - d + 10.0  # > 0, larger = closer to the light
     sxl, syl = (a - a0) / texel_mm, (b - b0) / texel_mm
     px, py, z, _, _ = _rasterize(sxl, syl, depth_lin, faces, 0, na - 1, 0, nb - 1)
-    smap = np.zeros(na * nb, dtype=np.float32)  # depth_lin of the surface closest to the light (0: none)
-    np.maximum.at(smap, py * na + px, (1.0 / z).astype(np.float32))
-    ap = pw[0] * np.float32(lx[0]) + pw[1] * np.float32(lx[1]) + pw[2] * np.float32(lx[2])
-    bp = pw[0] * np.float32(ly[0]) + pw[1] * np.float32(ly[1]) + pw[2] * np.float32(ly[2])
-    dp = pw[0] * np.float32(lz[0]) + pw[1] * np.float32(lz[1]) + pw[2] * np.float32(lz[2])
-    fa = (ap - np.float32(a0)) / np.float32(texel_mm)  # texel i has its centre at fa = i
-    fb = (bp - np.float32(b0)) / np.float32(texel_mm)
-    ia, ib = np.floor(fa).astype(np.int64), np.floor(fb).astype(np.int64)
-    wa, wb = fa - ia, fb - ib
-    mine = np.float32(dmax + 10.0) - dp + np.float32(bias_mm)  # the pixel's own depth_lin, biased
-    lit = np.zeros(len(ap), dtype=np.float32)
-    for da, db, w in (
-        (0, 0, (1 - wa) * (1 - wb)),
-        (1, 0, wa * (1 - wb)),
-        (0, 1, (1 - wa) * wb),
-        (1, 1, wa * wb),
-    ):
-        ja, jb = ia + da, ib + db
-        inside = (ja >= 0) & (ja < na) & (jb >= 0) & (jb < nb)
-        occ = np.zeros(len(ap), dtype=np.float32)
-        occ[inside] = smap[(jb * na + ja)[inside]]
-        lit += w * ((occ <= mine) | (occ == 0))  # no surface closer to the light than the point (+ bias)
-    return np.where(valid, lit, 1.0).astype(np.float32)
+    smap2 = np.zeros((nb + 2, na + 2), dtype=np.float32)  # zero border: outside the map = lit
+    flat = smap2.ravel()
+    np.maximum.at(flat, (py + 1) * (na + 2) + (px + 1), (1.0 / z).astype(np.float32))
+    # pixels whose 2x2 footprint holds no caster at all are lit: test only the others
+    occupied = smap2 > 0
+    near = occupied.copy()
+    near[1:, :] |= occupied[:-1, :]
+    near[:, 1:] |= near[:, :-1].copy()
+    ix = np.flatnonzero(valid)
+    f32 = np.float32
+    px_w, py_w, pz_w = pw[0][ix], pw[1][ix], pw[2][ix]
+    fa = (px_w * f32(lx[0]) + py_w * f32(lx[1]) + pz_w * f32(lx[2]) - f32(a0)) / f32(texel_mm) + 1
+    fb = (px_w * f32(ly[0]) + py_w * f32(ly[1]) + pz_w * f32(ly[2]) - f32(b0)) / f32(texel_mm) + 1
+    ia = np.clip(np.floor(fa), 0, na).astype(np.int32)
+    ib = np.clip(np.floor(fb), 0, nb).astype(np.int32)
+    cand = near[np.minimum(ib + 1, nb + 1), np.minimum(ia + 1, na + 1)]
+    lit_all = np.ones(len(valid), dtype=np.float32)
+    c = np.flatnonzero(cand)
+    if len(c):
+        fa, fb, ia, ib = fa[c], fb[c], ia[c], ib[c]
+        wa, wb = fa - ia, fb - ib
+        wa = np.clip(wa, 0, 1)
+        wb = np.clip(wb, 0, 1)
+        dp = px_w[c] * f32(lz[0]) + py_w[c] * f32(lz[1]) + pz_w[c] * f32(lz[2])
+        mine = f32(dmax + 10.0 + bias_mm) - dp  # the pixel's own depth_lin, biased towards the light
+        base = ib * (na + 2) + ia
+        lit = np.zeros(len(c), dtype=np.float32)
+        for off, w in (
+            (0, (1 - wa) * (1 - wb)),
+            (1, wa * (1 - wb)),
+            (na + 2, (1 - wa) * wb),
+            (na + 3, wa * wb),
+        ):
+            occ = flat[base + off]
+            lit += w * ((occ <= mine) | (occ == 0))  # no surface closer to the light than the point
+        lit_all[ix[c]] = lit
+    return lit_all
 
 
 # ----------------------------------------------------------------------------------------------
@@ -508,8 +542,7 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
     fl = tri_leaf[trl]
     lm = fl >= 0
     PW, PH = W + 2 * padx, H + 2 * pady
-    key = fl[lm] * (PW * PH) + (py[lm] + pady) * PW + (px[lm] + padx)
-    unocc = np.bincount(np.unique(key) // (PW * PH), minlength=n_leaves)
+    unocc = _unique_pixels_per_leaf(fl[lm], (py[lm] + pady) * PW + (px[lm] + padx), n_leaves, PW * PH)
     outside = np.bincount(fl[lm & ~inimg], minlength=n_leaves) > 0
 
     # --- per-pixel rays (camera: r = (rx, ry, 1); world direction dw = R r)
@@ -582,11 +615,10 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
     pwx, pwy, pwz = (t32[k] + z * dw[k] for k in range(3))
 
     # --- colour
-    alb = np.zeros((P, 3), dtype=f32)
+    table = np.zeros((max(_BASE_COLOUR) + 1, 3), dtype=f32)
     for mcode, colr in _BASE_COLOUR.items():
-        m = mat == mcode
-        if m.any():
-            alb[m] = colr
+        table[mcode] = colr
+    alb = table[mat]
     li_idx = np.nonzero(leafpix >= 0)[0]
     if len(li_idx):
         tl = sid[li_idx]
