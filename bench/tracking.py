@@ -127,7 +127,7 @@ def _get(obj: Any, key: str, default: Any = None) -> Any:
 
 def _noisy_detections(
     leaves: Sequence[Any], rng: np.random.Generator, *, pos_sigma: float, angle_sigma_deg: float,
-    size_sigma: float, miss_rate: float, min_visible: float,
+    size_sigma: float, miss_rate: float, min_visible: float, use_axis: bool = False,
 ) -> ScanObs:  # fmt: skip
     dets: list[LeafDetection] = []
     truth: list[Hashable] = []
@@ -149,49 +149,93 @@ def _noisy_detections(
         shrink = vis if flags else 1.0  # cut-off / hidden leaves measure smaller
         L = float(_get(lf, "length_mm")) * shrink * (1 + rng.normal(0, size_sigma))
         W = float(_get(lf, "width_mm")) * min(1.0, shrink + 0.2) * (1 + rng.normal(0, size_sigma))
-        dets.append(LeafDetection(len(dets), tuple(c.tolist()), tuple(n.tolist()), L, W, True, tuple(flags)))  # type: ignore[arg-type]
+        axis: tuple[float, ...] = (math.nan, math.nan, math.nan)
+        if use_axis and _get(lf, "tip_mm") is not None:
+            ax = np.asarray(_get(lf, "tip_mm"), dtype=float) - np.asarray(_get(lf, "base_mm"), dtype=float)
+            ax = ax / np.linalg.norm(ax) + rng.normal(0, math.radians(angle_sigma_deg), 3)
+            axis = tuple((ax / np.linalg.norm(ax)).tolist())
+        dets.append(
+            LeafDetection(len(dets), tuple(c.tolist()), tuple(n.tolist()), L, W, True, tuple(flags), axis)  # type: ignore[arg-type]
+        )
         truth.append(_get(lf, "leaf_id"))
     return dets, truth
 
 
-def _sim_scans_by_plant(n_plants: int, n_weeks: int, seed: int) -> dict[Any, list[Any]]:
-    from service.synthetic import SimConfig, simulate_season  # noqa: PLC0415
+def _sim_config(full_res: bool) -> Any:
+    from service.synthetic import SimConfig  # noqa: PLC0415
+
+    cfg = SimConfig()
+    return cfg if full_res else cfg.at_resolution(960, 600)
+
+
+def _sim_scans_by_plant(
+    n_plants: int, n_weeks: int, seed: int, full_res: bool = False
+) -> dict[Any, list[Any]]:
+    from service.synthetic import simulate_season  # noqa: PLC0415
 
     out: dict[Any, list[Any]] = {}
-    for scan in simulate_season(SimConfig(), n_plants=n_plants, n_weeks=n_weeks, seed=seed):
-        pid = _get(scan.truth, "plant_id")
-        out.setdefault(pid, []).append(scan)
+    for scan in simulate_season(n_plants, n_weeks, seed=seed, config=_sim_config(full_res)):
+        out.setdefault(scan.plant_id, []).append(scan)
     for v in out.values():
-        v.sort(key=lambda s: _get(s.truth, "week", 0))
+        v.sort(key=lambda s: s.week)
+    return out
+
+
+def pose_error(scan: Any, full_res: bool = False) -> np.ndarray:
+    """(4, 4) world -> "reported world" motion of a robot that trusts its NOMINAL pose while the camera
+    really is at the jittered one: p_reported = P_nominal @ inv(P_actual) @ p_world. (The simulator's
+    clouds are in the exact world frame, i.e. with the jitter already compensated.)"""
+    from service.synthetic.camera import nominal_pose  # noqa: PLC0415
+
+    return nominal_pose(_sim_config(full_res)) @ np.linalg.inv(np.asarray(scan.camera.pose, dtype=float))
+
+
+def _moved_leaves(scan: Any, E: np.ndarray) -> list[dict[str, Any]]:
+    out = []
+    for lf in scan.truth["leaves"]:
+        d = dict(lf)
+        d["centroid_mm"] = (E[:3, :3] @ np.asarray(lf["centroid_mm"], dtype=float) + E[:3, 3]).tolist()
+        d["normal"] = (E[:3, :3] @ np.asarray(lf["normal"], dtype=float)).tolist()
+        for key in ("base_mm", "tip_mm"):
+            if key in lf:
+                d[key] = (E[:3, :3] @ np.asarray(lf[key], dtype=float) + E[:3, 3]).tolist()
+        out.append(d)
     return out
 
 
 def run_sim(n_plants: int, n_weeks: int, seed: int, args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     try:
-        by_plant = _sim_scans_by_plant(n_plants, n_weeks, seed)
+        by_plant = _sim_scans_by_plant(n_plants, n_weeks, seed, args.full_res)
     except ImportError as e:
         print(f"[sim] simulator not available ({e}); skipped")
         return
     t_sim = time.perf_counter() - t0
-    rng = np.random.default_rng(seed)
-    seasons: list[list[ScanObs]] = []
-    for scans in by_plant.values():
-        seasons.append(
-            [
-                _noisy_detections(
-                    _get(s.truth, "leaves"),
-                    rng,
-                    pos_sigma=args.pos_sigma,
-                    angle_sigma_deg=args.angle_sigma,
-                    size_sigma=args.size_sigma,
-                    miss_rate=args.miss_rate,
-                    min_visible=args.min_visible,
-                )  # fmt: skip
-                for s in scans
-            ]
+    for mode in ("robot trusts nominal pose (jitter uncorrected)", "exact world frame"):
+        rng = np.random.default_rng(seed)
+        seasons: list[list[ScanObs]] = []
+        for scans in by_plant.values():
+            season = []
+            for s in scans:
+                E = pose_error(s, args.full_res) if mode.startswith("robot") else np.eye(4)
+                season.append(
+                    _noisy_detections(
+                        _moved_leaves(s, E),
+                        rng,
+                        pos_sigma=args.pos_sigma,
+                        angle_sigma_deg=args.angle_sigma,
+                        size_sigma=args.size_sigma,
+                        miss_rate=args.miss_rate,
+                        min_visible=args.min_visible,
+                    )  # fmt: skip
+                )
+            seasons.append(season)
+        n_scans = sum(len(x) for x in seasons)
+        _report(
+            f"sim truth+noise, {mode}",
+            seasons,
+            extra=f"{len(seasons)} plants {n_scans} scans, sim {t_sim:.0f} s",
         )
-    _report("sim truth + noise", seasons, extra=f"simulation {t_sim:.1f} s")
 
 
 def _report(name: str, seasons: list[list[ScanObs]], extra: str = "") -> None:
@@ -235,14 +279,14 @@ def run_toy(n_plants: int, n_weeks: int, seed: int, jitter_mm: float, jitter_deg
 # measured leaves (real measurement pipeline on simulated scans)
 
 
-def run_measured(n_plants: int, n_weeks: int, seed: int) -> None:
+def run_measured(n_plants: int, n_weeks: int, seed: int, full_res: bool = False) -> None:
     try:
         from service.adapters.fitters import measure  # noqa: PLC0415
     except ImportError as e:
         print(f"[measured] service.adapters.fitters.measure not available ({e}); skipped")
         return
     try:
-        by_plant = _sim_scans_by_plant(n_plants, n_weeks, seed)
+        by_plant = _sim_scans_by_plant(n_plants, n_weeks, seed, full_res)
     except ImportError as e:
         print(f"[measured] simulator not available ({e}); skipped")
         return
@@ -251,10 +295,13 @@ def run_measured(n_plants: int, n_weeks: int, seed: int) -> None:
     for scans in by_plant.values():
         season: list[ScanObs] = []
         for s in scans:
-            labels = _get(s, "labels")
-            cloud = _get(s, "cloud")
-            m = measure(cloud, labels, method="leafgrow")
-            by_label = {int(_get(lf, "label")): _get(lf, "leaf_id") for lf in _get(s.truth, "leaves")}
+            from service.core.types import ScanCloud  # noqa: PLC0415
+
+            E = pose_error(s, full_res)
+            xyz = np.asarray(s.cloud.xyz, dtype=np.float64) @ E[:3, :3].T + E[:3, 3]
+            cloud = ScanCloud(xyz=xyz.astype(np.float32), rgb=s.cloud.rgb, camera=s.cloud.camera)
+            m = measure(cloud, s.labels, method="leafgrow")
+            by_label = {int(lf["label"]): lf["leaf_id"] for lf in s.truth["leaves"]}
             dets: list[LeafDetection] = []
             truth: list[Hashable] = []
             for i, leaf in enumerate(m.leaves):
@@ -338,6 +385,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--angle-sigma", type=float, default=5.0, help="normal noise, degrees")
     ap.add_argument("--size-sigma", type=float, default=0.04, help="relative length/width noise")
     ap.add_argument("--miss-rate", type=float, default=0.03, help="random missed detections")
+    ap.add_argument("--full-res", action="store_true", help="render at 1920x1200 (default 960x600)")
     ap.add_argument("--min-visible", type=float, default=0.3, help="leaves less visible are not detected")
     args = ap.parse_args(argv)
     root = Path(
@@ -351,7 +399,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.source in ("all", "sim"):
         run_sim(args.plants, args.weeks, args.seed, args)
     if args.source in ("all", "measured"):
-        run_measured(args.plants, args.weeks, args.seed)
+        run_measured(args.plants, args.weeks, args.seed, args.full_res)
     if args.source in ("all", "real"):
         run_real(root)
     return 0

@@ -43,7 +43,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -55,6 +55,7 @@ Vec3 = tuple[float, float, float]
 TrackStatus = Literal["active", "inactive"]
 
 _BIG = 1e9
+_NAN3: tuple[float, float, float] = (math.nan, math.nan, math.nan)
 # Flags under which a detection's size is not trusted (cut off at the border or partly hidden).
 _UNRELIABLE_SIZE_FLAGS = frozenset({"border", "occluded", "too_few_points", "fit_failed"})
 
@@ -80,11 +81,13 @@ class TrackState:
     width_mm: float
     last_seen_scan: int
     status: TrackStatus = "active"
+    axis: Vec3 = _NAN3  # leaf's long (base-tip) direction, unit, sign-less; NaN when unknown
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["centroid_mm"] = list(self.centroid_mm)
         d["normal"] = list(self.normal)
+        d["axis"] = [x if math.isfinite(x) else None for x in self.axis]
         return d
 
     @classmethod
@@ -100,6 +103,7 @@ class TrackState:
             width_mm=float(d["width_mm"]) if d.get("width_mm") is not None else math.nan,
             last_seen_scan=int(d["last_seen_scan"]),
             status="active" if status == "active" else "inactive",
+            axis=_vec3([math.nan if x is None else x for x in d.get("axis") or _NAN3]),
         )
 
 
@@ -109,7 +113,10 @@ class LeafDetection:
 
     centroid_mm : (3,) mm in the new scan's cloud frame; normal : (3,) unit vector;
     valid : the leaf was measured (size usable); flags : the measurement's quality flags
-    (``border``/``occluded`` make the size unreliable for matching and for the track state).
+    (``border``/``occluded`` make the size unreliable for matching and for the track state);
+    axis : optional (3,) unit vector along the leaf's length (base->tip or the in-plane major axis,
+    sign ignored). LeafMeasurement has no such field yet; when given it separates neighbouring
+    leaflets (e.g. the left/right pair of a compound leaf) far better than the normal does.
     """
 
     index: int
@@ -119,6 +126,7 @@ class LeafDetection:
     width_mm: float
     valid: bool = True
     flags: tuple[str, ...] = ()
+    axis: Vec3 = _NAN3  # optional: leaf's long direction (unit, sign-less), a strong identity cue
 
     @classmethod
     def from_measurement(cls, index: int, m: LeafMeasurement) -> LeafDetection:
@@ -145,20 +153,52 @@ class LeafDetection:
 class TrackingParams:
     """Tracker settings (all distances in mm, angles in degrees)."""
 
-    # assignment
-    sigma_pos_mm: float = 10.0  # position residual scale after pose correction (growth + noise)
-    gate_mm: float = 40.0  # max centroid distance to an active track
-    reactivate_gate_mm: float = 60.0  # max centroid distance to an inactive track
-    sigma_angle_deg: float = 25.0  # normal angle residual scale
+    # assignment: position residual (after pose correction and growth motion) in the plant's
+    # cylindrical directions around its vertical axis: radial (outward), tangential, vertical
+    sigma_radial_mm: float = 5.0
+    sigma_tangential_mm: float = 7.0
+    sigma_vertical_mm: float = 12.0  # stem elongation lifts whole upper parts between scans
+    gate_sigmas: float = 4.0  # Mahalanobis gate for active tracks
+    reactivate_gate_sigmas: float = 5.0  # ... and for inactive ones
+    max_residual_mm: float = 80.0  # absolute cap on the position residual (per sqrt(scan gap))
+    sigma_angle_deg: float = 18.0  # normal angle residual scale
     gate_angle_deg: float = 75.0  # max normal angle (sign-insensitive); only between finite normals
-    sigma_log_size: float = 0.35  # scale of log(size_new / size_old) around the expected growth
-    expected_log_growth: float = 0.1  # leaves grow: expected log size change per scan
+    sigma_axis_deg: float = 15.0  # leaf long-axis angle residual scale (when both sides know it)
+    gate_axis_deg: float = 60.0
+    # size prior: expected log(length_new / length_old) per scan falls with the leaf's length L,
+    # growth_max_log / (1 + exp((L - growth_mid_mm) / growth_width_mm)): young leaves grow fast, mature
+    # ones not at all (defaults fitted to the simulator's tomato leaflets, weekly scans)
+    growth_max_log: float = 1.45
+    growth_mid_mm: float = 21.0
+    growth_width_mm: float = 6.0
+    sigma_log_size: float = 0.25  # log-size residual scale of a mature leaf (noise, species spread)
+    sigma_log_size_young: float = 0.25  # ... added for a young, fast-growing one
     min_size_ratio: float = 0.45  # gate: size_new >= ratio * size_old (skipped for unreliable sizes)
     max_size_ratio: float = 4.0  # gate: size_new <= ratio * size_old
     new_track_cost: float = 20.0  # cost of explaining a detection by a new track (~4.5 sigma)
     reactivation_penalty: float = 2.0  # extra cost for matching an inactive track
     inactive_after_scans: int = 2  # unseen for this many scans -> "inactive"
     max_gap_scans: int = 4  # position/size uncertainty grows with sqrt(scans since seen), up to this
+    # growth motion model: a leaf whose length grew by dL mm is expected dL * radial_per_mm further out
+    # from the plant axis and dL * up_per_mm higher, with growth_sigma_* extra sigma per mm of growth
+    growth_motion: bool = True
+    radial_per_mm: float = 1.5
+    up_per_mm: float = 0.35
+    growth_sigma_radial: float = 0.5  # extra sigma per mm of growth
+    growth_sigma_tangential: float = 0.4
+    growth_sigma_vertical: float = 0.45
+    growth_norm_weight: float = 1.0  # weight of the Gaussian normalisation term of wide (growth) sigmas
+    # group motion: a second pass moves groups of unmatched tracks (leaflets of one compound leaf that
+    # drooped, wilted or grew together) by their own robust rigid motion onto unmatched detections
+    group_motion: bool = False  # off by default: helps wilting, slightly hurts elsewhere (bench)
+    group_inlier_mm: float = 12.0
+    group_min_inliers: int = 3
+    group_max_rotation_deg: float = 45.0
+    max_group_shift_mm: float = 120.0
+    max_groups: int = 3
+    group_weak_cost: float = 9.0  # first-pass matches costlier than this may join a group
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0)  # world "up" of the scan frame
+    plant_axis_xy: tuple[float, float] | None = None  # stem position (frame x, y); None: estimated
     # rigid pose correction
     estimate_transform: bool = True
     max_shift_mm: float = 60.0  # largest plausible centroid displacement between scans (pose + growth)
@@ -387,6 +427,40 @@ def _unit_rows(a: np.ndarray) -> np.ndarray:
         return a / nrm
 
 
+def expected_log_growth(
+    length_mm: np.ndarray, gap: np.ndarray, *, params: TrackingParams | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Size prior: (expected log length ratio, its sigma), each (N,), after ``gap`` (N,) scans for
+    leaves of ``length_mm`` (N,) (NaN length: no growth expected, young-leaf sigma)."""
+    p = params or TrackingParams()
+    L = np.asarray(length_mm, dtype=float).copy()
+    g = np.asarray(gap, dtype=float)
+    unknown = ~np.isfinite(L)
+    L[unknown] = p.growth_mid_mm
+    total = np.zeros_like(L)
+    frac_max = np.zeros_like(L)
+    for k in range(int(np.max(g, initial=1))):
+        step = p.growth_max_log / (1.0 + np.exp(np.clip((L - p.growth_mid_mm) / p.growth_width_mm, -50, 50)))
+        step = np.where(k < g, step, 0.0)
+        frac_max = np.maximum(frac_max, step / p.growth_max_log)
+        total += step
+        L = L * np.exp(step)
+    sd = (p.sigma_log_size + p.sigma_log_size_young * np.minimum(1.0, 3.0 * frac_max)) * np.sqrt(g)
+    return total, sd
+
+
+def plant_axis_point(points: np.ndarray, *, params: TrackingParams | None = None) -> np.ndarray:
+    """A point (3,) on the plant's vertical axis: ``params.plant_axis_xy`` when given (z = 0), else
+    the coordinate-wise median of the leaf centroids ``points`` (N, 3) mm (leaves spiral around the
+    stem, so their median is near it)."""
+    p = params or TrackingParams()
+    if p.plant_axis_xy is not None:
+        return np.array([p.plant_axis_xy[0], p.plant_axis_xy[1], 0.0])
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    return np.median(pts, axis=0) if len(pts) else np.zeros(3)
+
+
 def cost_matrix(
     tracks: Sequence[TrackState],
     detections: Sequence[LeafDetection],
@@ -394,9 +468,14 @@ def cost_matrix(
     scan_index: int,
     transform: np.ndarray | None = None,
     params: TrackingParams | None = None,
+    offsets: np.ndarray | None = None,
 ) -> np.ndarray:
     """(M detections, N tracks) chi-square-like matching costs after moving the tracks by ``transform``;
-    ``inf`` where a gate fails."""
+    ``inf`` where a gate fails.
+
+    offsets : (N, 3) mm, a predicted displacement per track (NaN rows: none), from the local group
+    motion of :func:`track_scan`'s second pass; where given it replaces the growth-motion displacement
+    (growth then only widens the position sigmas) and the track is not charged the inactive penalty."""
     p = params or TrackingParams()
     T = np.eye(4) if transform is None else np.asarray(transform, dtype=float)
     m, n = len(detections), len(tracks)
@@ -406,36 +485,167 @@ def cost_matrix(
     tn = _unit_rows(np.array([t.normal for t in tracks], dtype=float) @ T[:3, :3].T)
     dc = np.array([d.centroid_mm for d in detections], dtype=float)
     dn = _unit_rows(np.array([d.normal for d in detections], dtype=float))
-    dist = np.linalg.norm(dc[:, None, :] - tc[None, :, :], axis=2)  # (m, n)
     inactive = np.array([t.status == "inactive" for t in tracks])
     # scans since last seen: position and size uncertainty grow with the gap (random-walk growth)
     gap = np.array([max(1, scan_index - t.last_seen_scan) for t in tracks], dtype=float)[None, :]
     gap = np.minimum(gap, p.max_gap_scans)
-    gate = np.where(inactive, p.reactivate_gate_mm, p.gate_mm)[None, :]
-    cost = (dist / (p.sigma_pos_mm * np.sqrt(gap))) ** 2
-    cost = cost + np.where(inactive, p.reactivation_penalty, 0.0)[None, :]
-    ok = dist <= gate
+    sq = np.sqrt(gap)  # (1, n)
+    tl = np.array([t.length_mm for t in tracks], dtype=float)[None, :]
+    dl_len = np.array([d.length_mm for d in detections], dtype=float)
+    # mm of length growth; for a cut-off/hidden detection its (too small) length is a lower bound
+    grow = np.nan_to_num(np.maximum(dl_len[:, None] - tl, 0.0))  # (m, n)
+    up = np.asarray(p.up, dtype=float)
+    up = up / np.linalg.norm(up)
+    axis = plant_axis_point(dc, params=p)
+    rad = tc - axis[None, :]
+    rad = rad - (rad @ up)[:, None] * up[None, :]
+    rn = np.linalg.norm(rad, axis=1, keepdims=True)
+    any_h = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u = np.where(rn > 1e-6, rad / np.maximum(rn, 1e-6), any_h / np.linalg.norm(any_h))  # (n, 3) outward
+    tang = np.cross(up[None, :], u)  # (n, 3)
+    pred = np.broadcast_to(tc[None, :, :], (m, n, 3)).copy()
+    has_off = np.zeros(n, dtype=bool)
+    if offsets is not None:
+        off = np.asarray(offsets, dtype=float).reshape(n, 3)
+        has_off = np.isfinite(off).all(axis=1)
+        pred = pred + np.where(has_off[:, None], off, 0.0)[None, :, :]
+    if p.growth_motion:
+        # growing leaflets move outward from the stem (and up) roughly in proportion to their growth
+        gm = grow[:, :, None] * (p.radial_per_mm * u[None, :, :] + p.up_per_mm * up[None, None, :])
+        pred = pred + np.where(has_off[None, :, None], 0.0, gm)
+    if not p.growth_motion:
+        grow = np.zeros_like(grow)
+    res = dc[:, None, :] - pred  # (m, n, 3)
+    r_rad = np.einsum("mnk,nk->mn", res, u)
+    r_tan = np.einsum("mnk,nk->mn", res, tang)
+    r_up = res @ up
+    s_rad = np.sqrt(p.sigma_radial_mm**2 + (p.growth_sigma_radial * grow) ** 2) * sq
+    s_tan = np.sqrt(p.sigma_tangential_mm**2 + (p.growth_sigma_tangential * grow) ** 2) * sq
+    s_up = np.sqrt(p.sigma_vertical_mm**2 + (p.growth_sigma_vertical * grow) ** 2) * sq
+    maha2 = (r_rad / s_rad) ** 2 + (r_tan / s_tan) ** 2 + (r_up / s_up) ** 2
+    # normalisation: explaining a pair by a lot of growth (wide sigmas) is less likely
+    lognorm = (
+        2.0
+        * p.growth_norm_weight
+        * np.log(
+            (s_rad * s_tan * s_up) / (p.sigma_radial_mm * p.sigma_tangential_mm * p.sigma_vertical_mm * sq**3)
+        )
+    )
+    gate = np.where(inactive, p.reactivate_gate_sigmas, p.gate_sigmas)[None, :]
+    cost = maha2 + lognorm + np.where(inactive & ~has_off, p.reactivation_penalty, 0.0)[None, :]
+    ok = (maha2 <= gate**2) & (np.linalg.norm(res, axis=2) <= p.max_residual_mm * sq)
     # normals (sign-insensitive)
     cosang = np.abs(dn @ tn.T)
     ang = np.degrees(np.arccos(np.clip(cosang, 0.0, 1.0)))
     ang_ok = np.isfinite(ang)
     cost = cost + np.where(ang_ok, (np.nan_to_num(ang) / p.sigma_angle_deg) ** 2, 0.0)
     ok &= ~ang_ok | (ang <= p.gate_angle_deg)
-    # sizes
+    ta = _unit_rows(np.array([t.axis for t in tracks], dtype=float) @ T[:3, :3].T)
+    da = _unit_rows(np.array([d.axis for d in detections], dtype=float))
+    with np.errstate(invalid="ignore"):
+        aang = np.degrees(np.arccos(np.clip(np.abs(da @ ta.T), 0.0, 1.0)))
+    aok = np.isfinite(aang)
+    cost = cost + np.where(aok, (np.nan_to_num(aang) / p.sigma_axis_deg) ** 2, 0.0)
+    ok &= ~aok | (aang <= p.gate_axis_deg)
+    # sizes: log growth against the size prior of the track's length
     ts = np.array([_size(t.length_mm, t.width_mm) for t in tracks])[None, :]
     ds = np.array([_size(d.length_mm, d.width_mm) for d in detections])[:, None]
     reliable = np.array([d.size_reliable for d in detections])[:, None]
+    exp_lr, sd_lr = expected_log_growth(tl[0], gap[0], params=p)
     with np.errstate(invalid="ignore", divide="ignore"):
         lr = np.log(ds / ts)
     lr_ok = np.isfinite(lr)
-    dev = np.nan_to_num(lr) - p.expected_log_growth * gap
+    dev = np.nan_to_num(lr) - exp_lr[None, :]
     # an unreliable (cut-off / hidden) size may look smaller but not larger
     dev = np.where(reliable, dev, np.maximum(dev, 0.0))
-    cost = cost + np.where(lr_ok, (dev / (p.sigma_log_size * np.sqrt(gap))) ** 2, 0.0)
+    cost = cost + np.where(lr_ok, (dev / sd_lr[None, :]) ** 2, 0.0)
     lo, hi = math.log(p.min_size_ratio), math.log(p.max_size_ratio) + math.log(2.0) * (gap - 1)
     ok &= ~lr_ok | (((lr >= lo) | ~reliable) & (lr <= hi))
     cost = np.where(ok, cost, np.inf)
     return cost
+
+
+def _solve(C: np.ndarray, new_track_cost: float) -> tuple[np.ndarray, np.ndarray]:
+    """Hungarian assignment of rows (detections) to columns (tracks) or to a private "new" column."""
+    m = C.shape[0]
+    big = np.where(np.isfinite(C), C, _BIG)
+    dummy = np.full((m, m), _BIG)
+    np.fill_diagonal(dummy, new_track_cost)
+    r, c = linear_sum_assignment(np.hstack([big, dummy]))
+    return r, c
+
+
+def _local_offsets(
+    tracks: Sequence[TrackState],
+    dets: Sequence[LeafDetection],
+    C: np.ndarray,
+    r: np.ndarray,
+    c: np.ndarray,
+    T: np.ndarray,
+    p: TrackingParams,
+) -> np.ndarray | None:
+    """(N, 3) displacement per unmatched track (NaN: none) from group motion, or None.
+
+    Leaflets of one compound leaf move together (wilting, drooping and recovering, a growing rachis):
+    the recently seen tracks left unmatched (or matched poorly) by the first pass are registered onto
+    the remaining detections with the same robust rigid estimator as the whole plant, but allowing large rotations
+    (``group_max_rotation_deg``; a drooping leaf turns about its base); a motion supported by at least
+    ``group_min_inliers`` size-compatible tracks gives those tracks their displacement; repeated for
+    up to ``max_groups`` groups.
+    """
+    n = C.shape[1]
+    pairs = [
+        (int(i), int(j))
+        for i, j in zip(r.tolist(), c.tolist(), strict=True)
+        if j < n and np.isfinite(C[i, j])
+    ]
+    # weakly matched pairs (cost above group_weak_cost) are open to re-explanation as well
+    strong = [(i, j) for i, j in pairs if C[i, j] <= p.group_weak_cost]
+    matched_t = {j for _, j in strong}
+    matched_d = {i for i, _ in strong}
+    pool_t = [j for j in range(n) if j not in matched_t and tracks[j].status == "active"]
+    pool_d = [i for i in range(len(dets)) if i not in matched_d]
+    tc_all = _apply(T, np.array([t.centroid_mm for t in tracks], dtype=float))
+    dc_all = np.array([d.centroid_mm for d in dets], dtype=float)
+    gp = replace(
+        p,
+        max_rotation_deg=p.group_max_rotation_deg,
+        inlier_mm=p.group_inlier_mm,
+        max_shift_mm=p.max_group_shift_mm,
+        refine_iterations=3,
+    )
+    out = np.full((n, 3), np.nan)
+    found = False
+    for _ in range(p.max_groups):
+        if len(pool_t) < p.group_min_inliers or len(pool_d) < p.group_min_inliers:
+            break
+        ut = np.array(pool_t)
+        ud = np.array(pool_d)
+        tl = np.array([tracks[j].length_mm for j in pool_t], dtype=float)
+        dl = np.array([dets[i].length_mm if dets[i].size_reliable else math.nan for i in pool_d], dtype=float)
+        e_lr, sd_lr = expected_log_growth(tl, np.ones(len(ut)), params=p)
+        # sizes as "expected size next scan" so that the estimator's ratio gate is centred on growth
+        Tg, _ = estimate_rigid_transform(
+            tc_all[ut], dc_all[ud], src_size=tl * np.exp(e_lr), dst_size=dl, params=gp
+        )
+        moved = _apply(Tg, tc_all[ut])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            z = (np.log(dl[None, :] / tl[:, None]) - e_lr[:, None]) / sd_lr[:, None]
+        compat = ~np.isfinite(z) | (np.abs(z) <= 3.0)
+        d = np.linalg.norm(moved[:, None, :] - dc_all[ud][None, :, :], axis=2)
+        d = np.where(compat, d, np.inf)
+        rr, cc = linear_sum_assignment(np.where(np.isfinite(d), d, _BIG))
+        inl = [(a, b) for a, b in zip(rr.tolist(), cc.tolist(), strict=True) if d[a, b] <= p.group_inlier_mm]
+        if len(inl) < p.group_min_inliers or np.abs(Tg - np.eye(4)).max() < 1e-9:
+            break
+        for a, b in inl:
+            out[ut[a]] = moved[a] - tc_all[ut[a]]
+        found = True
+        gone_t = {int(ut[a]) for a, _ in inl}
+        gone_d = {int(ud[b]) for _, b in inl}
+        pool_t = [j for j in pool_t if j not in gone_t]
+        pool_d = [i for i in pool_d if i not in gone_d]
+    return out if found else None
 
 
 def track_scan(
@@ -467,11 +677,12 @@ def track_scan(
     assignments: list[Assignment] = []
     matched_tracks: set[int] = set()
     if m:
-        # columns: tracks, then one private "new track" column per detection
-        big = np.where(np.isfinite(C), C, _BIG)
-        dummy = np.full((m, m), _BIG)
-        np.fill_diagonal(dummy, p.new_track_cost)
-        r, c = linear_sum_assignment(np.hstack([big, dummy]))
+        r, c = _solve(C, p.new_track_cost)
+        if p.group_motion and n >= 2:
+            off = _local_offsets(tracks, locatable, C, r, c, T, p)
+            if off is not None:
+                C = cost_matrix(tracks, locatable, scan_index=scan_index, transform=T, params=p, offsets=off)
+                r, c = _solve(C, p.new_track_cost)
         L = np.where(np.isfinite(C), np.exp(-0.5 * np.minimum(C, 700.0)), 0.0)
         L_new = math.exp(-0.5 * p.new_track_cost)
         row_sum = L.sum(axis=1)
@@ -531,6 +742,9 @@ def updated_tracks(
                     width_mm=d.width_mm if reliable and math.isfinite(d.width_mm) else t.width_mm,
                     last_seen_scan=k,
                     status="active",
+                    axis=d.axis
+                    if np.isfinite(d.axis).all()
+                    else _vec3(T[:3, :3] @ np.array(t.axis, dtype=float)),
                 )
             )
         else:
@@ -544,6 +758,7 @@ def updated_tracks(
                     width_mm=t.width_mm,
                     last_seen_scan=t.last_seen_scan,
                     status="inactive" if inactive else "active",
+                    axis=_vec3(T[:3, :3] @ np.array(t.axis, dtype=float)),
                 )
             )
     for a in result.assignments:
@@ -558,6 +773,7 @@ def updated_tracks(
                     width_mm=d.width_mm,
                     last_seen_scan=k,
                     status="active",
+                    axis=d.axis,
                 )
             )
     return out

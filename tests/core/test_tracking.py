@@ -5,7 +5,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -324,7 +324,7 @@ def test_round_trips_and_from_measurement() -> None:
     back = TrackState.from_dict(t.to_dict())
     assert back.track_id == "t1" and back.centroid_mm == (1.0, 2.0, 3.0) and math.isnan(back.width_mm)
     assert back.status == "inactive" and back.last_seen_scan == 4
-    p = TrackingParams(gate_mm=33.0)
+    p = TrackingParams(gate_sigmas=3.5)
     assert TrackingParams.from_dict(p.to_dict()) == p
     m = LeafMeasurement(
         label=7, length_mm=40.0, width_mm=20.0, surface_length_mm=41.0, area_mm2=600.0,
@@ -339,3 +339,61 @@ def test_round_trips_and_from_measurement() -> None:
 def test_rotation_pivot_does_not_matter(pivot: tuple[float, float, float]) -> None:
     run = run_season(toy_season(21, jitter_mm=10, jitter_deg=2, pivot_mm=pivot, miss_rate=0.0))
     assert run.link_accuracy >= 0.97
+
+
+def _droop_scene() -> tuple[list[TrackState], list[LeafDetection], dict[int, str]]:
+    """Six steady leaves around the stem and one compound leaf (4 leaflets) that droops by 35 degrees
+    about its base at the stem between two scans (a wilting event)."""
+    rng = np.random.default_rng(3)
+    tracks: list[TrackState] = []
+    dets: list[LeafDetection] = []
+    truth: dict[int, str] = {}
+    for k in range(6):
+        az = math.radians(60 * k + 10)
+        c = np.array([90 * math.cos(az), 90 * math.sin(az), 60.0 + 35 * k])
+        tracks.append(TrackState(f"s{k}", tuple(c.tolist()), (0.0, 0.0, 1.0), 60.0, 35.0, 0))  # type: ignore[arg-type]
+        c2 = c + rng.normal(0, 1.5, 3)
+        dets.append(LeafDetection(len(dets), tuple(c2.tolist()), (0.0, 0.0, 1.0), 60.5, 35.0))  # type: ignore[arg-type]
+        truth[len(dets) - 1] = f"s{k}"
+    base = np.array([0.0, 0.0, 150.0])
+    R = _rot(np.array([0.0, 1.0, 0.0]), 35.0)  # drooping of a leaf pointing along +x
+    for k, off in enumerate([(60, -25, 25), (60, 25, 25), (110, -20, 35), (110, 20, 35)]):
+        c = base + np.array(off, dtype=float)
+        tracks.append(TrackState(f"w{k}", tuple(c.tolist()), (0.0, 0.0, 1.0), 50.0 + 5 * k, 30.0, 0))  # type: ignore[arg-type]
+        c2 = base + R @ (c - base) + rng.normal(0, 1.5, 3)
+        n2 = R @ np.array([0.0, 0.0, 1.0])
+        dets.append(LeafDetection(len(dets), tuple(c2.tolist()), tuple(n2.tolist()), 50.0 + 5 * k, 30.0))  # type: ignore[arg-type]
+        truth[len(dets) - 1] = f"w{k}"
+    return tracks, dets, truth
+
+
+def test_group_motion_follows_a_drooping_compound_leaf() -> None:
+    tracks, dets, truth = _droop_scene()
+    on = track_scan(tracks, dets, scan_index=1, params=TrackingParams(group_motion=True))
+    assert {a.detection_index: a.track_id for a in on.assignments} == truth
+    off = track_scan(tracks, dets, scan_index=1, params=TrackingParams(group_motion=False))
+    got = {a.detection_index: a.track_id for a in off.assignments}
+    assert sum(got[i] == truth[i] for i in truth) < len(truth)  # without it the drooped leaflets are lost
+    assert all(got[i] == truth[i] for i in range(6))
+
+
+def test_axis_cue_separates_mirrored_leaflets() -> None:
+    # a lateral pair: same size, 16 mm apart, pointing +-65 degrees off the rachis (x); both move
+    # ~12 mm sideways, so on position alone the pairing is ambiguous
+    a_l = (math.cos(math.radians(65)), -math.sin(math.radians(65)), 0.0)
+    a_r = (math.cos(math.radians(65)), math.sin(math.radians(65)), 0.0)
+    t = [
+        TrackState("left", (0.0, -8.0, 0.0), (0.0, 0.0, 1.0), 40.0, 20.0, 0, axis=a_l),
+        TrackState("right", (0.0, 8.0, 0.0), (0.0, 0.0, 1.0), 40.0, 20.0, 0, axis=a_r),
+    ]
+    d = [
+        LeafDetection(0, (0.0, 4.0, 0.0), (0.0, 0.0, 1.0), 40.0, 20.0, axis=a_l),
+        LeafDetection(1, (0.0, 20.0, 0.0), (0.0, 0.0, 1.0), 40.0, 20.0, axis=a_r),
+    ]
+    p = TrackingParams(estimate_transform=False, growth_motion=False)
+    res = track_scan(t, d, scan_index=1, params=p)
+    assert [a.track_id for a in res.assignments] == ["left", "right"]
+    assert min(a.confidence for a in res.assignments) > 0.9
+    d_no = [replace(x, axis=(math.nan, math.nan, math.nan)) for x in d]
+    res2 = track_scan(t, d_no, scan_index=1, params=p)
+    assert max(a.confidence for a in res2.assignments) < 0.5  # ambiguous without the axis
