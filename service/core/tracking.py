@@ -638,7 +638,7 @@ def _local_offsets(
         inl = [(a, b) for a, b in zip(rr.tolist(), cc.tolist(), strict=True) if d[a, b] <= p.group_inlier_mm]
         if len(inl) < p.group_min_inliers or np.abs(Tg - np.eye(4)).max() < 1e-9:
             break
-        for a, b in inl:
+        for a, _b in inl:
             out[ut[a]] = moved[a] - tc_all[ut[a]]
         found = True
         gone_t = {int(ut[a]) for a, _ in inl}
