@@ -30,7 +30,7 @@ def masks_to_boxes(masks: np.ndarray) -> np.ndarray:
     boxes = np.zeros((n, 4), dtype=np.float64)
     if n == 0:
         return boxes
-    inside: np.ndarray = np.asarray(masks > 0)
+    inside: np.ndarray = masks if masks.dtype == bool else np.asarray(masks > 0)
     rows: np.ndarray = np.asarray(inside.any(axis=2))  # (N, H)
     cols: np.ndarray = np.asarray(inside.any(axis=1))  # (N, W)
     nonempty = rows.any(axis=1)

@@ -25,9 +25,9 @@ from scipy import ndimage as ndi
 from skimage.morphology import h_maxima
 from skimage.segmentation import expand_labels, watershed
 
-from service.core.detection.base import LEAF_LABEL, Detections, masks_to_boxes
+from service.core.detection.base import LEAF_LABEL, Detections
 from service.core.detection.postprocess import postprocess
-from service.core.types import ScanCloud
+from service.core.types import CameraModel, ScanCloud
 
 CLASSICAL_VERSION = "1.0.0"
 
@@ -43,7 +43,7 @@ class ClassicalParams:
     sat_min: float = 0.15
     val_min: float = 0.12
     hole_area_px: int = 30  # holes smaller than this inside the vegetation mask are filled
-    stem_width_mm: float = 8.0  # structures thinner than this are stems/petioles (with a cloud)
+    stem_width_mm: float = 5.0  # structures thinner than this are stems/petioles (with a cloud)
     stem_width_px: float = 6.0  # the same without a cloud, in working pixels
     depth_jump_mm: float = 4.0  # neighbouring 3D points farther apart than max(this, ratio * pitch) ...
     depth_jump_ratio: float = 5.0  # ... are on different surfaces
@@ -52,9 +52,12 @@ class ClassicalParams:
     use_normals: bool = True
     split_ratio: float = 0.3  # a distance-transform maximum is a separate leaf if its dynamic >= ratio * peak
     split_min_px: float = 2.0  # ... and >= this many pixels
-    min_area_px: int = 150  # minimum instance area at the working resolution
-    max_elongation: float = 8.0  # major/minor axis ratio above which a region is a stem piece
-    min_width_factor: float = 1.5  # a leaf's widest inscribed disk is >= this x the stem width
+    min_area_px: int = 50  # minimum instance area at the working resolution
+    max_elongation: float = 5.0  # without a cloud: major/minor axis ratio above which a region is a stem
+    stem_max_width_mm: float = 12.0  # with a cloud: a region narrower than this in 3D ...
+    stem_min_elongation: float = 2.5  # ... and more elongated than this is a stem piece
+    min_fill: float = 0.6  # area / area of the inertia ellipse: leaves are compact, stem junctions are not
+    strip_ratio: float = 0.35  # per-region opening radius (x its half-width) that cuts attached stems
     min_core_fraction: float = 0.6  # >= this share of a leaf's pixels survive the stem-removing opening
     nms_iou: float = 0.5
     max_detections: int = 200
@@ -97,8 +100,9 @@ def _downscale(image: np.ndarray, f: int) -> np.ndarray:
     if f == 1:
         return np.asarray(image, dtype=np.float32)
     h, w = image.shape[0] // f * f, image.shape[1] // f * f
-    x = np.asarray(image[:h, :w], dtype=np.float32)
-    return x.reshape(h // f, f, w // f, f, -1).mean(axis=(1, 3))
+    x = np.asarray(image[:h, :w], dtype=np.uint16 if image.dtype == np.uint8 else np.float32)
+    s = x.reshape(h // f, f, w // f, f, -1).sum(axis=3, dtype=np.uint32 if x.dtype == np.uint16 else None)
+    return s.sum(axis=1).astype(np.float32) / float(f * f)
 
 
 def _opening(mask: np.ndarray, radius: float) -> np.ndarray:
@@ -111,8 +115,24 @@ def _opening(mask: np.ndarray, radius: float) -> np.ndarray:
     return ndi.distance_transform_edt(~eroded) <= radius
 
 
-def _surface_edges(xyz: np.ndarray, mask: np.ndarray, params: ClassicalParams) -> tuple[np.ndarray, float]:
-    """Pixels on a 3D boundary (depth jump or normal angle jump) inside ``mask``; also the pixel pitch (mm).
+def _smooth_cloud(xyz: np.ndarray, weight: np.ndarray, sigma: float) -> np.ndarray:
+    """Normalized-convolution Gaussian smoothing of an organized cloud over ``weight`` > 0 pixels (NaN-
+    and mask-aware, so neighbouring surfaces and flying pixels outside the weight do not bleed in).
+    Pixels with too little support are NaN."""
+    w = weight.astype(np.float32)
+    filled = np.where(w[..., None] > 0, np.nan_to_num(xyz), 0.0).astype(np.float32)
+    wsum = ndi.gaussian_filter(w, sigma)
+    sm = np.stack([ndi.gaussian_filter(filled[..., k], sigma) for k in range(3)], axis=-1)
+    sm /= np.maximum(wsum, 1e-6)[..., None]
+    sm[~((w > 0) & (wsum > 0.3))] = np.nan
+    return sm
+
+
+def _surface_edges(
+    xyz: np.ndarray, mask: np.ndarray, params: ClassicalParams
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Pixels on a 3D boundary (depth jump or normal angle jump) inside ``mask``, and the cloud smoothed
+    within each surface (NaN off the mask; None when there are too few points).
 
     xyz : (h, w, 3) float, mm, NaN where invalid.
     """
@@ -123,7 +143,7 @@ def _surface_edges(xyz: np.ndarray, mask: np.ndarray, params: ClassicalParams) -
     sel_y = mask[1:] & mask[:-1] & np.isfinite(dyv)
     both = np.concatenate([dxv[sel_x], dyv[sel_y]])
     if both.size < 10:
-        return np.zeros(mask.shape, bool), float("nan")
+        return np.zeros(mask.shape, bool), None
     pitch = float(np.median(both))
     thr = max(params.depth_jump_mm, params.depth_jump_ratio * pitch)
     jx = (np.where(np.isfinite(dxv), dxv, 0.0) > thr) & mask[:, 1:] & mask[:, :-1]
@@ -133,22 +153,16 @@ def _surface_edges(xyz: np.ndarray, mask: np.ndarray, params: ClassicalParams) -
     edges[:, :-1] |= jx
     edges[1:] |= jy
     edges[:-1] |= jy
+    sm = _smooth_cloud(xyz, valid & mask & ~edges, params.normal_smooth_px)
     if params.use_normals:
-        # normalized-convolution smoothing of the cloud on the vegetation (NaN- and mask-aware),
-        # so that a neighbouring surface does not bleed into the normals
-        w = (valid & mask & ~edges).astype(np.float32)
-        filled = np.where(w[..., None] > 0, xyz, 0.0).astype(np.float32)
-        sig = params.normal_smooth_px
-        wsum = ndi.gaussian_filter(w, sig)
-        sm = np.stack([ndi.gaussian_filter(filled[..., k], sig) for k in range(3)], axis=-1)
-        sm /= np.maximum(wsum, 1e-6)[..., None]
-        gx = np.zeros_like(sm)
-        gy = np.zeros_like(sm)
+        gx = np.full_like(sm, np.nan)
+        gy = np.full_like(sm, np.nan)
         gx[:, 1:-1] = sm[:, 2:] - sm[:, :-2]
         gy[1:-1] = sm[2:] - sm[:-2]
         n = np.cross(gx, gy)
         n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-9)
-        good = (w > 0) & (wsum > 0.5)
+        good = np.isfinite(n).all(axis=2)
+        n = np.nan_to_num(n)
         cos_t = np.cos(np.deg2rad(params.normal_jump_deg))
         step = 2
         cx = np.abs(np.sum(n[:, step:] * n[:, :-step], axis=2)) < cos_t
@@ -157,7 +171,31 @@ def _surface_edges(xyz: np.ndarray, mask: np.ndarray, params: ClassicalParams) -
         cy &= good[step:] & good[:-step]
         edges[:, step // 2 : -step // 2 or None] |= cx  # mark the pixel between the two compared ones
         edges[step // 2 : -step // 2 or None] |= cy
-    return edges & mask, pitch
+    return edges & mask, sm
+
+
+def _lateral_pitch(xyz: np.ndarray, mask: np.ndarray, camera: CameraModel | None, f: int) -> float:
+    """Size (mm) of one working pixel on the vegetation, across the viewing ray; NaN when unknown.
+
+    With the camera: median camera-frame depth x f / fx. Without: median 3D distance between pixels 6
+    apart divided by 6 (neighbour distances are dominated by depth noise at full resolution).
+    """
+    pts = xyz[mask]
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if pts.shape[0] < 10:
+        return float("nan")
+    if camera is not None and camera.fx > 0:
+        pose = np.asarray(camera.pose, dtype=np.float64)
+        z = (pts.astype(np.float64) - pose[:3, 3]) @ pose[:3, 2]
+        z = z[z > 0]
+        if z.size >= 10:
+            return float(np.median(z) * f / camera.fx)
+    k = 6
+    d = np.linalg.norm(xyz[:, k:] - xyz[:, :-k], axis=2)
+    sel = mask[:, k:] & mask[:, :-k] & np.isfinite(d)
+    if np.count_nonzero(sel) < 10:
+        return float("nan")
+    return float(np.median(d[sel]) / k)
 
 
 def _split_touching(core: np.ndarray, params: ClassicalParams) -> np.ndarray:
@@ -231,19 +269,20 @@ class ClassicalDetector:
         f = max(1, int(np.ceil(max(H, W) / p.work_max_side)))
         small = _downscale(image, f)
         h, w = small.shape[:2]
-        area_scale = 1.0  # thresholds are at the working resolution already
         veg = vegetation_mask(small, p)
         if not veg.any():
             return empty
         veg = ndi.binary_fill_holes(veg) & ~_big_holes(veg, p.hole_area_px)
         xyz = None
+        smooth: np.ndarray | None = None
         pitch = float("nan")
         edges = np.zeros_like(veg)
         if cloud is not None:
             xyz = np.asarray(
                 cloud.xyz[f // 2 : f // 2 + h * f : f, f // 2 : f // 2 + w * f : f], dtype=np.float32
             )
-            edges, pitch = _surface_edges(xyz, veg, p)
+            edges, smooth = _surface_edges(xyz, veg, p)
+            pitch = _lateral_pitch(xyz, veg, cloud.camera, f)
         if np.isfinite(pitch) and pitch > 0:
             radius = 0.5 * p.stem_width_mm / pitch
         else:
@@ -257,7 +296,7 @@ class ClassicalDetector:
         # give the boundary/edge pixels to the nearest instance, inside the leafy mask only
         lab = np.where(leafy, expand_labels(lab, distance=2.0 + 1.0), 0).astype(np.int32)
         # reject thin/elongated pieces and tiny ones
-        keep_ids, scores = _accept_regions(lab, opened, radius, p, area_scale)
+        lab, keep_ids, scores = _accept_regions(lab, opened, radius, p, smooth)
         if not keep_ids:
             return empty
         # upsample to full resolution and refine with the full-resolution vegetation mask
@@ -265,7 +304,7 @@ class ClassicalDetector:
         masks = _upsample_instances(lab, keep_ids, f, H, W, veg_full)
         det = Detections(
             masks=masks,
-            boxes=masks_to_boxes(masks),
+            boxes=np.zeros((len(keep_ids), 4)),  # postprocess computes the tight boxes
             scores=np.asarray(scores),
             labels=np.full(len(keep_ids), LEAF_LABEL),
             detector=self.name,
@@ -292,40 +331,89 @@ def _big_holes(mask: np.ndarray, max_hole: int) -> np.ndarray:
     return big[hl]
 
 
+def _shape_3d(points: np.ndarray) -> tuple[float, float]:
+    """(width_mm, elongation) of a 3D point set from a robust PCA: width = 4 sqrt(lambda2) (the extent of
+    an elliptic patch), elongation = sqrt(lambda1 / lambda2). NaN, NaN for fewer than 10 points."""
+    pts = points[np.isfinite(points).all(axis=1)].astype(np.float64)
+    if pts.shape[0] < 10:
+        return float("nan"), float("nan")
+    med = np.median(pts, axis=0)
+    d = np.linalg.norm(pts - med, axis=1)
+    pts = pts[d <= np.percentile(d, 95)]  # drop flying pixels / stray points
+    ev = np.sort(np.linalg.eigvalsh(np.cov(pts.T)))[::-1]
+    return float(4.0 * np.sqrt(max(ev[1], 0.0))), float(np.sqrt(ev[0] / max(ev[1], 1e-9)))
+
+
 def _accept_regions(
-    lab: np.ndarray, opened: np.ndarray, stem_radius: float, p: ClassicalParams, area_scale: float
-) -> tuple[list[int], list[float]]:
-    """Region ids that look like leaves, with a confidence score each."""
+    lab: np.ndarray,
+    opened: np.ndarray,
+    stem_radius: float,
+    p: ClassicalParams,
+    xyz: np.ndarray | None,
+) -> tuple[np.ndarray, list[int], list[float]]:
+    """Strip attached stems from each region, reject stem pieces; returns (new labels, kept ids, scores).
+
+    Per region: an opening with a disk of ``strip_ratio`` x its own half-width cuts attached stem and
+    petiole stubs (the largest piece is kept, its edges restored); then the region is rejected when it
+    is tiny, mostly stubs, or stem-like: in 3D narrower than ``stem_max_width_mm`` and elongated more
+    than ``stem_min_elongation`` (with a cloud), or in 2D thinner than the stem / elongated more than
+    ``max_elongation`` (without).
+    """
+    out = np.zeros_like(lab)
     ids: list[int] = []
     scores: list[float] = []
-    n = int(lab.max())
-    if n == 0:
-        return ids, scores
-    objs = ndi.find_objects(lab)
-    for k, sl in enumerate(objs, start=1):
-        if sl is None:
+    if int(lab.max()) == 0:
+        return out, ids, scores
+    for k, sl0 in enumerate(ndi.find_objects(lab), start=1):
+        if sl0 is None:
             continue
+        pad = 2
+        sl = (
+            slice(max(sl0[0].start - pad, 0), min(sl0[0].stop + pad, lab.shape[0])),
+            slice(max(sl0[1].start - pad, 0), min(sl0[1].stop + pad, lab.shape[1])),
+        )
         m = lab[sl] == k
         area = int(m.sum())
-        if area < p.min_area_px * area_scale:
+        if area < p.min_area_px:
             continue
+        dt = ndi.distance_transform_edt(m)
+        thick = float(dt.max())
+        r = p.strip_ratio * thick
+        if r >= 1.0:
+            core = dt > r
+            cl, n = ndi.label(core)
+            if n > 1:
+                sizes = np.bincount(cl.ravel())
+                sizes[0] = 0
+                core = cl == int(np.argmax(sizes))
+            m = m & (ndi.distance_transform_edt(~core) <= r + 1.5)
+            area = int(m.sum())
+            if area < p.min_area_px:
+                continue
         if np.count_nonzero(m & opened[sl]) < p.min_core_fraction * area:
             continue  # mostly stem stubs around a small junction blob
         rr, cc = np.nonzero(m)
         cov = np.cov(np.stack([rr, cc]).astype(np.float64)) if area > 2 else np.eye(2)
         ev = np.sort(np.linalg.eigvalsh(cov))
-        elong = float(np.sqrt(ev[1] / max(ev[0], 1e-9)))
-        if elong > p.max_elongation:
-            continue
-        thick = float(ndi.distance_transform_edt(np.pad(m, 1))[1:-1, 1:-1].max())
-        if thick < p.min_width_factor * stem_radius + 0.5:
-            continue
+        elong2d = float(np.sqrt(ev[1] / max(ev[0], 1e-9)))
+        width3d, elong3d = (float("nan"), float("nan"))
+        if xyz is not None:
+            width3d, elong3d = _shape_3d(xyz[sl][m])
+        if np.isfinite(width3d):
+            if width3d < p.stem_max_width_mm and elong3d > p.stem_min_elongation:
+                continue
+        else:
+            if elong2d > p.max_elongation or thick < stem_radius + 0.5:
+                continue
         # confidence: how well the region fills its inertia ellipse (leaves are compact, debris is not)
         ellipse_area = 4.0 * np.pi * np.sqrt(max(ev[0], 1e-9) * ev[1])
         fill = min(1.0, area / max(ellipse_area, 1.0))
+        if fill < p.min_fill:
+            continue  # branched or ragged: stem junctions, debris
         scores.append(float(np.clip(0.4 + 0.6 * fill, 0.0, 1.0)))
         ids.append(k)
-    return ids, scores
+        out[sl][m] = k
+    return out, ids, scores
 
 
 def _upsample_instances(

@@ -76,10 +76,11 @@ def postprocess(
             weights_sha256=detections.weights_sha256,
             extra=dict(detections.extra),
         )
-    areas = masks.reshape(n, -1).sum(axis=1)
+    areas = np.count_nonzero(masks.reshape(n, -1), axis=1)
     order = np.argsort(-detections.scores, kind="stable")
     order = order[areas[order] >= min_area_px]
-    boxes = masks_to_boxes(masks).astype(int)
+    tight = masks_to_boxes(masks)
+    boxes = tight.astype(int)
     kept: list[int] = []
     for i in order:
         if len(kept) >= max_detections:
@@ -103,7 +104,7 @@ def postprocess(
     out_masks = masks[sel]
     return Detections(
         masks=out_masks,
-        boxes=masks_to_boxes(out_masks),
+        boxes=tight[sel],
         scores=detections.scores[sel],
         labels=detections.labels[sel],
         detector=detections.detector,

@@ -133,4 +133,4 @@ def demo_scene(*, h: int = 300, w: int = 480, seed: int = 0) -> Scene:
         Stem(240 * s, 150 * s, 250 * s, 80 * s, 3 * s, 905.0),
         Stem(240 * s, 150 * s, 330 * s, 190 * s, 3 * s, 905.0),
     ]
-    return render(leaves, stems, h=h, w=w, seed=seed)
+    return render(leaves, stems, h=h, w=w, f=500.0 * s, seed=seed)

@@ -34,19 +34,23 @@ def test_overlapping_pair_at_different_depths_is_split(scene) -> None:  # type: 
     assert 3 in t2d and 4 in t2d and t2d[3] != t2d[4]
 
 
-def test_overlapping_same_colour_needs_the_cloud() -> None:
-    # two leaves of identical colour, one on top of the other, forming one blob without a neck in 2D
-    leaves = [Leaf(200, 150, 160, 70, 0.0, 850.0), Leaf(235, 150, 160, 70, 0.0, 800.0)]
+def test_overlapping_same_colour_pair_is_split() -> None:
+    # two leaves of identical colour, the front one 50 mm closer, hiding ~45 % of the back one
+    leaves = [Leaf(200, 150, 160, 70, 0.0, 850.0), Leaf(260, 150, 160, 70, 0.0, 800.0)]
     sc = render(leaves, h=300, w=480, seed=1)
-    with_cloud = ClassicalDetector().detect(sc.image, sc.cloud)
-    assert len(with_cloud) == 2
-    assert recall_precision(with_cloud, sc.labels).recall == 1.0
-    rgb_only = ClassicalDetector().detect(sc.image, None)
-    assert len(rgb_only) == 1  # colour alone cannot separate them
+    assert 0.5 < sc.visible_fraction[0] < 0.6
+    det = ClassicalDetector().detect(sc.image, sc.cloud)
+    m = match_detections(det, sc.labels)
+    assert len(det) == 2 and len(m.pairs) == 2
+    assert m.ious.min() > 0.8
 
 
 def test_stems_are_rejected() -> None:
-    stems = [Stem(40, 150, 440, 150, 4, 900.0), Stem(240, 20, 240, 280, 3, 900.0), Stem(60, 40, 400, 260, 5, 900.0)]
+    stems = [
+        Stem(40, 150, 440, 150, 4, 900.0),
+        Stem(240, 20, 240, 280, 3, 900.0),
+        Stem(60, 40, 400, 260, 5, 900.0),
+    ]
     sc = render([], stems, h=300, w=480, seed=2)
     assert len(ClassicalDetector().detect(sc.image, sc.cloud)) == 0
     assert len(ClassicalDetector().detect(sc.image, None)) == 0
