@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from service.core.detection import (
+    ClassicalDetector,
     Detections,
     LeafDetector,
-    ClassicalDetector,
     mask_iou_matrix,
     masks_to_boxes,
     match_detections,
