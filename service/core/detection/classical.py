@@ -161,7 +161,7 @@ def _surface_edges(
         gy[1:-1] = sm[2:] - sm[:-2]
         n = np.cross(gx, gy)
         n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-9)
-        good = np.isfinite(n).all(axis=2)
+        good: np.ndarray = np.asarray(np.isfinite(n).all(axis=2))
         n = np.nan_to_num(n)
         cos_t = np.cos(np.deg2rad(params.normal_jump_deg))
         step = 2
