@@ -32,6 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _port_free(host: str, port: int) -> bool:
     with socket.socket() as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn does: TIME_WAIT is fine
         try:
             s.bind((host, port))
         except OSError:
@@ -59,7 +60,9 @@ def run(args: argparse.Namespace) -> int:
     if data_dir.exists():
         shutil.rmtree(data_dir)
     settings = Settings(data_dir=data_dir, broker_url=None)
-    configure_logging(settings)
+    import logging
+
+    configure_logging(settings, level=logging.WARNING)  # keep the demo's output readable
     upgrade(settings.resolved_database_url)
     with session_scope(settings.resolved_database_url) as s:
         farm, key = create_farm(s, "Demo greenhouse")
