@@ -18,6 +18,8 @@ if not settings.broker_url:
     raise RuntimeError("LEAFGROW_BROKER_URL is not set: Celery workers need a Redis broker "
                        "(without one, `leafgrow serve` runs tasks in-process)")
 
+SWEEP_INTERVAL_S = min(300.0, max(2.0, settings.sweep_stuck_after_s / 3))
+
 app = Celery("leafgrow", broker=settings.broker_url, include=["workers.tasks"])
 app.conf.update(
     task_acks_late=True,
@@ -35,11 +37,14 @@ app.conf.update(
     worker_cancel_long_running_tasks_on_connection_loss=False,
     timezone="UTC",
     beat_schedule={
-        "sweep-stuck-scans": {"task": "maintenance.sweep", "schedule": 300.0},
+        # every 5 min by default; more often when scans count as stuck sooner (LEAFGROW_SWEEP_STUCK_AFTER_S)
+        "sweep-stuck-scans": {"task": "maintenance.sweep", "schedule": SWEEP_INTERVAL_S},
         "overdue-scan-check": {"task": "maintenance.overdue", "schedule": crontab(minute=0, hour=6)},
         "weekly-digest": {"task": "maintenance.digest", "schedule": crontab(minute=0, hour=7, day_of_week=1)},
     },
 )
-assert settings.task_time_limit_s < settings.visibility_timeout_s, "time limit must be below the visibility timeout"
+if settings.task_time_limit_s >= settings.visibility_timeout_s:  # not an assert: kept under python -O
+    raise RuntimeError("LEAFGROW_TASK_TIME_LIMIT_S must be below LEAFGROW_VISIBILITY_TIMEOUT_S "
+                       "(else Redis redelivers a task that is still running)")
 
 from workers import signals  # noqa: E402,F401  (engine disposal in prefork children)

@@ -11,12 +11,25 @@ from workers.app import app
 RETRY = {"max_retries": 8}
 
 
+def _process_guarded(scan_id: str, force: bool = False, *, settings: Any) -> Any:
+    """reject_on_worker_lost requeues a task whose process died: a scan that kills its worker every time
+    (segfault, OOM kill) would loop forever. Fail it after maintenance.MAX_ATTEMPTS lost attempts instead."""
+    from service.usecases.maintenance import give_up_if_exhausted
+
+    if give_up_if_exhausted(scan_id, settings=settings):
+        return "failed"
+    return TASKS["scans.process"](scan_id, force, settings=settings)
+
+
+_FUNCS = {"scans.process": _process_guarded}
+
+
 def _call(task: Any, name: str, *args: Any) -> Any:
     try:
-        return TASKS[name](*args, settings=get_settings())
+        return _FUNCS.get(name, TASKS[name])(*args, settings=get_settings())
     except Exception as exc:
         if is_transient(exc):
-            delay = min(2 ** task.request.retries * 5, 300)
+            delay = min(2**task.request.retries * 5, 300)
             raise task.retry(exc=exc, countdown=delay) from exc
         raise
 

@@ -16,6 +16,33 @@ from service.usecases.dispatch import JobBuffer, get_dispatcher
 
 log = logging.getLogger("leafgrow.maintenance")
 
+# A scan found still 'processing' at the start of its N-th attempt was abandoned N-1 times without finishing
+# (its worker process was killed: segfault, OOM kill, hard time limit; or the broker redelivered it). With
+# ``task_reject_on_worker_lost`` such a "poison" message would be redelivered forever; past this many attempts
+# it is failed instead (by the worker before running it, and by the sweeper instead of re-enqueueing it).
+MAX_ATTEMPTS = 10
+
+
+def _give_up(scan: Scan) -> None:
+    scan.status = "failed"
+    scan.stage = "failed"
+    scan.error = (
+        f"gave up after {scan.attempts} attempts: the worker processing this scan was lost every time "
+        "(crash, out-of-memory kill or time limit); reprocess it once the cause is fixed"
+    )
+    scan.finished_at = utcnow()
+
+
+def give_up_if_exhausted(scan_id: str, *, settings: Settings, max_attempts: int = MAX_ATTEMPTS) -> bool:
+    """Before an attempt: True (and the scan failed) when it is 'processing' after ``max_attempts`` attempts."""
+    with session_scope(settings.resolved_database_url) as s:
+        scan = s.get(Scan, scan_id)
+        if scan is None or scan.status != "processing" or scan.attempts < max_attempts:
+            return False
+        _give_up(scan)
+    log.error("scan %s failed: %d attempts lost their worker", scan_id, max_attempts)
+    return True
+
 
 def sweep(*, settings: Settings, older_than_s: float | None = None) -> list[str]:
     """Re-enqueue scans stuck in queued/processing past the deadline (lost message, dead worker, Redis
@@ -25,10 +52,15 @@ def sweep(*, settings: Settings, older_than_s: float | None = None) -> list[str]
     with session_scope(settings.resolved_database_url) as s:
         stuck = list(s.scalars(select(Scan).where(Scan.status.in_(("queued", "processing")),
                                                   Scan.updated_at < deadline).limit(500)))
+        ids = []
         for scan in stuck:
+            if scan.status == "processing" and scan.attempts >= MAX_ATTEMPTS:
+                _give_up(scan)  # a crash loop across restarts (embedded mode, or workers that keep dying)
+                log.error("scan %s failed by the sweeper: %d attempts never finished", scan.id, scan.attempts)
+                continue
             scan.updated_at = utcnow()  # don't re-send on every sweep while it waits in the queue
             jobs.add("scans.process", scan.id)
-        ids = [s_.id for s_ in stuck]
+            ids.append(scan.id)
     if ids:
         log.warning("sweeper re-enqueued %d stuck scan(s)", len(ids))
     jobs.flush(get_dispatcher(settings))
