@@ -408,21 +408,30 @@ def test_plant_chart_has_one_series_per_leaf(tab: Tab, live: Live) -> None:
 def test_scan_page_shows_overlay_and_measurements(tab: Tab, live: Live) -> None:
     sid = live.scan_ids[-1]
     tab.goto(f"#/scans/{sid}")
-    tab.page.wait_for_selector("#scan-overlay")
-    tab.page.wait_for_function("document.getElementById('scan-overlay').complete")
-    assert tab.page.evaluate("document.getElementById('scan-overlay').naturalWidth") >= 720
+    assert overlay_width(tab, sid) >= 720
     rows = tab.page.locator("#scan-leaves tbody tr")
     assert rows.count() == 2
     api_leaves = live.get(f"/api/v1/scans/{sid}/leaves").json()["items"]
     assert f"{api_leaves[0]['length_mm']:.1f} mm" in rows.nth(0).inner_text()
     assert tab.page.locator("#no-image-notice").count() == 0
     tab.shot("scan")
+    assert tab.page.locator("#scan-newer").count() == 0  # the newest scan
+    tab.page.click("#scan-older")
+    assert overlay_width(tab, live.scan_ids[-2]) >= 720
+    older = live.get(f"/api/v1/scans/{live.scan_ids[-2]}/leaves").json()["items"]
+    assert f"{older[1]['length_mm']:.1f} mm" in tab.page.locator("#scan-leaves tbody tr").nth(1).inner_text()
+    # Only a coloured point cloud was uploaded: a notice, and the masks on a plain background.
     tab.goto(f"#/scans/{live.bare_scan_id}")
     tab.page.wait_for_selector("#no-image-notice")
-    tab.page.wait_for_function(
-        "document.getElementById('scan-overlay') && document.getElementById('scan-overlay').complete"
-    )
-    assert tab.page.evaluate("document.getElementById('scan-overlay').naturalWidth") > 0
+    assert overlay_width(tab, live.bare_scan_id) > 0
+
+
+def overlay_width(tab: Tab, scan_id: str) -> int:
+    """naturalWidth of the scan page's overlay image of ``scan_id``, once it has loaded."""
+    sel = f"#scan-overlay[data-scan-id='{scan_id}']"
+    tab.page.wait_for_selector(sel)
+    tab.page.wait_for_function("(sel) => document.querySelector(sel).complete", arg=sel)
+    return int(tab.page.evaluate("(sel) => document.querySelector(sel).naturalWidth", sel))
 
 
 @pytest.mark.browser

@@ -215,11 +215,11 @@ function stat(label, value, cls, href) {
 
 function plantsTable(items) {
   return h("table", { id: "plants-table" },
-    h("thead", {}, h("tr", {}, h("th", {}, "Plant"), h("th", {}, "Variety"), h("th", {}, "Location"), h("th", {}, "Last scan"),
+    h("thead", {}, h("tr", {}, h("th", {}, "Plant"), h("th", { class: "hide-sm" }, "Variety"), h("th", { class: "hide-sm" }, "Location"), h("th", {}, "Last scan"),
       h("th", { class: "num" }, "Scans"), h("th", { class: "num" }, "Leaves"), h("th", {}, "Alerts"), h("th", {}, "Schedule"))),
     h("tbody", {}, items.map((p) => h("tr", { class: "clickable", onclick: () => { location.hash = `#/plants/${p.id}`; } },
       h("td", {}, h("a", { href: `#/plants/${p.id}` }, p.code)),
-      h("td", {}, p.cultivar || "—"), h("td", {}, p.location || "—"),
+      h("td", { class: "hide-sm" }, p.cultivar || "—"), h("td", { class: "hide-sm" }, p.location || "—"),
       h("td", { title: fmtDateTime(p.last_scan_at) }, p.last_scan_at ? `${fmtDate(p.last_scan_at)} ` : "never", p.last_scan_at ? h("span", { class: "muted small" }, `(${fmtAgo(p.last_scan_at)})`) : null),
       h("td", { class: "num" }, p.scan_count), h("td", { class: "num" }, p.leaf_count),
       h("td", {}, p.open_alerts ? h("span", { class: "badge bad" }, `${p.open_alerts} open`) : h("span", { class: "muted" }, "none")),
@@ -229,13 +229,13 @@ function plantsTable(items) {
 function scanTable(scans, opts = {}) {
   return h("table", {},
     h("thead", {}, h("tr", {}, opts.plant ? h("th", {}, "Plant") : null, h("th", {}, "Captured"), h("th", {}, "Status"),
-      h("th", { class: "num" }, "Leaves"), h("th", { class: "num" }, "Height"), h("th", {}, opts.progress ? "Progress" : "Notes"))),
+      h("th", { class: "num hide-sm" }, "Leaves"), h("th", { class: "num hide-sm" }, "Height"), h("th", {}, opts.progress ? "Progress" : "Notes"))),
     h("tbody", {}, scans.map((s) => h("tr", { class: "clickable", dataset: { scanId: s.id }, onclick: () => { location.hash = `#/scans/${s.id}`; } },
       opts.plant ? h("td", {}, h("a", { href: `#/plants/${s.plant_id}`, onclick: (e) => e.stopPropagation() }, s.plant_code || "plant")) : null,
       h("td", {}, h("a", { href: `#/scans/${s.id}`, onclick: (e) => e.stopPropagation() }, fmtDateTime(s.captured_at))),
       h("td", {}, statusBadge(s)),
-      h("td", { class: "num" }, s.leaf_count ?? "—"),
-      h("td", { class: "num" }, fmtNum(s.plant_height_mm, "mm")),
+      h("td", { class: "num hide-sm" }, s.leaf_count ?? "—"),
+      h("td", { class: "num hide-sm" }, fmtNum(s.plant_height_mm, "mm")),
       h("td", { class: "wrap" }, (s.status === "queued" || s.status === "processing") ? progressBar(s) : s.error ? h("span", { class: "small", style: "color:var(--red)" }, s.error) : "")))));
 }
 
@@ -468,14 +468,21 @@ async function renderScan(pg, scanId) {
   show(head, h("div", { class: "scan-grid" }, imageCard, leavesCard));
   document.body.dataset.page = "scan";
   let shownDone = false;
+  let siblings = null;
   await poll(pg, async () => {
     const scan = await api(`/scans/${scanId}`);
+    if (!siblings) siblings = (await api(`/plants/${scan.plant_id}/scans`)).items; // newest first
     if (!pg.alive) return 0;
+    const i = siblings.findIndex((s) => s.id === scan.id);
+    const older = i >= 0 ? siblings[i + 1] : null, newer = i > 0 ? siblings[i - 1] : null;
+    const stepper = h("div", { class: "stepper" },
+      older ? h("a", { class: "btn secondary", id: "scan-older", href: `#/scans/${older.id}`, title: fmtDateTime(older.captured_at) }, "← Earlier") : null,
+      newer ? h("a", { class: "btn secondary", id: "scan-newer", href: `#/scans/${newer.id}`, title: fmtDateTime(newer.captured_at) }, "Later →") : null);
     head.replaceChildren(
       h("div", { class: "crumbs" }, h("a", { href: "#/" }, "Farm"), " / ", h("a", { href: `#/plants/${scan.plant_id}` }, scan.plant_code || "plant"), " / scan"),
       h("div", { class: "page-head" },
         h("div", {}, h("h1", {}, `Scan of ${scan.plant_code || "plant"}`), h("p", { class: "muted", style: "margin:0" }, `Captured ${fmtDateTime(scan.captured_at)}`)),
-        h("div", {}, statusBadge(scan))));
+        h("div", { class: "stepper" }, statusBadge(scan), stepper)));
     const running = scan.status === "queued" || scan.status === "processing";
     if (running) {
       imageCard.replaceChildren(h("h2", {}, "Measuring…"), progressBar(scan), h("p", { class: "muted small" }, "This page updates by itself."));
@@ -513,7 +520,7 @@ async function showScanResult(pg, scan, imageCard, leavesCard) {
     const url = URL.createObjectURL(await res.blob());
     pg.urls.push(url);
     if (!pg.alive) return;
-    const img = h("img", { id: "scan-overlay", src: url, alt: `Scan image with ${leaves.items.length} leaves outlined` });
+    const img = h("img", { id: "scan-overlay", dataset: { scanId: scan.id }, src: url, alt: `Scan image with ${leaves.items.length} leaves outlined` });
     box.replaceChildren(img);
   } catch (e) {
     if (!(e instanceof ApiError && e.status === 401)) box.replaceChildren(h("p", { class: "muted", style: "padding:1rem" }, e.status === 404 ? "No leaf outlines are available for this scan." : `The image could not be loaded: ${e.message}`));
