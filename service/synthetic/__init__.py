@@ -22,8 +22,10 @@ Scene
 
 Sensor model (``SimConfig.noise``)
     Range noise along the viewing ray, sigma = 0.8 mm (z/300)^1.39 (0.8 mm at 300 mm, 2.1 mm at 600 mm),
-    dropouts at grazing incidence, random dropouts, flying pixels across depth edges (they keep the
-    mask label of their pixel: the mask is the ideal ownership), colour noise.
+    dropouts at grazing incidence, random dropouts, projector shadows (points the structured-light
+    projector, ``projector_baseline_mm`` to the camera's right, cannot light have no depth), flying
+    pixels across depth edges (they keep the mask label of their pixel: the mask is the ideal
+    ownership), colour noise. ``noise=False`` gives the ideal sensor (exact points on the surfaces).
 
 Growth and events (:mod:`.growth`)
     Leaflets follow logistic growth from appearance to a final size (20-92 mm long, ~60 x 35 mm on

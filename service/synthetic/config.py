@@ -30,6 +30,7 @@ class SimConfig:
     noise: bool = True  # False: no depth noise, dropouts, flying pixels or colour noise
     noise_sigma_300_mm: float = 0.8  # depth noise (1 sigma, along the ray) at 300 mm
     noise_sigma_600_mm: float = 2.1  # ... and at 600 mm (power law in between)
+    projector_baseline_mm: float = 50.0  # structured-light projector offset (+x of the camera); 0: off
     grazing_cos: float = 0.22  # |cos(incidence)| below which points drop out (ramp over +0.15)
     dropout_rate: float = 0.002  # random isolated missing pixels
     flying_pixel_rate: float = 0.5  # fraction of depth-edge pixels turned into flying pixels

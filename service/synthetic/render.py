@@ -385,6 +385,41 @@ def _unique_pixels_per_leaf(leaf: np.ndarray, pix: np.ndarray, n_leaves: int, n_
     return out
 
 
+def _projector_sees(z: np.ndarray, valid: np.ndarray, cfg: SimConfig, *, bias_mm: float = 3.0) -> np.ndarray:
+    """(H*W,) bool: the structured-light projector lights the pixel's surface point.
+
+    The projector sits ``projector_baseline_mm`` to the camera's right with parallel axes, so a point
+    seen at camera pixel (u, v) with depth z appears in the projector at u' = u - fx b / z on the same
+    row (epipolar lines are rows) at the same depth. A per-row z-buffer over u' (the visible surfaces as
+    occluders) marks the points something else hides from the projector: they get no depth, like the
+    "projector shadows" next to depth edges in a real structured-light scan.
+    z : (H*W,) float32 camera depth (any value where not valid).
+    """
+    f32 = np.float32
+    W, H = int(cfg.width), int(cfg.height)
+    shift = f32(cfg.fx * cfg.projector_baseline_mm) / np.where(valid, z, f32(1e9))
+    up = np.arange(W, dtype=f32)[None, :] - shift.reshape(H, W)  # projector column, camera px units
+    nb = int(W + cfg.fx * cfg.projector_baseline_mm / 200.0) + 4  # columns reachable from >= 200 mm
+    col = np.clip(np.floor(up).astype(np.int64) + nb - W + 2, 0, nb - 1)
+    key = (np.arange(H, dtype=np.int64)[:, None] * nb + col).ravel()
+    zbuf = np.full(H * nb, np.inf, dtype=f32)
+    np.minimum.at(zbuf, key[valid], z[valid])
+    zb = zbuf.reshape(H, nb)
+    # morphological closing along the row: fill sampling holes of the occluders (min filter), then
+    # shrink back (max filter) so a point is hidden only where the neighbouring columns agree
+    r = 2
+    closed = zb.copy()
+    for k in range(1, r + 1):
+        np.minimum(closed[:, k:], zb[:, :-k], out=closed[:, k:])
+        np.minimum(closed[:, :-k], zb[:, k:], out=closed[:, :-k])
+    opened = closed.copy()
+    for k in range(1, r + 2):
+        np.maximum(opened[:, k:], closed[:, :-k], out=opened[:, k:])
+        np.maximum(opened[:, :-k], closed[:, k:], out=opened[:, :-k])
+    occ = opened.ravel()[key]
+    return ~valid | (z <= occ + f32(bias_mm) + f32(0.01) * z)
+
+
 def _shadow_factor(
     light: np.ndarray,
     V: np.ndarray,
@@ -701,6 +736,8 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
         p_drop = np.clip((g0 + 0.15 - cos_inc) * f32(1 / 0.15), cfg.dropout_rate, 1.0)
         p_drop[mat == MAT_POT] = np.maximum(p_drop[mat == MAT_POT], 0.03)
         keep &= rng.random(P, dtype=f32) >= p_drop
+        if cfg.projector_baseline_mm > 0:
+            keep &= _projector_sees(z, valid, cfg)
         sig = noise_sigma_mm(z, cfg).astype(f32)
         zn = z + rng.standard_normal(P, dtype=f32) * sig * inv_len  # range noise along the ray
         zfar = np.where(valid, z, f32(1e5)).reshape(H, W)

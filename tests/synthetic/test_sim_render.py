@@ -135,3 +135,26 @@ def test_noise_artefacts_present(plant_state):
     dev = np.linalg.norm(noisy.cloud.xyz[both] - ideal.cloud.xyz[both], axis=1)
     assert 0.5 < np.median(dev) < 3.0  # ~1.3 mm sigma at ~450 mm
     assert (dev > 20).sum() > 10  # flying pixels at depth edges
+
+
+def test_projector_shadows_beside_depth_edges():
+    state = single_leaf_state(length_mm=70.0, width_mm=40.0, centre_z_mm=120.0, background=True)
+    cfg = SimConfig(
+        width=320,
+        height=200,
+        fx=1700 / 6,
+        fy=1700 / 6,
+        view="top",
+        target_z_mm=0.0,
+        jitter_mm=0,
+        jitter_deg=0,
+    )
+    off = render_scan(state, cfg.replace(projector_baseline_mm=0.0), seed=4)
+    on = render_scan(state, cfg.replace(projector_baseline_mm=60.0), seed=4)
+    lost = off.cloud.valid & ~on.cloud.valid
+    leaf = on.labels > 0
+    assert not (lost & leaf).any()  # the front-most surface is always lit by the projector
+    assert lost.sum() > 0.3 * leaf.sum()  # a leaf-sized shadow on the soil / bench below
+    cols = np.nonzero(lost)[1]
+    assert cols.mean() < np.nonzero(leaf)[1].mean()  # projector on the right: shadow on the left
+    assert (on.cloud.valid | lost).sum() == off.cloud.valid.sum()  # nothing else changes
