@@ -23,6 +23,7 @@ from fastapi import APIRouter, Depends, Query
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
 from PIL import Image, ImageDraw, ImageFont
+from scipy import ndimage
 from sqlalchemy import select
 
 from service.api.deps import Principal, require
@@ -151,18 +152,21 @@ def render_overlay(
         grown[1:, :] |= edge[:-1, :]
         grown[:-1, :] |= edge[1:, :]
         edge = grown
-    present = [int(v) for v in np.unique(labels) if v != 0]
     centres: list[tuple[int, float, float]] = []
-    for lab in present:
-        m = labels == lab
+    for idx, box in enumerate(ndimage.find_objects(labels)):  # boxes keep big scans with many leaves fast
+        if box is None:
+            continue
+        lab = idx + 1
+        m = labels[box] == lab
+        sub, sub_edge = rgb[box], edge[box]
         fill = np.array(leaf_colour(names.get(lab, ("", None))[1], lab), dtype=np.float64)
-        rgb[m] = 0.6 * rgb[m] + 0.4 * fill
-        rgb[m & edge] = fill
+        sub[m] = 0.6 * sub[m] + 0.4 * fill
+        sub[m & sub_edge] = fill
         ys, xs = np.nonzero(m)
         # Name the mask at the member pixel nearest its centroid (a crescent's centroid may lie outside it).
         cy, cx = ys.mean(), xs.mean()
         k = int(np.argmin((ys - cy) ** 2 + (xs - cx) ** 2))
-        centres.append((lab, float(xs[k]), float(ys[k])))
+        centres.append((lab, float(xs[k] + box[1].start), float(ys[k] + box[0].start)))
     # Outline of the background side of a mask boundary: white, so outlines read on dark soil.
     bg_edge = edge & (labels == 0)
     rgb[bg_edge] = 0.5 * rgb[bg_edge] + 0.5 * 255.0
@@ -186,7 +190,7 @@ def render_overlay(
         )
         draw.text((x0 + pad - left, y0 + pad - top), text, fill=(30, 40, 30), font=font)
     buf = io.BytesIO()
-    out.save(buf, format="PNG", optimize=False)
+    out.save(buf, format="PNG", compress_level=3)  # speed over size: photos compress poorly anyway
     return buf.getvalue()
 
 

@@ -5,7 +5,7 @@ R1-07 with two exact elliptical leaves (tests/scanfiles.py): both grow week by w
 in the last week, which raises a ``leaf_shrink`` alert. Plant R2-01 gets one scan with only a coloured
 organized PLY and masks (no colour image), so its scan page must say so.
 
-Without /usr/bin/chromium the browser tests skip (CI=true: they fail). The route tests (tenancy of the
+Without /usr/bin/chromium (or $LEAFGROW_CHROMIUM) the browser tests skip (CI=true: they fail). The route tests (tenancy of the
 dashboard's API routes, OpenAPI listing) need no browser.
 """
 
@@ -31,7 +31,7 @@ from tests.scanfiles import H, W, make_scan, png_bytes
 
 ROOT = Path(__file__).resolve().parents[2]
 IMG_DIR = ROOT / "docs" / "img"
-CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM = Path(os.environ.get("LEAFGROW_CHROMIUM", "/usr/bin/chromium"))  # Debian chromium
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
 # (leaf 1 scale, leaf 2 scale) per weekly scan: both grow, leaf 2 shrinks by ~25 % in the last week.
 WEEKS = [(1.0, 1.0), (1.08, 1.15), (1.16, 1.3), (1.24, 1.45), (1.3, 1.08)]
@@ -234,7 +234,7 @@ def test_dashboard_routes_are_documented(live: Live) -> None:
 @pytest.fixture(scope="module")
 def browser() -> Iterator[object]:
     if not CHROMIUM.exists():
-        msg = "Debian chromium not installed (/usr/bin/chromium; `apt-get install -y chromium`)"
+        msg = f"Debian chromium not installed ({CHROMIUM}; `apt-get install -y chromium`)"
         if IN_CI:
             pytest.fail(msg)
         pytest.skip(msg)

@@ -424,7 +424,7 @@ function leavesTable(items, growthLen, alerts) {
   return h("table", { id: "leaves-table" },
     h("thead", {}, h("tr", {}, h("th", {}, "Leaf"), h("th", {}, "Status"), h("th", {}, "First seen"), h("th", {}, "Last seen"),
       h("th", { class: "num" }, "Length"), h("th", { class: "num" }, "Width"), h("th", { class: "num" }, "Area"),
-      h("th", { class: "num" }, "Growth / week"), h("th", { class: "num" }, "Expected length"), h("th", {}, "Notes"))),
+      h("th", { class: "num" }, "Length gain / week"), h("th", { class: "num" }, "Expected length"), h("th", {}, "Notes"))),
     h("tbody", {}, items.map((lf) => {
       const l = lf.latest || {};
       const m = models.get(lf.leaf_id) || {};
