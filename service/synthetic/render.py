@@ -19,7 +19,7 @@ import numpy as np
 
 from service.core.types import CameraModel, ScanCloud
 
-from .camera import camera_model, jittered_pose, noise_sigma_mm
+from .camera import camera_model, jittered_pose
 from .config import SimConfig
 from .geometry import (
     MAT_LEAF,
@@ -397,13 +397,15 @@ def _projector_sees(z: np.ndarray, valid: np.ndarray, cfg: SimConfig, *, bias_mm
     """
     f32 = np.float32
     W, H = int(cfg.width), int(cfg.height)
-    shift = f32(cfg.fx * cfg.projector_baseline_mm) / np.where(valid, z, f32(1e9))
-    up = np.arange(W, dtype=f32)[None, :] - shift.reshape(H, W)  # projector column, camera px units
-    nb = int(W + cfg.fx * cfg.projector_baseline_mm / 200.0) + 4  # columns reachable from >= 200 mm
-    col = np.clip(np.floor(up).astype(np.int64) + nb - W + 2, 0, nb - 1)
-    key = (np.arange(H, dtype=np.int64)[:, None] * nb + col).ravel()
+    zq = np.where(valid, z, f32(np.inf))
+    shift = f32(cfg.fx * cfg.projector_baseline_mm) / zq  # 0 where not valid
+    off = int(np.ceil(cfg.fx * cfg.projector_baseline_mm / 150.0)) + 2  # shifts up to z = 150 mm
+    nb = W + off + 1
+    up = (np.arange(W, dtype=f32) + f32(off))[None, :] - shift.reshape(H, W)
+    col = np.maximum(up, f32(0.0)).astype(np.int32)  # floor for the non-negative values
+    key = (np.arange(H, dtype=np.int32)[:, None] * np.int32(nb) + col).ravel()
     zbuf = np.full(H * nb, np.inf, dtype=f32)
-    np.minimum.at(zbuf, key[valid], z[valid])
+    np.minimum.at(zbuf, key, zq)
     zb = zbuf.reshape(H, nb)
     # morphological closing along the row: fill sampling holes of the occluders (min filter), then
     # shrink back (max filter) so a point is hidden only where the neighbouring columns agree
@@ -424,7 +426,11 @@ def _shadow_factor(
     light: np.ndarray,
     V: np.ndarray,
     faces: np.ndarray,
-    pw: tuple[np.ndarray, np.ndarray, np.ndarray],
+    z: np.ndarray,
+    R: np.ndarray,
+    t: np.ndarray,
+    rx: np.ndarray,
+    ry: np.ndarray,
     valid: np.ndarray,
     *,
     texel_mm: float = 0.7,
@@ -433,7 +439,9 @@ def _shadow_factor(
     """(P,) float32 in [0, 1]: 1 where the pixel's surface point sees the (directional) light.
 
     Orthographic shadow map along -light from all triangle meshes, 2 x 2 percentage-closer filtering.
+    z : (P,) camera depth; rx (1, W), ry (H, 1) : camera ray slopes; pixel point = t + z R (rx, ry, 1).
     """
+    f32 = np.float32
     lz = -light / np.linalg.norm(light)
     lx = np.cross(lz, [0.0, 0.0, 1.0] if abs(lz[2]) < 0.9 else [1.0, 0.0, 0.0])
     lx /= np.linalg.norm(lx)
@@ -445,35 +453,39 @@ def _shadow_factor(
     nb = int(np.ceil((min(b.max(), lim) - b0) / texel_mm)) + 2
     dmax = d.max() + 10.0
     depth_lin = dmax - d + 10.0  # > 0, larger = closer to the light
-    sxl, syl = (a - a0) / texel_mm, (b - b0) / texel_mm
-    px, py, z, _, _ = _rasterize(sxl, syl, depth_lin, faces, 0, na - 1, 0, nb - 1)
-    smap2 = np.zeros((nb + 2, na + 2), dtype=np.float32)  # zero border: outside the map = lit
+    px, py, zl, _, _ = _rasterize(
+        (a - a0) / texel_mm, (b - b0) / texel_mm, depth_lin, faces, 0, na - 1, 0, nb - 1
+    )
+    smap2 = np.zeros((nb + 2, na + 2), dtype=f32)  # zero border: outside the map = lit
     flat = smap2.ravel()
-    np.maximum.at(flat, (py + 1) * (na + 2) + (px + 1), (1.0 / z).astype(np.float32))
+    np.maximum.at(flat, (py + 1) * (na + 2) + (px + 1), (1.0 / zl).astype(f32))
     # pixels whose 2x2 footprint holds no caster at all are lit: test only the others
     occupied = smap2 > 0
     near = occupied.copy()
     near[1:, :] |= occupied[:-1, :]
     near[:, 1:] |= near[:, :-1].copy()
-    ix = np.flatnonzero(valid)
-    f32 = np.float32
-    px_w, py_w, pz_w = pw[0][ix], pw[1][ix], pw[2][ix]
-    fa = (px_w * f32(lx[0]) + py_w * f32(lx[1]) + pz_w * f32(lx[2]) - f32(a0)) / f32(texel_mm) + 1
-    fb = (px_w * f32(ly[0]) + py_w * f32(ly[1]) + pz_w * f32(ly[2]) - f32(b0)) / f32(texel_mm) + 1
+
+    def coord(axis: np.ndarray, origin: float) -> np.ndarray:
+        al = R.T @ axis  # axis . (R r) = (R^T axis) . r
+        per_ray = (f32(al[0]) * rx + f32(al[1]) * ry + f32(al[2])).ravel()
+        return (f32(axis @ t - origin) + z * per_ray) / f32(texel_mm) + f32(1.0)
+
+    fa, fb = coord(lx, a0), coord(ly, b0)
     ia = np.clip(np.floor(fa), 0, na).astype(np.int32)
     ib = np.clip(np.floor(fb), 0, nb).astype(np.int32)
-    cand = near[np.minimum(ib + 1, nb + 1), np.minimum(ia + 1, na + 1)]
-    lit_all = np.ones(len(valid), dtype=np.float32)
+    cand = valid & near[np.minimum(ib + 1, nb + 1), np.minimum(ia + 1, na + 1)]
+    lit_all = np.ones(len(valid), dtype=f32)
     c = np.flatnonzero(cand)
     if len(c):
         fa, fb, ia, ib = fa[c], fb[c], ia[c], ib[c]
-        wa, wb = fa - ia, fb - ib
-        wa = np.clip(wa, 0, 1)
-        wb = np.clip(wb, 0, 1)
-        dp = px_w[c] * f32(lz[0]) + py_w[c] * f32(lz[1]) + pz_w[c] * f32(lz[2])
+        wa = np.clip(fa - ia, 0, 1)
+        wb = np.clip(fb - ib, 0, 1)
+        alz = R.T @ lz
+        per_ray = (f32(alz[0]) * rx + f32(alz[1]) * ry + f32(alz[2])).ravel()[c]
+        dp = f32(lz @ t) + z[c] * per_ray
         mine = f32(dmax + 10.0 + bias_mm) - dp  # the pixel's own depth_lin, biased towards the light
         base = ib * (na + 2) + ia
-        lit = np.zeros(len(c), dtype=np.float32)
+        lit = np.zeros(len(c), dtype=f32)
         for off, w in (
             (0, (1 - wa) * (1 - wb)),
             (1, wa * (1 - wb)),
@@ -482,7 +494,7 @@ def _shadow_factor(
         ):
             occ = flat[base + off]
             lit += w * ((occ <= mine) | (occ == 0))  # no surface closer to the light than the point
-        lit_all[ix[c]] = lit
+        lit_all[c] = lit
     return lit_all
 
 
@@ -698,22 +710,21 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
     if len(li_idx):
         direct[li_idx] += 0.45 * np.maximum(-nL[li_idx], 0)  # light through the leaf
     if cfg.shadows and n_tri:
-        direct *= _shadow_factor(light, V, F_used, (pwx, pwy, pwz), valid)
+        direct *= _shadow_factor(light, V, F_used, z, R, t, rx, ry, valid)
     shade = 0.28 + 0.55 * direct + 0.35 * cos_inc
     vig = (1.0 - 0.25 * ((rx / (W / fx)) ** 2 + (ry / (H / fy)) ** 2)).astype(f32).ravel()
-    shade *= f32(bright) * vig
+    shade *= f32(255.0 * bright) * vig  # in 8-bit units
     if cfg.noise:
         shade *= 1.0 + rng.standard_normal(P, dtype=f32) * f32(0.02)
     col = alb * shade[:, None]
+    col += f32(0.5)
     if len(li_idx):
         hx, hy, hz = (f32(light[k]) - dw[k][li_idx] * inv_len[li_idx] for k in range(3))
         hn = np.sqrt(hx * hx + hy * hy + hz * hz)
         sgn = np.where(seen_back[li_idx], -1.0, 1.0)
         nh = sgn * (nx[li_idx] * hx + ny[li_idx] * hy + nz[li_idx] * hz) / hn
-        col[li_idx] += (0.10 * np.clip(nh, 0, 1) ** 24)[:, None]
-    col *= 255.0
-    col += 0.5
-    np.clip(col, 0, 255, out=col)
+        col[li_idx] += (25.5 * np.clip(nh, 0, 1) ** 24)[:, None]  # glossy highlight
+    np.minimum(col, f32(255.0), out=col)  # albedo, shading and highlights are never negative
     img = col.astype(np.uint8)
     img[~valid] = 0
     image = img.reshape(H, W, 3)
@@ -733,12 +744,13 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
     zn = z.copy()
     if cfg.noise:
         g0 = cfg.grazing_cos
-        p_drop = np.clip((g0 + 0.15 - cos_inc) * f32(1 / 0.15), cfg.dropout_rate, 1.0)
+        p_drop = np.maximum((f32(g0 + 0.15) - cos_inc) * f32(1 / 0.15), f32(cfg.dropout_rate))  # > 1: always
         p_drop[mat == MAT_POT] = np.maximum(p_drop[mat == MAT_POT], 0.03)
         keep &= rng.random(P, dtype=f32) >= p_drop
         if cfg.projector_baseline_mm > 0:
             keep &= _projector_sees(z, valid, cfg)
-        sig = noise_sigma_mm(z, cfg).astype(f32)
+        expo = f32(np.log2(cfg.noise_sigma_600_mm / cfg.noise_sigma_300_mm))
+        sig = f32(cfg.noise_sigma_300_mm) * np.exp(expo * np.log(z * f32(1 / 300.0)))  # = noise_sigma_mm(z)
         zn = z + rng.standard_normal(P, dtype=f32) * sig * inv_len  # range noise along the ray
         zfar = np.where(valid, z, f32(1e5)).reshape(H, W)
         best_d, best_z = _flying_neighbour(zfar)
