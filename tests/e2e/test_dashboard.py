@@ -5,6 +5,7 @@ R1-07 with two exact elliptical leaves (tests/scanfiles.py): both grow week by w
 in the last week, which raises a ``leaf_shrink`` alert. Plant R2-01 gets one scan with only a coloured
 organized PLY and masks (no colour image), so its scan page must say so.
 
+Screenshots of the four pages go to docs/img/dashboard_*.png with LEAFGROW_SCREENSHOTS=1.
 Without /usr/bin/chromium (or $LEAFGROW_CHROMIUM) the browser tests skip (CI=true: they fail). The route tests (tenancy of the
 dashboard's API routes, OpenAPI listing) need no browser.
 """
@@ -30,6 +31,8 @@ from service.config import Settings
 from tests.scanfiles import H, W, make_scan, png_bytes
 
 ROOT = Path(__file__).resolve().parents[2]
+# Screenshots go to docs/img only when asked (LEAFGROW_SCREENSHOTS=1), so a test run leaves the tree clean.
+UPDATE_SHOTS = os.environ.get("LEAFGROW_SCREENSHOTS", "").lower() in ("1", "true", "yes")
 IMG_DIR = ROOT / "docs" / "img"
 CHROMIUM = Path(os.environ.get("LEAFGROW_CHROMIUM", "/usr/bin/chromium"))  # Debian chromium
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
@@ -76,6 +79,7 @@ class Live:
     other_key: str
     read_key: str
     db_url: str
+    tmp: Path
     plant_id: str
     bare_plant_id: str
     scan_ids: list[str]
@@ -166,6 +170,7 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
             other_key=other.key,
             read_key=read_only.key,
             db_url=url,
+            tmp=tmp,
             plant_id=plant.json()["id"],
             bare_plant_id=bare.json()["id"],
             scan_ids=scan_ids,
@@ -252,6 +257,7 @@ class Tab:
     """A browser page signed in with the farm's key that records console errors and page errors."""
 
     def __init__(self, browser, live: Live, key: str | None = None) -> None:  # type: ignore[no-untyped-def]
+        self.shot_dir = IMG_DIR if UPDATE_SHOTS else live.tmp / "shots"
         self.ctx = browser.new_context(
             viewport={"width": 1280, "height": 900}, device_scale_factor=1, accept_downloads=True
         )
@@ -270,8 +276,10 @@ class Tab:
         self.page.goto(f"{self.live.base}/{hash_}")
 
     def shot(self, name: str) -> None:
-        IMG_DIR.mkdir(parents=True, exist_ok=True)
-        self.page.screenshot(path=str(IMG_DIR / f"dashboard_{name}.png"), full_page=True)
+        self.shot_dir.mkdir(parents=True, exist_ok=True)
+        path = self.shot_dir / f"dashboard_{name}.png"
+        self.page.screenshot(path=str(path), full_page=True)
+        assert path.stat().st_size > 10_000
 
     def close(self) -> None:
         self.ctx.close()
