@@ -30,7 +30,6 @@ import subprocess
 import sys
 import time
 import uuid
-from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -234,6 +233,30 @@ class Stack:
         admin.dispose()
 
 
+def _rows(db_url: str, ids: list[str]) -> list[dict[str, Any]]:
+    """The scan rows, timestamps as epoch seconds (started_at is not in the API)."""
+    from sqlalchemy import select
+
+    from service.db.models import Scan
+    from service.db.session import session_scope
+
+    with session_scope(db_url) as s:
+        scans = list(s.scalars(select(Scan).where(Scan.id.in_(ids))))
+        return [
+            {
+                "status": x.status,
+                "error": x.error,
+                "attempts": x.attempts,
+                "leaf_count": x.leaf_count,
+                "stage_seconds": x.stage_seconds,
+                "created_at": x.created_at.timestamp(),
+                "started_at": (x.started_at or x.created_at).timestamp(),
+                "finished_at": (x.finished_at or x.updated_at).timestamp(),
+            }
+            for x in scans
+        ]
+
+
 # the run --------------------------------------------------------------------------------------------------------
 def run_config(
     scans: list[dict[str, Any]], n_workers: int, args: argparse.Namespace, work: Path
@@ -268,14 +291,13 @@ def run_config(
             wall_s = time.monotonic() - t0
             if pending:
                 raise RuntimeError(f"{len(pending)} scans not finished after {args.timeout_s}s")
-            rows = [c.get(f"/api/v1/scans/{sid}").json() for sid in ids]
+        rows = _rows(stack.db_url, ids)
     finally:
         stack.close()
     failed = [r for r in rows if r["status"] != "done"]
-    ts = lambda v: datetime.fromisoformat(v.replace("Z", "+00:00")).timestamp()  # noqa: E731
-    busy_s = max(ts(r["finished_at"]) for r in rows) - min(
-        ts(r["created_at"]) for r in rows if r["created_at"]
-    )
+    busy_s = max(r["finished_at"] for r in rows) - min(r["created_at"] for r in rows)
+    processing = [r["finished_at"] - r["started_at"] for r in rows]
+    in_stages = [sum((r["stage_seconds"] or {}).values()) for r in rows]
     stages: dict[str, list[float]] = {}
     for r in rows:
         for k, v in (r.get("stage_seconds") or {}).items():
@@ -291,6 +313,10 @@ def run_config(
         "scans_per_min": 60.0 * len(rows) / busy_s,
         "wall_scans_per_min": 60.0 * len(rows) / wall_s,
         "stage_mean_s": {k: sum(v) / len(v) for k, v in stages.items()},
+        "processing_mean_s": sum(processing) / len(rows),
+        "outside_stages_mean_s": (sum(processing) - sum(in_stages)) / len(rows),
+        "queue_wait_mean_s": sum(r["started_at"] - r["created_at"] for r in rows) / len(rows),
+        "attempts": sorted({r["attempts"] for r in rows}),
         "leaf_count_mean": sum(r["leaf_count"] or 0 for r in rows) / len(rows),
     }
 
@@ -346,7 +372,11 @@ def main(argv: list[str] | None = None) -> int:
             f"(wall {res['wall_scans_per_min']:.2f}/min incl. upload {res['upload_s']:.1f}s); "
             f"{res['failed']} failed; load {res['load_after']:.2f}"
         )
-        print(f"    mean s/scan by stage: {st}; {res['leaf_count_mean']:.1f} leaves/scan")
+        print(
+            f"    mean s/scan: processing {res['processing_mean_s']:.2f} (stages: {st}; outside the stages "
+            f"{res['outside_stages_mean_s']:.2f}); queue wait {res['queue_wait_mean_s']:.2f}; "
+            f"{res['leaf_count_mean']:.1f} leaves/scan; attempts {res['attempts']}"
+        )
         if res["failed_errors"]:
             print(f"    errors: {res['failed_errors']}")
     if len(results) >= 2:

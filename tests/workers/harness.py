@@ -226,6 +226,12 @@ class RedisServer:
 
         return int(redis.Redis(port=self.port).llen(queue))
 
+    def unacked(self) -> int:
+        """Messages delivered to a worker and not yet acknowledged (kombu's Redis QoS hash)."""
+        import redis
+
+        return int(redis.Redis(port=self.port).hlen("unacked"))
+
 
 def counts(url: str, scan_id: str) -> dict[str, Any]:
     """Rows belonging to one scan (and its plant) straight from the database."""

@@ -283,7 +283,8 @@ def test_redis_restart_loses_queue_but_no_scan_is_lost(pg_url, tmp_path, procs, 
         procs.append(start_beat(env, tmp_path))
         sids = [api.upload(tmp_path, 0, code=f"P{i}") for i in range(3)]
         wait_until(lambda: any(scan_state(pg_url, s)[1] == "measuring" for s in sids), 60, "a scan measuring")
-        assert redis_srv.queue_length() == 2
+        queued, unacked = redis_srv.queue_length(), redis_srv.unacked()
+        assert queued >= 1 and queued + unacked == 3, (queued, unacked)  # all of it lives only in Redis
         redis_srv.stop()
         t_down = time.monotonic()
         t0 = time.monotonic()
