@@ -57,6 +57,8 @@ class Score:
     missed_new: int = 0  # a new true leaf matched to an existing track
     low_conf_wrong: int = 0
     wrong: int = 0
+    mature_links: int = 0  # links of leaves last seen >= 30 mm long
+    mature_ok: int = 0
 
     def add(self, o: Score) -> None:
         for k in self.__dataclass_fields__:
@@ -65,6 +67,10 @@ class Score:
     @property
     def link_accuracy(self) -> float:
         return self.link_ok / max(self.links, 1)
+
+    @property
+    def mature_accuracy(self) -> float:
+        return self.mature_ok / max(self.mature_links, 1)
 
     @property
     def purity(self) -> float:
@@ -77,6 +83,7 @@ def score_season(scans: Iterable[ScanObs], params: TrackingParams | None = None)
     tracks: list[TrackState] = []
     last_truth: dict[str, Hashable] = {}
     seen: set[Hashable] = set()
+    last_len: dict[Hashable, float] = {}
     track_truth: dict[str, list[Hashable]] = {}
     sc = Score()
     for s_i, (dets, truth) in enumerate(scans):
@@ -101,10 +108,14 @@ def score_season(scans: Iterable[ScanObs], params: TrackingParams | None = None)
                         else:
                             sc.missed_new += 1
                 sc.link_ok += ok
+                if last_len.get(leaf, 0.0) >= 30.0:
+                    sc.mature_links += 1
+                    sc.mature_ok += ok
                 if not ok:
                     sc.wrong += 1
                     sc.low_conf_wrong += a.confidence < 0.5
             last_truth[tid] = leaf
+            last_len[leaf] = dets[pos[a.detection_index]].length_mm
             track_truth.setdefault(tid, []).append(leaf)
             seen.add(leaf)
     sc.pure = sum(max(v.count(x) for x in set(v)) for v in track_truth.values())
@@ -227,6 +238,7 @@ def run_sim(n_plants: int, n_weeks: int, seed: int, args: argparse.Namespace) ->
                         size_sigma=args.size_sigma,
                         miss_rate=args.miss_rate,
                         min_visible=args.min_visible,
+                        use_axis=args.axis,
                     )  # fmt: skip
                 )
             seasons.append(season)
@@ -248,7 +260,8 @@ def _report(name: str, seasons: list[list[ScanObs]], extra: str = "") -> None:
         n_scans = sum(len(s) for s in seasons)
         print(
             f"[{name}] {label:27s} link accuracy {100 * sc.link_accuracy:6.2f} % ({sc.link_ok}/{sc.links})  "
-            f"purity {100 * sc.purity:6.2f} %  switches {sc.switches}  spurious new {sc.spurious_new}  "
+            f"purity {100 * sc.purity:6.2f} %  leaves >=30 mm {100 * sc.mature_accuracy:6.2f} % "
+            f"({sc.mature_ok}/{sc.mature_links})  switches {sc.switches}  spurious new {sc.spurious_new}  "
             f"missed new {sc.missed_new}  wrong with conf<0.5 {sc.low_conf_wrong}/{sc.wrong}  "
             f"{1000 * dt / max(n_scans, 1):.1f} ms/scan  {extra}"
         )
@@ -385,6 +398,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--angle-sigma", type=float, default=5.0, help="normal noise, degrees")
     ap.add_argument("--size-sigma", type=float, default=0.04, help="relative length/width noise")
     ap.add_argument("--miss-rate", type=float, default=0.03, help="random missed detections")
+    ap.add_argument(
+        "--axis", action="store_true", help="give detections the leaf's long axis (not measured yet)"
+    )
     ap.add_argument("--full-res", action="store_true", help="render at 1920x1200 (default 960x600)")
     ap.add_argument("--min-visible", type=float, default=0.3, help="leaves less visible are not detected")
     args = ap.parse_args(argv)

@@ -6,7 +6,8 @@ Rules (thresholds in :class:`AlertRules`, stored per farm as ``to_dict()`` JSON)
     Between the two newest VALID observations of a leaf (valid: finite value and none of the flags
     ``border``, ``occluded``, ``too_few_points``, ``fit_failed``; invalid ones in between are skipped),
     the size dropped by more than ``max(min_drop_fraction * previous, sigma_factor * sqrt(s1^2 + s2^2))``
-    (rule ``"drop"``); or, with ``use_model_band`` and at least ``band_min_points`` earlier valid
+    (rule ``"drop"``; with ``lookback_scans`` = N > 1, "previous" is the largest of the last N valid
+    values, which also catches a shrink spread over two scans); or, with ``use_model_band`` and at least ``band_min_points`` earlier valid
     observations, the newest value lies below the ``sigma_factor`` prediction band of a logistic model
     fitted to the earlier valid observations AND is lower than the previous valid value by more than
     ``band_min_drop_sigmas`` combined sigmas (rule ``"below_band"``; the second condition keeps a leaf
@@ -57,14 +58,15 @@ class AlertRules:
     band_min_points: int = 5  # earlier valid observations needed before the model band is used
     band_min_drop_sigmas: float = 1.0  # a below-band value must also drop by this many sigmas
     min_sigma_mm: float = 0.5  # floor for missing/zero per-observation sigmas
+    lookback_scans: int = 1  # compare with the largest of the last N valid values (1: the previous one)
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.min_drop_fraction < 1.0 and 0.0 <= self.height_drop_fraction < 1.0):
             raise ValueError("drop fractions must be in [0, 1)")
         if self.sigma_factor < 0 or self.band_min_drop_sigmas < 0 or self.min_sigma_mm < 0:
             raise ValueError("sigma factors must be >= 0")
-        if self.disappear_after_scans < 1 or self.band_min_points < 4:
-            raise ValueError("disappear_after_scans >= 1 and band_min_points >= 4 required")
+        if self.disappear_after_scans < 1 or self.band_min_points < 4 or self.lookback_scans < 1:
+            raise ValueError("disappear_after_scans >= 1, lookback_scans >= 1, band_min_points >= 4 required")
         if self.overdue_days <= 0:
             raise ValueError("overdue_days must be > 0")
 
@@ -189,7 +191,7 @@ def evaluate_leaf(
         earlier = [p for p in pts[:i] if p.valid]
         if not earlier:
             continue
-        prev = earlier[-1]
+        prev = max(earlier[-r.lookback_scans :], key=lambda p: p.value_mm)
         skipped = [
             p.scan_id for p in pts[:i] if not p.valid and as_utc(p.captured_at) > as_utc(prev.captured_at)
         ]

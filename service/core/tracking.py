@@ -18,10 +18,30 @@ previous->current rigid transform is estimated first, robustly:
    rotation is implausibly large).
 
 Then the tracks are moved into the current frame and assigned with ``scipy.optimize.linear_sum_assignment``
-on a chi-square-like cost (position, normal angle, log size change), with gates and a "new track"
-alternative for every detection. The match confidence is the assignment's likelihood share against
-every competing explanation of the same detection and track (other tracks, other detections, a new
-track); it is 0..1 and falls when two leaves are close together.
+on a chi-square-like cost, with gates and a private "new track" alternative for every detection:
+
+* position: the residual to a *predicted* position, split into the plant's cylindrical directions
+  around its vertical axis (``up``; axis through ``plant_axis_xy`` or the median leaf centroid):
+  radial, tangential, vertical, each with its own sigma. Growing leaflets move outward (and up) in
+  proportion to their growth (on the simulator ~1.5 mm out per mm of length growth), so the prediction
+  is ``centroid + dL * (radial_per_mm * outward + up_per_mm * up)`` with ``dL`` the pair's length
+  growth, and the sigmas widen with ``dL`` (plus the Gaussian normalisation, so that explaining a pair
+  by a lot of growth costs something);
+* size: log length ratio against a size-dependent growth prior (young leaves grow fast, mature ones
+  not at all; shrinking is gated unless the detection is flagged ``border``/``occluded``);
+* orientation: the sign-less angle between plane normals, and between leaf long axes when both sides
+  carry one (``axis``; optional, LeafMeasurement has no such field yet);
+* optional second pass (``group_motion``): tracks left unmatched or matched poorly are registered as
+  groups (leaflets of one compound leaf that drooped or recovered) with a large-rotation RANSAC.
+
+The match confidence is the assignment's likelihood share against every competing explanation of the
+same detection and track (other tracks, other detections, a new track); it is 0..1 and falls when two
+leaves are close together.
+
+Measured on the simulator (bench/tracking.py): the pose correction itself works (naive matching without
+it loses ~25 points of accuracy under the default jitter), but week-to-week motion of young, fast
+growing leaflets (40-75 mm a week) and of wilting compound leaves (50-90 mm down and back) remains the
+main error source: see the bench for the current figures.
 
 Tracks unseen for ``inactive_after_scans`` scans become ``"inactive"``; they are still candidates (with
 a wider position gate and a small cost penalty) and come back to ``"active"`` when seen again.
@@ -35,8 +55,10 @@ After a manual correction in the database (merge, split, relink of observations)
 observation (they are in that scan's frame, which is the frame the next scan is compared against when
 that scan is the plant's latest; otherwise use the latest scan's observation or move it with the stored
 transforms), ``length_mm``/``width_mm`` from the latest observation that was valid and neither
-``border`` nor ``occluded``, ``last_seen_scan`` = that observation's scan index, and ``status`` =
-``"active"`` if ``latest_scan_index - last_seen_scan < inactive_after_scans`` else ``"inactive"``.
+``border`` nor ``occluded``, ``axis`` from the latest observation that has one (else NaN),
+``last_seen_scan`` = that observation's scan index, and ``status`` = ``"active"`` if
+``latest_scan_index - last_seen_scan < inactive_after_scans`` else ``"inactive"``. No other history is
+kept in a track state, so a rebuilt state is exactly what the tracker would have produced.
 """
 
 from __future__ import annotations
@@ -88,6 +110,8 @@ class TrackState:
         d["centroid_mm"] = list(self.centroid_mm)
         d["normal"] = list(self.normal)
         d["axis"] = [x if math.isfinite(x) else None for x in self.axis]
+        for k in ("length_mm", "width_mm"):
+            d[k] = d[k] if math.isfinite(d[k]) else None  # JSON-safe
         return d
 
     @classmethod

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import json
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
@@ -321,7 +322,7 @@ def test_occluded_smaller_leaf_still_matches_and_keeps_size() -> None:
 
 def test_round_trips_and_from_measurement() -> None:
     t = TrackState("t1", (1.0, 2.0, 3.0), (0.0, 0.0, 1.0), 50.0, math.nan, 4, "inactive")
-    back = TrackState.from_dict(t.to_dict())
+    back = TrackState.from_dict(json.loads(json.dumps(t.to_dict(), allow_nan=False)))
     assert back.track_id == "t1" and back.centroid_mm == (1.0, 2.0, 3.0) and math.isnan(back.width_mm)
     assert back.status == "inactive" and back.last_seen_scan == 4
     p = TrackingParams(gate_sigmas=3.5)
@@ -397,3 +398,16 @@ def test_axis_cue_separates_mirrored_leaflets() -> None:
     d_no = [replace(x, axis=(math.nan, math.nan, math.nan)) for x in d]
     res2 = track_scan(t, d_no, scan_index=1, params=p)
     assert max(a.confidence for a in res2.assignments) < 0.5  # ambiguous without the axis
+
+
+def test_growth_prior_and_axis_point() -> None:
+    from service.core.tracking import expected_log_growth, plant_axis_point
+
+    e, sd = expected_log_growth(np.array([8.0, 21.0, 60.0, math.nan]), np.ones(4))
+    assert e[0] > 1.0 and e[1] == pytest.approx(1.45 / 2) and e[2] < 0.01 and e[3] == pytest.approx(1.45 / 2)
+    assert sd[2] == pytest.approx(0.25, abs=0.01) and sd[0] > sd[2]
+    e2, _ = expected_log_growth(np.array([8.0]), np.array([2.0]))
+    assert e[0] < e2[0] < 2 * e[0]  # the second scan's growth is slower (the leaf is bigger)
+    pts = np.array([[10.0, 0, 50], [-10, 0, 80], [0, 10, 20], [0, -10, 90], [0, 0, math.nan]])
+    assert np.allclose(plant_axis_point(pts)[:2], [0.0, 0.0])
+    assert np.allclose(plant_axis_point(pts, params=TrackingParams(plant_axis_xy=(5.0, 6.0))), [5, 6, 0])
