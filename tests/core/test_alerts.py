@@ -136,3 +136,10 @@ def test_rules_round_trip_and_validation() -> None:
 def test_valid_values_helper() -> None:
     t, v = valid_values(series([1, 2, 3], flags={1: ("occluded",)}))
     assert list(v) == [1.0, 3.0] and list(t) == [0.0, 14.0]
+
+
+def test_lookback_catches_a_shrink_spread_over_two_scans() -> None:
+    pts = series([40, 70, 90, 100, 93, 86], sigma=1.0)  # -7 %, then -7.5 %: each step under 10 %
+    assert evaluate_leaf(pts, AlertRules(use_model_band=False)) == []
+    (a,) = evaluate_leaf(pts, AlertRules(use_model_band=False, lookback_scans=2))
+    assert a.evidence["previous"]["scan_id"] == "s3" and a.evidence["drop_mm"] == pytest.approx(14.0)
