@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -20,6 +22,8 @@ from service.adapters.storage import LocalStorage
 from service.db.models import Farm, Plant, Scan, ScanFile
 from service.usecases.dispatch import JobBuffer
 from service.usecases.multipart import ReceivedForm
+
+log = logging.getLogger("leafgrow.upload")
 
 FILE_FIELDS = {"cloud", "image", "masks", "depth", "camera"}
 EXTENSIONS = {"cloud": "ply", "image": None, "masks": "png", "depth": "png", "camera": "json"}
@@ -90,17 +94,17 @@ def validate(form: ReceivedForm) -> ValidatedScan:
             raise UploadError(422, f"{field}: empty file", field=field)
         sniff(field, upload.path)
     try:
-        camera = scan_io.validate_camera(files["camera"].path) if "camera" in files else None
-        image_size = scan_io.validate_image(files["image"].path) if "image" in files else None
-        masks_size = scan_io.validate_masks(files["masks"].path) if "masks" in files else None
+        camera = _guard("camera", scan_io.validate_camera, files["camera"].path) if "camera" in files else None
+        image_size = _guard("image", scan_io.validate_image, files["image"].path) if "image" in files else None
+        masks_size = _guard("masks", scan_io.validate_masks, files["masks"].path) if "masks" in files else None
         if "cloud" in files:
-            info = scan_io.validate_cloud(files["cloud"].path)
+            info = _guard("cloud", scan_io.validate_cloud, files["cloud"].path)
             if info.fmt == "ascii":
                 # The header check cannot see a bad ASCII body (binary bodies are checked by size); parse
                 # it now so a garbled ASCII cloud is a 422 here, not a failed scan later.
                 from service.adapters.ply import read_vertices
 
-                read_vertices(files["cloud"].path)
+                _guard("cloud", read_vertices, files["cloud"].path)
             # The grid the pipeline will use (scan_io._grid_size): width/height comments, else an image or a
             # camera whose W*H equals the vertex count, else the cloud is unorganized and needs the camera.
             n = info.n_points
@@ -142,7 +146,7 @@ def validate(form: ReceivedForm) -> ValidatedScan:
                 raise UploadError(422, "depth: needs camera (intrinsics JSON) and image as well", field="depth")
             from service.adapters.images import read_depth_png
 
-            depth = read_depth_png(files["depth"].path)  # 16-bit only, as the pipeline reads it
+            depth = _guard("depth", read_depth_png, files["depth"].path)  # 16-bit only, as the pipeline reads it
             depth_size = (int(depth.shape[1]), int(depth.shape[0]))
             del depth
             if depth_size != tuple(image_size):
@@ -161,6 +165,20 @@ def validate(form: ReceivedForm) -> ValidatedScan:
     except ScanFormatError as exc:
         raise UploadError(422, _hide_paths(str(exc), form), field=exc.field) from exc
     return ValidatedScan(camera=camera.to_dict() if camera is not None else None, units=units)
+
+
+def _guard(field: str, fn: Any, *args: Any) -> Any:
+    """Run a reader on a client's file. A reader bug (anything but ScanFormatError, or OSError from our own
+    disk) must not become a 500: it is logged with its traceback and answered as 422 naming the field."""
+    from service.adapters.errors import ScanFormatError
+
+    try:
+        return fn(*args)
+    except (ScanFormatError, UploadError, OSError):
+        raise
+    except Exception as exc:  # noqa: BLE001
+        log.exception("upload validation: the %s reader failed on client input", field)
+        raise UploadError(422, f"{field}: the file cannot be read ({type(exc).__name__})", field=field) from exc
 
 
 def _hide_paths(message: str, form: ReceivedForm) -> str:

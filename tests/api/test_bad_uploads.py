@@ -121,6 +121,9 @@ CASES: list[Case] = [
     ("camera negative focal", lambda f, d: (_set(f, "camera", _cam(fx=-5)), d), 422, "focal lengths must be positive",
      "camera"),
     ("camera non-numeric", lambda f, d: (_set(f, "camera", _cam(cx="centre")), d), 422, "non-numeric", "camera"),
+    # json reads 1e400 as inf and int(inf) raised OverflowError: that upload was a 500
+    ("camera infinite width", lambda f, d: (_set(f, "camera", _cam(width=1e308).replace(b"1e+308", b"1e400")), d),
+     422, "camera:", "camera"),
     ("camera size differs", lambda f, d: (_set(f, "camera", _cam(width=W * 2)), d), 422, "camera", "camera"),
     ("camera pose not rigid", lambda f, d: (_set(f, "camera", _cam(pose=[[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0],
                                                                           [0, 0, 0, 1]])), d),

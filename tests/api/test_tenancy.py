@@ -17,6 +17,7 @@ into the database so the test does not depend on the pipeline. Then:
 from __future__ import annotations
 
 import shutil
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -64,6 +65,7 @@ class Seed:
     delivery: str
     manual: str
     storage_keys: list[str] = field(default_factory=list)
+    hook_url: str = ""
 
     def secrets(self) -> list[str]:
         """Ids and secrets of this farm that must never appear in another farm's answers (the plant code
@@ -73,7 +75,9 @@ class Seed:
                 self.manual]  # fmt: skip
 
 
-def seed_farm(settings: Settings, farm_id: str, tmp: Path, tag: str) -> Seed:
+def seed_farm(
+    settings: Settings, farm_id: str, tmp: Path, tag: str, hook_url: str = "http://127.0.0.1:9/"
+) -> Seed:
     """Insert one of every resource for ``farm_id`` (scans 'done', files really stored)."""
     from service.db.models import (
         Alert,
@@ -147,7 +151,7 @@ def seed_farm(settings: Settings, farm_id: str, tmp: Path, tag: str) -> Seed:
         alert = Alert(farm_id=farm_id, plant_id=plant.id, leaf_id=leaves[0].id, scan_id=scans[1].id,
                       kind="leaf_shrink", dedupe_key=f"leaf_shrink:{leaves[0].id}", status="open",
                       message="L1 shrank by 20%", evidence={"drop": 0.2})  # fmt: skip
-        hook = Webhook(farm_id=farm_id, url=f"http://127.0.0.1:9/{tag}", secret=f"whsec-{tag}-{farm_id}")
+        hook = Webhook(farm_id=farm_id, url=f"{hook_url}{tag}", secret=f"whsec-{tag}-{farm_id}")
         s.add_all([alert, hook])
         s.flush()
         delivery = WebhookDelivery(farm_id=farm_id, webhook_id=hook.id, alert_id=alert.id, status="delivered",
@@ -158,7 +162,7 @@ def seed_farm(settings: Settings, farm_id: str, tmp: Path, tag: str) -> Seed:
         return Seed(farm=farm_id, plant=plant.id, plant_code=code, scan1=scans[0].id, scan2=scans[1].id,
                     leaf1=leaves[0].id, leaf2=leaves[1].id, leaf3=leaves[2].id, obs=[o.id for o in obs],
                     obs_l2_s1=obs[2].id, alert=alert.id, webhook=hook.id, webhook_secret=hook.secret,
-                    delivery=delivery.id, manual=manual.id, storage_keys=keys)  # fmt: skip
+                    delivery=delivery.id, manual=manual.id, storage_keys=keys, hook_url=hook_url)  # fmt: skip
 
 
 def farm_of(settings: Settings, key: str) -> str:
@@ -231,7 +235,7 @@ def _bodies(a: Seed) -> dict[tuple[str, str], dict[str, Any]]:
     return {
         ("POST", "/api/v1/plants"): {"code": "NEW-1"},
         ("PUT", "/api/v1/farm/alert-rules"): {"min_drop_fraction": 0.2},
-        ("POST", "/api/v1/webhooks"): {"url": "http://127.0.0.1:9/new"},
+        ("POST", "/api/v1/webhooks"): {"url": f"{a.hook_url}new"},
         ("POST", "/api/v1/leaves/{leaf_id}/merge"): {"into": a.leaf2},
         ("POST", "/api/v1/leaves/{leaf_id}/split"): {"from_captured_at": S2_AT.isoformat()},
         ("POST", "/api/v1/observations/{observation_id}/relink"): {"leaf_id": None},
@@ -308,9 +312,33 @@ def _snapshot(settings: Settings, a: Seed) -> dict[str, Any]:
 
 
 @pytest.fixture
-def seeded(client, settings, farm_key, other_farm_key, tmp_path):
-    a = seed_farm(settings, farm_of(settings, farm_key), tmp_path, "A")
-    b = seed_farm(settings, farm_of(settings, other_farm_key), tmp_path, "B")
+def receiver() -> Iterator[str]:
+    """A loopback webhook receiver answering 204 (a dead one makes deliveries retry for ~30 s each, and the
+    in-process pool would sit in those retries instead of processing scans)."""
+    import threading
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    class Ok(BaseHTTPRequestHandler):
+        def do_POST(self) -> None:  # noqa: N802
+            self.rfile.read(int(self.headers.get("content-length") or 0))
+            self.send_response(204)
+            self.end_headers()
+
+        def log_message(self, *args: Any) -> None:
+            pass
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), Ok)
+    t = threading.Thread(target=server.serve_forever, daemon=True)
+    t.start()
+    yield f"http://127.0.0.1:{server.server_address[1]}/"
+    server.shutdown()
+    server.server_close()
+
+
+@pytest.fixture
+def seeded(client, settings, farm_key, other_farm_key, tmp_path, receiver):
+    a = seed_farm(settings, farm_of(settings, farm_key), tmp_path, "A", receiver)
+    b = seed_farm(settings, farm_of(settings, other_farm_key), tmp_path, "B", receiver)
     return a, b
 
 
