@@ -73,6 +73,7 @@ class SimPlant:
         event_rate: float = 1.0,
         force_shrink: bool = False,
         facing_azimuth_deg: float = -90.0,
+        camera_config: Any = None,
         leaf_motion_deg: float = 3.0,
     ) -> None:
         self.index = plant_index
@@ -106,7 +107,7 @@ class SimPlant:
                 rachis_mm=float(rng.uniform(110, 150)) * scale,
                 internode_mm=float(rng.uniform(26, 36)),
             )
-            lt = float(np.clip(rng.normal(76, 7), 58, 92)) * scale
+            lt = float(np.clip(rng.normal(80, 7), 60, 92)) * scale
             for position in range(n_pairs + 1):
                 sides = [0] if position == 0 else [-1, 1]
                 factor = [1.0, 0.85, 0.68, 0.5][position]
@@ -140,7 +141,7 @@ class SimPlant:
             self.compounds.append(cg)
         self.events: list[dict[str, Any]] = []
         if force_shrink and n_weeks >= 3:
-            self._force_shrink(facing_azimuth_deg)
+            self._force_shrink(facing_azimuth_deg, camera_config)
         self._sample_events(rng, event_rate)
 
     # ------------------------------------------------------------------ sizes and events
@@ -180,18 +181,38 @@ class SimPlant:
                 s = max(s, ev["strength"])
         return s
 
-    def _force_shrink(self, facing_azimuth_deg: float) -> None:
-        """Put one well-visible shrink event (30 % over one week) on a mature, camera-facing leaflet."""
+    def _force_shrink(self, facing_azimuth_deg: float, camera_config: Any = None) -> None:
+        """Put one well-visible shrink event (30 % over one week) on a mature, camera-facing leaflet.
+
+        With ``camera_config`` (a SimConfig) the candidates are checked in small noise-free renders
+        from the nominal camera at the weeks before and of the drop: the chosen leaflet is at least 80 %
+        visible and not truncated in both when any candidate is.
+        """
         s = max(2, self.n_weeks // 2)
-        best: tuple[float, str, str] | None = None
+        cands: list[tuple[float, str, str]] = []
         for cg in self.compounds:
             for g in cg.leaflets:
-                if self._leaflet_growth(cg, g, s - 1.0) < 0.95 or cg.index < 2:
+                if self._leaflet_growth(cg, g, s - 1.0) < 0.85 or cg.index < 1:
                     continue
                 d_az = abs((cg.azimuth_deg - facing_azimuth_deg + 180) % 360 - 180)
                 score = d_az + (0 if g.position == 0 else 40) + 15 * cg.index
-                if best is None or score < best[0]:
-                    best = (score, g.leaf_id, cg.compound_id)
+                cands.append((score, g.leaf_id, cg.compound_id))
+        cands.sort()
+        best: tuple[float, str, str] | None = cands[0] if cands else None
+        if cands and camera_config is not None:
+            from .render import render_scan
+
+            cfg = camera_config.at_resolution(240, 150).replace(noise=False, jitter_mm=0.0, jitter_deg=0.0)
+            seen: dict[str, float] = {}
+            for w in (s - 1, s):
+                truth = render_scan(self.state(w), cfg, seed=0).truth
+                vis = {
+                    d["leaf_id"]: (0.0 if d["truncated"] else d["visible_fraction"]) for d in truth["leaves"]
+                }
+                for c in cands:
+                    seen[c[1]] = min(seen.get(c[1], 1.0), vis.get(c[1], 0.0))
+            good = [c for c in cands if seen[c[1]] >= 0.8]
+            best = good[0] if good else max(cands, key=lambda c: seen[c[1]])
         if best is None:  # very short season: take the oldest terminal leaflet
             cg = self.compounds[min(2, len(self.compounds) - 1)]
             best = (0.0, cg.leaflets[0].leaf_id, cg.compound_id)

@@ -27,6 +27,7 @@ def make_plants(
             event_rate=config.event_rate,
             force_shrink=config.guarantee_shrink and i == 0,
             facing_azimuth_deg=config.azimuth_deg,
+            camera_config=config,
             leaf_motion_deg=config.leaf_motion_deg,
         )
         for i in range(n_plants)

@@ -60,8 +60,9 @@ def test_plant_height_increases_and_leaves_appear():
     assert len(ids5 - ids0) >= 8  # new leaves appeared
 
 
-def test_guaranteed_shrink_event_in_truth():
-    scans = list(simulate_season(2, 3, seed=7, config=TINY))
+@pytest.mark.parametrize("seed", [7, 2])
+def test_guaranteed_shrink_event_in_truth(seed):
+    scans = list(simulate_season(2, 3, seed=seed, config=TINY))
     p1 = {s.week: s for s in scans if s.plant_id == "P01"}
     forced = [
         (d, e)
@@ -76,6 +77,7 @@ def test_guaranteed_shrink_event_in_truth():
     drop = 1 - d["length_mm"] / before["length_mm"]
     assert 0.1 <= drop <= 0.4
     assert d["visible_fraction"] > 0.5 and before["visible_fraction"] > 0.5
+    assert not d["truncated"] and not before["truncated"]
     # no events at all when switched off
     quiet = make_plants(3, 6, seed=7, config=TINY.replace(event_rate=0.0, guarantee_shrink=False))
     assert all(p.events == [] for p in quiet)
