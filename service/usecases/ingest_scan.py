@@ -108,6 +108,8 @@ def validate(form: ReceivedForm) -> ValidatedScan:
             # The grid the pipeline will use (scan_io._grid_size): width/height comments, else an image or a
             # camera whose W*H equals the vertex count, else the cloud is unorganized and needs the camera.
             n = info.n_points
+            if n == 0:
+                raise UploadError(422, "cloud: the point cloud has no points", field="cloud")
             grid: tuple[int, int] | None
             organized = True
             if info.organized and info.width is not None and info.height is not None:

@@ -98,6 +98,7 @@ CASES: list[Case] = [
         b"element vertex 19200", b"element vertex 99999999999999999999")), d), 422, "file has bytes for", "cloud"),
     ("no end_header", lambda f, d: (_set(f, "cloud", b"ply\nformat binary_little_endian 1.0\nelement vertex 3\n"), d),
      422, "no end_header", "cloud"),
+    ("cloud without points", lambda f, d: (_set(f, "cloud", _ascii_ply(b"", 0)), d), 422, "has no points", "cloud"),
     ("integer coordinates", lambda f, d: (_set(f, "cloud", _ascii_ply(b"1 2 3\n", 1, "int")), d),
      422, "must be float", "cloud"),
     ("garbled ascii body", lambda f, d: (_set(f, "cloud", _ascii_ply(b"a b c\nd e f\n")), d),
