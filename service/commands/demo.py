@@ -93,8 +93,8 @@ def run(args: argparse.Namespace) -> int:
                 r = http.post("/api/v1/plants", json={"code": code, "cultivar": "simulated tomato"})
                 r.raise_for_status()
                 plants[code] = r.json()["id"]
-            out = sim_dir / code / f"week{scan.week:02d}"
-            files = write_scan(scan, out)
+            files = write_scan(scan, sim_dir)  # paths relative to sim_dir
+            out = sim_dir
             kinds = ["cloud", "image"] + (["masks"] if args.with_masks else [])
             handles = {k: open(out / files[k], "rb") for k in kinds}  # noqa: SIM115
             try:
