@@ -10,7 +10,10 @@ midrib) and cupped across with curvature ``kc``:
 
 Known answers: flattened length L, width W, surface (midrib) length L, 3D area
 ∫∫ |1 - kb zc(w)| dw du, and the "natural-state" projected length/width: extents of the true surface
-projected on its own least-squares plane along/perpendicular to the main axis of the projection.
+projected on its natural reference plane (through its centroid, perpendicular to its area-weighted mean
+surface normal: the leaf seen face-on; equal to the least-squares plane for flat leaves, and still the
+leaf's own face when a narrow leaf is bent more than it is wide) along/perpendicular to the main axis
+of the projection.
 
 Rendering: the surface is splatted into the image for an initial guess, then every pixel ray is
 intersected exactly with S by Newton iterations; a pixel belongs to the mask when its ray hits the
@@ -29,7 +32,7 @@ import numpy as np
 from service.core.types import CameraModel, ScanCloud
 
 F_FULL = 1750.0  # Zivid-2-like focal length, 1920 x 1200
-F_BINNED = 875.0  # 2x2 sub-sampled mode for large leaves
+F_BINNED = 437.5  # 4x4 sub-sampled mode for large leaves (keeps them a few hundred pixels long)
 
 
 @dataclass(frozen=True)
@@ -120,9 +123,9 @@ def truth(spec: LeafSpec) -> Truth:
     wts = np.abs(1 - spec.kb * zc) * dA
     c = (s * wts[:, None]).sum(0) / wts.sum()
     q = s - c
-    cov = (q * wts[:, None]).T @ q
-    _, v = np.linalg.eigh(cov)
-    n = v[:, 0]
+    _, su0, sw0 = surface(spec, uu, ww)
+    nsum = (np.cross(su0, sw0) * dA[:, None]).sum(0)  # area-weighted mean surface normal
+    n = nsum / np.linalg.norm(nsum)
     e1 = np.cross(n, [0, 0, 1.0] if abs(n[2]) < 0.9 else [1.0, 0, 0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)

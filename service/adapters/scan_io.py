@@ -111,10 +111,10 @@ def _rgb_from_image(image_path: PathLike, w: int, h: int) -> np.ndarray:
 
 
 def _mark_missing(xyz: np.ndarray) -> np.ndarray:
-    zero = (xyz[:, 0] == 0) & (xyz[:, 1] == 0) & (xyz[:, 2] == 0)
-    if zero.any():
-        xyz[zero] = np.nan
-    bad = ~np.isfinite(xyz).all(axis=1)
+    """NaN rows where a point is (0, 0, 0) or has a non-finite coordinate (in place)."""
+    x, y, z = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    bad = (x == 0) & (y == 0) & (z == 0)
+    bad |= ~np.isfinite(x + y + z)
     if bad.any():
         xyz[bad] = np.nan
     return xyz

@@ -8,7 +8,11 @@ Pipeline for one leaf (``measure_leaf``), after Xing et al. ("Look how they have
 2. Cleaning (``cleaning``): depth-jump graph on the pixel grid (or kNN statistics + radius graph for
    unorganized points); the main connected part is kept.
 3. Plane: the chosen ``PlaneFitter`` on the cleaned interior points (at most ``max_fit_points``, a
-   random subset). The normal is oriented towards the camera.
+   random subset). The normal is oriented towards the camera. Method "leafgrow" on organized scans then
+   uses the leaf's natural reference plane: through the centroid, perpendicular to the area-weighted
+   mean surface normal of the denoised surface (the leaf seen face-on). For flat leaves it equals the
+   least-squares plane; for narrow leaves bent more than they are wide (maize) the least-squares plane
+   would turn into the bending plane and swap depth into width, the mean-normal plane does not.
 4. Along-ray denoising (organized only): a local linear fit of the range in a ``denoise_window``
    window moves every point along its own camera ray. Eroded border pixels whose range agrees with
    the local fit (within ``ring_accept_sigma`` x noise) are put back so the outline is not lost.
@@ -39,6 +43,7 @@ from functools import partial
 from typing import Any
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from service.core import cleaning, leaf_size
@@ -63,7 +68,7 @@ class MeasureParams:
     denoise: bool = True  # along-ray local linear range fit (organized only)
     denoise_window: int = 9
     gradient_window: int = 21  # window of the slope fit used for pixel footprints (areas, pads)
-    ring_grow_iterations: int = 4  # passes putting consistent eroded border pixels back
+    ring_grow_iterations: int = 2  # passes putting consistent eroded border pixels back
     ring_accept_sigma: float = 4.0  # eroded border pixels put back when within this many sigma
     max_fit_points: int = 5000
     mask_sigma_px: float = 0.5  # mask outline uncertainty per end, pixels
@@ -73,6 +78,7 @@ class MeasureParams:
     max_iterations: int = 1000
     confidence: float = 0.999
     plant_height: bool = True
+    natural_plane: bool = True  # method leafgrow: project on the mean-surface-normal plane (organized)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -195,6 +201,7 @@ def measure_leaf(
     camera_center: np.ndarray | None = None,
     label: int = 0,
     flags: Sequence[str] = (),
+    refine_plane: bool = False,
 ) -> LeafMeasurement:
     """Measure one leaf.
 
@@ -204,6 +211,8 @@ def measure_leaf(
     camera_center : (3,) mm, the camera centre in the cloud's frame (default: the origin).
     fitter gives the plane for width/area/normal; ``length_fitter`` / ``width_fitter`` optionally give
     other planes for the length and the width (method "paper").
+    refine_plane : organized scans only: replace the main plane's normal by the leaf's area-weighted mean
+        surface normal (the "natural reference plane", method leafgrow; see module docstring).
     """
     flags = list(flags)
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -259,38 +268,32 @@ def measure_leaf(
             return _nan_leaf(label, n_core, [*flags, "fit_failed"], centroid=centre)
         planes[key] = _oriented(res, centre, cam)
     main = planes["main"]
-    dist = core_pts @ main.normal + main.offset_mm
-    inlier_ratio = float(np.mean(np.abs(dist) <= params.threshold_mm))
-    rms = float(np.sqrt(np.mean(dist**2)))
-    if inlier_ratio < params.low_inlier_ratio:
-        flags.append("low_inliers")
 
     if organized:
         diff = grid - cam
         rng_img = np.linalg.norm(diff, axis=2)
         rays = diff / rng_img[..., None]
         win = int(params.denoise_window) if params.denoise else 3
-        fit, gx, gy, _ = cleaning.local_range_fit(rng_img, keep, window=win, where=mask & valid)
-        res_r = (rng_img - fit)[keep]
+        # put eroded border pixels back where their range agrees with the local surface of the kept
+        # ones; the window reaches 4 x erosion px (a tip loses erosion / sin(half tip angle) pixels)
+        reach = max(win, int(2 * np.ceil(4 * params.erosion_px) + 1))
+        wide, _, _, _ = cleaning.local_range_fit(rng_img, keep, window=reach, where=mask & valid)
+        res_r = (rng_img - wide)[keep]
         res_r = res_r[np.isfinite(res_r)]
         sigma_r = 1.4826 * float(np.median(np.abs(res_r - np.median(res_r)))) if res_r.size else 0.0
         tol = max(params.ring_accept_sigma * sigma_r, 0.5 * params.threshold_mm)
-        # put eroded border pixels back where their range agrees with the local surface of the kept
-        # ones, growing outwards (tips lose erosion / sin(half tip angle) pixels, more than one window)
         ext = keep.copy()
-        fit_c = fit
-        for _ in range(params.ring_grow_iterations):
-            cand = mask & valid & ~ext & np.isfinite(fit_c)
-            accept = cand & (np.abs(rng_img - fit_c) <= tol)
+        for it in range(params.ring_grow_iterations):
+            cand = mask & valid & ~ext & np.isfinite(wide)
+            accept = cand & (np.abs(rng_img - wide) <= tol)
             if not accept.any():
                 break
             ext |= accept
-            fit_c, _, _, _ = cleaning.local_range_fit(rng_img, ext, window=win, where=mask & valid & ~ext)
+            if it + 1 < params.ring_grow_iterations:
+                wide, _, _, _ = cleaning.local_range_fit(rng_img, ext, window=reach, where=mask & valid & ~ext)
         fit, gx, gy, _ = cleaning.local_range_fit(rng_img, ext, window=win, where=mask)
         good = ext & np.isfinite(fit)
         d_hat = np.where(good, fit, rng_img) if params.denoise else rng_img
-        # surface slopes for the areas from a wider window (slope noise inflates areas)
-        gwin = max(win, int(params.gradient_window))
         # area pixels: the kept ones plus interior mask pixels whose depth was missing or rejected
         # (spikes, holes): the mask says leaf there, the local surface fit gives the geometry
         interior = erode(mask, params.erosion_px) & ~ext & np.isfinite(fit)
@@ -298,16 +301,30 @@ def measure_leaf(
         d_hat = np.where(interior, fit, d_hat)
         if interior.any():
             rays = np.where(interior[..., None] & ~np.isfinite(rays), _fill_rays(rays, interior), rays)
-        gfit, gx, gy, _ = cleaning.local_range_fit(d_hat, ext, window=gwin, where=area_px)
+        # surface slopes for the footprints: the local slopes averaged over a wider window (slope noise
+        # inflates areas; its mean is unbiased)
+        gwin = max(win, int(params.gradient_window))
         okg = area_px & np.isfinite(gx) & np.isfinite(gy)
-        gx = np.where(okg, gx, 0.0)
-        gy = np.where(okg, gy, 0.0)
+        wgt = ndimage.uniform_filter(okg.astype(np.float64), size=gwin, mode="constant")
+        with np.errstate(invalid="ignore", divide="ignore"):
+            gx = ndimage.uniform_filter(np.where(okg, gx, 0.0), size=gwin, mode="constant") / wgt
+            gy = ndimage.uniform_filter(np.where(okg, gy, 0.0), size=gwin, mode="constant") / wgt
+        gx = np.where(area_px & np.isfinite(gx), gx, 0.0)
+        gy = np.where(area_px & np.isfinite(gy), gy, 0.0)
         pd_grid = cam + d_hat[..., None] * rays
         ext_pts = pd_grid[ext]
         spacing = cleaning.neighbour_spacing(pd_grid, ext)
         pu_g, pv_g = leaf_size.grid_tangents(rays, d_hat, gx, gy, area_px)
         pu, pv = pu_g[ext], pv_g[ext]
         cr = np.cross(pu_g[area_px], pv_g[area_px])
+        if refine_plane:
+            # natural reference plane: perpendicular to the area-weighted mean surface normal
+            towards = np.einsum("ij,ij->i", cr, cam - pd_grid[area_px])
+            nsum = (cr * np.sign(towards)[:, None]).sum(axis=0)
+            if np.isfinite(nsum).all() and np.linalg.norm(nsum) > 0:
+                nm = nsum / np.linalg.norm(nsum)
+                c_ext = pd_grid[ext].mean(axis=0)
+                main = PlaneFit(nm, -float(nm @ c_ext), main.inliers, main.rms_mm, main.n_iterations, main.method)
         area = float(np.linalg.norm(cr, axis=1).sum())
         proj_area = float(np.abs(cr @ main.normal).sum())
         r_ext = rays[ext]
@@ -324,6 +341,11 @@ def measure_leaf(
         mask_sigma = 0.0
     if not np.isfinite(spacing) or spacing <= 0:
         spacing = 1.0
+    dist = core_pts @ main.normal + main.offset_mm
+    inlier_ratio = float(np.mean(np.abs(dist) <= params.threshold_mm))
+    rms = float(np.sqrt(np.mean(dist**2)))
+    if inlier_ratio < params.low_inlier_ratio:
+        flags.append("low_inliers")
     ex_main = _extent(ext_pts, main, spacing=spacing, pu=pu, pv=pv)
     ex_len = (
         _extent(ext_pts, planes["length"], spacing=spacing, pu=pu, pv=pv) if "length" in planes else ex_main
@@ -421,6 +443,7 @@ def measure_scan(
                 camera_center=cam,
                 label=lab,
                 flags=lp.flags,
+                refine_plane=method == "leafgrow" and params.natural_plane,
             )  # fmt: skip
         )
     height = NAN

@@ -4,7 +4,7 @@ Plane convention: ``normal @ p + offset_mm = 0`` with ``normal`` a unit (3,) vec
 
 * ``fit_plane``: MSAC (truncated-quadratic cost ``sum(min(r^2, t^2))``) on minimal 3-point samples.
   Hypotheses are generated and scored in batches (one (M, 3) @ (3, B) matrix product scores B planes
-  on a random scoring subset of M <= 4096 points); the number of iterations adapts to the best inlier
+  on a random scoring subset of M <= 2048 points); the number of iterations adapts to the best inlier
   ratio w found so far, k = log(1 - confidence) / log(1 - w^3), capped by ``max_iterations``. The best
   hypothesis is refined by least squares (SVD of the centred inliers, all points), re-selecting inliers
   three times (LO step).
@@ -114,7 +114,7 @@ def fit_plane(
     max_iterations: int = 1000,
     confidence: float = 0.999,
     batch: int = 64,
-    max_score_points: int = 4096,
+    max_score_points: int = 2048,
 ) -> PlaneFit | FitFailure:
     """Robust plane through ``points`` (N, 3) mm: batched MSAC + least-squares LO refit (see module)."""
     p = _check(points)
