@@ -1,0 +1,181 @@
+"""Mask R-CNN adapter: tiny training run on CPU, checkpoint round trip, resume, weight-file errors."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("torchvision")
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "core" / "detection"))
+from detection_scene import demo_scene  # noqa: E402
+
+from service.adapters.coco_dataset import write_coco  # noqa: E402
+from service.adapters.maskrcnn import (  # noqa: E402
+    CHECKPOINT_FORMAT,
+    DetectorWeightsError,
+    MaskRCNNConfig,
+    MaskRCNNDetector,
+    build_model,
+    evaluate,
+    load_checkpoint,
+    save_checkpoint,
+    train,
+)
+from service.core.detection import Detections, LeafDetector  # noqa: E402
+
+pytestmark = pytest.mark.torch
+ITERS = 6
+TINY = dataclasses.replace(
+    MaskRCNNConfig.small(), min_size=64, max_size=96, trainable_layers=0
+)  # fast on CPU
+
+
+@pytest.fixture(scope="module")
+def coco_set(tmp_path_factory):  # type: ignore[no-untyped-def]
+    from PIL import Image
+
+    d = tmp_path_factory.mktemp("coco")
+    items = []
+    for seed in range(2):
+        sc = demo_scene(h=60, w=96, seed=seed)
+        Image.fromarray(sc.image).save(d / f"scan{seed}.png")
+        items.append((f"scan{seed}.png", sc.labels))
+    write_coco(d / "ann.json", items)
+    return d / "ann.json", d
+
+
+@pytest.fixture(scope="module")
+def trained(coco_set, tmp_path_factory):  # type: ignore[no-untyped-def]
+    torch.set_num_threads(2)
+    ann, images = coco_set
+    out = tmp_path_factory.mktemp("model") / "model.pt"
+    history = train(
+        ann, images, out, iterations=ITERS, batch_size=1, lr=0.01, config=TINY, seed=0,
+        resume=False, progress=False, checkpoint_every=4,
+    )  # fmt: skip
+    return out, history
+
+
+def test_training_loss_falls(trained) -> None:  # type: ignore[no-untyped-def]
+    out, history = trained
+    assert len(history) == ITERS and all(np.isfinite(history))
+    assert np.mean(history[-3:]) < 0.8 * np.mean(history[:3])
+    ckpt = load_checkpoint(out)
+    assert ckpt["format"] == CHECKPOINT_FORMAT and ckpt["iteration"] == ITERS
+    assert ckpt["config"]["min_size"] == 64 and ckpt["optimizer"] is not None
+    assert ckpt["metrics"]["loss_history"] == pytest.approx(history)
+
+
+def test_save_load_predict_round_trip(trained, coco_set, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    out, _ = trained
+    from PIL import Image
+
+    image = np.asarray(Image.open(coco_set[1] / "scan0.png").convert("RGB"))
+    a = MaskRCNNDetector(out, device="cpu", score_threshold=0.0)
+    assert isinstance(a, LeafDetector) and a.name == "maskrcnn" and len(a.weights_sha256 or "") == 64
+    da = a.detect(image)
+    assert isinstance(da, Detections) and da.masks.shape[1:] == image.shape[:2] and da.masks.dtype == bool
+    # re-save the loaded model and load that copy: identical predictions
+    copy = tmp_path / "copy.pt"
+    save_checkpoint(copy, a.model, a.config, iteration=a.iteration)
+    db = MaskRCNNDetector(copy, device="cpu", score_threshold=0.0).detect(image)
+    assert len(da) == len(db)
+    np.testing.assert_array_equal(da.masks, db.masks)
+    np.testing.assert_allclose(da.scores, db.scores)
+    np.testing.assert_allclose(da.boxes, db.boxes)
+    assert da.info()["weights_sha256"] == a.weights_sha256
+
+
+def test_resume_continues_from_the_checkpoint(trained, coco_set, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import shutil
+
+    out, history = trained
+    ann, images = coco_set
+    resumed = tmp_path / "resumed.pt"
+    shutil.copy(out, resumed)
+    h2 = train(ann, images, resumed, iterations=ITERS + 1, batch_size=1, lr=0.01, seed=0, resume=True,
+               progress=False)  # fmt: skip
+    assert len(h2) == ITERS + 1 and h2[:ITERS] == pytest.approx(history)
+    assert load_checkpoint(resumed)["iteration"] == ITERS + 1
+
+
+def test_evaluate_reports_coco_metrics(trained, coco_set) -> None:  # type: ignore[no-untyped-def]
+    out, _ = trained
+    res = evaluate(*coco_set, MaskRCNNDetector(out, device="cpu", score_threshold=0.05))
+    for k in ("AP", "AP50", "AP75", "recall50", "precision50", "seconds_per_image"):
+        assert k in res
+    assert 0.0 <= res["AP"] <= 100.0 and res["n_truth"] == 14
+
+
+def test_weight_file_errors(tmp_path, trained) -> None:  # type: ignore[no-untyped-def]
+    with pytest.raises(DetectorWeightsError, match="not found"):
+        MaskRCNNDetector(tmp_path / "missing.pt")
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"\x00not a checkpoint" * 100)
+    with pytest.raises(DetectorWeightsError, match="corrupt"):
+        MaskRCNNDetector(garbage)
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(trained[0].read_bytes()[:5000])
+    with pytest.raises(DetectorWeightsError, match="corrupt"):
+        MaskRCNNDetector(truncated)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"state_dict": {"w": torch.zeros(3)}}, foreign)
+    with pytest.raises(DetectorWeightsError, match="not a leafgrow Mask R-CNN checkpoint"):
+        MaskRCNNDetector(foreign)
+    wrong = tmp_path / "wrong_arch.pt"
+    cfg = MaskRCNNConfig.small()
+    torch.save(
+        {"format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "model": {"backbone.x": torch.zeros(2)}}, wrong
+    )
+    with pytest.raises(DetectorWeightsError, match="do not match"):
+        MaskRCNNDetector(wrong)
+    bad_cfg = tmp_path / "bad_cfg.pt"
+    torch.save({"format": CHECKPOINT_FORMAT, "config": {"layers": 7}, "model": {}}, bad_cfg)
+    with pytest.raises(DetectorWeightsError, match="unknown keys"):
+        MaskRCNNDetector(bad_cfg)
+    assert issubclass(DetectorWeightsError, ValueError)
+
+
+def test_model_is_the_paper_architecture() -> None:
+    model = build_model(MaskRCNNConfig.small())
+    assert type(model).__name__ == "MaskRCNN"
+    assert type(model.backbone.body).__name__ == "IntermediateLayerGetter"
+    assert model.roi_heads.box_predictor.cls_score.out_features == 2  # background + leaf
+    assert model.roi_heads.mask_predictor.mask_fcn_logits.out_channels == 2
+    n_params = sum(p.numel() for p in model.parameters())
+    assert 40e6 < n_params < 50e6  # R50-FPN Mask R-CNN: about 44 M parameters
+
+
+def test_cli_train_and_eval(coco_set, tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    from service.cli import main
+
+    ann, images = coco_set
+    out = tmp_path / "cli.pt"
+    rc = main(["train-detector", "--coco", str(ann), "--images", str(images), "--out", str(out), "--small",
+               "--min-size", "64", "--max-size", "96", "--iterations", "1", "--batch-size", "1", "--no-progress",
+               "--threads", "2"])  # fmt: skip
+    assert rc == 0 and out.is_file()
+    assert main(["eval-detector", "--coco", str(ann), "--images", str(images), "--weights", str(out)]) == 0
+    assert "AP50" in capsys.readouterr().out
+    assert (
+        main(
+            [
+                "eval-detector",
+                "--coco",
+                str(ann),
+                "--images",
+                str(images),
+                "--weights",
+                str(tmp_path / "x.pt"),
+            ]
+        )
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert "weights file not found" in err and "Traceback" not in err
