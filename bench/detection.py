@@ -1,0 +1,237 @@
+"""Leaf detection benchmark: classical (default) vs Mask R-CNN R50-FPN, side by side, on held-out
+simulated seasons, plus the whole pipeline's leaf-size accuracy with each detector.
+
+    .venv/bin/python bench/detection.py --quick          # 480x300, tiny Mask R-CNN (a few minutes, CPU)
+    .venv/bin/python bench/detection.py --no-maskrcnn    # classical only, full 1920x1200 scans
+    # the paper's recipe (GPU): 1920x1200 scans, 6000 iterations, batch 2, 800-1333 px inputs
+    .venv/bin/python bench/detection.py --width 1920 --height 1200 --train-plants 6 --train-weeks 6 \\
+        --iterations 6000 --batch-size 2 --lr 0.01 --min-size 800 --max-size 1333
+
+Mask R-CNN is trained on season ``--train-seed`` and every detector is tested on season
+``--test-seed`` (different plants, camera jitter and noise). Reported per detector:
+
+* COCO mask AP / AP50 / AP75 (pycocotools, all leaves in the truth);
+* recall and precision at mask IoU 0.5 (recall over leaves >= 80 % visible and not cut by the border;
+  a detection of any truth leaf is not a false positive);
+* seconds per scan (detection only, this machine, wall clock);
+* pipeline: ``service.adapters.fitters.measure(cloud, detections.to_label_image(), method="leafgrow")``,
+  detections matched to truth leaves at mask IoU >= 0.5, length/width RMSE (mm) and R^2 against the
+  truth's natural-state projected length/width, on matched leaves >= 80 % visible. The "truth masks"
+  row measures the truth label image itself: the fitter's own error without detection error.
+Paper (Xing et al.): AP 45.2 / AP50 53.6 / AP75 48.7; length RMSE 9.77 mm R^2 0.899, width 8.13 mm 0.68.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from service.adapters.coco_dataset import CocoImage, evaluate_coco, write_coco  # noqa: E402
+from service.core.detection import Detections, match_detections, recall_precision  # noqa: E402
+
+MIN_VISIBLE = 0.8
+
+
+def _season(seed: int, plants: int, weeks: int, width: int, height: int) -> list[Any]:
+    from service.synthetic import SimConfig, simulate_season
+
+    cfg = SimConfig().at_resolution(width, height)
+    return list(simulate_season(plants, weeks, seed=seed, config=cfg))
+
+
+def _write(scans: list[Any], out: Path) -> Path:
+    from PIL import Image
+
+    out.mkdir(parents=True, exist_ok=True)
+    items = []
+    for s in scans:
+        name = f"{s.plant_id}_w{s.week:02d}.png"
+        Image.fromarray(s.image).save(out / name)
+        items.append((name, s.labels.astype(np.int64)))
+    write_coco(out / "annotations.json", items)
+    return out / "annotations.json"
+
+
+def _evaluated_labels(scan: Any) -> np.ndarray:
+    return np.array(
+        [
+            lf["label"]
+            for lf in scan.truth["leaves"]
+            if lf.get("label") and lf["visible_fraction"] >= MIN_VISIBLE and not lf["truncated"]
+        ],
+        dtype=np.int64,
+    )
+
+
+def _r2(pred: np.ndarray, true: np.ndarray) -> float:
+    ss = float(np.sum((true - true.mean()) ** 2))
+    return 1.0 - float(np.sum((pred - true) ** 2)) / ss if ss > 0 else float("nan")
+
+
+def _pipeline(scan: Any, det: Detections | None, measure: Any) -> list[tuple[float, float, float, float]]:
+    """(measured length, true length, measured width, true width) of matched leaves >= 80 % visible."""
+    truth_lab = scan.labels.astype(np.int64)
+    by_label = {lf["label"]: lf for lf in scan.truth["leaves"] if lf.get("label")}
+    ev = set(int(v) for v in _evaluated_labels(scan))
+    if det is None:  # truth masks
+        labels = truth_lab
+        to_truth = {int(t): int(t) for t in ev}
+    else:
+        labels = det.to_label_image()
+        m = match_detections(det, truth_lab, iou_threshold=0.5)
+        to_truth = {int(d) + 1: int(t) for d, t in m.pairs if int(t) in ev}
+    sm = measure(scan.cloud, labels, method="leafgrow")
+    rows = []
+    for leaf in sm.leaves:
+        t = to_truth.get(int(leaf.label))
+        if t is None or not leaf.valid or not np.isfinite(leaf.width_mm):
+            continue
+        tr = by_label[t]
+        rows.append((leaf.length_mm, tr["projected_length_mm"], leaf.width_mm, tr["projected_width_mm"]))
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="480x300 scans, small seasons, tiny Mask R-CNN")
+    ap.add_argument("--width", type=int, default=1920)
+    ap.add_argument("--height", type=int, default=1200)
+    ap.add_argument("--train-seed", type=int, default=101)
+    ap.add_argument("--test-seed", type=int, default=202)
+    ap.add_argument("--train-plants", type=int, default=4)
+    ap.add_argument("--train-weeks", type=int, default=5)
+    ap.add_argument("--test-plants", type=int, default=2)
+    ap.add_argument("--test-weeks", type=int, default=5)
+    ap.add_argument("--iterations", type=int, default=6000)
+    ap.add_argument("--batch-size", type=int, default=2)
+    ap.add_argument("--lr", type=float, default=0.01)
+    ap.add_argument("--min-size", type=int, default=800)
+    ap.add_argument("--max-size", type=int, default=1333)
+    ap.add_argument("--weights", default=None, help="use this Mask R-CNN checkpoint instead of training")
+    ap.add_argument("--save-weights", default=None, help="keep the trained checkpoint here")
+    ap.add_argument("--no-maskrcnn", action="store_true")
+    ap.add_argument("--no-pipeline", action="store_true", help="skip the leaf-size part")
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--device", default=None)
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.width, args.height = 480, 300
+        args.train_plants, args.train_weeks, args.test_plants, args.test_weeks = 2, 4, 2, 3
+        args.iterations, args.batch_size, args.min_size, args.max_size = 40, 2, 128, 200
+
+    t0 = time.perf_counter()
+    test = _season(args.test_seed, args.test_plants, args.test_weeks, args.width, args.height)
+    print(f"test season: seed {args.test_seed}, {len(test)} scans {args.width}x{args.height} "
+          f"({time.perf_counter() - t0:.1f} s to simulate)")  # fmt: skip
+    detectors: list[tuple[str, Any]] = []
+    from service.adapters.detectors import get_detector
+
+    detectors.append(("classical", get_detector("classical")))
+    tmp = tempfile.TemporaryDirectory(prefix="leafgrow-bench-det-")
+    work = Path(tmp.name)
+    test_ann = _write(test, work / "test")
+    if not args.no_maskrcnn:
+        try:
+            import torch
+
+            from service.adapters.maskrcnn import MaskRCNNConfig, MaskRCNNDetector, train
+        except ImportError as e:
+            print(f"maskrcnn skipped: {e}")
+        else:
+            if args.threads:
+                torch.set_num_threads(args.threads)
+            weights = args.weights
+            if weights is None:
+                train_scans = _season(
+                    args.train_seed, args.train_plants, args.train_weeks, args.width, args.height
+                )
+                train_ann = _write(train_scans, work / "train")
+                del train_scans
+                base = MaskRCNNConfig.small() if args.quick else MaskRCNNConfig()
+                from dataclasses import replace
+
+                cfg = replace(base, min_size=args.min_size, max_size=args.max_size)
+                weights = args.save_weights or str(work / "maskrcnn.pt")
+                t = time.perf_counter()
+                hist = train(train_ann, train_ann.parent, weights, iterations=args.iterations,
+                             batch_size=args.batch_size, lr=args.lr, config=cfg, seed=0, device=args.device,
+                             checkpoint_every=max(100, args.iterations // 10))  # fmt: skip
+                k = max(1, min(20, len(hist) // 5))
+                print(f"maskrcnn trained on seed {args.train_seed}: {args.iterations} it x {args.batch_size} img, "
+                      f"{cfg.min_size}-{cfg.max_size} px, {time.perf_counter() - t:.0f} s, "
+                      f"loss {np.mean(hist[:k]):.3f} -> {np.mean(hist[-k:]):.3f}")  # fmt: skip
+            detectors.append(("maskrcnn", MaskRCNNDetector(weights, device=args.device, score_threshold=0.5)))
+
+    clouds = {f"{s.plant_id}_w{s.week:02d}.png": s.cloud for s in test}
+
+    def cloud_for(im: CocoImage) -> Any:
+        return clouds.get(im.file_name)
+
+    measure = None
+    if not args.no_pipeline:
+        try:
+            from service.adapters.fitters import measure
+        except ImportError as e:
+            print(f"pipeline part skipped: {e}")
+    rows_out = []
+    for name, det in detectors:
+        res = evaluate_coco(
+            test_ann, test_ann.parent, det, cloud_for=cloud_for if name == "classical" else None
+        )
+        tp = nt = nd = fp = 0
+        sizes: list[tuple[float, float, float, float]] = []
+        for s in test:
+            d = det.detect(s.image, s.cloud if name == "classical" else None)
+            rp = recall_precision(d, s.labels.astype(np.int64), evaluate_labels=_evaluated_labels(s))
+            tp, nt, nd, fp = (
+                tp + rp.true_positives,
+                nt + rp.n_truth,
+                nd + rp.n_detections,
+                fp + rp.false_positives,
+            )
+            if measure is not None:
+                sizes += _pipeline(s, d, measure)
+        rows_out.append((name, res, tp / max(nt, 1), 1 - fp / max(nd, 1), nt, sizes))
+    if measure is not None:
+        sizes = []
+        for s in test:
+            sizes += _pipeline(s, None, measure)
+        rows_out.append(("truth masks", None, float("nan"), float("nan"), 0, sizes))
+
+    print()
+    print(f"{'detector':12s} {'AP':>6s} {'AP50':>6s} {'AP75':>6s} {'rec@.5':>7s} {'prec@.5':>7s} {'s/scan':>7s} "
+          f"{'n':>4s} {'lenRMSE':>8s} {'lenR2':>6s} {'widRMSE':>8s} {'widR2':>6s}")  # fmt: skip
+    for name, res, rec, prec, _nt, sizes in rows_out:
+        a = np.asarray(sizes, dtype=float).reshape(-1, 4)
+        if len(a):
+            lr = float(np.sqrt(np.mean((a[:, 0] - a[:, 1]) ** 2)))
+            wr = float(np.sqrt(np.mean((a[:, 2] - a[:, 3]) ** 2)))
+            l2, w2 = _r2(a[:, 0], a[:, 1]), _r2(a[:, 2], a[:, 3])
+        else:
+            lr = wr = l2 = w2 = float("nan")
+        if res is not None:
+            print(f"{name:12s} {res['AP']:6.1f} {res['AP50']:6.1f} {res['AP75']:6.1f} {rec:7.3f} {prec:7.3f} "
+                  f"{res['seconds_per_image']:7.3f} {len(a):4d} {lr:8.2f} {l2:6.3f} {wr:8.2f} {w2:6.3f}")  # fmt: skip
+        else:
+            print(f"{name:12s} {'':6s} {'':6s} {'':6s} {'':7s} {'':7s} {'':7s} {len(a):4d} {lr:8.2f} {l2:6.3f} "
+                  f"{wr:8.2f} {w2:6.3f}")  # fmt: skip
+    print(f"\nleaves >= {MIN_VISIBLE:.0%} visible, not truncated, in the test season: {rows_out[0][4]}")
+    print(
+        "paper (Xing et al., Mask R-CNN R50-FPN, real tomato): AP 45.2 AP50 53.6 AP75 48.7; "
+        "length RMSE 9.77 mm R2 0.899, width 8.13 mm R2 0.68"
+    )
+    tmp.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
