@@ -95,6 +95,9 @@ class Tally:
     events_clear: int = 0  # detectable events (true drop >= --detectable-fraction between valid obs)
     found_clear: int = 0
     healthy_leaf_weeks: int = 0
+    late_repeats: int = 0
+    events_floor: int = 0  # events whose TRUE drop exceeds the rule's threshold (above the noise floor)
+    found_floor: int = 0
     by_rule: dict[str, int] = field(default_factory=dict)
 
     @property
@@ -114,16 +117,23 @@ def score(leaves: Sequence[TruthLeaf], rules: AlertRules, args: argparse.Namespa
         week_of = {p.scan_id: w for p, w in zip(pts, wks, strict=True)}
         alerts = evaluate_leaf(pts, rules, newest_only=False)
         valid_w = [w for p, w in zip(pts, wks, strict=True) if p.valid]
-        windows = [(s, e + 1, f) for s, e, f in leaf.events]
+        # window: event start .. one scan after its end, or the first valid scan after its start
+        windows = [
+            (s, max(e + 1, min((x for x in valid_w if x >= s), default=e + 1)), f) for s, e, f in leaf.events
+        ]
         hit = [False] * len(windows)
         for a in alerts:
             w = week_of[a.scan_id or ""]
             rule = str(a.evidence.get("rule"))
+            inside_any = any(s <= w <= e for s, e, _ in windows)
+            # a repeat within 2 scans after a true event's window would merge into that event's still
+            # open alert (one open alert per leaf and kind): counted apart, not as a false alert
+            if not inside_any and any(e < w <= e + 2 for _, e, _ in windows):
+                t.late_repeats += 1
+                continue
             ok = False
             for k, (s, e, _) in enumerate(windows):
-                # window: event start .. one scan after its end, or the first valid scan after it
-                e2 = max(e, min((x for x in valid_w if x >= s), default=e))
-                if s <= w <= e2:
+                if s <= w <= e:
                     ok = hit[k] = True
             t.tp += ok
             t.fp += not ok
@@ -141,9 +151,16 @@ def score(leaves: Sequence[TruthLeaf], rules: AlertRules, args: argparse.Namespa
             # detectable: the TRUE size fell by >= min_drop_fraction between the last valid observation
             # before the event and a valid one inside it (growth can hide a shrink started while growing)
             ref = true_len[before[-1]]
-            if (ref - min(true_len[w] for w in inside)) >= args.detectable_fraction * ref:
+            drop = ref - min(true_len[w] for w in inside)
+            if drop >= args.detectable_fraction * ref:
                 t.events_clear += 1
                 t.found_clear += hit[k]
+            sig = math.hypot(
+                args.sigma_base + args.sigma_rel * ref, args.sigma_base + args.sigma_rel * (ref - drop)
+            )
+            if drop > max(rules.min_drop_fraction * ref, rules.sigma_factor * sig):
+                t.events_floor += 1
+                t.found_floor += hit[k]
         for w in valid_w[1:]:
             if not any(s <= w <= e for s, e, _ in windows):
                 t.healthy_leaf_weeks += 1
@@ -154,9 +171,9 @@ def report(name: str, leaves: list[TruthLeaf], args: argparse.Namespace, extra: 
     peers = [
         ("leafgrow default rules", AlertRules()),
         ("leafgrow, no model band", AlertRules(use_model_band=False)),
-        ("leafgrow, lookback 2", AlertRules(lookback_scans=2)),
-        ("leafgrow, lookback 2 no band", AlertRules(lookback_scans=2, use_model_band=False)),
-        ("peer: 10 % drop only", AlertRules(sigma_factor=0.0, use_model_band=False)),
+        ("leafgrow, consecutive only", AlertRules(lookback_scans=1)),
+        ("leafgrow, lookback 2 max", AlertRules(lookback_scans=2, lookback_mode="max")),
+        ("peer: 10 % drop only", AlertRules(sigma_factor=0.0, use_model_band=False, lookback_scans=1)),
     ]
     for label, rules in peers:
         t0 = time.perf_counter()
@@ -166,7 +183,9 @@ def report(name: str, leaves: list[TruthLeaf], args: argparse.Namespace, extra: 
         print(
             f"[{name}] {label:25s} precision {t.precision:.3f} ({t.tp}/{t.tp + t.fp})  recall {t.recall:.3f} "
             f"({t.found}/{t.events}) detectable recall {t.found_clear / max(t.events_clear, 1):.3f} "
-            f"({t.found_clear}/{t.events_clear})  false alerts "
+            f"({t.found_clear}/{t.events_clear}) above-noise-floor recall "
+            f"{t.found_floor / max(t.events_floor, 1):.3f} ({t.found_floor}/{t.events_floor})  late repeats "
+            f"{t.late_repeats}  false alerts "
             f"{fp_k:.2f} per 1000 healthy leaf-weeks ({t.fp}/{t.healthy_leaf_weeks})  {dt:.1f} s  "
             f"{dict(sorted(t.by_rule.items()))} {extra}"
         )

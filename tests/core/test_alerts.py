@@ -140,6 +140,10 @@ def test_valid_values_helper() -> None:
 
 def test_lookback_catches_a_shrink_spread_over_two_scans() -> None:
     pts = series([40, 70, 90, 100, 93, 86], sigma=1.0)  # -7 %, then -7.5 %: each step under 10 %
-    assert evaluate_leaf(pts, AlertRules(use_model_band=False)) == []
-    (a,) = evaluate_leaf(pts, AlertRules(use_model_band=False, lookback_scans=2))
-    assert a.evidence["previous"]["scan_id"] == "s3" and a.evidence["drop_mm"] == pytest.approx(14.0)
+    assert evaluate_leaf(pts, AlertRules(use_model_band=False, lookback_scans=1)) == []
+    (a,) = evaluate_leaf(pts, AlertRules(use_model_band=False))
+    assert a.evidence["previous"]["scan_id"] == "s3+s4" and a.evidence["drop_mm"] == pytest.approx(10.5)
+    (b,) = evaluate_leaf(pts, AlertRules(use_model_band=False, lookback_scans=2, lookback_mode="max"))
+    assert b.evidence["previous"]["scan_id"] == "s3" and b.evidence["drop_mm"] == pytest.approx(14.0)
+    with pytest.raises(ValueError):
+        AlertRules(lookback_mode="median")
