@@ -30,6 +30,10 @@ def _call(task: Any, name: str, *args: Any) -> Any:
     except Exception as exc:
         if is_transient(exc):
             delay = min(2**task.request.retries * 5, 300)
+            # A retry waits in the worker, unacknowledged: countdown + run time must stay below Redis's
+            # visibility timeout, or the message is redelivered to another worker meanwhile (a duplicate).
+            st = get_settings()
+            delay = max(1, min(delay, st.visibility_timeout_s - st.task_time_limit_s - 5))
             raise task.retry(exc=exc, countdown=delay) from exc
         raise
 

@@ -84,7 +84,9 @@ class CeleryDispatcher:
     def __init__(self, settings: Settings) -> None:
         from celery import Celery
 
-        self.app = Celery("leafgrow-client", broker=settings.broker_url)
+        # set_as_current=False: inside a worker process (persist, sweeper) this client must not replace the
+        # worker's own app as celery's current_app.
+        self.app = Celery("leafgrow-client", broker=settings.broker_url, set_as_current=False)
         self.app.conf.broker_transport_options = {"visibility_timeout": settings.visibility_timeout_s}
         self.app.conf.broker_connection_retry_on_startup = True
 
@@ -95,23 +97,27 @@ class CeleryDispatcher:
         self.app.close()
 
 
-_dispatchers: dict[int, Dispatcher] = {}
+_dispatchers: dict[int, tuple[Settings, Dispatcher]] = {}
 _dlock = threading.Lock()
 
 
 def get_dispatcher(settings: Settings) -> Dispatcher:
     with _dlock:
         key = id(settings)
-        if key not in _dispatchers:
-            _dispatchers[key] = CeleryDispatcher(settings) if settings.broker_url else InProcessDispatcher(settings)
-        return _dispatchers[key]
+        entry = _dispatchers.get(key)
+        # The entry keeps its Settings alive, so an id is never reused by another Settings while cached;
+        # the identity check guards the cache anyway (a dispatcher with another broker would misroute jobs).
+        if entry is None or entry[0] is not settings:
+            entry = (settings, CeleryDispatcher(settings) if settings.broker_url else InProcessDispatcher(settings))
+            _dispatchers[key] = entry
+        return entry[1]
 
 
 def shutdown_dispatcher(settings: Settings) -> None:
     with _dlock:
-        d = _dispatchers.pop(id(settings), None)
-    if d is not None:
-        d.shutdown()
+        entry = _dispatchers.pop(id(settings), None)
+    if entry is not None and entry[0] is settings:
+        entry[1].shutdown()
 
 
 @dataclass

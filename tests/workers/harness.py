@@ -226,6 +226,13 @@ class RedisServer:
 
         return int(redis.Redis(port=self.port).llen(queue))
 
+    def holds(self, scan_id: str) -> bool:
+        """A message for this scan is in the 'scans' queue or delivered and unacknowledged."""
+        import redis
+
+        r = redis.Redis(port=self.port)
+        return any(scan_id.encode() in m for m in [*r.lrange("scans", 0, -1), *r.hvals("unacked")])
+
     def unacked(self) -> int:
         """Messages delivered to a worker and not yet acknowledged (kombu's Redis QoS hash)."""
         import redis

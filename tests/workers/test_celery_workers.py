@@ -264,7 +264,8 @@ def test_worker_killed_mid_task_without_sweeper_recovers_after_visibility_timeou
 def test_redis_restart_loses_queue_but_no_scan_is_lost(pg_url, tmp_path, procs, api_factory):
     """A private redis-server without persistence is restarted while one scan is processing and two wait in
     the queue (lost with it), and a fourth scan is uploaded while Redis is down (the enqueue fails after the
-    commit). The worker and beat reconnect; the sweeper re-enqueues the lost ones; all four finish once."""
+    commit). The worker, beat and the API reconnect; the sweeper re-enqueues the lost ones; a fifth upload
+    after the restart is enqueued directly; all five finish once."""
     redis_srv = RedisServer(tmp_path)
     redis_srv.start()
     try:
@@ -294,6 +295,14 @@ def test_redis_restart_loses_queue_but_no_scan_is_lost(pg_url, tmp_path, procs, 
         time.sleep(1.0)
         redis_srv.start()
         assert redis_srv.queue_length() == 0  # everything queued was lost with the restart
+        # The API's own producer reconnects: a new upload is enqueued at once, not left to the sweeper.
+        after = api.upload(tmp_path, 1, code="P0")
+        wait_until(
+            lambda: redis_srv.holds(after) or scan_state(pg_url, after)[0] != "queued",
+            5,
+            "the new upload enqueued",
+        )
+        sids.append(after)
         results = [api.wait(s, 90) for s in sids]
         _report(
             f"redis restart: all {len(sids)} scans done {time.monotonic() - t_down:.1f}s after Redis went "
