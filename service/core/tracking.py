@@ -179,8 +179,8 @@ class TrackingParams:
 
     # assignment: position residual (after pose correction and growth motion) in the plant's
     # cylindrical directions around its vertical axis: radial (outward), tangential, vertical
-    sigma_radial_mm: float = 5.0
-    sigma_tangential_mm: float = 7.0
+    sigma_radial_mm: float = 10.0
+    sigma_tangential_mm: float = 10.0
     sigma_vertical_mm: float = 12.0  # stem elongation lifts whole upper parts between scans
     gate_sigmas: float = 4.0  # Mahalanobis gate for active tracks
     reactivate_gate_sigmas: float = 5.0  # ... and for inactive ones
