@@ -238,8 +238,11 @@ class TrackingParams:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrackingParams:
-        known = {f for f in cls.__dataclass_fields__}
-        return cls(**{k: v for k, v in d.items() if k in known})
+        known = set(cls.__dataclass_fields__)
+        kw = {
+            k: (tuple(float(x) for x in v) if isinstance(v, list) else v) for k, v in d.items() if k in known
+        }
+        return cls(**kw)
 
 
 @dataclass(frozen=True)

@@ -325,8 +325,8 @@ def test_round_trips_and_from_measurement() -> None:
     back = TrackState.from_dict(json.loads(json.dumps(t.to_dict(), allow_nan=False)))
     assert back.track_id == "t1" and back.centroid_mm == (1.0, 2.0, 3.0) and math.isnan(back.width_mm)
     assert back.status == "inactive" and back.last_seen_scan == 4
-    p = TrackingParams(gate_sigmas=3.5)
-    assert TrackingParams.from_dict(p.to_dict()) == p
+    p = TrackingParams(gate_sigmas=3.5, plant_axis_xy=(1.0, 2.0))
+    assert TrackingParams.from_dict(json.loads(json.dumps(p.to_dict()))) == p
     m = LeafMeasurement(
         label=7, length_mm=40.0, width_mm=20.0, surface_length_mm=41.0, area_mm2=600.0,
         projected_area_mm2=590.0, centroid_mm=(1.0, 2.0, 3.0), normal=(0.0, 1.0, 0.0), n_points=500,
