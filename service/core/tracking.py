@@ -239,7 +239,7 @@ class TrackingParams:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrackingParams:
         known = set(cls.__dataclass_fields__)
-        kw = {
+        kw: dict[str, Any] = {
             k: (tuple(float(x) for x in v) if isinstance(v, list) else v) for k, v in d.items() if k in known
         }
         return cls(**kw)
