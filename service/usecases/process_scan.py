@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session
 
@@ -60,16 +60,18 @@ def mark_for_reprocess(scan: Scan) -> None:
     scan.stage = "queued"
     scan.progress = 0.0
     scan.error = None
+    scan.attempts = 0  # a fresh run: the crash-loop cap counts from here
     scan.updated_at = utcnow()
 
 
 def _set_stage(url: str, scan_id: str, stage: str) -> None:
+    """Progress of a scan being processed; never touches one a concurrent duplicate already finished."""
     with session_scope(url) as s:
-        scan = s.get(Scan, scan_id)
-        if scan is not None:
-            scan.stage = stage
-            scan.progress = STAGES.get(stage, scan.progress)
-            scan.updated_at = utcnow()
+        s.execute(
+            update(Scan)
+            .where(Scan.id == scan_id, Scan.status == "processing")
+            .values(stage=stage, progress=STAGES[stage], updated_at=utcnow())
+        )
 
 
 def run(scan_id: str, force: bool = False, *, settings: Settings) -> str:
@@ -98,12 +100,12 @@ def run(scan_id: str, force: bool = False, *, settings: Settings) -> str:
     try:
         result, labels, detector_info = _compute(scan_id, files, units, camera, settings, timer)
     except BadScan as exc:
-        _fail(url, scan_id, str(exc))
+        _fail(url, scan_id, str(exc), storage_root=str(storage.root))
         return "failed"
     except Exception as exc:
         if is_transient(exc):
             raise  # retried with backoff by the caller; the sweeper is the last resort
-        _fail(url, scan_id, f"internal error ({type(exc).__name__}): {exc}")
+        _fail(url, scan_id, f"internal error ({type(exc).__name__}): {exc}", storage_root=str(storage.root))
         raise
     timer.start("tracking")
     _set_stage(url, scan_id, "tracking")
@@ -187,14 +189,17 @@ def _cached_detector(name: str, weights: str) -> Any:
     return _DETECTORS[key]
 
 
-def _fail(url: str, scan_id: str, message: str) -> None:
+def _fail(url: str, scan_id: str, message: str, *, storage_root: str | None = None) -> None:
+    """Mark a scan being processed as failed (a finished duplicate is left alone)."""
+    if storage_root:
+        message = message.replace(storage_root.rstrip("/") + "/", "<storage>/")
     with session_scope(url) as s:
-        scan = s.get(Scan, scan_id)
-        if scan is not None:
-            scan.status = "failed"
-            scan.stage = "failed"
-            scan.error = message[:2000]
-            scan.finished_at = utcnow()
+        s.execute(
+            update(Scan)
+            .where(Scan.id == scan_id, Scan.status == "processing")
+            .values(status="failed", stage="failed", error=message[:2000], finished_at=utcnow(),
+                    updated_at=utcnow())
+        )
     log.warning("scan %s failed: %s", scan_id, message)
 
 

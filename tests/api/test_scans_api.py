@@ -87,7 +87,7 @@ def test_reprocess_replaces_results_without_duplicates(client, farm_key, tmp_pat
     r = client.post(f"/api/v1/scans/{sid}/reprocess", headers=auth(farm_key))
     assert r.status_code == 202
     done = wait_for_scan(client, farm_key, sid)
-    assert done["attempts"] == 2
+    assert done["attempts"] == 1  # reprocessing starts a fresh run
     after = client.get(f"/api/v1/scans/{sid}/leaves", headers=auth(farm_key)).json()["items"]
     assert len(after) == len(before) == 2
     assert {a["leaf_id"] for a in after} == {b["leaf_id"] for b in before}

@@ -430,11 +430,6 @@ def test_same_scan_enqueued_twice_to_two_workers_gives_one_result(pg_url, tmp_pa
     assert c["leaf_tracks"] == len(LEAVES), c
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="process_scan._set_stage overwrites stage/progress of a scan another "
-    "worker already finished (proposed fix: only update rows still 'processing')",
-)
 def test_duplicate_that_finishes_second_leaves_the_scan_at_stage_done(pg_url, tmp_path, procs, api_factory):
     sid = _enqueue_twice_to_two_workers(pg_url, tmp_path, procs, api_factory)
     c = counts(pg_url, sid)
