@@ -125,11 +125,15 @@ def _install_record_factory() -> None:
     _factory_installed = True
 
 
-def _route_template(scope: dict[str, Any]) -> str:
-    """The matched route's full template (with the router prefix), or 'unmatched'."""
+def _route_template(scope: dict[str, Any], root_path: str = "") -> str:
+    """The matched route's full template (with the router prefix), ``<mount>/{path}`` for a mounted app
+    (static files), or 'unmatched'."""
     route = scope.get("route")
     tail = getattr(route, "path", None)
     if not isinstance(tail, str):
+        mounted = scope.get("root_path", "")
+        if isinstance(mounted, str) and len(mounted) > len(root_path) and mounted.startswith(root_path):
+            return mounted[len(root_path) :] + "/{path}"
         return "unmatched"
     path = scope.get("path", "")
     if "{" in tail and ":path}" in tail:
@@ -165,6 +169,7 @@ class ObservabilityMiddleware:
                 break
         rid = incoming if incoming and _REQUEST_ID_OK.match(incoming) else uuid.uuid4().hex
         token = request_id_var.set(rid)
+        root_path = scope.get("root_path", "")
         status = {"code": 500}
         t0 = time.perf_counter()
 
@@ -180,7 +185,7 @@ class ObservabilityMiddleware:
             await self.app(scope, receive, send_wrapper)
         finally:
             elapsed = time.perf_counter() - t0
-            route = _route_template(scope)
+            route = _route_template(scope, root_path)
             method = scope.get("method", "?")
             code = status["code"]
             try:
