@@ -159,6 +159,7 @@ class RenderedLeaf:
     outlier_pixels: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), int))  # (k, 2) row, col
     noise_sigma: float = 0.0
     occluded_fraction: float = 0.0
+    visible_fraction: float = 1.0  # share of the leaf surface seen by the camera (before the occluder)
 
     def cloud(self) -> ScanCloud:
         return ScanCloud(xyz=self.xyz, rgb=None, camera=self.camera)
@@ -234,6 +235,11 @@ def render(
     rng_img[rr[inside], cc[inside]] = lam[inside]
     leaf = np.isfinite(rng_img)
     labels = leaf.astype(np.int32)
+    # share of the leaf surface the camera sees (self-occlusion, grazing parts): a surface sample is
+    # visible when its pixel's ray hits the leaf at the sample's range
+    lam_s = np.linalg.norm(pc, axis=1)
+    seen = np.abs(rng_img.ravel()[pix] - lam_s) < max(1.0, 2.0 * px_mm)
+    visible_fraction = float(np.mean(seen))
     # background plane behind the leaf
     allr, allc = np.mgrid[0:h_img, 0:w_img]
     rays_all = np.stack([(allc + c0) / f, (allr + r0) / f, np.ones_like(allc, float)], -1)
@@ -271,7 +277,7 @@ def render(
         noisy[rows_c[pick], cols_c[pick]] += sign * rng.uniform(15, 60, k)
         outliers = np.stack([rows_c[pick], cols_c[pick]], 1)
     xyz = (noisy[..., None] * rays_all).astype(np.float32)
-    return RenderedLeaf(xyz, labels, cam, spec, tr, outliers, sigma, occluded_fraction)
+    return RenderedLeaf(xyz, labels, cam, spec, tr, outliers, sigma, occluded_fraction, visible_fraction)
 
 
 def random_tomato(rng: np.random.Generator) -> LeafSpec:

@@ -57,7 +57,7 @@ def simulate(n_tomato: int, n_maize: int, occluded_share: float, seed: int) -> l
         occ = rng.random() < occluded_share
         leaf = render(spec, rng=rng, occlude=rng.uniform(0.1, 0.3) if occ else 0.0,
                       outlier_fraction=0.005)  # fmt: skip
-        row = {"kind": kind, "occluded": occ, "truth": leaf.truth, "bend_deg": abs(np.degrees(spec.kb * spec.length)),
+        row = {"kind": kind, "occluded": occ, "truth": leaf.truth, "visible": leaf.visible_fraction, "bend_deg": abs(np.degrees(spec.kb * spec.length)),
                "sigma_noise": leaf.noise_sigma}  # fmt: skip
         for m in METHODS:
             t0 = time.perf_counter()
@@ -76,8 +76,12 @@ def _table(rows: list[dict], title: str) -> None:
     pl = np.array([r["pca"].length_mm for r in rows])
     pw = np.array([r["pca"].width_mm for r in rows])
     print(f"\n{title}  (n = {len(rows)})")
-    print(f"{'method':>11} | {'length vs truth':^26} | {'width vs truth':^26} | {'length vs pca':^18} | {'width vs pca':^18} | fail")
-    print(f"{'':>11} | {'err%':>7} {'RMSE':>8} {'R2':>8} | {'err%':>7} {'RMSE':>8} {'R2':>8} | {'err%':>7} {'RMSE':>9} | {'err%':>7} {'RMSE':>9} |")
+    print(
+        f"{'method':>11} | {'length vs truth':^26} | {'width vs truth':^26} | {'length vs pca':^18} | {'width vs pca':^18} | fail"
+    )
+    print(
+        f"{'':>11} | {'err%':>7} {'RMSE':>8} {'R2':>8} | {'err%':>7} {'RMSE':>8} {'R2':>8} | {'err%':>7} {'RMSE':>9} | {'err%':>7} {'RMSE':>9} |"
+    )
     for m in METHODS:
         ml = np.array([r[m].length_mm for r in rows])
         mw = np.array([r[m].width_mm for r in rows])
@@ -95,9 +99,15 @@ def _surface_area(rows: list[dict], title: str) -> None:
     ts = np.array([r["truth"].surface_length for r in rows])
     ta = np.array([r["truth"].area for r in rows])
     tl = np.array([r["truth"].length_natural for r in rows])
-    print(f"\n{title}  (n = {len(rows)}, bend {min(r['bend_deg'] for r in rows):.0f}-{max(r['bend_deg'] for r in rows):.0f} deg)")
-    print(f"{'method':>11} | {'surface length vs flattened':^27} | {'area vs true 3D area':^20} | {'projected length':^16}")
-    print(f"{'':>11} | {'err%':>7} {'max err%':>9} {'RMSE':>8} | {'err%':>7} {'max err%':>10} | {'err% vs flat':>16}")
+    print(
+        f"\n{title}  (n = {len(rows)}, bend {min(r['bend_deg'] for r in rows):.0f}-{max(r['bend_deg'] for r in rows):.0f} deg)"
+    )
+    print(
+        f"{'method':>11} | {'surface length vs flattened':^27} | {'area vs true 3D area':^20} | {'projected length':^16}"
+    )
+    print(
+        f"{'':>11} | {'err%':>7} {'max err%':>9} {'RMSE':>8} | {'err%':>7} {'max err%':>10} | {'err% vs flat':>16}"
+    )
     for m in METHODS:
         ms = np.array([r[m].surface_length_mm for r in rows])
         ma = np.array([r[m].area_mm2 for r in rows])
@@ -110,19 +120,25 @@ def _surface_area(rows: list[dict], title: str) -> None:
 
 
 def _coverage(rows: list[dict]) -> None:
-    lf = [r["leafgrow"] for r in rows]
-    el = np.array([x.length_mm - r["truth"].length_natural for x, r in zip(lf, rows, strict=True)])
-    ew = np.array([x.width_mm - r["truth"].width_natural for x, r in zip(lf, rows, strict=True)])
-    sl = np.array([x.length_sigma_mm for x in lf])
-    sw = np.array([x.width_sigma_mm for x in lf])
-    ok = np.isfinite(el)
-    print(f"\nleafgrow sigma calibration (fully visible, n = {ok.sum()}): |e| <= 2 sigma for "
-          f"{np.mean(np.abs(el[ok]) <= 2 * sl[ok]) * 100:.0f}% of lengths, {np.mean(np.abs(ew[ok]) <= 2 * sw[ok]) * 100:.0f}% of widths; "
-          f"median sigma {np.median(sl[ok]):.2f} / {np.median(sw[ok]):.2f} mm, RMS error / RMS sigma "
-          f"{np.sqrt(np.mean(el[ok] ** 2)) / np.sqrt(np.mean(sl[ok] ** 2)):.2f} / {np.sqrt(np.mean(ew[ok] ** 2)) / np.sqrt(np.mean(sw[ok] ** 2)):.2f}")  # fmt: skip
+    for kind in ("tomato", "maize"):
+        sub = [r for r in rows if r["kind"] == kind]
+        if not sub:
+            continue
+        lf = [r["leafgrow"] for r in sub]
+        el = np.array([x.length_mm - r["truth"].length_natural for x, r in zip(lf, sub, strict=True)])
+        ew = np.array([x.width_mm - r["truth"].width_natural for x, r in zip(lf, sub, strict=True)])
+        sl = np.array([x.length_sigma_mm for x in lf])
+        sw = np.array([x.width_sigma_mm for x in lf])
+        ok = np.isfinite(el)
+        print(f"\nleafgrow sigma calibration, fully visible {kind} (n = {ok.sum()}): |e| <= 2 sigma for "
+              f"{np.mean(np.abs(el[ok]) <= 2 * sl[ok]) * 100:.0f}% of lengths, {np.mean(np.abs(ew[ok]) <= 2 * sw[ok]) * 100:.0f}% of widths; "
+              f"median sigma {np.median(sl[ok]):.2f} / {np.median(sw[ok]):.2f} mm; mean error (bias) {el[ok].mean():+.2f} / {ew[ok].mean():+.2f} mm; "
+              f"RMS error / RMS sigma {np.sqrt(np.mean(el[ok] ** 2)) / np.sqrt(np.mean(sl[ok] ** 2)):.2f} / {np.sqrt(np.mean(ew[ok] ** 2)) / np.sqrt(np.mean(sw[ok] ** 2)):.2f}")  # fmt: skip
     flags = [r["leafgrow"].flags for r in rows]
-    print(f"flags on fully visible leaves: {sum('occluded' in f for f in flags)} occluded, "
-          f"{sum('low_inliers' in f for f in flags)} low_inliers of {len(rows)}")
+    print(
+        f"flags on fully visible leaves: {sum('occluded' in f for f in flags)} occluded, "
+        f"{sum('low_inliers' in f for f in flags)} low_inliers of {len(rows)}"
+    )
 
 
 def _cloudcompare_normal(points: np.ndarray) -> np.ndarray | None:
@@ -144,7 +160,14 @@ def _cloudcompare_normal(points: np.ndarray) -> np.ndarray | None:
             text = f.read_text(errors="ignore")
             for line in text.splitlines():
                 if line.lower().startswith("normal"):
-                    vals = [float(x) for x in line.replace(":", " ").replace(",", " ").replace("(", " ").replace(")", " ").split()[1:4]]
+                    vals = [
+                        float(x)
+                        for x in line.replace(":", " ")
+                        .replace(",", " ")
+                        .replace("(", " ")
+                        .replace(")", " ")
+                        .split()[1:4]
+                    ]
                     return np.array(vals) / np.linalg.norm(vals)
             lines = [ln for ln in text.splitlines() if ln.strip() and not ln.startswith("#")]
             try:
@@ -169,7 +192,9 @@ def real_leaves(quick: bool) -> None:
     print("\nreal single leaves: plane angle (deg) vs the least-squares best-fit plane of the cleaned points"
           + ("; cc = CloudCompare -BEST_FIT_PLANE vs our PCA" if cc_available else
              " (CloudCompare not installed: PCA is the stand-in)"))  # fmt: skip
-    head = "".join(f"{m:>11}" for m in ("leafgrow", "open3d", "pyransac3d")) + ("      cc" if cc_available else "")
+    head = "".join(f"{m:>11}" for m in ("leafgrow", "open3d", "pyransac3d")) + (
+        "      cc" if cc_available else ""
+    )
     print(f"{'leaf':>34} {'N':>6} {head}   lengths leafgrow/open3d/pyransac3d/paper/pca (mm)")
     for f in files:
         pts = load_points_text(f)[:, :3]
@@ -178,11 +203,17 @@ def real_leaves(quick: bool) -> None:
         angs = []
         for m in ("leafgrow", "open3d", "pyransac3d"):
             fit = fitters[m](clean, threshold_mm=2.0, rng=np.random.default_rng(0))
-            angs.append(np.degrees(np.arccos(min(1.0, abs(float(fit.normal @ pca.normal))))) if fit else np.nan)
+            angs.append(
+                np.degrees(np.arccos(min(1.0, abs(float(fit.normal @ pca.normal))))) if fit else np.nan
+            )
         cc = ""
         if cc_available:
             n_cc = _cloudcompare_normal(clean)
-            cc = f"{np.degrees(np.arccos(min(1.0, abs(float(n_cc @ pca.normal))))):8.3f}" if n_cc is not None else "     n/a"
+            cc = (
+                f"{np.degrees(np.arccos(min(1.0, abs(float(n_cc @ pca.normal))))):8.3f}"
+                if n_cc is not None
+                else "     n/a"
+            )
         lengths = []
         for m in METHODS:
             from service.core.measure import _resolve
@@ -192,7 +223,13 @@ def real_leaves(quick: bool) -> None:
                               rng=np.random.default_rng(0))  # fmt: skip
             lengths.append(f"{lf.length_mm:.1f}")
         name = f"{f.parent.name}/{f.name[:24]}"
-        print(f"{name:>34} {len(pts):6d} " + "".join(f"{a:11.3f}" for a in angs) + cc + "   " + "/".join(lengths))
+        print(
+            f"{name:>34} {len(pts):6d} "
+            + "".join(f"{a:11.3f}" for a in angs)
+            + cc
+            + "   "
+            + "/".join(lengths)
+        )
 
 
 def main() -> None:
@@ -205,18 +242,20 @@ def main() -> None:
     rows = simulate(n_t, n_m, occluded_share=0.25, seed=a.seed)
     print(f"{len(rows)} synthetic leaves ({n_t} tomato leaflets 20-90 mm, {n_m} maize-like 200-800 mm), "
           f"seed {a.seed}, simulated and measured in {time.perf_counter() - t0:.0f} s")  # fmt: skip
-    vis = [r for r in rows if not r["occluded"]]
+    vis = [r for r in rows if not r["occluded"] and r["visible"] >= 0.98]
+    selfocc = [r for r in rows if not r["occluded"] and r["visible"] < 0.98]
     occ = [r for r in rows if r["occluded"]]
     _table(vis, "FULLY VISIBLE, all")
     _table([r for r in vis if r["kind"] == "tomato"], "FULLY VISIBLE, tomato leaflets")
     _table([r for r in vis if r["kind"] == "maize"], "FULLY VISIBLE, maize-like leaves")
-    _table(occ, "PARTLY OCCLUDED (10-30% hidden; truth = whole leaf)")
+    _table(selfocc, "SELF-OCCLUDED / GRAZING (< 98% of the surface visible, no occluder; truth = whole leaf)")
+    _table(occ, "PARTLY OCCLUDED (10-30% hidden by a nearer disc; truth = whole leaf)")
     bent = [r for r in vis if r["bend_deg"] >= 20]
     _surface_area(bent, "BENT LEAVES (>= 20 deg along the midrib), fully visible")
     _coverage(vis)
     occ_flag = np.mean(["occluded" in r["leafgrow"].flags for r in occ]) * 100 if occ else float("nan")
     print(f"'occluded' flag raised on {occ_flag:.0f}% of the occluded leaves")
-    times = {m: np.mean([r[f't_{m}'] for r in rows]) * 1e3 for m in METHODS}
+    times = {m: np.mean([r[f"t_{m}"] for r in rows]) * 1e3 for m in METHODS}
     print("mean time per leaf incl. cleaning (ms): " + ", ".join(f"{m} {t:.0f}" for m, t in times.items()))
     real_leaves(a.quick)
 

@@ -90,12 +90,16 @@ def bench_fitters(sets, reps: int, label: str) -> None:
     errs = {k: [] for k in FITTERS}
     for pts, true_n, _ in sets:
         for k, f in FITTERS.items():
-            t, fit = _timeit(lambda f=f, pts=pts: f(pts, threshold_mm=2.0, rng=np.random.default_rng(0)), reps)
+            t, fit = _timeit(
+                lambda f=f, pts=pts: f(pts, threshold_mm=2.0, rng=np.random.default_rng(0)), reps
+            )
             times[k].append(t)
             errs[k].append(_angle(fit.normal, true_n) if fit else np.nan)
     base = np.mean(times["leafgrow MSAC (fit_plane)"])
     print(f"\n{label}: {len(sets)} point sets, threshold 2 mm, max 1000 iterations")
-    print(f"{'fitter':>28} {'ms/fit':>9} {'x slower than ours':>19} {'plane err mean':>15} {'median':>8} {'max':>8} (deg)")
+    print(
+        f"{'fitter':>28} {'ms/fit':>9} {'x slower than ours':>19} {'plane err mean':>15} {'median':>8} {'max':>8} (deg)"
+    )
     for k in FITTERS:
         e = np.array(errs[k])
         print(f"{k:>28} {np.mean(times[k]) * 1e3:9.2f} {np.mean(times[k]) / base:19.1f} {np.nanmean(e):15.3f} "
@@ -135,7 +139,9 @@ def bench_ply(reps: int) -> None:
     with tempfile.TemporaryDirectory() as d:
         p = write_ply(Path(d) / "scan.ply", xyz, rgb, comments=("width 1920", "height 1200"))
         h = read_header(p)
-        dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+        dt = np.dtype(
+            [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
+        )
         np.fromfile(p, dtype=dt, offset=h.header_bytes)  # warm the page cache
         t_np, _ = _timeit(lambda: np.fromfile(p, dtype=dt, offset=h.header_bytes), reps)
         t_raw, _ = _timeit(lambda: np.fromfile(p, dtype=np.uint8), reps)

@@ -56,9 +56,7 @@ def clean_grid(
     points_grid : (h, w, 3) float, mm; NaN outside ``mask``.
     """
     h, w = mask.shape
-    idx = np.full((h, w), -1, dtype=np.int64)
     n = int(mask.sum())
-    idx[mask] = np.arange(n)
     if n == 0:
         return mask.copy()
     dh = np.linalg.norm(points_grid[:, 1:] - points_grid[:, :-1], axis=2)
@@ -71,9 +69,18 @@ def clean_grid(
     jump = max(jump_factor * float(np.median(all_d)), min_jump_mm)
     eh = mh & (dh < jump)
     ev = mv & (dv < jump)
-    a = np.concatenate([idx[:, :-1][eh], idx[:-1][ev]])
-    b = np.concatenate([idx[:, 1:][eh], idx[1:][ev]])
-    keep_nodes = _main_components(n, a, b, min_fraction)
+    # exact components of the pixel graph with ndimage.label on a doubled grid: nodes at even
+    # positions, kept edges in between (much faster than a sparse graph)
+    g = np.zeros((2 * h - 1, 2 * w - 1), dtype=bool)
+    g[::2, ::2] = mask
+    g[::2, 1::2] = eh
+    g[1::2, ::2] = ev
+    lab, n_comp = ndimage.label(g)
+    node_lab = lab[::2, ::2][mask]
+    sizes = np.bincount(node_lab, minlength=n_comp + 1)
+    sizes[0] = 0
+    good = sizes >= max(1, min_fraction * sizes.max())
+    keep_nodes = good[node_lab]
     out = np.zeros_like(mask)
     out[mask] = keep_nodes
     return out
@@ -159,4 +166,11 @@ def local_range_fit(
     fit[sel] = (c00 * sd_ + c01 * b1 + c02 * b2) * inv + ref
     gx[sel] = (c01 * sd_ + c11 * b1 + c12 * b2) * inv
     gy[sel] = (c02 * sd_ + c12 * b1 + c22 * b2) * inv
+    # degenerate windows (a 1-pixel-wide strip, e.g. a thin leaf tip): weighted mean, zero slope
+    deg = ~ok & (sw_ > 0)
+    if deg.any():
+        idx = np.flatnonzero(sel)[deg]
+        fit.flat[idx] = sd_[deg] / sw_[deg] + ref
+        gx.flat[idx] = 0.0
+        gy.flat[idx] = 0.0
     return fit, gx, gy, support

@@ -51,8 +51,8 @@ def plant_height(
     cand_idx = np.flatnonzero(ground_cand)
     if cand_idx.size < min_ground_points:
         return float("nan")
-    if cand_idx.size > max_points:
-        cand_idx = rng.choice(cand_idx, size=max_points, replace=False)
+    if cand_idx.size > max_points:  # random subset (with replacement: O(max_points), not O(image))
+        cand_idx = cand_idx[rng.integers(0, cand_idx.size, size=max_points)]
     cand = xyz.reshape(-1, 3)[cand_idx].astype(np.float64)
     fit = fit_plane(cand, threshold_mm=threshold_mm, rng=rng, max_iterations=500)
     if not isinstance(fit, PlaneFit):

@@ -15,9 +15,12 @@ Pipeline for one leaf (``measure_leaf``), after Xing et al. ("Look how they have
    would turn into the bending plane and swap depth into width, the mean-normal plane does not.
 4. Along-ray denoising (organized only): a local linear fit of the range in a ``denoise_window``
    window moves every point along its own camera ray. Eroded border pixels whose range agrees with
-   the local fit (within ``ring_accept_sigma`` x noise) are put back so the outline is not lost.
+   the interior's local fit (window 4 x erosion, within ``ring_accept_sigma`` x the robust range
+   noise) are put back so the outline and pointed tips are not lost; flying pixels are not.
+   Interior mask pixels with missing or rejected depth count for the areas at the fitted range.
 5. Sizes (``leaf_size``): length/width = extents along/perpendicular to the main axis of the projection
-   (+ half a pixel per end), surface length along the midrib, areas from pixel footprints.
+   (+ half a pixel per end), surface length along the midrib (never below the length), areas from
+   pixel footprints with slopes averaged over ``gradient_window`` pixels.
 
 Quality values:
 
@@ -26,7 +29,9 @@ Quality values:
   leaf curvature). Flags: see ``types.LEAF_FLAGS``; 'low_inliers' when inlier_ratio < ``low_inlier_ratio``.
 * ``length_sigma_mm`` / ``width_sigma_mm``: 1-sigma uncertainty of the extent from its two end points,
   each combining (a) pixel quantization of the outline, step/sqrt(12) with step = the in-plane size of
-  one pixel along the axis at that end, (b) mask placement, ``mask_sigma_px`` x step, and (c) residual
+  one pixel along the axis at that end, (b) outline placement, ``mask_sigma_px`` x step (1.5 px: mask
+  placement and thin tips narrower than a pixel; calibrated on bench/accuracy.py so that ~95% of
+  tomato-leaflet length errors fall within 2 sigma), and (c) residual
   depth noise after denoising moved into the plane, sigma_range x sqrt(8 / (w (w + 1))) x sin(view angle);
   sigma_L = sqrt(2 x per-end variance). For unorganized points step = the median point spacing and (c)
   uses the plane rms. It does not cover occlusion or truncation (see flags).
@@ -68,10 +73,10 @@ class MeasureParams:
     denoise: bool = True  # along-ray local linear range fit (organized only)
     denoise_window: int = 9
     gradient_window: int = 21  # window of the slope fit used for pixel footprints (areas, pads)
-    ring_grow_iterations: int = 2  # passes putting consistent eroded border pixels back
+    ring_grow_iterations: int = 1  # passes putting consistent eroded border pixels back
     ring_accept_sigma: float = 4.0  # eroded border pixels put back when within this many sigma
     max_fit_points: int = 5000
-    mask_sigma_px: float = 0.5  # mask outline uncertainty per end, pixels
+    mask_sigma_px: float = 1.5  # outline uncertainty per end, pixels (mask placement, sub-pixel tips)
     low_inlier_ratio: float = 0.5
     occlusion_ring_px: int = 2
     occlusion_margin_mm: float = 10.0
@@ -236,7 +241,8 @@ def measure_leaf(
         valid[rr[finite], cc[finite]] = True
         grid = np.full((hh, ww, 3), np.nan)
         grid[rr[finite], cc[finite]] = pts[finite]
-        core = erode(mask, params.erosion_px) & valid
+        eroded = erode(mask, params.erosion_px)
+        core = eroded & valid
         if core.sum() < min_pts:
             core = valid
         keep = cleaning.clean_grid(
@@ -290,13 +296,15 @@ def measure_leaf(
                 break
             ext |= accept
             if it + 1 < params.ring_grow_iterations:
-                wide, _, _, _ = cleaning.local_range_fit(rng_img, ext, window=reach, where=mask & valid & ~ext)
+                wide, _, _, _ = cleaning.local_range_fit(
+                    rng_img, ext, window=reach, where=mask & valid & ~ext
+                )
         fit, gx, gy, _ = cleaning.local_range_fit(rng_img, ext, window=win, where=mask)
         good = ext & np.isfinite(fit)
         d_hat = np.where(good, fit, rng_img) if params.denoise else rng_img
         # area pixels: the kept ones plus interior mask pixels whose depth was missing or rejected
         # (spikes, holes): the mask says leaf there, the local surface fit gives the geometry
-        interior = erode(mask, params.erosion_px) & ~ext & np.isfinite(fit)
+        interior = eroded & ~ext & np.isfinite(fit)
         area_px = ext | interior
         d_hat = np.where(interior, fit, d_hat)
         if interior.any():
@@ -324,7 +332,9 @@ def measure_leaf(
             if np.isfinite(nsum).all() and np.linalg.norm(nsum) > 0:
                 nm = nsum / np.linalg.norm(nsum)
                 c_ext = pd_grid[ext].mean(axis=0)
-                main = PlaneFit(nm, -float(nm @ c_ext), main.inliers, main.rms_mm, main.n_iterations, main.method)
+                main = PlaneFit(
+                    nm, -float(nm @ c_ext), main.inliers, main.rms_mm, main.n_iterations, main.method
+                )
         area = float(np.linalg.norm(cr, axis=1).sum())
         proj_area = float(np.abs(cr @ main.normal).sum())
         r_ext = rays[ext]

@@ -204,22 +204,25 @@ def fit_leaf_plane(
     n = start.normal
     d = start.offset_mm + float(n @ centre)
     inl = start.inliers
-    for _ in range(8):
+    for _ in range(4):
         r = pc @ n + d
-        med = float(np.median(r[inl]))
-        mad = 1.4826 * float(np.median(np.abs(r[inl] - med)))
-        spread = float(np.sqrt(np.mean((r[inl] - med) ** 2)))
+        r_in = r[inl]
+        med = float(np.median(r_in))
+        mad = 1.4826 * float(np.median(np.abs(r_in - med)))
+        spread = float(np.sqrt(np.mean((r_in - med) ** 2)))
         band = max(threshold_mm, 3.0 * max(mad, spread))
         new = np.abs(r - med) <= band
-        if new.sum() < 3:
+        n_new = int(new.sum())
+        if n_new < 3:
             break
         res = _lsq(pc[new])
         if res is None:
             break
         n, d, _ = res
-        if np.array_equal(new, inl):
-            break
+        changed = int(np.count_nonzero(new != inl))
         inl = new
+        if changed <= 0.002 * n_new:
+            break
     r = pc @ n + d
     r_in = r[inl]
     offset = d - float(n @ centre)

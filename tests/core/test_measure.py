@@ -125,3 +125,17 @@ def test_paper_method_needs_library_fitters_and_labels_must_match():
         measure_scan(cloud, np.zeros((4, 5), int), method="paper")
     with pytest.raises(ValueError, match="labels"):
         measure_scan(cloud, np.zeros((5, 4), int))
+
+
+def test_narrow_leaf_bent_more_than_wide_keeps_its_width():
+    # maize-like: 300 x 40 mm, bent 80 deg along the midrib. Its least-squares plane is the bending plane
+    # (the arch is deeper than the leaf is wide), which swaps depth into "width"; leafgrow projects on
+    # the natural reference plane (mean surface normal) instead.
+    spec = LeafSpec(300, 40, a=0.2, b=0.8, kb=np.deg2rad(80) / 300, pitch=0.2, distance=500, kind="maize")
+    leaf = render(spec, rng=np.random.default_rng(6))
+    lf = _measure(leaf)
+    pca = _measure(leaf, "pca")
+    assert abs(lf.width_mm - leaf.truth.width_natural) < 2.0
+    assert abs(lf.length_mm - leaf.truth.length_natural) < 4.0  # 1.3 mm pixels at 4x4 binning
+    assert pca.width_mm > leaf.truth.width_natural + 10
+    assert abs(lf.surface_length_mm - 300) / 300 < 0.03
