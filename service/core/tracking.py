@@ -231,6 +231,7 @@ class TrackingParams:
     ransac_iterations: int = 150
     refine_iterations: int = 6
     min_spread_mm: float = 8.0  # 2nd principal spread below which rotation is not estimated
+    identity_margin: float = 0.1  # keep the identity unless the estimate scores > this share better
     seed: int = 0  # RANSAC seed: results are deterministic for given inputs
 
     def to_dict(self) -> dict[str, Any]:
@@ -432,6 +433,9 @@ def estimate_rigid_transform(
             break
     if _msac_score(_apply(T, src), dst, tau) < 0.9 * best:
         T = best_T
+    # prefer "no motion" unless the estimate explains clearly more (growth is not pose jitter)
+    if _msac_score(src, dst, tau) >= (1.0 - p.identity_margin) * _msac_score(_apply(T, src), dst, tau):
+        T = np.eye(4)
     return T, n_in
     return T, n_in
 
