@@ -2,7 +2,7 @@
 
 Revision ID: 0001
 Revises: 
-Create Date: 2026-12-12 06:05:18.227600
+Create Date: 2026-12-12 06:49:00.228105
 """
 
 from __future__ import annotations
@@ -89,6 +89,7 @@ def upgrade() -> None:
     sa.Column('last_seen_scan_index', sa.Integer(), nullable=False),
     sa.Column('centroid_mm', sa.JSON().with_variant(postgresql.JSONB(astext_type=sa.Text()), 'postgresql'), nullable=True),
     sa.Column('normal', sa.JSON().with_variant(postgresql.JSONB(astext_type=sa.Text()), 'postgresql'), nullable=True),
+    sa.Column('axis', sa.JSON().with_variant(postgresql.JSONB(astext_type=sa.Text()), 'postgresql'), nullable=True),
     sa.Column('length_mm', sa.Float(), nullable=True),
     sa.Column('width_mm', sa.Float(), nullable=True),
     sa.Column('created_at', service.db.base.UTCDateTime(timezone=True), nullable=False),
@@ -179,6 +180,7 @@ def upgrade() -> None:
     sa.Column('width_sigma_mm', sa.Float(), nullable=True),
     sa.Column('centroid_mm', sa.JSON().with_variant(postgresql.JSONB(astext_type=sa.Text()), 'postgresql'), nullable=False),
     sa.Column('normal', sa.JSON().with_variant(postgresql.JSONB(astext_type=sa.Text()), 'postgresql'), nullable=True),
+    sa.Column('axis', sa.JSON().with_variant(postgresql.JSONB(astext_type=sa.Text()), 'postgresql'), nullable=True),
     sa.Column('n_points', sa.Integer(), nullable=False),
     sa.Column('inlier_ratio', sa.Float(), nullable=True),
     sa.Column('rms_mm', sa.Float(), nullable=True),

@@ -162,6 +162,7 @@ class LeafDetection:
             width_mm=float(m.width_mm),
             valid=bool(m.valid),
             flags=tuple(m.flags),
+            axis=_vec3(m.axis),
         )
 
     @property

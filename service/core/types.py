@@ -109,6 +109,7 @@ class LeafMeasurement:
     length_sigma_mm: float
     width_sigma_mm: float
     flags: tuple[str, ...] = ()
+    axis: tuple[float, float, float] = (float("nan"), float("nan"), float("nan"))  # unit, along the length
 
     @property
     def valid(self) -> bool:
@@ -130,6 +131,7 @@ class LeafMeasurement:
             "length_sigma_mm": _f(self.length_sigma_mm),
             "width_sigma_mm": _f(self.width_sigma_mm),
             "flags": list(self.flags),
+            "axis": [_f(c) for c in self.axis],
         }
 
 

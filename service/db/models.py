@@ -136,6 +136,7 @@ class Leaf(Base):
     # Tracking state (from the latest valid observation).
     centroid_mm: Mapped[list[float] | None] = mapped_column(JSONType, nullable=True)
     normal: Mapped[list[float] | None] = mapped_column(JSONType, nullable=True)
+    axis: Mapped[list[float | None] | None] = mapped_column(JSONType, nullable=True)  # leaf long axis
     length_mm: Mapped[float | None] = mapped_column(Float, nullable=True)
     width_mm: Mapped[float | None] = mapped_column(Float, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
@@ -164,6 +165,7 @@ class LeafObservation(Base):
     width_sigma_mm: Mapped[float | None] = mapped_column(Float, nullable=True)
     centroid_mm: Mapped[list[float | None]] = mapped_column(JSONType)
     normal: Mapped[list[float | None] | None] = mapped_column(JSONType, nullable=True)
+    axis: Mapped[list[float | None] | None] = mapped_column(JSONType, nullable=True)
     n_points: Mapped[int] = mapped_column(Integer, default=0)
     inlier_ratio: Mapped[float | None] = mapped_column(Float, nullable=True)
     rms_mm: Mapped[float | None] = mapped_column(Float, nullable=True)

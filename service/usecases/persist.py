@@ -42,6 +42,11 @@ def _f(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(float(x)) else float(x)
 
 
+def _nan(x: float | None) -> float:
+    """Unknown values go to the tracker as NaN (never as 0, which would look like a real size)."""
+    return float("nan") if x is None else float(x)
+
+
 def persist_results(
     url: str,
     scan_id: str,
@@ -125,7 +130,7 @@ def _observation(scan: Scan, m: LeafMeasurement, leaf_id: str | None, conf: floa
         surface_length_mm=_f(m.surface_length_mm), area_mm2=_f(m.area_mm2),
         projected_area_mm2=_f(m.projected_area_mm2), length_sigma_mm=_f(m.length_sigma_mm),
         width_sigma_mm=_f(m.width_sigma_mm), centroid_mm=[_f(c) for c in m.centroid_mm],
-        normal=[_f(c) for c in m.normal], n_points=int(m.n_points), inlier_ratio=_f(m.inlier_ratio),
+        normal=[_f(c) for c in m.normal], axis=[_f(c) for c in m.axis], n_points=int(m.n_points), inlier_ratio=_f(m.inlier_ratio),
         rms_mm=_f(m.rms_mm), flags=list(m.flags), match_confidence=conf, method=result.method,
         pipeline_version=result.version,
     )
@@ -137,12 +142,16 @@ def _track(s: Session, plant: Plant, scan: Scan, result: ScanMeasurement) -> dic
 
     scan_index = plant_scan_index(s, plant.id, scan.captured_at)
     leaves = list(s.scalars(select(Leaf).where(Leaf.plant_id == plant.id, Leaf.status != "merged")))
+    nan = float("nan")
     tracks = [
         TrackState(
-            track_id=lf.id, centroid_mm=tuple(lf.centroid_mm or (0.0, 0.0, 0.0)),  # type: ignore[arg-type]
-            normal=tuple(lf.normal or (0.0, 0.0, 1.0)),  # type: ignore[arg-type]
-            length_mm=float(lf.length_mm or 0.0), width_mm=float(lf.width_mm or 0.0),
-            last_seen_scan=lf.last_seen_scan_index, status=lf.status if lf.status in ("active", "inactive") else "inactive",
+            track_id=lf.id,
+            centroid_mm=tuple(_nan(c) for c in lf.centroid_mm),  # type: ignore[arg-type, union-attr]
+            normal=tuple(_nan(c) for c in (lf.normal or (nan, nan, nan))),  # type: ignore[arg-type]
+            length_mm=_nan(lf.length_mm), width_mm=_nan(lf.width_mm),
+            last_seen_scan=lf.last_seen_scan_index,
+            status=lf.status if lf.status in ("active", "inactive") else "inactive",
+            axis=tuple(_nan(c) for c in (lf.axis or (nan, nan, nan))),  # type: ignore[arg-type]
         )
         for lf in leaves
         if lf.centroid_mm is not None
@@ -175,10 +184,11 @@ def _track(s: Session, plant: Plant, scan: Scan, result: ScanMeasurement) -> dic
         if lf is None:
             continue
         lf.status = st.status
-        lf.centroid_mm = [float(c) for c in st.centroid_mm]
-        lf.normal = [float(c) for c in st.normal]
-        lf.length_mm = float(st.length_mm)
-        lf.width_mm = float(st.width_mm)
+        lf.centroid_mm = [_f(c) for c in st.centroid_mm]
+        lf.normal = [_f(c) for c in st.normal]
+        lf.length_mm = _f(st.length_mm)
+        lf.width_mm = _f(st.width_mm)
+        lf.axis = [_f(c) for c in st.axis]
         lf.last_seen_scan_index = int(st.last_seen_scan)
     for tid, _conf in out.values():
         lf = by_id[tid]

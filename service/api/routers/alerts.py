@@ -77,6 +77,10 @@ def get_rules(p: Reader) -> dict[str, Any]:
 @router.put("/farm/alert-rules", responses={422: {"description": "invalid rules"}})
 def put_rules(body: dict[str, Any], p: Admin) -> dict[str, Any]:
     """Replace the farm's alert thresholds (unknown keys or bad values give 422)."""
+    known = set(AlertRules().to_dict())
+    unknown = sorted(set(body) - known)
+    if unknown:
+        raise ApiError(422, f"unknown alert rule(s): {', '.join(unknown)}; known: {', '.join(sorted(known))}")
     try:
         rules = AlertRules.from_dict(body)
     except (TypeError, ValueError, KeyError) as exc:
