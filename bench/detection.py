@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.width, args.height = 480, 300
         args.train_plants, args.train_weeks, args.test_plants, args.test_weeks = 2, 4, 2, 3
-        args.iterations, args.batch_size, args.min_size, args.max_size = 40, 2, 128, 200
+        args.iterations, args.batch_size, args.min_size, args.max_size = 30, 2, 128, 200
 
     t0 = time.perf_counter()
     test = _season(args.test_seed, args.test_plants, args.test_weeks, args.width, args.height)
@@ -160,6 +160,8 @@ def main(argv: list[str] | None = None) -> int:
                 from dataclasses import replace
 
                 cfg = replace(base, min_size=args.min_size, max_size=args.max_size)
+                if args.quick:
+                    cfg = replace(cfg, trainable_layers=3)  # no gradients for conv1/layer1: faster on CPU
                 weights = args.save_weights or str(work / "maskrcnn.pt")
                 t = time.perf_counter()
                 hist = train(train_ann, train_ann.parent, weights, iterations=args.iterations,

@@ -52,12 +52,18 @@ class ClassicalParams:
     use_normals: bool = True
     split_ratio: float = 0.3  # a distance-transform maximum is a separate leaf if its dynamic >= ratio * peak
     split_min_px: float = 2.0  # ... and >= this many pixels
-    min_area_px: int = 50  # minimum instance area at the working resolution
+    min_area_px: int = 80  # minimum instance area at the working resolution
     max_elongation: float = 5.0  # without a cloud: major/minor axis ratio above which a region is a stem
     stem_max_width_mm: float = 12.0  # with a cloud: a region narrower than this in 3D ...
     stem_min_elongation: float = 2.5  # ... and more elongated than this is a stem piece
     min_fill: float = 0.6  # area / area of the inertia ellipse: leaves are compact, stem junctions are not
     strip_ratio: float = 0.35  # per-region opening radius (x its half-width) that cuts attached stems
+    edge_assign_px: float = 5.0  # boundary/edge pixels up to this far from an instance join it
+    tip_max_mm: float = 8.0  # thin pieces reaching at most this far beyond the leaf body are tips (kept)
+    tip_max_px: float = 8.0  # the same without a cloud, working pixels
+    tip_restore_ratio: float = (
+        1.0  # pixels up to (1 + this) x that radius beyond the opened leaf are kept (tips)
+    )
     min_core_fraction: float = 0.6  # >= this share of a leaf's pixels survive the stem-removing opening
     nms_iou: float = 0.5
     max_detections: int = 200
@@ -288,13 +294,23 @@ class ClassicalDetector:
         else:
             radius = 0.5 * p.stem_width_px
         opened = _opening(veg, radius)
-        leafy = veg & (ndi.distance_transform_edt(~opened) <= radius + 1.0) if opened.any() else opened
-        if not leafy.any():
+        if not opened.any():
             return empty
+        dist_open = ndi.distance_transform_edt(~opened)
+        leafy = veg & (dist_open <= radius + 1.0)
+        # thin pieces cut by the opening that end within a short distance are leaf tips, not stems
+        thin_lab, n_thin = ndi.label(veg & ~leafy, structure=np.ones((3, 3)))
+        if n_thin:
+            tip_px = p.tip_max_mm / pitch if np.isfinite(pitch) and pitch > 0 else p.tip_max_px
+            reach = np.asarray(ndi.maximum(dist_open, thin_lab, index=np.arange(1, n_thin + 1)))
+            short = np.concatenate([[False], reach <= tip_px + radius + 1.0])
+            touches = np.zeros(n_thin + 1, bool)
+            touches[np.unique(thin_lab[ndi.binary_dilation(leafy) & (thin_lab > 0)])] = True
+            leafy |= (short & touches)[thin_lab]
         core = leafy & ~ndi.binary_dilation(edges)
         lab = _split_touching(core, p)
         # give the boundary/edge pixels to the nearest instance, inside the leafy mask only
-        lab = np.where(leafy, expand_labels(lab, distance=2.0 + 1.0), 0).astype(np.int32)
+        lab = np.where(leafy, expand_labels(lab, distance=p.edge_assign_px), 0).astype(np.int32)
         # reject thin/elongated pieces and tiny ones
         lab, keep_ids, scores = _accept_regions(lab, opened, radius, p, smooth)
         if not keep_ids:
@@ -386,7 +402,7 @@ def _accept_regions(
                 sizes = np.bincount(cl.ravel())
                 sizes[0] = 0
                 core = cl == int(np.argmax(sizes))
-            m = m & (ndi.distance_transform_edt(~core) <= r + 1.5)
+            m = m & (ndi.distance_transform_edt(~core) <= r * (1.0 + p.tip_restore_ratio) + 1.5)
             area = int(m.sum())
             if area < p.min_area_px:
                 continue
