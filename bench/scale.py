@@ -387,8 +387,33 @@ def _sample_rss(pid: int, stop: threading.Event, peak: list[float]) -> None:
         time.sleep(0.01)
 
 
+def make_images(folder: Path, w: int, h: int) -> dict[str, Path]:
+    """A colour PNG and a 16-bit instance-mask PNG of the cloud's grid (a few elliptical leaves)."""
+    from PIL import Image
+
+    yy, xx = np.mgrid[0:h, 0:w]
+    img = np.zeros((h, w, 3), np.uint8)
+    img[..., 0] = (xx * 255 // max(w - 1, 1)).astype(np.uint8)
+    img[..., 1] = 140
+    masks = np.zeros((h, w), np.uint16)
+    for k in range(1, 9):
+        cx, cy = w * (k % 4 + 0.5) / 4, h * (k // 4 + 0.5) / 3
+        masks[((xx - cx) / (w / 10)) ** 2 + ((yy - cy) / (h / 12)) ** 2 <= 1] = k
+    paths = {"image": folder / "image.png", "masks": folder / "masks.png"}
+    Image.fromarray(img).save(paths["image"])
+    Image.fromarray(masks).save(paths["masks"])
+    return paths
+
+
 def upload_memory(
-    base: str, key: str, plant_id: str, cloud: Path, pid: int, uploads: int
+    base: str,
+    key: str,
+    plant_id: str,
+    cloud: Path,
+    pid: int,
+    uploads: int,
+    extra: dict[str, Path] | None = None,
+    day0: int = 60,
 ) -> list[dict[str, float]]:
     import httpx
 
@@ -402,16 +427,22 @@ def upload_memory(
             th = threading.Thread(target=_sample_rss, args=(pid, stop, peak))
             th.start()
             t0 = time.perf_counter()
-            with open(cloud, "rb") as fh:
-                r = c.post(f"/api/v1/plants/{plant_id}/scans", files={"cloud": ("cloud.ply", fh, "application/octet-stream")},
-                           data={"captured_at": _ts(SEASON_START + timedelta(days=60 + i))})  # fmt: skip
+            handles = {"cloud": open(cloud, "rb")}  # noqa: SIM115 (closed below)
+            handles.update({k: open(p, "rb") for k, p in (extra or {}).items()})  # noqa: SIM115
+            try:
+                files = {k: (f"{k}.bin", fh, "application/octet-stream") for k, fh in handles.items()}
+                r = c.post(f"/api/v1/plants/{plant_id}/scans", files=files,
+                           data={"captured_at": _ts(SEASON_START + timedelta(days=day0 + i))})  # fmt: skip
+            finally:
+                for fh in handles.values():
+                    fh.close()
             dt = time.perf_counter() - t0
             stop.set()
             th.join()
             after = rss_mb(pid)
             if r.status_code not in (200, 202):
                 raise RuntimeError(f"upload failed: {r.status_code} {r.text[:300]}")
-            size = cloud.stat().st_size / 1e6
+            size = (cloud.stat().st_size + sum(p.stat().st_size for p in (extra or {}).values())) / 1e6
             out.append({"mb": size, "s": dt, "mb_per_s": size / dt, "rss_before": before, "rss_peak": peak[0],
                         "rss_after": after})  # fmt: skip
     return out
@@ -501,13 +532,16 @@ def main(argv: list[str] | None = None) -> int:
             cloud = Path(tmp) / "cloud.ply"
             w, h = make_cloud(cloud, args.upload_mb)
             print(f"upload: organized cloud {w}x{h}, {cloud.stat().st_size / 1e6:.1f} MB")
-            for i, u in enumerate(upload_memory(base, info["key"], plants[0], cloud, proc.pid, args.uploads)):
-                growth = u["rss_peak"] - u["rss_before"]
-                ok = "ok" if growth < 20.0 else "ABOVE 20 MB target"
-                print(f"  upload {i + 1}: {u['mb']:.1f} MB in {u['s']:.2f} s ({u['mb_per_s']:.0f} MB/s); server RSS "
-                      f"{u['rss_before']:.0f} -> peak {u['rss_peak']:.0f} -> {u['rss_after']:.0f} MB "
-                      f"(peak growth {growth:.1f} MB, kept {u['rss_after'] - u['rss_before']:.1f} MB) [{ok}]",
-                      flush=True)  # fmt: skip
+            extra = make_images(Path(tmp), w, h)
+            for label, ex, day0 in (("cloud only", None, 60), ("cloud + image + masks", extra, 90)):
+                for i, u in enumerate(upload_memory(base, info["key"], plants[0], cloud, proc.pid, args.uploads, ex,
+                                                    day0)):  # fmt: skip
+                    growth = u["rss_peak"] - u["rss_before"]
+                    ok = "ok" if growth < 20.0 else "ABOVE 20 MB target"
+                    print(f"  {label} upload {i + 1}: {u['mb']:.1f} MB in {u['s']:.2f} s ({u['mb_per_s']:.0f} MB/s); "
+                          f"server RSS {u['rss_before']:.0f} -> peak {u['rss_peak']:.0f} -> {u['rss_after']:.0f} MB "
+                          f"(peak growth {growth:.1f} MB, kept {u['rss_after'] - u['rss_before']:.1f} MB) [{ok}]",
+                          flush=True)  # fmt: skip
             stop_server(proc)
             proc = None
     finally:
