@@ -41,6 +41,9 @@ KNOWN: dict[tuple[str, str], str] = {
     ("ST202", "POST /api/v1/leaves/{leaf_id}/manual"): "ManualIn with neither length_mm nor width_mm is "
     "schema-valid but answered 422: say so in the schema (model_config json_schema_extra anyOf required "
     "length_mm | width_mm, non-null) in api/routers/growth.py",
+    ("ST202", "PUT /api/v1/farm/alert-rules"): "the body is documented as any object (dict[str, Any]) but "
+    "unknown keys and bad values are answered 422: declare it as a pydantic model of AlertRules' fields with "
+    "extra='forbid' (additionalProperties: false) in api/routers/alerts.py",
     ("ST103:400", "PUT /api/v1/farm/alert-rules"): "(seen only with more examples) an unparsable JSON body is answered 400 'There was an error "
     "parsing the body' (FastAPI), undocumented: map it to 422 in api/errors.py or document 400",
 }  # fmt: skip
