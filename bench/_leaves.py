@@ -235,11 +235,12 @@ def render(
     rng_img[rr[inside], cc[inside]] = lam[inside]
     leaf = np.isfinite(rng_img)
     labels = leaf.astype(np.int32)
-    # share of the leaf surface the camera sees (self-occlusion, grazing parts): a surface sample is
-    # visible when its pixel's ray hits the leaf at the sample's range
+    # share of the leaf surface the camera sees (self-occlusion): a surface sample is hidden when its
+    # pixel's ray hits another part of the leaf in front of it
     lam_s = np.linalg.norm(pc, axis=1)
-    seen = np.abs(rng_img.ravel()[pix] - lam_s) < max(1.0, 2.0 * px_mm)
-    visible_fraction = float(np.mean(seen))
+    # (a sample whose pixel ray misses the leaf lies in the outline's sub-pixel band, not hidden)
+    hidden = rng_img.ravel()[pix] < lam_s - max(1.0, 2.0 * px_mm)
+    visible_fraction = float(1.0 - np.mean(hidden))
     # background plane behind the leaf
     allr, allc = np.mgrid[0:h_img, 0:w_img]
     rays_all = np.stack([(allc + c0) / f, (allr + r0) / f, np.ones_like(allc, float)], -1)

@@ -223,7 +223,9 @@ def _field_view(rec: np.ndarray, keys: tuple[str, ...]) -> np.ndarray | None:
         return None
     if not rec.flags.c_contiguous:
         return None
-    return np.ndarray((rec.shape[0], len(keys)), dtype=t, buffer=rec, offset=f[0][1], strides=(dt.itemsize, t.itemsize))
+    return np.ndarray(
+        (rec.shape[0], len(keys)), dtype=t, buffer=rec, offset=f[0][1], strides=(dt.itemsize, t.itemsize)
+    )
 
 
 def _rgb_from_records(rec: np.ndarray, trio: tuple[str, str, str]) -> np.ndarray:

@@ -75,9 +75,9 @@ def _check(points: np.ndarray) -> np.ndarray | FitFailure:
 
 def _lsq(p: np.ndarray) -> tuple[np.ndarray, float, np.ndarray] | None:
     """Least-squares plane (normal, offset, singular values) or None when degenerate."""
-    c = p.mean(axis=0)
-    q = p - c
-    cov = q.T @ q
+    n_pts = p.shape[0]
+    c = np.ones(n_pts) @ p / n_pts  # BLAS sums: much faster than axis reductions on (N, 3)
+    cov = p.T @ p - n_pts * np.outer(c, c)  # callers pass centred points, so this stays accurate
     w, v = np.linalg.eigh(cov)  # ascending
     s = np.sqrt(np.clip(w, 0.0, None))
     scale = s[2]
@@ -98,10 +98,12 @@ def fit_plane_pca(
     p = _check(points)
     if isinstance(p, FitFailure):
         return p
-    res = _lsq(p)
+    centre = p.mean(axis=0)
+    res = _lsq(p - centre)
     if res is None:
         return FitFailure("degenerate points (collinear or coincident)")
     n, d, _ = res
+    d -= float(n @ centre)
     r = p @ n + d
     return PlaneFit(n, d, np.abs(r) <= threshold_mm, float(np.sqrt(np.mean(r**2))), 0, "pca")
 
@@ -121,15 +123,15 @@ def fit_plane(
     if isinstance(p, FitFailure):
         return p
     n_pts = p.shape[0]
-    if _lsq(p) is None:
-        return FitFailure("degenerate points (collinear or coincident)")
     t2 = float(threshold_mm) ** 2
-    centre = p.mean(axis=0)
+    centre = np.ones(n_pts) @ p / n_pts
     pc = p - centre  # centred for numerical stability; offsets are converted back at the end
-    if n_pts > max_score_points:
-        score_pts = pc[rng.choice(n_pts, size=max_score_points, replace=False)]
+    if n_pts > max_score_points:  # random scoring subset (with replacement: O(M), not O(N))
+        score_pts = pc[rng.integers(0, n_pts, size=max_score_points)]
     else:
         score_pts = pc
+    if _lsq(score_pts) is None:
+        return FitFailure("degenerate points (collinear or coincident)")
     m = score_pts.shape[0]
     best_cost = np.inf
     best_n = np.zeros(3)
