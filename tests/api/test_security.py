@@ -335,12 +335,18 @@ def test_no_secrets_in_logs_and_request_ids_on_records(
     upload_line = next(rec.getMessage() for rec in access if "robot-7.req-0042" in rec.getMessage())
     assert "route=/api/v1/plants/{plant_id}/scans" in upload_line and "status=202" in upload_line
     assert (
-        next(rec for rec in access if "robot-7.req-0042" in rec.getMessage()).request_id
-        == "robot-7.req-0042"
+        next(rec for rec in access if "robot-7.req-0042" in rec.getMessage()).request_id == "robot-7.req-0042"
     )
     assert any("lg_[redacted]" in rec.getMessage() for rec in access)
-    # every record logged inside a request carries its id (the handler's own records, not just ours)
     assert all(getattr(rec, "request_id", None) for rec in access)
+    # a record the application itself logs while handling a request carries that request's id too
+    files["camera"] = ("c.json", b'{"fx": 1, "fy": 1, "cx": 1, "cy": 1, "width": 1e400, "height": 120}', "x")
+    h = dict(auth(farm_key), **{"X-Request-ID": "robot-7.req-0043"})
+    r = client.post(f"/api/v1/plants/{pid}/scans", files=files, data=data, headers=h)
+    assert r.status_code == 422
+    app_recs = [rec for rec in captured_logs.records if rec.name == "leafgrow.upload"]
+    assert app_recs and all(getattr(rec, "request_id", None) == "robot-7.req-0043" for rec in app_recs)
+    assert farm_key not in " ".join(_record_text(rec, captured_logs.formatter) for rec in app_recs)  # type: ignore[arg-type]
 
 
 def test_metrics(client, settings, farm_key, tmp_path, receiver):
