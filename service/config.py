@@ -35,6 +35,10 @@ class Settings(BaseSettings):
     sweep_stuck_after_s: int = Field(900, ge=10, description="re-enqueue scans queued/processing this long")
     overdue_scan_days: int = Field(8, ge=1)
 
+    webhook_allow_private: bool = Field(
+        False, description="allow webhook URLs on loopback/private/link-local addresses (tests, lab set-ups)"
+    )
+
     log_json: bool = Field(False, description="structured JSON logs")
 
     @property

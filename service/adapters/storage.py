@@ -22,7 +22,7 @@ class StorageError(OSError):
 
 class TooLarge(ValueError):
     def __init__(self, field: str, limit_bytes: int) -> None:
-        super().__init__(f"{field}: file is larger than the limit of {limit_bytes / 1048576:.0f} MiB")
+        super().__init__(f"{field}: file is larger than the limit of {limit_bytes / 1048576:.3g} MiB")
         self.field = field
         self.limit_bytes = limit_bytes
 

@@ -137,6 +137,8 @@ class Leaf(Base):
     centroid_mm: Mapped[list[float] | None] = mapped_column(JSONType, nullable=True)
     normal: Mapped[list[float] | None] = mapped_column(JSONType, nullable=True)
     axis: Mapped[list[float | None] | None] = mapped_column(JSONType, nullable=True)  # leaf long axis
+    # Growth models cached per metric: {metric: {"key": <hash of the observations>, "model": {...}}}
+    models: Mapped[dict[str, Any] | None] = mapped_column(JSONType, nullable=True)
     length_mm: Mapped[float | None] = mapped_column(Float, nullable=True)
     width_mm: Mapped[float | None] = mapped_column(Float, nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import logging
 import threading
-import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -49,28 +48,30 @@ class InProcessDispatcher:
         self._inflight: set[tuple[str, tuple[Any, ...]]] = set()
 
     def send(self, name: str, *args: Any, queue: str | None = None) -> None:
+        self._submit(name, args, 0)
+
+    def _submit(self, name: str, args: tuple[Any, ...], attempt: int) -> None:
         with self._lock:
             if self._closed:
                 log.warning("dispatcher closed; dropping %s%s (the sweeper will pick it up)", name, args)
                 return
-            self._pool.submit(self._run, name, args)
+            self._pool.submit(self._run, name, args, attempt)
 
-    def _run(self, name: str, args: tuple[Any, ...]) -> None:
+    def _run(self, name: str, args: tuple[Any, ...], attempt: int) -> None:
         from service.usecases.tasks import TASKS, is_transient
 
-        fn = TASKS[name]
-        for attempt in range(self.max_retries + 1):
-            try:
-                fn(*args, settings=self.settings)
+        try:
+            TASKS[name](*args, settings=self.settings)
+        except Exception as exc:  # noqa: BLE001
+            if is_transient(exc) and attempt < self.max_retries and not self._closed:
+                # Retry later on a timer: the pool thread is free for other scans meanwhile.
+                delay = min(2.0**attempt, 30.0)
+                log.warning("%s%s failed (%s); retry in %.0fs", name, args, exc, delay)
+                timer = threading.Timer(delay, self._submit, args=(name, args, attempt + 1))
+                timer.daemon = True
+                timer.start()
                 return
-            except Exception as exc:  # noqa: BLE001
-                if is_transient(exc) and attempt < self.max_retries and not self._closed:
-                    delay = min(2.0**attempt, 30.0)
-                    log.warning("%s%s failed (%s); retry in %.0fs", name, args, exc, delay)
-                    time.sleep(delay)
-                    continue
-                log.exception("task %s%s failed", name, args)
-                return
+            log.exception("task %s%s failed", name, args)
 
     def shutdown(self) -> None:
         with self._lock:

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import func, select, update
-from sqlalchemy.exc import OperationalError
+from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
 from service.adapters.storage import LocalStorage, StorageError
@@ -101,6 +101,7 @@ def run(scan_id: str, force: bool = False, *, settings: Settings) -> str:
         result, labels, detector_info = _compute(scan_id, files, units, camera, settings, timer)
     except BadScan as exc:
         _fail(url, scan_id, str(exc), storage_root=str(storage.root))
+        _observe("failed", timer.seconds)
         return "failed"
     except Exception as exc:
         if is_transient(exc):
@@ -118,7 +119,14 @@ def run(scan_id: str, force: bool = False, *, settings: Settings) -> str:
         labels_sha=_sha(storage.path(labels_key)), labels_size=storage.path(labels_key).stat().st_size,
         timer=timer, settings=settings,
     )
+    _observe(status, timer.seconds)
     return status
+
+
+def _observe(status: str, stage_seconds: dict[str, float]) -> None:
+    from service.metrics import observe_scan
+
+    observe_scan(status, stage_seconds)
 
 
 def _compute(
@@ -222,7 +230,9 @@ def _sha(path: Any) -> str:
 
 
 def is_transient(exc: BaseException) -> bool:
-    return isinstance(exc, OperationalError | StorageError | ConnectionError | TimeoutError)
+    """Worth retrying: the database or storage was unavailable, or a concurrent writer won a uniqueness
+    race (persisting is idempotent, so running it again is safe)."""
+    return isinstance(exc, OperationalError | IntegrityError | StorageError | ConnectionError | TimeoutError)
 
 
 def plant_scan_index(s: Session, plant_id: str, captured_at: Any) -> int:

@@ -30,8 +30,37 @@ def obs_dict(o: LeafObservation) -> dict[str, Any]:
     }
 
 
+def _model_key(good: list[LeafObservation], metric: str) -> str:
+    import hashlib
+
+    h = hashlib.sha1(metric.encode())
+    for o in good:
+        h.update(f"{o.id}:{getattr(o, metric)!r}:{o.captured_at.isoformat()};".encode())
+    return h.hexdigest()
+
+
+def _good(obs: list[LeafObservation], metric: str) -> list[LeafObservation]:
+    return [o for o in obs if getattr(o, metric) is not None and not (set(o.flags or ()) & UNRELIABLE)]
+
+
+def cached_leaf_model(leaf: Leaf | None, obs: list[LeafObservation], metric: str) -> dict[str, Any]:
+    """The leaf's growth model for ``metric``, fitted once per set of observations and kept on the leaf
+    row (a logistic fit costs tens of ms; the growth endpoint reads many leaves)."""
+    if leaf is None:
+        return leaf_model(obs, metric)
+    key = _model_key(_good(obs, metric), metric)
+    cache = dict(leaf.models or {})
+    hit = cache.get(metric)
+    if isinstance(hit, dict) and hit.get("key") == key:
+        return dict(hit["model"])
+    model = leaf_model(obs, metric)
+    cache[metric] = {"key": key, "model": model}
+    leaf.models = cache  # written with the request's (or the pipeline's) commit
+    return model
+
+
 def leaf_model(obs: list[LeafObservation], metric: str) -> dict[str, Any]:
-    good = [o for o in obs if getattr(o, metric) is not None and not (set(o.flags or ()) & UNRELIABLE)]
+    good = _good(obs, metric)
     if not good:
         return {"model": "logistic", "ok": False, "reason": "no_valid_observations"}
     times = [o.captured_at for o in good]
@@ -81,7 +110,7 @@ def plant_growth(s: Session, plant: Plant, metric: str, start: datetime | None, 
         out_leaves.append({
             "leaf_id": leaf_id, "number": lf.number if lf else None, "name": f"L{lf.number}" if lf else None,
             "status": lf.status if lf else "unknown", "observations": [obs_dict(o) for o in obs],
-            "model": leaf_model(obs, metric), "alerts": alerts_by_leaf.get(leaf_id, []),
+            "model": cached_leaf_model(lf, obs, metric), "alerts": alerts_by_leaf.get(leaf_id, []),
         })
     hq = select(PlantObservation).where(PlantObservation.plant_id == plant.id)
     if start:

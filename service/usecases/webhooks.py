@@ -24,6 +24,35 @@ MAX_ATTEMPTS = 6
 TIMEOUT_S = 5.0
 
 
+class TargetNotAllowed(ValueError):
+    """The webhook URL points at this host or a private network (SSRF guard)."""
+
+
+def check_target(url: str, *, allow_private: bool) -> None:
+    """Refuse URLs whose host is (or resolves to) a loopback, private, link-local, multicast, reserved or
+    unspecified address, unless ``allow_private``. Checked at registration and again at each delivery
+    (DNS may change)."""
+    import ipaddress
+    import socket
+    from urllib.parse import urlparse
+
+    u = urlparse(url)
+    if u.scheme not in ("http", "https") or not u.hostname:
+        raise TargetNotAllowed("url: must be an http(s) URL with a host")
+    if allow_private:
+        return
+    try:
+        infos = socket.getaddrinfo(u.hostname, u.port or (443 if u.scheme == "https" else 80),
+                                   proto=socket.IPPROTO_TCP)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise TargetNotAllowed(f"url: cannot resolve host {u.hostname!r}") from exc
+    for info in infos:
+        ip = ipaddress.ip_address(info[4][0].split("%")[0])
+        if (ip.is_private or ip.is_loopback or ip.is_link_local or ip.is_multicast or ip.is_reserved
+                or ip.is_unspecified):
+            raise TargetNotAllowed(f"url: host {u.hostname!r} is a local or private address ({ip})")
+
+
 class DeliveryFailed(ConnectionError):
     """Transient: the receiver was unreachable, slow or answered 5xx/429. Retried with backoff."""
 
@@ -56,6 +85,11 @@ def deliver(delivery_id: str, *, settings: Settings) -> str:
             d.status = "failed"
             return "failed"
         d.attempts += 1
+        try:
+            check_target(hook.url, allow_private=settings.webhook_allow_private)
+        except TargetNotAllowed as exc:
+            d.status, d.last_error = "failed", str(exc)
+            return "failed"
         body = json.dumps({"event": "alert", "alert": alert_payload(alert)}, sort_keys=True).encode()
         target, secret = hook.url, hook.secret
     headers = {"Content-Type": "application/json", "X-Leafgrow-Signature": sign(secret, body),

@@ -208,11 +208,6 @@ def test_upload_rate_limit_is_429_per_key(settings, farm_key, tmp_path):
         assert list(incoming.iterdir()) == []
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="SSRF: webhook URLs may target loopback, private and link-local "
-    "addresses (see the security report); remove this mark when routers/webhooks.py refuses them",
-)
 def test_webhook_urls_cannot_target_internal_addresses(client, farm_key):
     internal = ["http://169.254.169.254/latest/meta-data/", "http://localhost:5432/", "http://10.0.0.7/hook",
                 "http://[::1]:6379/", "http://127.0.0.1:8000/api/v1/plants", "http://0.0.0.0/"]  # fmt: skip
@@ -305,6 +300,7 @@ def _record_text(rec: logging.LogRecord, fmt: logging.Formatter) -> str:
 def test_no_secrets_in_logs_and_request_ids_on_records(
     client, settings, farm_key, captured_logs, tmp_path, receiver
 ):
+    settings.webhook_allow_private = True  # the receiver is on loopback
     pid = client.post("/api/v1/plants", json={"code": "LOG-1"}, headers=auth(farm_key)).json()["id"]
     hook = client.post("/api/v1/webhooks", json={"url": receiver + "h"}, headers=auth(farm_key)).json()
     secret = hook["secret"]

@@ -57,7 +57,7 @@ def show_leaf(leaf_id: str, p: Reader) -> dict[str, Any]:
                                  .order_by(LeafObservation.captured_at)))
     out = _leaf_summary(p, leaf)
     out["observations"] = [reports.obs_dict(o) for o in obs]
-    out["model"] = reports.leaf_model(obs, "length_mm")
+    out["model"] = reports.cached_leaf_model(leaf, obs, "length_mm")
     manual = p.session.scalars(select(ManualMeasurement).where(ManualMeasurement.leaf_id == leaf.id)
                                .order_by(ManualMeasurement.measured_at))
     out["manual"] = [{"id": m.id, "measured_at": m.measured_at.isoformat(), "length_mm": m.length_mm,

@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from sqlalchemy import select
 
 from service.api.deps import Admin
-from service.api.errors import not_found
+from service.api.errors import ApiError, not_found
 from service.db.models import Webhook, WebhookDelivery
 
 router = APIRouter(tags=["webhooks"])
@@ -38,9 +38,16 @@ def _out(h: Webhook, secret: bool = False) -> dict[str, Any]:
     return d
 
 
-@router.post("/webhooks", status_code=201)
+@router.post("/webhooks", status_code=201, responses={422: {"description": "invalid or internal URL"}})
 def create_webhook(body: WebhookIn, p: Admin) -> dict[str, Any]:
-    """Register a receiver. The response carries the HMAC secret once; verify ``X-Leafgrow-Signature``."""
+    """Register a receiver. The response carries the HMAC secret once; verify ``X-Leafgrow-Signature``.
+    URLs on this host or on private networks are refused (422) unless LEAFGROW_WEBHOOK_ALLOW_PRIVATE."""
+    from service.usecases.webhooks import TargetNotAllowed, check_target
+
+    try:
+        check_target(body.url, allow_private=p.uow.state.settings.webhook_allow_private)
+    except TargetNotAllowed as exc:
+        raise ApiError(422, str(exc), field="url") from exc
     h = Webhook(farm_id=p.farm.id, url=body.url, secret=secrets.token_hex(32))
     p.session.add(h)
     p.session.flush()
