@@ -28,6 +28,11 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 
+def _norm3(a: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis of (..., 3) (einsum: faster than np.linalg.norm here)."""
+    return np.sqrt(np.einsum("...k,...k->...", a, a))
+
+
 def _main_components(n: int, a: np.ndarray, b: np.ndarray, min_fraction: float) -> np.ndarray:
     """(n,) bool: nodes in the largest component and in components >= min_fraction of it."""
     if n == 0:
@@ -41,8 +46,8 @@ def _main_components(n: int, a: np.ndarray, b: np.ndarray, min_fraction: float) 
 
 def neighbour_spacing(points_grid: np.ndarray, mask: np.ndarray) -> float:
     """Median 3D distance (mm) between 4-neighbouring pixels both in ``mask``."""
-    dh = np.linalg.norm(points_grid[:, 1:] - points_grid[:, :-1], axis=2)[mask[:, 1:] & mask[:, :-1]]
-    dv = np.linalg.norm(points_grid[1:] - points_grid[:-1], axis=2)[mask[1:] & mask[:-1]]
+    dh = _norm3(points_grid[:, 1:] - points_grid[:, :-1])[mask[:, 1:] & mask[:, :-1]]
+    dv = _norm3(points_grid[1:] - points_grid[:-1])[mask[1:] & mask[:-1]]
     d = np.concatenate([dh, dv])
     return float(np.median(d)) if d.size else float("nan")
 
@@ -59,8 +64,8 @@ def clean_grid(
     n = int(mask.sum())
     if n == 0:
         return mask.copy()
-    dh = np.linalg.norm(points_grid[:, 1:] - points_grid[:, :-1], axis=2)
-    dv = np.linalg.norm(points_grid[1:] - points_grid[:-1], axis=2)
+    dh = _norm3(points_grid[:, 1:] - points_grid[:, :-1])
+    dv = _norm3(points_grid[1:] - points_grid[:-1])
     mh = mask[:, 1:] & mask[:, :-1]
     mv = mask[1:] & mask[:-1]
     all_d = np.concatenate([dh[mh], dv[mv]])

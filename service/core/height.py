@@ -31,49 +31,60 @@ def plant_height(
     max_points: int = 20000,
 ) -> float:
     """Plant height in mm (see module). plant_mask : (H, W) bool or None."""
-    valid = cloud.valid
     xyz = cloud.xyz
-    green = None
+    h, w = xyz.shape[:2]
+    # the support plane is found on a regular sub-grid of the image (enough points, O(max_points))
+    step = max(1, int(np.sqrt(h * w / (4.0 * max_points))))
+    sub = xyz[::step, ::step]
+    valid_s = np.isfinite(sub[..., 0] + sub[..., 1] + sub[..., 2])
+    green = green_s = None
     if cloud.rgb is not None:
         rgb = cloud.rgb.astype(np.int16)
         green = (2 * rgb[..., 1] - rgb[..., 0] - rgb[..., 2]) > 20
+        green_s = green[::step, ::step]
+    plant_idx: np.ndarray | None
     if plant_mask is not None:
-        plant = np.asarray(plant_mask, dtype=bool) & valid
-        ground_cand = valid & ~np.asarray(plant_mask, dtype=bool)
-        if green is not None:
-            ground_cand &= ~green
-    elif green is not None:
-        plant = green & valid
-        ground_cand = valid & ~green
+        pm = np.asarray(plant_mask, dtype=bool)
+        plant_idx = np.flatnonzero(pm)
+        ground_cand = valid_s & ~pm[::step, ::step]
+        if green_s is not None:
+            ground_cand &= ~green_s
+    elif green is not None and green_s is not None:
+        plant_idx = np.flatnonzero(green)
+        ground_cand = valid_s & ~green_s
     else:
-        plant = None
-        ground_cand = valid
-    cand_idx = np.flatnonzero(ground_cand)
-    if cand_idx.size < min_ground_points:
+        plant_idx = None
+        ground_cand = valid_s
+    cand_all = sub[ground_cand].astype(np.float64)
+    if cand_all.shape[0] < min_ground_points:
         return float("nan")
-    if cand_idx.size > max_points:  # random subset (with replacement: O(max_points), not O(image))
-        cand_idx = cand_idx[rng.integers(0, cand_idx.size, size=max_points)]
-    cand = xyz.reshape(-1, 3)[cand_idx].astype(np.float64)
+    if cand_all.shape[0] > max_points:  # random subset (with replacement: O(max_points))
+        cand_all = cand_all[rng.integers(0, cand_all.shape[0], size=max_points)]
+    cand = cand_all
     fit = fit_plane(cand, threshold_mm=threshold_mm, rng=rng, max_iterations=500)
     if not isinstance(fit, PlaneFit):
         return float("nan")
     n_in = int(fit.inliers.sum())
     if n_in < min(min_ground_points, cand.shape[0]) or n_in < min_ground_fraction * cand.shape[0]:
         return float("nan")
-    if plant is not None:
-        pp = xyz[plant].astype(np.float64)
+    if plant_idx is not None:
+        pp = xyz.reshape(-1, 3)[plant_idx].astype(np.float64)
+        pp = pp[np.isfinite(pp.sum(axis=1))]
         if pp.shape[0] == 0:
             return float("nan")
         d = pp @ fit.normal + fit.offset_mm
         if np.median(d) < 0:
             d = -d
     else:
-        allp = xyz[valid].astype(np.float64)
+        allp = sub[valid_s].astype(np.float64)
         d = allp @ fit.normal + fit.offset_mm
         above, below = int((d > threshold_mm).sum()), int((d < -threshold_mm).sum())
         if below > above:
             d = -d
-        d = d[d > threshold_mm]
+        full = xyz.reshape(-1, 3).astype(np.float64) @ (fit.normal if below <= above else -fit.normal)
+        off = fit.offset_mm if below <= above else -fit.offset_mm
+        d = full + off
+        d = d[np.isfinite(d) & (d > threshold_mm)]
     if d.size == 0 or d.max() <= 0:
         return float("nan")
     return float(d.max())

@@ -19,6 +19,11 @@ import numpy as np
 from scipy import ndimage
 
 
+def _norm3(a: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis of (..., 3) (einsum: faster than np.linalg.norm here)."""
+    return np.sqrt(np.einsum("...k,...k->...", a, a))
+
+
 @dataclass(frozen=True)
 class LeafPixels:
     label: int
@@ -78,7 +83,7 @@ def extract_leaf(
     occluded = int(other.sum()) >= min_pixels
     if not occluded and ring.any():
         c = np.zeros(3) if camera_center is None else np.asarray(camera_center, dtype=np.float64)
-        rng_crop = np.linalg.norm(pts_crop.astype(np.float64) - c, axis=2)
+        rng_crop = _norm3(pts_crop.astype(np.float64) - c)
         own_valid = own & np.isfinite(rng_crop)
         cand = ring & np.isfinite(rng_crop) & (lab == 0)
         if own_valid.any() and cand.any():

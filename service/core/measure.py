@@ -56,6 +56,12 @@ from service.core.masks import erode, extract_leaf, leaf_regions
 from service.core.plane import PlaneFit, PlaneFitter, fit_leaf_plane, fit_plane_pca
 from service.core.types import PIPELINE_VERSION, LeafMeasurement, ScanCloud, ScanMeasurement
 
+
+def _norm3(a: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis of (..., 3) (einsum: faster than np.linalg.norm here)."""
+    return np.sqrt(np.einsum("...k,...k->...", a, a))
+
+
 NAN = float("nan")
 
 
@@ -222,7 +228,7 @@ def measure_leaf(
     flags = list(flags)
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     cam = np.zeros(3) if camera_center is None else np.asarray(camera_center, dtype=np.float64)
-    finite = np.isfinite(pts).all(axis=1)
+    finite = np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2])
     n_valid = int(finite.sum())
     min_pts = max(3, int(params.min_points))
     if n_valid < min_pts:
@@ -277,7 +283,7 @@ def measure_leaf(
 
     if organized:
         diff = grid - cam
-        rng_img = np.linalg.norm(diff, axis=2)
+        rng_img = _norm3(diff)
         rays = diff / rng_img[..., None]
         win = int(params.denoise_window) if params.denoise else 3
         # put eroded border pixels back where their range agrees with the local surface of the kept
