@@ -284,10 +284,10 @@ class _TrainSet:
             s = min(config.min_size / min(h, w), config.max_size / max(h, w))
             if s < 1.0:
                 nh, nw = max(1, round(h * s)), max(1, round(w * s))
-                img = np.asarray(Image.fromarray(img).resize((nw, nh), Image.BILINEAR))
+                img = np.asarray(Image.fromarray(img).resize((nw, nh), Image.Resampling.BILINEAR))
                 if masks.shape[0]:
                     masks = np.stack(
-                        [np.asarray(Image.fromarray(m).resize((nw, nh), Image.NEAREST)) for m in masks]
+                        [np.asarray(Image.fromarray(m).resize((nw, nh), Image.Resampling.NEAREST)) for m in masks]
                     )
                 else:
                     masks = np.zeros((0, nh, nw), bool)
