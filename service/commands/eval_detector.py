@@ -14,7 +14,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--detector", default=None, help="detector name: classical (default) or maskrcnn")
     parser.add_argument("--clouds", default=None,
                         help="directory of organized PLY clouds named like the images (<stem>.ply), used by the "
-                             "classical detector; default: look next to the images")  # fmt: skip
+                             "classical detector; default: <stem>.ply or cloud.ply (+ camera.json) next to each image")  # fmt: skip
     parser.add_argument("--units", default="mm", choices=("mm", "m"), help="units of the PLY clouds")
     parser.add_argument("--device", default=None)
     parser.add_argument("--json", action="store_true", help="print the full result as JSON")
@@ -42,12 +42,17 @@ def run(args: argparse.Namespace) -> int:
     def cloud_for(im: CocoImage):  # type: ignore[no-untyped-def]
         if name != "classical":
             return None
-        ply = cloud_dir / (Path(im.file_name).stem + ".ply")
-        if not ply.is_file():
+        # <clouds>/<image stem>.ply, else the simulator's layout: cloud.ply (+ camera.json) beside the image
+        cands = [cloud_dir / (Path(im.file_name).stem + ".ply"), im.path.parent / "cloud.ply"]
+        ply = next((c for c in cands if c.is_file()), None)
+        if ply is None:
             return None
         from service.adapters.scan_io import load_scan
 
-        return load_scan(ply, image_path=im.path, units=args.units)
+        cam = ply.parent / "camera.json"
+        return load_scan(
+            ply, image_path=im.path, camera_path=cam if cam.is_file() else None, units=args.units
+        )
 
     try:
         res = evaluate_coco(

@@ -211,3 +211,18 @@ def test_real_tomato_scan_runs_through_the_classical_detector() -> None:
     assert det.masks.shape[1:] == (200, 200) and len(det) == len(det.scores)
     for m in det.masks:  # anything detected is measured vegetation
         assert np.isfinite(cloud.xyz[m]).all() and veg[m].mean() > 0.9
+
+
+def test_eval_detector_on_a_simulator_export(tmp_path, capsys) -> None:  # type: ignore[no-untyped-def]
+    synthetic = pytest.importorskip("service.synthetic")
+    from service.cli import main
+
+    synthetic.write_season(tmp_path, 1, 1, seed=5, config=synthetic.SimConfig().at_resolution(480, 300),
+                           progress=False)  # fmt: skip
+    scan_dir = tmp_path / "P01" / "week_00"
+    coco = scan_dir / "coco.json"
+    n_ann = len(json.loads(coco.read_text())["annotations"])
+    assert main(["eval-detector", "--coco", str(coco), "--images", str(scan_dir), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["n_truth"] == n_ann and res["n_images"] == 1
+    assert res["recall50"] >= 0.5 and res["precision50"] >= 0.8 and res["AP50"] >= 40.0
