@@ -11,8 +11,14 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    this separates overlapping leaves at different heights;
 4. touching leaves at the same height: marker watershed on the distance transform, one marker per
    h-maximum whose dynamic is a fraction of the component's thickness;
-5. instances thinner than a stem or very elongated are rejected; boundary pixels go to the nearest
-   instance; everything goes through :func:`service.core.detection.postprocess.postprocess`.
+5. per instance: an opening scaled to its own half-width strips attached stem stubs; stem pieces are
+   rejected by their 3D shape (robust PCA of the smoothed points: narrower than ``stem_max_width_mm``
+   and elongated), or without a cloud by 2D width/elongation; branched pieces by compactness;
+   boundary/edge pixels and short thin tips go back to the nearest instance; everything goes through
+   :func:`service.core.detection.postprocess.postprocess`.
+
+The pixel pitch (mm per working pixel) comes from the camera when the cloud carries one (median
+camera-frame depth x factor / fx), else from 3D distances between pixels 6 apart.
 """
 
 from __future__ import annotations
