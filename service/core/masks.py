@@ -5,9 +5,12 @@
 * ``extract_leaf(xyz, labels, label, box)``: the leaf's points (N, 3) (NaN kept, so the mask outline is
   known), their global pixel coordinates (N, 2) (row, col), and the context flags:
   - ``border``: the mask touches the image border (the leaf may be cut off);
-  - ``occluded``: within ``ring_px`` pixels outside the mask there are at least ``min_pixels`` pixels of
-    another label, or valid pixels nearer to the camera than the nearest leaf pixel by more than
-    ``margin_mm`` (something in front hides part of the leaf).
+  - ``occluded``: within ``ring_px`` pixels outside the mask there are at least ``min_pixels`` pixels
+    nearer to the camera than the nearest leaf pixel: another leaf nearer by more than 3 mm, or any
+    surface nearer by more than ``margin_mm`` (something in front hides part of the leaf), when those
+    pixels (in runs of at least ``min_run_px``; lone pixels are flying-pixel artefacts) cut into the
+    leaf's convex hull or line at least ``border_fraction`` of its border ring. A
+    touching leaf behind this one, or a petiole meeting its base, does not make it occluded.
 * ``erode(mask, px)``: pixels whose Euclidean distance to the outside exceeds ``px``.
 """
 
@@ -17,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
+from skimage.morphology import convex_hull_image
 
 
 def _norm3(a: np.ndarray) -> np.ndarray:
@@ -64,6 +68,8 @@ def extract_leaf(
     ring_px: int = 2,
     min_pixels: int = 3,
     margin_mm: float = 10.0,
+    border_fraction: float = 0.07,
+    min_run_px: int = 4,
 ) -> LeafPixels:
     """Points, pixels and context flags of one label (see module). xyz : (H, W, 3) mm."""
     h_img, w_img = labels.shape
@@ -79,18 +85,35 @@ def extract_leaf(
     if box[0].start == 0 or box[1].start == 0 or box[0].stop == h_img or box[1].stop == w_img:
         flags.append("border")
     ring = ndimage.binary_dilation(own, structure=np.ones((3, 3), bool), iterations=ring_px) & ~own
-    other = ring & (lab != 0) & (lab != label)
-    occluded = int(other.sum()) >= min_pixels
-    if not occluded and ring.any():
+    occluded = False
+    if ring.any():
+        # Hidden means something borders the mask *in front of* it: another leaf or any surface nearer to
+        # the camera than the leaf's own nearest pixel by margin_mm. A neighbour behind it hides nothing.
         c = np.zeros(3) if camera_center is None else np.asarray(camera_center, dtype=np.float64)
-        rng_crop = _norm3(pts_crop.astype(np.float64) - c)
+        rng_crop = np.linalg.norm(pts_crop.astype(np.float64) - c, axis=2)
         own_valid = own & np.isfinite(rng_crop)
-        cand = ring & np.isfinite(rng_crop) & (lab == 0)
+        cand = ring & np.isfinite(rng_crop)
         if own_valid.any() and cand.any():
             _, (ir, ic) = ndimage.distance_transform_edt(~own_valid, return_indices=True)
             near = rng_crop[ir[cand], ic[cand]]
             closer = near - rng_crop[cand] > margin_mm
-            occluded = int(closer.sum()) >= min_pixels
+            other = (lab[cand] != 0) & (lab[cand] != label)
+            # another leaf in front counts at a smaller depth margin than background clutter
+            closer |= other & (near - rng_crop[cand] > min(margin_mm, 3.0))
+            front = np.zeros_like(ring)
+            front[cand] = closer
+            # isolated pixels are sensor artefacts (flying pixels at depth edges), not an occluder
+            comp, n_comp = ndimage.label(front, structure=np.ones((3, 3), bool))
+            if n_comp:
+                sizes = np.bincount(comp.ravel())
+                front &= (sizes >= min_run_px)[comp]
+            # Occluded when the things in front cut into the leaf's outline (they lie inside its convex
+            # hull: a stem crossing it, a leaf overlapping it) or line a good part of its border; a
+            # petiole merely touching the base does neither.
+            hull = convex_hull_image(own)
+            occluded = int((front & hull).sum()) >= min_pixels or int(front.sum()) >= max(
+                min_pixels, border_fraction * int(ring.sum())
+            )
     if occluded:
         flags.append("occluded")
     return LeafPixels(label=int(label), points=points, pixels=pixels, flags=tuple(flags))

@@ -127,6 +127,7 @@ class _Extent:
     s_hi: float
     step_len: float
     step_wid: float
+    axis3: np.ndarray  # (3,) unit vector along the length, in the cloud's frame
 
 
 def _end_steps(
@@ -173,7 +174,7 @@ def _extent(
     t_lo, t_hi = float(t.min()) - pads[2], float(t.max()) + pads[3]
     return _Extent(
         length=s_hi - s_lo, width=t_hi - t_lo, s=s, t=t, h=h, s_lo=s_lo, s_hi=s_hi,
-        step_len=pads[0] + pads[1], step_wid=pads[2] + pads[3],
+        step_len=pads[0] + pads[1], step_wid=pads[2] + pads[3], axis3=axes[0] @ basis,
     )  # fmt: skip
 
 
@@ -399,6 +400,7 @@ def measure_leaf(
         length_sigma_mm=sigma(ex_len.step_len),
         width_sigma_mm=sigma(ex_wid.step_wid),
         flags=tuple(dict.fromkeys(flags)),
+        axis=tuple(float(x) for x in ex_len.axis3 / max(float(np.linalg.norm(ex_len.axis3)), 1e-12)),  # type: ignore[arg-type]
     )
 
 

@@ -25,13 +25,17 @@ def test_regions_and_border_flag():
     assert "border" in edge.flags
 
 
-def test_occluded_by_neighbour_label_and_by_closer_surface():
+def test_occluded_by_neighbour_in_front_and_by_closer_surface():
     xyz = _flat_scene()
     labels = np.zeros((40, 60), np.int32)
     labels[10:20, 10:30] = 1
-    labels[10:20, 30:40] = 2  # touching neighbour
+    labels[10:20, 30:40] = 2  # touching neighbour at the same depth: hides nothing
     regions = dict(leaf_regions(labels))
-    assert "occluded" in extract_leaf(xyz, labels, 1, regions[1]).flags
+    assert "occluded" not in extract_leaf(xyz, labels, 1, regions[1]).flags
+    front = xyz.copy()
+    front[10:20, 30:40, 2] = 490.0  # leaf 2 lies 10 mm in front of leaf 1: leaf 1 is occluded, not 2
+    assert "occluded" in extract_leaf(front, labels, 1, regions[1]).flags
+    assert "occluded" not in extract_leaf(front, labels, 2, regions[2]).flags
     labels2 = np.zeros_like(labels)
     labels2[10:20, 10:30] = 1
     xyz2 = xyz.copy()
