@@ -11,7 +11,7 @@ from fastapi import FastAPI
 
 from service.adapters.storage import LocalStorage
 from service.api.deps import AppState
-from service.api.errors import install_error_handlers
+from service.api.errors import document_errors, install_error_handlers
 from service.config import Settings, get_settings
 from service.usecases.dispatch import get_dispatcher, shutdown_dispatcher
 
@@ -49,6 +49,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         dispatcher=get_dispatcher(settings),
     )
     install_error_handlers(app)
+    document_errors(app)
     try:
         from service.api.observability import install_observability
     except ImportError:

@@ -255,4 +255,6 @@ def create_scan(
         raise
     session.info.setdefault("on_rollback_delete", []).append(f"{farm.id}/{scan.id}")
     jobs.add("scans.process", scan.id)
+    log.info("scan %s accepted for plant %s: %s (%d bytes)", scan.id, plant.code,
+             ", ".join(sorted(form.files)), sum(u.size_bytes for u in form.files.values()))
     return scan, True

@@ -33,19 +33,10 @@ NEGATIVE_EXAMPLES = 3
 
 # (failure signature, "METHOD /path" or "*") -> what is wrong and the fix
 KNOWN: dict[tuple[str, str], str] = {
-    ("ST108@422", "*"): "request-validation answers are {'detail': str, 'errors': [...]} (api/errors.py) but "
-    "FastAPI documents HTTPValidationError {'detail': [ValidationError]}: document the real shape once, "
-    "e.g. replace components.schemas.HTTPValidationError in app.openapi() (api/app.py or api/errors.py)",
-    ("ST202", "POST /api/v1/webhooks"): "WebhookIn.url accepts only http(s) URLs but is documented as any "
-    "string: add pattern='^https?://' (and format 'uri') to the Field in api/routers/webhooks.py",
-    ("ST202", "POST /api/v1/leaves/{leaf_id}/manual"): "ManualIn with neither length_mm nor width_mm is "
-    "schema-valid but answered 422: say so in the schema (model_config json_schema_extra anyOf required "
-    "length_mm | width_mm, non-null) in api/routers/growth.py",
-    ("ST202", "PUT /api/v1/farm/alert-rules"): "the body is documented as any object (dict[str, Any]) but "
-    "unknown keys and bad values are answered 422: declare it as a pydantic model of AlertRules' fields with "
-    "extra='forbid' (additionalProperties: false) in api/routers/alerts.py",
-    ("ST103:400", "PUT /api/v1/farm/alert-rules"): "(seen only with more examples) an unparsable JSON body is answered 400 'There was an error "
-    "parsing the body' (FastAPI), undocumented: map it to 422 in api/errors.py or document 400",
+    ("ST202", "POST /api/v1/webhooks"): "semantic check beyond the schema: a well-formed http(s) URL whose host "
+    "does not resolve or is a local/private address (SSRF guard) is answered 422",
+    ("ST202", "PUT /api/v1/farm/alert-rules"): "semantic check beyond the schema: AlertRules validates ranges "
+    "(e.g. a negative min_drop_fraction) and answers 422",
 }  # fmt: skip
 
 

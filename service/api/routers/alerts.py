@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any, Literal
 
 from fastapi import APIRouter, Query
+from pydantic import BaseModel, ConfigDict, create_model
 from sqlalchemy import select
 
 from service.api.deps import Admin, Reader
@@ -14,6 +15,23 @@ from service.db.base import utcnow
 from service.db.models import Alert
 
 router = APIRouter(tags=["alerts"])
+
+
+def _rules_model() -> type[BaseModel]:
+    """A request model with AlertRules' fields (all optional: missing ones take the defaults)."""
+    import dataclasses
+
+    fields: dict[str, Any] = {}
+    for f in dataclasses.fields(AlertRules):
+        typ = f.type if not isinstance(f.type, str) else {"float": float, "int": int, "bool": bool,
+                                                           "str": str}[f.type]
+        if typ is float:
+            typ = float | int  # JSON integers are fine for float fields
+        fields[f.name] = (typ | None, None)
+    return create_model("AlertRulesIn", __config__=ConfigDict(extra="forbid"), **fields)
+
+
+AlertRulesIn = _rules_model()
 
 
 def alert_dict(a: Alert) -> dict[str, Any]:
@@ -75,14 +93,11 @@ def get_rules(p: Reader) -> dict[str, Any]:
 
 
 @router.put("/farm/alert-rules", responses={422: {"description": "invalid rules"}})
-def put_rules(body: dict[str, Any], p: Admin) -> dict[str, Any]:
-    """Replace the farm's alert thresholds (unknown keys or bad values give 422)."""
-    known = set(AlertRules().to_dict())
-    unknown = sorted(set(body) - known)
-    if unknown:
-        raise ApiError(422, f"unknown alert rule(s): {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+def put_rules(body: AlertRulesIn, p: Admin) -> dict[str, Any]:  # type: ignore[valid-type]
+    """Replace the farm's alert thresholds (unknown keys or bad values give 422; missing keys: defaults)."""
+    given = {k: v for k, v in body.model_dump().items() if v is not None}  # type: ignore[attr-defined]
     try:
-        rules = AlertRules.from_dict(body)
+        rules = AlertRules.from_dict(given)
     except (TypeError, ValueError, KeyError) as exc:
         raise ApiError(422, f"invalid alert rules: {exc}") from exc
     p.farm.alert_rules = rules.to_dict()

@@ -205,7 +205,13 @@ def relink_observation(observation_id: str, body: RelinkIn, p: Admin) -> dict[st
 # --- caliper measurements and accuracy --------------------------------------------------------------
 
 class ManualIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"anyOf": [
+            {"required": ["length_mm"], "properties": {"length_mm": {"type": "number"}}},
+            {"required": ["width_mm"], "properties": {"width_mm": {"type": "number"}}},
+        ]},
+    )
     measured_at: datetime | None = None
     length_mm: float | None = Field(None, gt=0, lt=5000)
     width_mm: float | None = Field(None, gt=0, lt=5000)

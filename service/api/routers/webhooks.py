@@ -18,7 +18,7 @@ router = APIRouter(tags=["webhooks"])
 
 class WebhookIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    url: str = Field(max_length=2000)
+    url: str = Field(max_length=2000, pattern=r"^https?://[^\s/?#]+[^\s]*$", json_schema_extra={"format": "uri"})
 
     @field_validator("url")
     @classmethod
