@@ -7,7 +7,7 @@ counts, types and bodies; PNGs of every Pillow mode; COCO and camera dicts with 
 valid files with random mutations (truncation, byte flips, insertions, header token swaps), and raw
 random bytes.
 
-    .venv/bin/python bench/fuzz.py                 # >= 10 000 cases in total, prints a table
+    .venv/bin/python bench/fuzz.py                 # 13 000 cases in total (10 readers), prints a table
     .venv/bin/python bench/fuzz.py --cases 20000 --reader ply.read_vertices
     .venv/bin/python bench/fuzz.py --quick         # 100 per reader
 
@@ -360,6 +360,8 @@ def _readers() -> dict[str, tuple[Callable[[], st.SearchStrategy[bytes]], Callab
         "png.read_image": (png_inputs, images.read_image, "image"),
         "png.read_label_png": (png_inputs, images.read_label_png, "masks"),
         "png.read_depth_png": (png_inputs, images.read_depth_png, "depth"),
+        "png.label_image_size": (png_inputs, images.label_image_size, "masks"),  # upload check of masks
+        "png.depth_image_size": (png_inputs, images.depth_image_size, "depth"),  # upload check of depth
         "coco.coco_labels": (coco_inputs, lambda p: coco.coco_labels(p, height=H, width=W), "coco"),
         "camera.load_camera": (camera_inputs, camera.load_camera, "camera"),
     }
@@ -448,7 +450,7 @@ def fuzz_reader(name: str, cases: int, workdir: Path, *, seed: int = 0, timeout_
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument(
-        "--cases", type=int, default=1300, help="cases per reader (8 readers; default 1300 = 10 400)"
+        "--cases", type=int, default=1300, help="cases per reader (10 readers; default 1300 = 13 000)"
     )
     ap.add_argument("--reader", action="append", choices=sorted(READERS), help="only these readers")
     ap.add_argument("--quick", action="store_true", help="100 cases per reader")

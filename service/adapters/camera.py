@@ -8,6 +8,7 @@ Camera frame: x right, y down, z forward (OpenCV), mm.
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -21,6 +22,25 @@ def _err(msg: str) -> ScanFormatError:
     return ScanFormatError(f"camera: {msg}", field="camera")
 
 
+_MAX_SIZE = 65535
+
+
+def _number(d: dict[str, object], key: str) -> float:
+    """``d[key]`` as a finite float: a JSON number (or numeric string, as CameraModel.from_dict takes)."""
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float, str)):
+        raise _err(f"camera JSON has a non-numeric value: {key} = {str(v)[:40]!r}")
+    try:
+        x = float(v)
+    except ValueError as exc:
+        raise _err(f"camera JSON has a non-numeric value: {key} = {str(v)[:40]!r}") from exc
+    except OverflowError as exc:  # an integer too large for a float
+        raise _err(f"camera {key} is out of range") from exc
+    if not math.isfinite(x):
+        raise _err(f"camera {key} must be finite, got {x}")
+    return x
+
+
 def camera_from_dict(d: object) -> CameraModel:
     """Validate a decoded camera JSON object and build the CameraModel."""
     if not isinstance(d, dict):
@@ -28,14 +48,28 @@ def camera_from_dict(d: object) -> CameraModel:
     missing = [k for k in ("fx", "fy", "cx", "cy", "width", "height") if k not in d]
     if missing:
         raise _err(f"camera JSON lacks {', '.join(missing)}")
-    try:
-        cam = CameraModel.from_dict(d)
-    except (TypeError, ValueError) as exc:
-        raise _err(f"camera JSON has a non-numeric value: {exc}") from exc
-    if not (np.isfinite([cam.fx, cam.fy, cam.cx, cam.cy]).all() and cam.fx > 0 and cam.fy > 0):
-        raise _err(f"camera focal lengths must be positive and finite (fx={cam.fx}, fy={cam.fy})")
-    if cam.width <= 0 or cam.height <= 0 or cam.width > 65535 or cam.height > 65535:
-        raise _err(f"camera size {cam.width}x{cam.height} is out of range")
+    fx, fy = _number(d, "fx"), _number(d, "fy")
+    if not (fx > 0 and fy > 0):
+        raise _err(f"camera focal lengths must be positive and finite (fx={fx}, fy={fy})")
+    cx, cy = _number(d, "cx"), _number(d, "cy")
+    w, h = _number(d, "width"), _number(d, "height")
+    if not (w.is_integer() and h.is_integer() and 0 < w <= _MAX_SIZE and 0 < h <= _MAX_SIZE):
+        raise _err(f"camera size {d['width']}x{d['height']} is out of range (whole pixels, 1..{_MAX_SIZE})")
+    clean: dict[str, object] = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "width": int(w), "height": int(h)}
+    if "pose" in d:
+        pose_in = d["pose"]
+        if not (
+            isinstance(pose_in, list)
+            and len(pose_in) == 4
+            and all(isinstance(row, list) and len(row) == 4 for row in pose_in)
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for row in pose_in for v in row)
+        ):
+            raise _err("camera pose must be a 4x4 matrix of numbers (a list of 4 rows of 4)")
+        try:
+            clean["pose"] = np.asarray(pose_in, dtype=float)
+        except OverflowError as exc:  # integers too large for a float
+            raise _err("camera pose has a value out of range") from exc
+    cam = CameraModel.from_dict(clean)
     pose = np.asarray(cam.pose, dtype=float)
     if pose.shape != (4, 4) or not np.isfinite(pose).all():
         raise _err(f"camera pose must be a finite 4x4 matrix, got shape {pose.shape}")
@@ -55,6 +89,8 @@ def load_camera(path: str | os.PathLike[str]) -> CameraModel:
         d = json.loads(text)
     except json.JSONDecodeError as exc:
         raise _err(f"invalid JSON: {exc}") from exc
+    except RecursionError as exc:
+        raise _err("invalid JSON: nested too deeply") from exc
     return camera_from_dict(d)
 
 

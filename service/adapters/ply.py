@@ -221,8 +221,8 @@ def _field_view(rec: np.ndarray, keys: tuple[str, ...]) -> np.ndarray | None:
     t = f[0][0]
     if any(x[0] != t or x[1] != f[0][1] + i * t.itemsize for i, x in enumerate(f)) or rec.ndim != 1:
         return None
-    if not rec.flags.c_contiguous:
-        return None
+    if not rec.flags.c_contiguous or rec.shape[0] == 0:
+        return None  # no records: there is no buffer to offset into (the caller stacks empty columns)
     return np.ndarray(
         (rec.shape[0], len(keys)), dtype=t, buffer=rec, offset=f[0][1], strides=(dt.itemsize, t.itemsize)
     )

@@ -87,14 +87,21 @@ def validate_cloud(path: PathLike) -> CloudInfo:
 
 
 def validate_image(path: PathLike) -> tuple[int, int]:
-    """(width, height) of a PNG/JPEG; raises ScanFormatError(field="image")."""
+    """(width, height) of a PNG/JPEG, checked without decoding it in full (header + data integrity);
+    raises ScanFormatError(field="image")."""
     return _images.image_size(path, field="image")
 
 
 def validate_masks(path: PathLike) -> tuple[int, int]:
-    """(width, height) of a label PNG; raises ScanFormatError(field="masks")."""
-    labels = _images.read_label_png(path)
-    return int(labels.shape[1]), int(labels.shape[0])
+    """(width, height) of a label PNG, checked without decoding it (header, mode, data integrity);
+    accepts exactly what ``load_labels`` reads. Raises ScanFormatError(field="masks")."""
+    return _images.label_image_size(path)
+
+
+def validate_depth(path: PathLike) -> tuple[int, int]:
+    """(width, height) of a 16-bit depth PNG, checked without decoding it; accepts exactly what
+    ``load_scan`` reads. Raises ScanFormatError(field="depth")."""
+    return _images.depth_image_size(path)
 
 
 def validate_camera(path: PathLike) -> CameraModel:
@@ -312,6 +319,6 @@ def load_points_text(path: PathLike, *, units: str = "mm", min_columns: int = 3)
 
 __all__ = [
     "CloudInfo", "load_scan", "load_labels", "validate_cloud", "validate_image", "validate_masks",
-    "validate_camera", "ply_point_labels", "load_scan_with_point_labels", "load_points_text",
+    "validate_depth", "validate_camera", "ply_point_labels", "load_scan_with_point_labels", "load_points_text",
     "check_body_size", "read_header", "Path",
 ]  # fmt: skip

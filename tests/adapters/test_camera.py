@@ -65,3 +65,43 @@ def test_bad_camera_files(tmp_path, d, msg):
     p.write_text("{not json")
     with pytest.raises(ScanFormatError, match="invalid JSON"):
         load_camera(p)
+
+
+# regressions for the crash class bench/fuzz.py found: int(inf) / int(nan) / float(huge int) raised
+# OverflowError or ValueError past the checks (a 500 at upload)
+@pytest.mark.parametrize(
+    "text,msg",
+    [
+        ('{"fx": 800, "fy": 800, "cx": 8, "cy": 6, "width": 1e400, "height": 12}', "width must be finite"),
+        ('{"fx": 800, "fy": 800, "cx": 8, "cy": 6, "width": 16, "height": -Infinity}', "height must be finite"),
+        ('{"fx": 800, "fy": 800, "cx": 8, "cy": 6, "width": NaN, "height": 12}', "width must be finite"),
+        ('{"fx": Infinity, "fy": 800, "cx": 8, "cy": 6, "width": 16, "height": 12}', "fx must be finite"),
+        ('{"fx": 800, "fy": 800, "cx": 1' + "0" * 400 + ', "cy": 6, "width": 16, "height": 12}', "cx is out of range"),
+        ('{"fx": 800, "fy": 800, "cx": 8, "cy": 6, "width": 16.5, "height": 12}', "out of range (whole pixels"),
+        ('{"fx": 800, "fy": 800, "cx": 8, "cy": 6, "width": 70000, "height": 12}', "out of range"),
+        ('{"fx": 800, "fy": 800, "cx": 8, "cy": 6, "width": true, "height": 12}', "non-numeric"),
+        ('{"fx": 800, "fy": 800, "cx": [8], "cy": 6, "width": 16, "height": 12}', "non-numeric"),
+        ('{"fx": 800, "fy": 800, "cx": 8, "cy": 6, "width": 16, "height": 12, "pose": {"a": 1}}', "4x4 matrix"),
+        ('{"fx": 800, "fy": 800, "cx": 8, "cy": 6, "width": 16, "height": 12, "pose": null}', "4x4 matrix"),
+        ('{"fx": 800, "fy": 800, "cx": 8, "cy": 6, "width": 16, "height": 12, "pose": [[1, 0, 0, 0], [0, 1, 0, 0], '
+         '[0, 0, 1, 0], [0, 0, 0, "1"]]}', "4x4 matrix"),
+        ('{"fx": 800, "fy": 800, "cx": 8, "cy": 6, "width": 16, "height": 12, "pose": [[1, 0, 0, 1' + "0" * 400
+         + '], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}', "out of range"),
+        ('{"fx": 800, "fy": 800, "cx": 8, "cy": 6, "width": 16, "height": 12, "pose": [[1, 0, 0, 1e400], '
+         '[0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}', "finite 4x4"),
+    ],
+)  # fmt: skip
+def test_non_finite_and_out_of_range_camera_values_are_rejected(tmp_path, text, msg):
+    p = tmp_path / "c.json"
+    p.write_text(text)
+    with pytest.raises(ScanFormatError) as ei:
+        load_camera(p)
+    assert ei.value.field == "camera" and msg in str(ei.value), str(ei.value)
+
+
+def test_integral_float_and_numeric_string_sizes_still_read(tmp_path):
+    p = tmp_path / "c.json"
+    p.write_text('{"fx": "800", "fy": 800, "cx": 8, "cy": 6, "width": 16.0, "height": 12}')
+    cam = load_camera(p)
+    assert (cam.width, cam.height, cam.fx) == (16, 12, 800.0) and isinstance(cam.width, int)
+    assert np.array_equal(cam.pose, np.eye(4))

@@ -17,18 +17,10 @@ from bench.fuzz import READERS, CaseTimeout, Crash, run_case
 
 EXAMPLES = 200
 
-# reader -> (a crashing input found by bench/fuzz.py, why)
-KNOWN_CRASHES = {
-    "coco.coco_labels": (b'{"annotations": [null]}', "coco.py: annotations/images items are not checked to be "
-                         "objects (AttributeError), ids are compared/int()-ed unchecked (TypeError/ValueError), "
-                         "RLE counts overflow (OverflowError)"),
-    "ply.read_vertices": (b"ply\nformat binary_little_endian 1.0\nelement vertex 0\nproperty float x\nproperty float y"
-                          b"\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\n"
-                          b"end_header\n", "ply.py _field_view: np.ndarray over an empty buffer with an offset "
-                          "(ValueError) for 0 vertices with colours"),
-    "camera.load_camera": (b'{"fx": 800, "fy": 800, "cx": 8, "cy": 6, "width": 1e400, "height": 12}',
-                           "camera.py camera_from_dict: int(inf) raises OverflowError (not caught)"),
-}  # fmt: skip
+# reader -> (a crashing input found by bench/fuzz.py, why). Empty: every crash class bench/fuzz.py found
+# (COCO item/id/RLE checks, PLY with 0 coloured vertices, camera int(inf)) is fixed and has a regression
+# test in tests/adapters/test_{coco,ply,camera}.py. Add a pinned example here when the fuzzer finds a new one.
+KNOWN_CRASHES: dict[str, tuple[bytes, str]] = {}
 
 
 def _params() -> list:

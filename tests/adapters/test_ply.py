@@ -81,3 +81,18 @@ def test_real_tomatopgt_ply_reads():
     v = read_vertices(p)
     assert v.xyz.shape == (28961, 3) and v.rgb is not None and "class" in v.props
     assert 0.01 < float(np.ptp(v.xyz[:, 0])) < 0.1  # metres
+
+
+@pytest.mark.parametrize("fmt", ["binary_little_endian", "binary_big_endian", "ascii"])
+def test_zero_vertices_with_colours_reads_empty(tmp_path, fmt):
+    """Regression (bench/fuzz.py): a record view over the empty buffer of 0 coloured vertices raised
+    ValueError (np.ndarray with an offset into a 0-byte buffer)."""
+    head = (f"ply\nformat {fmt} 1.0\nelement vertex 0\n" + "".join(f"property float {k}\n" for k in "xyz")
+            + "".join(f"property uchar {k}\n" for k in ("red", "green", "blue")) + "end_header\n")  # fmt: skip
+    p = tmp_path / "empty.ply"
+    p.write_bytes(head.encode())
+    v = read_vertices(p)
+    assert v.xyz.shape == (0, 3) and v.xyz.dtype == np.float32
+    assert v.rgb is not None and v.rgb.shape == (0, 3) and v.rgb.dtype == np.uint8
+    p2 = write_ply(tmp_path / "w.ply", np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8))
+    assert read_vertices(p2).rgb.shape == (0, 3)

@@ -128,6 +128,33 @@ def test_labels_png_and_coco(tmp_path):
     assert got.max() == 1 and got[2, 3] == 1
 
 
+def test_upload_validators_agree_with_the_pipeline_readers(tmp_path):
+    """validate_image / validate_masks / validate_depth check PNGs without decoding them, but accept and
+    reject exactly the files load_scan / load_labels then read (same sizes, same mode rules), and a
+    truncated file is rejected at validation already."""
+    lab = np.zeros((5, 8), np.int32)
+    lab[1:3, 1:4] = 5
+    write_label_png(tmp_path / "m16.png", lab)
+    Image.fromarray(lab.astype(np.uint8)).save(tmp_path / "m8.png")
+    Image.fromarray(np.zeros((5, 8, 3), np.uint8)).save(tmp_path / "rgb.png")
+    write_depth_png(tmp_path / "d.png", np.full((5, 8), 400.0))
+    for name in ("m16.png", "m8.png", "rgb.png"):
+        assert scan_io.validate_masks(tmp_path / name) == (8, 5)
+        assert scan_io.load_labels(tmp_path / name, height=5, width=8).shape == (5, 8)
+    assert scan_io.validate_image(tmp_path / "rgb.png") == (8, 5)
+    assert scan_io.validate_depth(tmp_path / "d.png") == (8, 5)
+    with pytest.raises(ScanFormatError, match="depth: expected a 16-bit PNG"):
+        scan_io.validate_depth(tmp_path / "m8.png")
+    for name, validate, field in (("m16.png", scan_io.validate_masks, "masks"),
+                                  ("rgb.png", scan_io.validate_image, "image"),
+                                  ("d.png", scan_io.validate_depth, "depth")):  # fmt: skip
+        data = (tmp_path / name).read_bytes()
+        (tmp_path / f"cut-{name}").write_bytes(data[: len(data) - 20])
+        with pytest.raises(ScanFormatError) as ei:
+            validate(tmp_path / f"cut-{name}")
+        assert ei.value.field == field and "truncated or corrupt" in str(ei.value)
+
+
 def test_real_tomatopgt_leaves_measure_plausibly():
     ply = shared_or_skip("tomatopgt", "BFS_R_05082025.ply")
     txt = shared_or_skip("tomatopgt", "BFS_05082025_annotated_ext.txt")
