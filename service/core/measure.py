@@ -52,6 +52,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from service.core import cleaning, leaf_size
+from service.core.camera_estimate import estimate_camera_center
 from service.core.masks import erode, extract_leaf, leaf_regions
 from service.core.plane import PlaneFit, PlaneFitter, fit_leaf_plane, fit_plane_pca
 from service.core.types import PIPELINE_VERSION, LeafMeasurement, ScanCloud, ScanMeasurement
@@ -442,7 +443,11 @@ def measure_scan(
         raise ValueError(
             f"labels are {labels.shape[1]}x{labels.shape[0]} but the cloud is {cloud.width}x{cloud.height}"
         )
-    cam = np.asarray(cloud.camera.pose, dtype=np.float64)[:3, 3] if cloud.camera is not None else np.zeros(3)
+    if cloud.camera is not None:
+        cam = np.asarray(cloud.camera.pose, dtype=np.float64)[:3, 3]
+    else:  # no pose given: the organized grid itself tells where the camera was (camera frame -> origin)
+        est = estimate_camera_center(cloud.xyz)
+        cam = est if est is not None else np.zeros(3)
     leaves = []
     for lab, box in leaf_regions(labels):
         lp = extract_leaf(
