@@ -151,26 +151,26 @@ def _wait(http: object, scan_ids: list[str]) -> None:
 def _summary(http: object, plants: dict[str, str]) -> None:
     print("\nSummary")
     for code, pid in plants.items():
-        g = http.get(f"/api/v1/plants/{pid}/growth", params={"metric": "length_mm"})  # type: ignore[attr-defined]
-        if g.status_code != 200:
-            scans = http.get(f"/api/v1/plants/{pid}/scans").json()["items"]  # type: ignore[attr-defined]
-            print(f"  plant {code}: {len(scans)} scans")
-            continue
-        body = g.json()
+        body = http.get(f"/api/v1/plants/{pid}/growth", params={"metric": "length_mm"}).json()  # type: ignore[attr-defined]
         leaves = body["leaves"]
         heights = [h["height_mm"] for h in body.get("height", []) if h.get("height_mm") is not None]
         h_txt = f"height {heights[0]:.0f} -> {heights[-1]:.0f} mm" if heights else "height n/a"
-        print(f"  plant {code}: {len(leaves)} leaves tracked, {h_txt}")
-        for leaf in leaves[:6]:
-            vals = [o["length_mm"] for o in leaf["observations"] if o.get("length_mm") is not None]
-            if vals:
-                print(f"    leaf {leaf['leaf_id'][:8]} ({leaf['status']}): length {vals[0]:.1f} -> {vals[-1]:.1f} mm"
-                      f" over {len(vals)} scans")
-        if len(leaves) > 6:
-            print(f"    ... and {len(leaves) - 6} more")
-    a = http.get("/api/v1/alerts", params={"status": "open"})  # type: ignore[attr-defined]
-    if a.status_code == 200:
-        items = a.json()["items"]
-        print(f"\n  open alerts: {len(items)}")
-        for al in items[:10]:
-            print(f"    [{al['kind']}] {al['message']}")
+        rate = body.get("height_weekly_growth_rate_mm")
+        rate_txt = f" ({rate:+.0f} mm/week)" if rate is not None else ""
+        print(f"  plant {code}: {len(leaves)} leaf tracks, {h_txt}{rate_txt}")
+        # the leaves followed longest, with their first and last length
+        followed = sorted(leaves, key=lambda lf: -len(lf["observations"]))[:5]
+        for leaf in followed:
+            vals = [(o["captured_at"][:10], o["length_mm"]) for o in leaf["observations"] if o.get("length_mm")]
+            if len(vals) >= 2:
+                alert = "  <- alert" if leaf["alerts"] else ""
+                print(f"    {leaf['name']:>4}: length {vals[0][1]:5.1f} mm ({vals[0][0]}) -> {vals[-1][1]:5.1f} mm"
+                      f" ({vals[-1][0]}), {len(vals)} scans{alert}")
+    items = http.get("/api/v1/alerts", params={"status": "open"}).json()["items"]  # type: ignore[attr-defined]
+    kinds: dict[str, int] = {}
+    for al in items:
+        kinds[al["kind"]] = kinds.get(al["kind"], 0) + 1
+    print(f"\n  open alerts: {len(items)}" + (f" ({', '.join(f'{k}: {n}' for k, n in sorted(kinds.items()))})"
+                                            if items else ""))
+    for al in [a for a in items if a["kind"] == "leaf_shrink"][:5]:
+        print(f"    [leaf_shrink] {al['message']}")

@@ -146,11 +146,8 @@ def validate(form: ReceivedForm) -> ValidatedScan:
         else:
             if camera is None or image_size is None:
                 raise UploadError(422, "depth: needs camera (intrinsics JSON) and image as well", field="depth")
-            from service.adapters.images import read_depth_png
-
-            depth = _guard("depth", read_depth_png, files["depth"].path)  # 16-bit only, as the pipeline reads it
-            depth_size = (int(depth.shape[1]), int(depth.shape[0]))
-            del depth
+            # 16-bit only, as the pipeline reads it; checked without decoding the pixels
+            depth_size = tuple(_guard("depth", scan_io.validate_depth, files["depth"].path))
             if depth_size != tuple(image_size):
                 raise UploadError(422, "depth: size does not match the image", field="depth")
             if depth_size != (camera.width, camera.height):
