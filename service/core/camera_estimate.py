@@ -12,8 +12,12 @@ from __future__ import annotations
 import numpy as np
 
 
-def estimate_camera_center(xyz: np.ndarray, *, max_points: int = 4000, seed: int = 0) -> np.ndarray | None:
-    """Camera centre (3,) in the cloud's frame, or None when it can't be told (too few or coplanar points).
+def estimate_camera_center(
+    xyz: np.ndarray, *, max_points: int = 4000, seed: int = 0, max_reprojection_px: float = 0.5
+) -> np.ndarray | None:
+    """Camera centre (3,) in the cloud's frame, or None when it can't be told (too few or coplanar points,
+    or the grid is not a perspective view: median reprojection error above ``max_reprojection_px``, or
+    points behind the fitted camera).
 
     xyz : (H, W, 3) float, mm, NaN where missing (organized cloud).
     """
@@ -42,6 +46,17 @@ def estimate_camera_center(xyz: np.ndarray, *, max_points: int = 4000, seed: int
     if s[-2] <= 1e-9 * s[0]:
         return None  # degenerate (e.g. every point on one plane)
     P = vt[-1].reshape(3, 4)
+    # The fit must be a real pinhole view of these points: small reprojection error (pixels) and every
+    # point in front of the camera. An orthographic or otherwise non-perspective grid fails here.
+    proj = Xn @ P.T
+    w_ = proj[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.hypot(proj[:, 0] / w_ - un, proj[:, 1] / w_ - vn) / su
+    if not np.isfinite(err).all() or float(np.median(err)) > max_reprojection_px:
+        return None
+    depth_sign = np.sign(w_) * np.sign(np.linalg.det(P[:, :3]))
+    if float((depth_sign > 0).mean()) < 0.95:
+        return None  # the "camera" would be behind the scene
     _, _, vc = np.linalg.svd(P)
     c = vc[-1]
     if abs(c[3]) < 1e-12:

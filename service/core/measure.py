@@ -445,9 +445,17 @@ def measure_scan(
         )
     if cloud.camera is not None:
         cam = np.asarray(cloud.camera.pose, dtype=np.float64)[:3, 3]
-    else:  # no pose given: the organized grid itself tells where the camera was (camera frame -> origin)
+    else:
+        # No pose given. Zivid-style exports are in the camera frame (camera at the origin); a scan in
+        # another frame (world, robot base) shows it in its pixel grid: use the DLT estimate when it is a
+        # clean pinhole fit and clearly away from the origin (5 % of the viewing distance).
+        cam = np.zeros(3)
         est = estimate_camera_center(cloud.xyz)
-        cam = est if est is not None else np.zeros(3)
+        if est is not None:
+            valid = cloud.valid
+            dist = float(np.median(np.linalg.norm(cloud.xyz[valid][::97].astype(np.float64) - est, axis=1)))
+            if np.linalg.norm(est) > 0.05 * dist:
+                cam = est
     leaves = []
     for lab, box in leaf_regions(labels):
         lp = extract_leaf(
