@@ -508,13 +508,16 @@ def main(argv: list[str] | None = None) -> int:
             plants = info["plant_ids"]
             rnd = random.Random(1)
             sample = [plants[rnd.randrange(len(plants))] for _ in range(5000)]
+            warm = sample[:50]  # plants whose growth models are cached (as after the pipeline wrote them)
             routes = {
                 "GET /plants/{id}/growth": [f"/api/v1/plants/{p}/growth" for p in sample],
+                "growth, models cached": [f"/api/v1/plants/{p}/growth" for p in warm],
                 "GET /alerts?plant_id=": [f"/api/v1/alerts?plant_id={p}" for p in
                                           rnd.sample(info["alert_plants"], min(5000, len(info["alert_plants"])))],
             }  # fmt: skip
             for rname, paths in routes.items():
-                load(base, info["key"], paths[:20], threads=1, requests=20, seconds=30)  # warm up
+                warmup = list(dict.fromkeys(paths))[:50] if rname.startswith("growth, models") else paths[:20]
+                load(base, info["key"], warmup, threads=1, requests=len(warmup), seconds=120)  # warm up
                 for threads in (1, args.threads):
                     r = load(
                         base,

@@ -89,6 +89,7 @@ def persist_results(
         )
         s.flush()
         _drop_empty_tracks(s, plant.id)
+        _refresh_models(s, {tid for tid, _ in assignments.values()})
 
         timer.start("alerts")
         new_alerts = _alerts(s, farm, plant, scan, rules, assignments)
@@ -197,6 +198,20 @@ def _track(s: Session, plant: Plant, scan: Scan, result: ScanMeasurement) -> dic
         if lf.last_seen_at is None or lf.last_seen_at < scan.captured_at:
             lf.last_seen_at = scan.captured_at
     return out
+
+
+def _refresh_models(s: Session, leaf_ids: set[str]) -> None:
+    """Fit and cache the length growth model of the leaves this scan touched, so reading growth curves
+    never waits for curve fitting (other metrics are fitted on first read and cached)."""
+    from service.usecases.reports import cached_leaf_model
+
+    for leaf_id in leaf_ids:
+        leaf = s.get(Leaf, leaf_id)
+        if leaf is None:
+            continue
+        obs = list(s.scalars(select(LeafObservation).where(LeafObservation.leaf_id == leaf_id)
+                             .order_by(LeafObservation.captured_at)))
+        cached_leaf_model(leaf, obs, "length_mm")
 
 
 def _drop_empty_tracks(s: Session, plant_id: str) -> None:
