@@ -1,0 +1,1 @@
+"""Fault-injection tests: the database restarting, storage failing, webhook receivers misbehaving."""
