@@ -6,8 +6,8 @@ from alembic import context
 from sqlalchemy import pool
 
 from service.config import get_settings
-from service.db.base import Base
 from service.db import models  # noqa: F401  (registers the tables)
+from service.db.base import Base
 from service.db.session import make_engine
 
 config = context.config
