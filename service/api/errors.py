@@ -7,6 +7,7 @@ import logging
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy.exc import DBAPIError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.adapters.storage import StorageError, TooLarge
@@ -53,6 +54,12 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _storage(_: Request, exc: StorageError) -> JSONResponse:
         log.error("storage error: %s", exc)
         return JSONResponse(_body("storage unavailable, try again later"), status_code=503,
+                            headers={"Retry-After": "30"})
+
+    @app.exception_handler(DBAPIError)
+    async def _database(_: Request, exc: DBAPIError) -> JSONResponse:
+        log.error("database error: %s", type(exc.orig).__name__ if exc.orig is not None else exc)
+        return JSONResponse(_body("database unavailable, try again later"), status_code=503,
                             headers={"Retry-After": "30"})
 
     @app.exception_handler(RequestValidationError)

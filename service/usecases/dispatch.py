@@ -43,6 +43,9 @@ class InProcessDispatcher:
         self.settings = settings
         self.max_retries = max_retries
         self._pool = ThreadPoolExecutor(max_workers=settings.inprocess_workers, thread_name_prefix="leafgrow-task")
+        # webhook deliveries get their own thread, as they get their own queue with Celery: a slow
+        # receiver must not hold up scan processing
+        self._hooks = ThreadPoolExecutor(max_workers=2, thread_name_prefix="leafgrow-webhook")
         self._lock = threading.Lock()
         self._closed = False
         self._inflight: set[tuple[str, tuple[Any, ...]]] = set()
@@ -55,7 +58,8 @@ class InProcessDispatcher:
             if self._closed:
                 log.warning("dispatcher closed; dropping %s%s (the sweeper will pick it up)", name, args)
                 return
-            self._pool.submit(self._run, name, args, attempt)
+            pool = self._hooks if QUEUES.get(name) == "webhooks" else self._pool
+            pool.submit(self._run, name, args, attempt)
 
     def _run(self, name: str, args: tuple[Any, ...], attempt: int) -> None:
         from service.usecases.tasks import TASKS, is_transient
@@ -77,6 +81,7 @@ class InProcessDispatcher:
         with self._lock:
             self._closed = True
         self._pool.shutdown(wait=True, cancel_futures=False)
+        self._hooks.shutdown(wait=True, cancel_futures=False)
 
 
 class CeleryDispatcher:

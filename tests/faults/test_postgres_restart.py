@@ -176,7 +176,8 @@ def test_postgres_restart_recovers_the_scan_and_readiness(
         assert r.json()["checks"]["storage"] == "ok"
         r = client.post(url, files=files, data=data, headers=auth(key))
         down_status = r.status_code
-        assert 500 <= r.status_code < 600, r.text
+        assert r.status_code == 503 and r.headers["retry-after"] == "30", r.text
+        assert r.json()["detail"] == "database unavailable, try again later"
         assert "Traceback" not in r.text and str(settings.resolved_storage_dir) not in r.text
         assert "psycopg" not in r.text and "sqlalchemy" not in r.text.lower()
         log.warning("upload while PostgreSQL is down: HTTP %s %r", down_status, r.text[:200])
