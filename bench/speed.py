@@ -6,7 +6,7 @@
 1. Plane fitters at the same threshold (2 mm) and 1000 max iterations on the same points: flat,
    tilted synthetic leaves (exact true normal) with Zivid-like noise and 3% spikes, 5000 points each (the
    pipeline's fitting subset), plus the real single leaves. Time per fit (median of repeats, one
-   thread for our code; Open3D may use several) and plane error (degrees from the true normal; for real
+   thread for our code; Open3D may use several; CPU time of all threads reported too) and plane error (degrees from the true normal; for real
    leaves from the least-squares plane) measured in the same run, with ratios.
 2. A 1920 x 1200 organized scan with 30 masked tomato leaflets: measure_scan (method leafgrow), wall
    and CPU time, peak traced memory.
@@ -53,6 +53,18 @@ def _timeit(fn, reps: int) -> tuple[float, object]:
     return float(np.median(best)), out
 
 
+def _timeit_cpu(fn, reps: int) -> tuple[float, float, object]:
+    """(median wall s, median CPU s of this process, all threads, last result) over ``reps`` calls."""
+    walls, cpus = [], []
+    out = None
+    for _ in range(reps):
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = fn()
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return float(np.median(walls)), float(np.median(cpus)), out
+
+
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(min(1.0, abs(float(a @ b) / np.linalg.norm(a) / np.linalg.norm(b))))))
 
@@ -87,22 +99,25 @@ def real_point_sets() -> list[tuple[np.ndarray, np.ndarray, str]]:
 
 def bench_fitters(sets, reps: int, label: str) -> None:
     times = {k: [] for k in FITTERS}
+    cpus = {k: [] for k in FITTERS}
     errs = {k: [] for k in FITTERS}
     for pts, true_n, _ in sets:
         for k, f in FITTERS.items():
-            t, fit = _timeit(
+            t, c, fit = _timeit_cpu(
                 lambda f=f, pts=pts: f(pts, threshold_mm=2.0, rng=np.random.default_rng(0)), reps
             )
             times[k].append(t)
+            cpus[k].append(c)
             errs[k].append(_angle(fit.normal, true_n) if fit else np.nan)
     base = np.mean(times["leafgrow MSAC (fit_plane)"])
+    base_cpu = np.mean(cpus["leafgrow MSAC (fit_plane)"])
     print(f"\n{label}: {len(sets)} point sets, threshold 2 mm, max 1000 iterations")
-    print(
-        f"{'fitter':>28} {'ms/fit':>9} {'x slower than ours':>19} {'plane err mean':>15} {'median':>8} {'max':>8} (deg)"
-    )
+    print(f"{'fitter':>28} {'ms/fit':>9} {'x slower than ours':>19} {'CPU ms/fit':>11} {'x (CPU)':>8} "
+          f"{'plane err mean':>15} {'median':>8} {'max':>8} (deg)")  # fmt: skip
     for k in FITTERS:
         e = np.array(errs[k])
-        print(f"{k:>28} {np.mean(times[k]) * 1e3:9.2f} {np.mean(times[k]) / base:19.1f} {np.nanmean(e):15.3f} "
+        print(f"{k:>28} {np.mean(times[k]) * 1e3:9.2f} {np.mean(times[k]) / base:19.1f} "
+              f"{np.mean(cpus[k]) * 1e3:11.2f} {np.mean(cpus[k]) / base_cpu:8.1f} {np.nanmean(e):15.3f} "
               f"{np.nanmedian(e):8.3f} {np.nanmax(e):8.3f}")  # fmt: skip
 
 

@@ -127,19 +127,24 @@ def local_range_fit(
     columns and rows, and the number of supporting pixels. ``where`` (h, w) bool limits the solve.
     """
     wgt = weights.astype(np.float64)
-    dd = np.where(weights, d, 0.0)
     ref = float(np.median(d[weights])) if weights.any() else 0.0
-    dd = np.where(weights, dd - ref, 0.0)
+    dd = np.where(weights, d - ref, 0.0)
     h, w = d.shape
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-
-    def box(a: np.ndarray) -> np.ndarray:
-        return ndimage.uniform_filter(a, size=window, mode="constant", cval=0.0)
-
-    s_w = box(wgt)
-    s_x, s_y = box(wgt * xx), box(wgt * yy)
-    s_xx, s_yy, s_xy = box(wgt * xx * xx), box(wgt * yy * yy), box(wgt * xx * yy)
-    s_d, s_xd, s_yd = box(dd), box(dd * xx), box(dd * yy)
+    # the nine moment images in one (9, h, w) stack, box-filtered by a single call over the two image
+    # axes (size 1 on the stack axis: each image is filtered exactly as on its own, in one C pass)
+    mom = np.empty((9, h, w))
+    mom[0] = wgt
+    np.multiply(wgt, xx, out=mom[1])
+    np.multiply(wgt, yy, out=mom[2])
+    np.multiply(mom[1], xx, out=mom[3])
+    np.multiply(mom[2], yy, out=mom[4])
+    np.multiply(mom[1], yy, out=mom[5])
+    mom[6] = dd
+    np.multiply(dd, xx, out=mom[7])
+    np.multiply(dd, yy, out=mom[8])
+    sums = ndimage.uniform_filter(mom, size=(1, window, window), mode="constant", cval=0.0)
+    s_w, s_x, s_y, s_xx, s_yy, s_xy, s_d, s_xd, s_yd = sums
     support = s_w * window * window
     sel = (support >= 4.0 - 1e-6) if where is None else (where & (support >= 4.0 - 1e-6))
     fit = np.full((h, w), np.nan)

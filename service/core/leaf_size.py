@@ -81,6 +81,13 @@ def step_along(jac: np.ndarray, direction: np.ndarray) -> float:
     return 1.0 / ng if ng > 0 else float("nan")
 
 
+def _sort_by_bin(key: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Order sorting by bin ``b`` (small non-negative ints) then ``key``: equals ``np.lexsort((key, b))``
+    (both stable), but two stable argsorts (radix sort on the int16 bins) are about twice as fast."""
+    o = np.argsort(key, kind="stable")
+    return o[np.argsort(b.astype(np.int16)[o], kind="stable")]
+
+
 def surface_length(
     s: np.ndarray, t: np.ndarray, h: np.ndarray, s_lo: float, s_hi: float, *, spacing: float
 ) -> float:
@@ -93,7 +100,7 @@ def surface_length(
     b = np.clip(np.searchsorted(edges, s, side="right") - 1, 0, n_bins - 1)
     bins = np.arange(n_bins)
     # per-bin median of t (vectorized: sort by (bin, t), take the middle element)
-    o = np.lexsort((t, b))
+    o = _sort_by_bin(t, b)  # n_bins <= 150 fits int16
     bs, ts = b[o], t[o]
     starts = np.searchsorted(bs, bins)
     counts = np.searchsorted(bs, bins, side="right") - starts
@@ -105,7 +112,7 @@ def surface_length(
     half = np.maximum(0.15 * (t_hi - t_lo), 1.5 * spacing)
     strip = np.abs(t - t_med[b]) <= half[b]
     bb, ss_, hh = b[strip], s[strip], h[strip]
-    o2 = np.lexsort((hh, bb))
+    o2 = _sort_by_bin(hh, bb)
     bb, hh = bb[o2], hh[o2]
     ss_ = ss_[o2]
     st2 = np.searchsorted(bb, bins)
@@ -141,26 +148,37 @@ def surface_length(
 
 
 def grid_tangents(
-    rays: np.ndarray, rng_fit: np.ndarray, d_dcol: np.ndarray, d_drow: np.ndarray, mask: np.ndarray
+    rays: np.ndarray,
+    rng_fit: np.ndarray,
+    d_dcol: np.ndarray,
+    d_drow: np.ndarray,
+    mask: np.ndarray,
+    *,
+    at: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Surface tangents per column/row step (h, w, 3) of P = c + d * ray on ``mask`` pixels.
+
+    at : optional (h, w) bool: return only the tangents at these pixels, (K, 3) each in row-major
+        order (identical to ``pu[at]`` of the full result, without the full-grid products).
 
     rays : (h, w, 3) unit ray directions (NaN where unknown); rng_fit : fitted range (h, w).
     Ray derivatives use central differences between valid neighbours, one-sided at the edges.
     """
 
     def deriv(axis: int) -> np.ndarray:
-        r = rays
-        fwd = np.full_like(r, np.nan)
-        bwd = np.full_like(r, np.nan)
-        if axis == 1:
-            fwd[:, :-1] = r[:, 1:] - r[:, :-1]
-            bwd[:, 1:] = r[:, 1:] - r[:, :-1]
-        else:
-            fwd[:-1] = r[1:] - r[:-1]
-            bwd[1:] = r[1:] - r[:-1]
-        both = np.isfinite(fwd[..., 0]) & np.isfinite(bwd[..., 0])
-        out = np.where(both[..., None], 0.5 * (fwd + bwd), np.where(np.isfinite(fwd), fwd, bwd))
+        # central difference where both neighbours' differences are valid, else the valid one-sided one;
+        # computed on the (n-1) differences along ``axis`` only (first/last: the one-sided difference)
+        out = np.full_like(rays, np.nan)
+        r = rays if axis == 0 else rays.transpose(1, 0, 2)
+        o = out if axis == 0 else out.transpose(1, 0, 2)
+        if r.shape[0] >= 2:
+            dl = r[1:] - r[:-1]
+            fwd, bwd = dl[1:], dl[:-1]
+            fin = np.isfinite(dl[..., 0])
+            both = fin[1:] & fin[:-1]
+            o[1:-1] = np.where(both[..., None], 0.5 * (fwd + bwd), np.where(np.isfinite(fwd), fwd, bwd))
+            o[0] = dl[0]
+            o[-1] = dl[-1]
         bad = ~np.isfinite(out[..., 0]) & mask
         if bad.any():
             good = np.isfinite(out[..., 0]) & mask
@@ -169,6 +187,9 @@ def grid_tangents(
         return out
 
     ru, rv = deriv(1), deriv(0)
+    if at is not None:  # only at the ``at`` pixels: the same products on far fewer elements
+        r_at, d_at = rays[at], rng_fit[at][:, None]
+        return d_dcol[at][:, None] * r_at + d_at * ru[at], d_drow[at][:, None] * r_at + d_at * rv[at]
     pu = d_dcol[..., None] * rays + rng_fit[..., None] * ru
     pv = d_drow[..., None] * rays + rng_fit[..., None] * rv
     return pu, pv

@@ -20,12 +20,46 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
-from skimage.morphology import convex_hull_image
+from scipy.spatial import ConvexHull, QhullError
+from skimage.measure import grid_points_in_poly
+from skimage.util import unique_rows
 
 
 def _norm3(a: np.ndarray) -> np.ndarray:
     """Euclidean norm over the last axis of (..., 3) (einsum: faster than np.linalg.norm here)."""
     return np.sqrt(np.einsum("...k,...k->...", a, a))
+
+
+def _hull_count(own: np.ndarray, front: np.ndarray) -> int:
+    """Number of ``front`` pixels inside the convex hull of ``own`` (both (h, w) bool).
+
+    Same hull as ``skimage.morphology.convex_hull_image(own)`` (pixel-edge midpoints as vertices,
+    vertices and edges included), but the polygon test runs only over the bounding box of ``front``
+    (vertices shifted by whole pixels, which is exact) instead of the whole crop.
+    """
+    fr, fc = np.nonzero(front)
+    if fr.size == 0 or not own.any():
+        return 0
+    # candidate hull pixels: the first and last pixel of every row and column of the mask
+    rows = np.flatnonzero(own.any(axis=1))
+    cols = np.flatnonzero(own.any(axis=0))
+    r_first = own[rows].argmax(axis=1)
+    r_last = own.shape[1] - 1 - own[rows, ::-1].argmax(axis=1)
+    c_first = own[:, cols].argmax(axis=0)
+    c_last = own.shape[0] - 1 - own[::-1, cols].argmax(axis=0)
+    coords = np.concatenate(
+        [np.c_[rows, r_first], np.c_[rows, r_last], np.c_[c_first, cols], np.c_[c_last, cols]]
+    ).astype(np.float64)
+    offsets = np.array([[-0.5, 0.0], [0.5, 0.0], [0.0, -0.5], [0.0, 0.5]])
+    coords = unique_rows((coords[:, None, :] + offsets).reshape(-1, 2))
+    try:
+        hull = ConvexHull(coords)
+    except QhullError:
+        return 0
+    r0, c0 = int(fr.min()), int(fc.min())
+    shape = (int(fr.max()) - r0 + 1, int(fc.max()) - c0 + 1)
+    inside = grid_points_in_poly(shape, hull.points[hull.vertices] - [r0, c0], binarize=False) >= 1
+    return int(np.count_nonzero(inside[fr - r0, fc - c0]))
 
 
 @dataclass(frozen=True)
@@ -90,7 +124,7 @@ def extract_leaf(
         # Hidden means something borders the mask *in front of* it: another leaf or any surface nearer to
         # the camera than the leaf's own nearest pixel by margin_mm. A neighbour behind it hides nothing.
         c = np.zeros(3) if camera_center is None else np.asarray(camera_center, dtype=np.float64)
-        rng_crop = np.linalg.norm(pts_crop.astype(np.float64) - c, axis=2)
+        rng_crop = _norm3(pts_crop - c)  # float32 - float64 upcasts exactly
         own_valid = own & np.isfinite(rng_crop)
         cand = ring & np.isfinite(rng_crop)
         if own_valid.any() and cand.any():
@@ -110,10 +144,10 @@ def extract_leaf(
             # Occluded when the things in front cut into the leaf's outline (they lie inside its convex
             # hull: a stem crossing it, a leaf overlapping it) or line a good part of its border; a
             # petiole merely touching the base does neither.
-            hull = convex_hull_image(own)
-            occluded = int((front & hull).sum()) >= min_pixels or int(front.sum()) >= max(
-                min_pixels, border_fraction * int(ring.sum())
-            )
+            n_front = int(front.sum())
+            occluded = n_front >= max(min_pixels, border_fraction * int(ring.sum()))
+            if not occluded and n_front >= min_pixels:
+                occluded = _hull_count(own, front) >= min_pixels
     if occluded:
         flags.append("occluded")
     return LeafPixels(label=int(label), points=points, pixels=pixels, flags=tuple(flags))

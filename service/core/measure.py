@@ -58,6 +58,18 @@ from service.core.plane import PlaneFit, PlaneFitter, fit_leaf_plane, fit_plane_
 from service.core.types import PIPELINE_VERSION, LeafMeasurement, ScanCloud, ScanMeasurement
 
 
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (N, 3) arrays: the same products and differences as ``np.cross``
+    (bit-identical), without its generic axis handling and temporaries."""
+    out = np.empty_like(a)
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    np.subtract(a1 * b2, a2 * b1, out=out[:, 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[:, 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[:, 2])
+    return out
+
+
 def _norm3(a: np.ndarray) -> np.ndarray:
     """Euclidean norm over the last axis of (..., 3) (einsum: faster than np.linalg.norm here)."""
     return np.sqrt(np.einsum("...k,...k->...", a, a))
@@ -321,25 +333,29 @@ def measure_leaf(
         # inflates areas; its mean is unbiased)
         gwin = max(win, int(params.gradient_window))
         okg = area_px & np.isfinite(gx) & np.isfinite(gy)
-        wgt = ndimage.uniform_filter(okg.astype(np.float64), size=gwin, mode="constant")
+        # one box-filter call over the (3, h, w) stack (size 1 on the stack axis: each image filtered
+        # exactly as on its own)
+        stack = np.stack([okg.astype(np.float64), np.where(okg, gx, 0.0), np.where(okg, gy, 0.0)])
+        wgt, sgx, sgy = ndimage.uniform_filter(stack, size=(1, gwin, gwin), mode="constant")
         with np.errstate(invalid="ignore", divide="ignore"):
-            gx = ndimage.uniform_filter(np.where(okg, gx, 0.0), size=gwin, mode="constant") / wgt
-            gy = ndimage.uniform_filter(np.where(okg, gy, 0.0), size=gwin, mode="constant") / wgt
+            gx = sgx / wgt
+            gy = sgy / wgt
         gx = np.where(area_px & np.isfinite(gx), gx, 0.0)
         gy = np.where(area_px & np.isfinite(gy), gy, 0.0)
         pd_grid = cam + d_hat[..., None] * rays
         ext_pts = pd_grid[ext]
         spacing = cleaning.neighbour_spacing(pd_grid, ext)
-        pu_g, pv_g = leaf_size.grid_tangents(rays, d_hat, gx, gy, area_px)
-        pu, pv = pu_g[ext], pv_g[ext]
-        cr = np.cross(pu_g[area_px], pv_g[area_px])
+        pu_a, pv_a = leaf_size.grid_tangents(rays, d_hat, gx, gy, area_px, at=area_px)
+        ext_a = ext[area_px]  # ext is a subset of area_px: its pixels among the area pixels
+        pu, pv = pu_a[ext_a], pv_a[ext_a]
+        cr = _cross3(pu_a, pv_a)
         if refine_plane:
             # natural reference plane: perpendicular to the area-weighted mean surface normal
             towards = np.einsum("ij,ij->i", cr, cam - pd_grid[area_px])
             nsum = (cr * np.sign(towards)[:, None]).sum(axis=0)
             if np.isfinite(nsum).all() and np.linalg.norm(nsum) > 0:
                 nm = nsum / np.linalg.norm(nsum)
-                c_ext = pd_grid[ext].mean(axis=0)
+                c_ext = ext_pts.mean(axis=0)  # ext_pts = pd_grid[ext]
                 main = PlaneFit(
                     nm, -float(nm @ c_ext), main.inliers, main.rms_mm, main.n_iterations, main.method
                 )

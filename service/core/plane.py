@@ -5,7 +5,9 @@ Plane convention: ``normal @ p + offset_mm = 0`` with ``normal`` a unit (3,) vec
 * ``fit_plane``: MSAC (truncated-quadratic cost ``sum(min(r^2, t^2))``) on minimal 3-point samples.
   Hypotheses are generated and scored in batches (one (M, 3) @ (3, B) matrix product scores B planes
   on a random scoring subset of M <= 2048 points); the number of iterations adapts to the best inlier
-  ratio w found so far, k = log(1 - confidence) / log(1 - w^3), capped by ``max_iterations``. The best
+  ratio w found so far, k = log(1 - confidence) / log(1 - w^3), capped by ``max_iterations``, checked
+  after every ``chunk`` hypotheses of a batch (early termination; the samples of a batch are drawn at
+  once, so the random stream is the same whatever the stop). The best
   hypothesis is refined by least squares (SVD of the centred inliers, all points), re-selecting inliers
   three times (LO step).
 * ``fit_leaf_plane``: the method "leafgrow" used for leaves. ``fit_plane`` first (robust to outliers),
@@ -116,6 +118,7 @@ def fit_plane(
     max_iterations: int = 1000,
     confidence: float = 0.999,
     batch: int = 64,
+    chunk: int = 8,
     max_score_points: int = 2048,
 ) -> PlaneFit | FitFailure:
     """Robust plane through ``points`` (N, 3) mm: batched MSAC + least-squares LO refit (see module)."""
@@ -143,44 +146,54 @@ def fit_plane(
     while done < min(needed, max_iterations):
         b = int(min(batch, max_iterations - done))
         idx = rng.integers(0, m, size=(b, 3))
-        a0, a1, a2 = score_pts[idx[:, 0]], score_pts[idx[:, 1]], score_pts[idx[:, 2]]
-        nrm = np.cross(a1 - a0, a2 - a0)
-        length = np.linalg.norm(nrm, axis=1)
-        ok = length > 1e-9
-        done += b
-        if not ok.any():
-            continue
-        nrm = nrm[ok] / length[ok, None]
-        off = -np.einsum("ij,ij->i", nrm, a0[ok])
-        r = score_pts @ nrm.T + off  # (m, b')
-        r *= r
-        np.minimum(r, t2, out=r)
-        cost = r.sum(axis=0)
-        j = int(np.argmin(cost))
-        if cost[j] < best_cost:
-            best_cost = float(cost[j])
-            best_n, best_d = nrm[j], float(off[j])
-            best_w = float(np.mean(r[:, j] < t2))
-            denom = math.log(max(1e-12, 1.0 - best_w**3)) if best_w < 1.0 else -np.inf
-            needed = 0.0 if denom == -np.inf else min(float(max_iterations), log_fail / denom)
+        # The batch's samples are drawn at once (one generator call: the random stream does not depend
+        # on when the loop stops), but scored in chunks of ``chunk`` hypotheses, so that the adaptive
+        # count k stops the search at the first chunk boundary past k instead of at the batch's end
+        # (at a typical leaf inlier ratio k is ~5-20, far below a batch of 64).
+        for lo in range(0, b, chunk):
+            if done >= min(needed, max_iterations):
+                break
+            sub = idx[lo : lo + chunk]
+            done += sub.shape[0]
+            a0, a1, a2 = score_pts[sub[:, 0]], score_pts[sub[:, 1]], score_pts[sub[:, 2]]
+            nrm = np.cross(a1 - a0, a2 - a0)
+            length = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))
+            ok = length > 1e-9
+            if not ok.any():
+                continue
+            nrm = nrm[ok] / length[ok, None]
+            off = -np.einsum("ij,ij->i", nrm, a0[ok])
+            r = score_pts @ nrm.T + off  # (m, b')
+            r *= r
+            np.minimum(r, t2, out=r)
+            cost = r.sum(axis=0)
+            j = int(np.argmin(cost))
+            if cost[j] < best_cost:
+                best_cost = float(cost[j])
+                best_n, best_d = nrm[j], float(off[j])
+                best_w = float(np.count_nonzero(r[:, j] < t2)) / m
+                denom = math.log(max(1e-12, 1.0 - best_w**3)) if best_w < 1.0 else -np.inf
+                needed = 0.0 if denom == -np.inf else min(float(max_iterations), log_fail / denom)
     if best_cost == np.inf:
         return FitFailure("no non-degenerate 3-point sample found")
     n, d = best_n, best_d
-    inl = np.abs(pc @ n + d) <= threshold_mm
+    r_all = pc @ n + d  # residuals of all points to the current (n, d), reused for the final RMS
+    inl = np.abs(r_all) <= threshold_mm
     for _ in range(3):  # LO: least-squares refit on the inliers, re-select
-        if inl.sum() < 3:
+        if np.count_nonzero(inl) < 3:
             break
         res = _lsq(pc[inl])
         if res is None:
             break
         n, d, _ = res
-        new = np.abs(pc @ n + d) <= threshold_mm
+        r_all = pc @ n + d
+        new = np.abs(r_all) <= threshold_mm
         if np.array_equal(new, inl):
             break
         inl = new
-    if inl.sum() < 3:
+    if np.count_nonzero(inl) < 3:
         return FitFailure("fewer than 3 inliers")
-    r = pc[inl] @ n + d
+    r = r_all[inl]
     offset = d - float(n @ centre)
     return PlaneFit(n, offset, inl, float(np.sqrt(np.mean(r**2))), done, "msac")
 
