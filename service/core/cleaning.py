@@ -168,7 +168,16 @@ def local_range_fit(
     c01 = a02 * a12 - a01 * a22
     c02 = a01 * a12 - a02 * a11
     det = sw_ * c00 + a01 * c01 + a02 * c02
-    ok = np.abs(det) > 1e-6 * np.maximum(sw_, 1e-12) ** 3
+    # ok = |det| > 1e-6 * max(sw, 1e-12) ** 3, with the cube as two products (``** 3`` is a slow libm pow);
+    # where the two could round differently (within 1e-9 relative of the limit) pow decides, so the
+    # result is exactly that of the pow form
+    sw_c = np.maximum(sw_, 1e-12)
+    lim = 1e-6 * (sw_c * sw_c * sw_c)
+    adet = np.abs(det)
+    ok = adet > lim
+    near = np.abs(adet - lim) <= 1e-9 * lim
+    if near.any():
+        ok[near] = adet[near] > 1e-6 * sw_c[near] ** 3
     inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), np.nan)
     c11 = sw_ * a22 - a02 * a02
     c12 = a01 * a02 - sw_ * a12

@@ -156,7 +156,13 @@ def _end_steps(
     )  # (k, 2, 2)
     e = np.zeros(2)
     e[direction] = 1.0
-    steps = [leaf_size.step_along(j, e) for j in jac]
+    try:  # one batched 2x2 solve (the same LAPACK solve per matrix), loop only if one is singular
+        g = np.linalg.solve(jac, np.broadcast_to(e, (jac.shape[0], 2))[..., None])[..., 0]
+        ng = np.array([float(np.linalg.norm(x)) for x in g])
+        with np.errstate(divide="ignore"):
+            steps = list(np.where(ng > 0, 1.0 / ng, NAN))
+    except np.linalg.LinAlgError:
+        steps = [leaf_size.step_along(j, e) for j in jac]
     steps_a = np.array([x for x in steps if np.isfinite(x)])
     return float(np.median(steps_a)) if steps_a.size else NAN
 
