@@ -202,7 +202,8 @@ def test_misbehaving_receivers_are_retried_logged_and_do_not_block_scans(
             d = deliveries(client, key, hid)[0]
             assert d["status"] == "pending", d
             assert d["last_status_code"] is None and err in (d["last_error"] or ""), d
-        assert slow.count() >= 2
+        # the attempt is counted before the request goes out: wait for it to reach the receiver
+        wait_until(lambda: slow.count() >= 2, 30, "the second request to reach the slow receiver")
 
         # meanwhile a scan of another plant is processed (deliveries still failing and being retried)
         r = client.post("/api/v1/plants", json={"code": "HOOK-2"}, headers=auth(key))
