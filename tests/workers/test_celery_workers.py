@@ -395,18 +395,18 @@ def test_scan_that_kills_its_worker_every_time_is_failed_not_looped(pg_url, tmp_
 # 5 -------------------------------------------------------------------------------------------------------------
 def _enqueue_twice_to_two_workers(pg_url: str, tmp_path: Path, procs: list[Any], api_factory: Any) -> str:
     """Two messages for one scan, taken at the same time by two worker processes; one holds it in
-    'measuring' for 5 s, the other for 8 s, so one finishes while the other is still computing (the
+    'measuring' for 8 s, the other for 12 s, so one finishes while the other is still computing (the
     margins leave room for a slow, loaded machine to hand both messages out first)."""
     env = _env(_redis_db_url(), pg_url, tmp_path)
     api = api_factory(env)
     procs.append(
         start_worker(
-            env, tmp_path, "w1", faults={"LEAFGROW_TEST_SLOW_STAGE": "measuring=5"}, wait_ready=False
+            env, tmp_path, "w1", faults={"LEAFGROW_TEST_SLOW_STAGE": "measuring=8"}, wait_ready=False
         )
     )
     procs.append(
         start_worker(
-            env, tmp_path, "w2", faults={"LEAFGROW_TEST_SLOW_STAGE": "measuring=8"}, wait_ready=False
+            env, tmp_path, "w2", faults={"LEAFGROW_TEST_SLOW_STAGE": "measuring=12"}, wait_ready=False
         )
     )
     for p in procs:
