@@ -35,7 +35,7 @@ is open only updates its evidence, closing when the condition clears -- belongs 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from datetime import datetime
 from typing import Any, Literal
@@ -188,6 +188,19 @@ def _iter_targets(pts: list[SeriesPoint], newest_only: bool) -> range:
     return range(len(pts) - 1, len(pts)) if newest_only else range(len(pts))
 
 
+def _judged(
+    pts: list[SeriesPoint], newest_only: bool
+) -> Iterator[tuple[int, SeriesPoint, list[SeriesPoint]]]:
+    """(index, point, earlier valid points) for each valid point to judge that has a valid predecessor."""
+    for i in _iter_targets(pts, newest_only):
+        cur = pts[i]
+        if not cur.valid:
+            continue
+        earlier = [p for p in pts[:i] if p.valid]
+        if earlier:
+            yield i, cur, earlier
+
+
 def _fmt_date(p: SeriesPoint) -> str:
     return as_utc(p.captured_at).date().isoformat()
 
@@ -203,13 +216,7 @@ def evaluate_leaf(
     r = rules or AlertRules()
     pts = _sorted(points)
     out: list[AlertCandidate] = []
-    for i in _iter_targets(pts, newest_only):
-        cur = pts[i]
-        if not cur.valid:
-            continue
-        earlier = [p for p in pts[:i] if p.valid]
-        if not earlier:
-            continue
+    for i, cur, earlier in _judged(pts, newest_only):
         prev = earlier[-1]
         raised, drop, thr, s = _drop_check(prev, cur, r.min_drop_fraction, r)
         if not raised and r.lookback_scans > 1 and len(earlier) > 1:
@@ -278,13 +285,7 @@ def evaluate_height(
     r = rules or AlertRules()
     pts = _sorted(points)
     out: list[AlertCandidate] = []
-    for i in _iter_targets(pts, newest_only):
-        cur = pts[i]
-        if not cur.valid:
-            continue
-        earlier = [p for p in pts[:i] if p.valid]
-        if not earlier:
-            continue
+    for _, cur, earlier in _judged(pts, newest_only):
         prev = earlier[-1]
         raised, drop, thr, s = _drop_check(prev, cur, r.height_drop_fraction, r)
         if raised:

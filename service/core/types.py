@@ -156,7 +156,12 @@ class ScanMeasurement:
         }
 
 
-def _f(x: float) -> float | None:
-    """JSON-safe float: NaN/inf become None."""
+def finite_or_none(x: float | None) -> float | None:
+    """JSON- and database-safe float: None, NaN and inf become None."""
+    if x is None:
+        return None
     x = float(x)
     return x if np.isfinite(x) else None
+
+
+_f = finite_or_none

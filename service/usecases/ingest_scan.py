@@ -26,7 +26,6 @@ from service.usecases.multipart import ReceivedForm
 log = logging.getLogger("leafgrow.upload")
 
 FILE_FIELDS = {"cloud", "image", "masks", "depth", "camera"}
-EXTENSIONS = {"cloud": "ply", "image": None, "masks": "png", "depth": "png", "camera": "json"}
 
 
 class UploadError(ValueError):

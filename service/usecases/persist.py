@@ -17,6 +17,7 @@ from service.config import Settings
 from service.core import alerts as alert_rules
 from service.core.tracking import LeafDetection, TrackState, track_scan, updated_tracks
 from service.core.types import PIPELINE_VERSION, LeafMeasurement, ScanMeasurement
+from service.core.types import finite_or_none as _f
 from service.db.base import utcnow
 from service.db.models import (
     Alert,
@@ -34,12 +35,6 @@ from service.db.session import session_scope
 from service.usecases.dispatch import JobBuffer, get_dispatcher
 
 log = logging.getLogger("leafgrow.pipeline")
-
-
-def _f(x: float | None) -> float | None:
-    import math
-
-    return None if x is None or not math.isfinite(float(x)) else float(x)
 
 
 def _nan(x: float | None) -> float:
@@ -292,11 +287,12 @@ def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
             a = open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=None, scan_id=scan.id, cand=cand)
             if a:
                 created.append(a)
+    touched = {tid for tid, _ in assignments.values()}
     current = plant_scan_index(s, plant.id, scan.captured_at)
     latest = current >= plant_scan_index(s, plant.id, utcnow()) - 1
     if latest:
         for leaf in s.scalars(select(Leaf).where(Leaf.plant_id == plant.id, Leaf.status != "merged")):
-            if leaf.id in {tid for tid, _ in assignments.values()}:
+            if leaf.id in touched:
                 continue
             for cand in alert_rules.evaluate_disappearance(leaf.last_seen_scan_index, current, rules):
                 a = open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=leaf.id, scan_id=scan.id, cand=cand)

@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 
 from service.core import growth as growth_core
 from service.core import metrics
+from service.core.types import finite_or_none as _f
 from service.db.models import Alert, Leaf, LeafObservation, ManualMeasurement, Plant, PlantObservation
 
 METRICS = ("length_mm", "width_mm", "area_mm2", "surface_length_mm")
@@ -83,10 +84,6 @@ def _days(d: float) -> Any:
     from datetime import timedelta
 
     return timedelta(days=d)
-
-
-def _f(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(x) else float(x)
 
 
 def plant_growth(s: Session, plant: Plant, metric: str, start: datetime | None, end: datetime | None) -> dict[str, Any]:

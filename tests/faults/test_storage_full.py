@@ -18,9 +18,9 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
-from sqlalchemy import func, select
 
 from service.config import Settings
+from tests.api.test_bad_uploads import leftovers, scan_rows
 from tests.conftest import auth, wait_for_scan
 from tests.scanfiles import multipart, write_files
 
@@ -37,21 +37,6 @@ def file_size_limit(limit: int) -> Iterator[None]:
     finally:
         resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))
         signal.signal(signal.SIGXFSZ, old_handler)
-
-
-def leftovers(settings: Settings) -> list[str]:
-    root = settings.resolved_storage_dir
-    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p != root / ".incoming")
-
-
-def scan_rows(settings: Settings) -> int:
-    from service.db.models import Scan, ScanFile
-    from service.db.session import session_scope
-
-    with session_scope(settings.resolved_database_url) as s:
-        return int(s.scalar(select(func.count()).select_from(Scan)) or 0) + int(
-            s.scalar(select(func.count()).select_from(ScanFile)) or 0
-        )
 
 
 @pytest.fixture
