@@ -23,8 +23,12 @@ LEAVES = [  # (cx_px, cy_px, a_mm, b_mm, z_mm, angle_rad)
 ]
 
 
-def make_scan(length_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """xyz (H, W, 3) float32 mm, rgb (H, W, 3) uint8, labels (H, W) uint16."""
+def make_scan(length_scale: float | tuple[float, ...] = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """xyz (H, W, 3) float32 mm, rgb (H, W, 3) uint8, labels (H, W) uint16.
+
+    ``length_scale`` scales every leaf's length (semi-axis a), or each leaf's own with one value per leaf."""
+    scales = (length_scale,) * len(LEAVES) if isinstance(length_scale, (int, float)) else tuple(length_scale)
+    assert len(scales) == len(LEAVES), "one length scale per leaf"
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
     x_mm = (xx - W / 2) * PITCH_MM
     y_mm = (yy - H / 2) * PITCH_MM
@@ -33,7 +37,7 @@ def make_scan(length_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.nda
     rgb = np.zeros((H, W, 3), np.uint8)
     rgb[...] = (110, 80, 50)
     for k, (cx, cy, a, b, zk, ang) in enumerate(LEAVES, start=1):
-        a = a * length_scale
+        a = a * scales[k - 1]
         dx = (xx - cx) * PITCH_MM
         dy = (yy - cy) * PITCH_MM
         u = dx * np.cos(ang) + dy * np.sin(ang)
@@ -53,7 +57,7 @@ def png_bytes(arr: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def write_files(out: Path, length_scale: float = 1.0) -> dict[str, Path]:
+def write_files(out: Path, length_scale: float | tuple[float, ...] = 1.0) -> dict[str, Path]:
     out.mkdir(parents=True, exist_ok=True)
     xyz, rgb, labels = make_scan(length_scale)
     cloud = write_ply(out / "cloud.ply", xyz.reshape(-1, 3), rgb.reshape(-1, 3), comments=(f"width {W}", f"height {H}"))

@@ -1,0 +1,216 @@
+"""The growth routes end to end, with known answers: a plant scanned four weeks through the API (two flat
+elliptical leaves of known size; leaf 1 grows and then shrinks by a quarter, leaf 2 keeps growing), then its
+tracks, curves (JSON and CSV), the shrink alert and its acknowledgement, tracker corrections (relink, merge,
+split) and the caliper accuracy report. Runs on SQLite and on PostgreSQL."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from tests.conftest import auth, wait_for_scan
+from tests.scanfiles import LEAVES, multipart, write_files
+
+WEEKS = ["2026-03-02T08:00:00Z", "2026-03-09T08:00:00Z", "2026-03-16T08:00:00Z", "2026-03-23T08:00:00Z"]
+SCALES = [(1.0, 1.0), (1.15, 1.1), (1.3, 1.2), (0.95, 1.3)]  # per week, per leaf: length / week-0 length
+TRUE_LENGTH = [[2 * LEAVES[k][2] * s[k] for k in range(2)] for s in SCALES]  # mm, per week, per leaf
+TRUE_WIDTH = [2 * LEAVES[k][3] for k in range(2)]  # widths do not change
+
+
+@pytest.fixture
+def season(client, farm_key, tmp_path: Path) -> dict:
+    h = auth(farm_key)
+    r = client.post("/api/v1/plants", json={"code": "G1", "cultivar": "Moneymaker"}, headers=h)
+    assert r.status_code == 201, r.text
+    plant_id = r.json()["id"]
+    scan_ids = []
+    for week, (at, scales) in enumerate(zip(WEEKS, SCALES, strict=True)):
+        files, data = multipart(write_files(tmp_path / f"w{week}", scales), captured_at=at)
+        r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
+        assert r.status_code == 202, r.text
+        done = wait_for_scan(client, farm_key, r.json()["id"])
+        assert done["status"] == "done", done
+        scan_ids.append(done["id"])
+    leaves = client.get(f"/api/v1/plants/{plant_id}/leaves", headers=h).json()["items"]
+    # which track is which true leaf: by the first scan's labels (label k = LEAVES[k - 1])
+    by_label = {
+        lf["label"]: lf["leaf_id"]
+        for lf in client.get(f"/api/v1/scans/{scan_ids[0]}/leaves", headers=h).json()["items"]
+    }
+    return {
+        "plant_id": plant_id,
+        "scans": scan_ids,
+        "leaves": leaves,
+        "leaf_ids": [by_label[1], by_label[2]],
+        "h": h,
+        "farm_key": farm_key,
+    }
+
+
+def _curve(client, s: dict, **params) -> dict:
+    r = client.get(f"/api/v1/plants/{s['plant_id']}/growth", params=params, headers=s["h"])
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_tracks_keep_identity_and_report_latest_size(client, season):
+    items = season["leaves"]
+    assert len(items) == 2, "two leaves seen four times must stay two tracks"
+    by_id = {lf["leaf_id"]: lf for lf in items}
+    for k, leaf_id in enumerate(season["leaf_ids"]):
+        lf = by_id[leaf_id]
+        assert lf["observation_count"] == 4 and lf["status"] == "active"
+        assert lf["latest"]["length_mm"] == pytest.approx(TRUE_LENGTH[-1][k], abs=1.5)
+    one = client.get(f"/api/v1/leaves/{season['leaf_ids'][1]}", headers=season["h"]).json()
+    assert [o["scan_id"] for o in one["observations"]] == season["scans"]
+    assert [o["length_mm"] for o in one["observations"]] == pytest.approx(
+        [w[1] for w in TRUE_LENGTH], abs=1.5
+    )
+    assert one["model"]  # a growth model (or the reason there is none) always comes with the leaf
+
+
+def test_growth_curves_json_filters_and_metrics(client, season):
+    g = _curve(client, season)
+    assert g["plant_id"] == season["plant_id"] and g["metric"] == "length_mm"
+    curves = {lf["leaf_id"]: lf for lf in g["leaves"]}
+    assert set(curves) == set(season["leaf_ids"])
+    for k, leaf_id in enumerate(season["leaf_ids"]):
+        obs = curves[leaf_id]["observations"]
+        assert [o["captured_at"][:10] for o in obs] == [w[:10] for w in WEEKS]
+        assert [o["length_mm"] for o in obs] == pytest.approx([w[k] for w in TRUE_LENGTH], abs=1.5)
+        assert [o["width_mm"] for o in obs] == pytest.approx([TRUE_WIDTH[k]] * 4, abs=1.5)
+        for o in obs:
+            assert o["length_sigma_mm"] > 0 and len(o["centroid_mm"]) == 3 and isinstance(o["flags"], list)
+    assert len(g["height"]) == 4 and all(h["height_mm"] == pytest.approx(50.0, abs=6.0) for h in g["height"])
+    # the date window keeps only the middle two scans
+    mid = _curve(client, season, **{"from": "2026-03-08T00:00:00Z", "to": "2026-03-17T00:00:00"})
+    assert all(len(lf["observations"]) == 2 for lf in mid["leaves"]) and len(mid["height"]) == 2
+    width = _curve(client, season, metric="width_mm")
+    assert width["metric"] == "width_mm" and len(width["leaves"]) == 2
+    r = client.get(
+        f"/api/v1/plants/{season['plant_id']}/growth", params={"metric": "volume"}, headers=season["h"]
+    )
+    assert r.status_code == 422 and "metric" in r.text
+
+
+def test_growth_csv_is_one_row_per_observation(client, season):
+    r = client.get(
+        f"/api/v1/plants/{season['plant_id']}/growth", params={"format": "csv"}, headers=season["h"]
+    )
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
+    assert 'filename="G1-growth.csv"' in r.headers["content-disposition"]
+    df = pd.read_csv(io.StringIO(r.text))
+    assert len(df) == 8 and set(df["leaf_id"]) == set(season["leaf_ids"])
+    leaf2 = df[df["leaf_id"] == season["leaf_ids"][1]].sort_values("captured_at")
+    assert list(leaf2["length_mm"]) == pytest.approx([w[1] for w in TRUE_LENGTH], abs=1.5)
+    assert (df["plant_code"] == "G1").all()
+
+
+def test_shrink_raises_one_alert_with_evidence_and_ack_closes_it(client, season):
+    h, plant_id = season["h"], season["plant_id"]
+    items = client.get("/api/v1/alerts", params={"status": "open", "plant_id": plant_id}, headers=h).json()[
+        "items"
+    ]
+    shrinks = [a for a in items if a["kind"] == "leaf_shrink"]
+    assert len(shrinks) == 1, items
+    a = shrinks[0]
+    assert a["leaf_id"] == season["leaf_ids"][0] and a["scan_id"] == season["scans"][3]
+    ev = a["evidence"]
+    assert ev["previous"]["value_mm"] == pytest.approx(TRUE_LENGTH[2][0], abs=1.5)
+    assert ev["current"]["value_mm"] == pytest.approx(TRUE_LENGTH[3][0], abs=1.5)
+    assert ev["drop_fraction"] == pytest.approx(1 - 0.95 / 1.3, abs=0.05)
+    assert "shrank" in a["message"]
+    r = client.post(f"/api/v1/alerts/{a['id']}/ack", headers=h)
+    assert r.status_code == 200 and r.json()["status"] == "acknowledged"
+    still_open = client.get(
+        "/api/v1/alerts", params={"status": "open", "plant_id": plant_id}, headers=h
+    ).json()
+    assert a["id"] not in [x["id"] for x in still_open["items"]]
+    acked = client.get("/api/v1/alerts", params={"status": "acknowledged"}, headers=h).json()["items"]
+    assert [x["id"] for x in acked] == [a["id"]]
+    # the curve carries the alert on its leaf
+    curves = {lf["leaf_id"]: lf for lf in _curve(client, season)["leaves"]}
+    assert [x["id"] for x in curves[season["leaf_ids"][0]]["alerts"]] == [a["id"]]
+    assert curves[season["leaf_ids"][1]]["alerts"] == []
+
+
+def test_relink_merge_and_split_and_the_curves_follow(client, season, tmp_path: Path):
+    h = season["h"]
+    leaf1, leaf2 = season["leaf_ids"]
+    obs1 = client.get(f"/api/v1/leaves/{leaf1}", headers=h).json()["observations"]
+    # relink leaf 1's last observation to a new leaf
+    r = client.post(
+        f"/api/v1/observations/{obs1[-1]['observation_id']}/relink", json={"leaf_id": None}, headers=h
+    )
+    assert r.status_code == 200, r.text
+    new_id = r.json()["leaf_id"]
+    assert new_id not in (leaf1, leaf2)
+    counts = {lf["leaf_id"]: len(lf["observations"]) for lf in _curve(client, season)["leaves"]}
+    assert counts == {leaf1: 3, leaf2: 4, new_id: 1}
+    assert client.get(f"/api/v1/leaves/{leaf1}", headers=h).json()["last_seen_at"][:10] == WEEKS[2][:10]
+    # relinking onto a leaf already seen in that scan is refused
+    r = client.post(
+        f"/api/v1/observations/{obs1[-1]['observation_id']}/relink", json={"leaf_id": leaf2}, headers=h
+    )
+    assert r.status_code == 409 and "already has an observation" in r.text
+    # merge it back
+    r = client.post(f"/api/v1/leaves/{new_id}/merge", json={"into": leaf1}, headers=h)
+    assert r.status_code == 200 and r.json()["observation_count"] == 4
+    assert {
+        lf["leaf_id"]
+        for lf in client.get(f"/api/v1/plants/{season['plant_id']}/leaves", headers=h).json()["items"]
+    } == {leaf1, leaf2}
+    merged = client.get(
+        f"/api/v1/plants/{season['plant_id']}/leaves", params={"include_merged": True}, headers=h
+    ).json()["items"]
+    assert {lf["leaf_id"]: lf["status"] for lf in merged}[new_id] == "merged"
+    # two leaves seen in the same scans cannot be one leaf
+    r = client.post(f"/api/v1/leaves/{leaf1}/merge", json={"into": leaf2}, headers=h)
+    assert r.status_code == 409 and "same scan" in r.text
+    # split leaf 2 from week 3 on
+    r = client.post(f"/api/v1/leaves/{leaf2}/split", json={"from_captured_at": WEEKS[2]}, headers=h)
+    assert r.status_code == 200, r.text
+    part2 = r.json()["new_leaf"]["leaf_id"]
+    curves = {lf["leaf_id"]: lf for lf in _curve(client, season)["leaves"]}
+    assert [o["captured_at"][:10] for o in curves[leaf2]["observations"]] == [w[:10] for w in WEEKS[:2]]
+    assert [o["captured_at"][:10] for o in curves[part2]["observations"]] == [w[:10] for w in WEEKS[2:]]
+    r = client.post(f"/api/v1/leaves/{leaf2}/split", json={"from_captured_at": WEEKS[0]}, headers=h)
+    assert r.status_code == 409 and "both sides" in r.text
+    # the tracker goes on from the corrected tracks: week 5 joins leaf 1 and the split-off part of leaf 2
+    files, data = multipart(write_files(tmp_path / "w5", (1.0, 1.35)), captured_at="2026-03-30T08:00:00Z")
+    r = client.post(f"/api/v1/plants/{season['plant_id']}/scans", files=files, data=data, headers=h)
+    assert wait_for_scan(client, season["farm_key"], r.json()["id"])["status"] == "done"
+    counts = {lf["leaf_id"]: len(lf["observations"]) for lf in _curve(client, season)["leaves"]}
+    assert counts == {leaf1: 5, leaf2: 2, part2: 3}
+
+
+def test_caliper_measurements_give_the_accuracy_report(client, season):
+    h = season["h"]
+    for k, leaf_id in enumerate(season["leaf_ids"]):
+        r = client.post(
+            f"/api/v1/leaves/{leaf_id}/manual",
+            headers=h,
+            json={
+                "measured_at": "2026-03-23T10:00:00Z",
+                "length_mm": TRUE_LENGTH[3][k],
+                "width_mm": TRUE_WIDTH[k],
+            },
+        )
+        assert r.status_code == 201, r.text
+    # a caliper reading far from any scan is not compared with anything
+    r = client.post(
+        f"/api/v1/leaves/{season['leaf_ids'][0]}/manual",
+        headers=h,
+        json={"measured_at": "2026-05-01T10:00:00Z", "length_mm": 99.0},
+    )
+    assert r.status_code == 201
+    rep = client.get(f"/api/v1/plants/{season['plant_id']}/accuracy", headers=h).json()
+    assert rep["length_mm"]["n"] == 2 and rep["width_mm"]["n"] == 2
+    assert 0 <= rep["length_mm"]["rmse_mm"] <= 1.5 and abs(rep["length_mm"]["error_percent"]) <= 5.0
+    assert rep["width_mm"]["rmse_mm"] <= 1.5
+    assert client.get("/api/v1/accuracy", headers=h).json()["length_mm"]["n"] == 2
+    r = client.post(f"/api/v1/leaves/{season['leaf_ids'][0]}/manual", json={"note": "no value"}, headers=h)
+    assert r.status_code == 422 and "length_mm" in r.text
