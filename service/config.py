@@ -24,6 +24,9 @@ class Settings(BaseSettings):
 
     max_upload_mb: float = Field(200.0, gt=0, description="largest accepted file per upload field")
     upload_rate_per_minute: int = Field(120, ge=1, description="uploads per API key per minute")
+    rate_limit_url: str | None = Field(
+        None, description="Redis holding the upload rate limit shared by all API processes; "
+        "default: the broker when it is Redis, else counted in-process")
     detector: str = Field("classical", description="leaf detector: classical | maskrcnn")
     detector_weights: Path | None = Field(None, description="local Mask R-CNN checkpoint for detector=maskrcnn")
     method: str = Field("leafgrow", description="plane fitting method used by the pipeline")

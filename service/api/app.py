@@ -12,6 +12,7 @@ from fastapi import FastAPI
 from service.adapters.storage import LocalStorage
 from service.api.deps import AppState
 from service.api.errors import document_errors, install_error_handlers
+from service.api.ratelimit import make_rate_limiter
 from service.config import Settings, get_settings
 from service.usecases.dispatch import get_dispatcher, shutdown_dispatcher
 
@@ -47,6 +48,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         settings=settings,
         storage=LocalStorage(settings.resolved_storage_dir),
         dispatcher=get_dispatcher(settings),
+        rate_limiter=make_rate_limiter(settings.rate_limit_url or settings.broker_url),
     )
     install_error_handlers(app)
     document_errors(app)

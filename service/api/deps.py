@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 
 from service.adapters.storage import LocalStorage
 from service.api.errors import ApiError
+from service.api.ratelimit import MemoryRateLimiter, RateLimiter
 from service.config import Settings
 from service.db.models import ApiKey, Farm
 from service.db.session import get_session_factory
@@ -23,7 +24,7 @@ class AppState:
     settings: Settings
     storage: LocalStorage
     dispatcher: Dispatcher
-    rate: dict[str, list[float]] = field(default_factory=dict)
+    rate_limiter: RateLimiter = field(default_factory=MemoryRateLimiter)
 
 
 def app_state(request: Request) -> AppState:

@@ -18,11 +18,13 @@ log = logging.getLogger("leafgrow.api")
 
 
 class ApiError(Exception):
-    def __init__(self, status: int, detail: str, *, field: str | None = None) -> None:
+    def __init__(self, status: int, detail: str, *, field: str | None = None,
+                 headers: dict[str, str] | None = None) -> None:
         super().__init__(detail)
         self.status = status
         self.detail = detail
         self.field = field
+        self.headers = headers
 
 
 def not_found(what: str) -> ApiError:
@@ -36,7 +38,7 @@ def _body(detail: str, field: str | None = None) -> dict[str, object]:
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def _api_error(_: Request, exc: ApiError) -> JSONResponse:
-        return JSONResponse(_body(exc.detail, exc.field), status_code=exc.status)
+        return JSONResponse(_body(exc.detail, exc.field), status_code=exc.status, headers=exc.headers)
 
     @app.exception_handler(UploadError)
     async def _upload_error(_: Request, exc: UploadError) -> JSONResponse:

@@ -197,6 +197,7 @@ def test_upload_rate_limit_is_429_per_key(settings, farm_key, tmp_path):
             codes.append(client.post(url, files=files, data=data, headers=auth(farm_key)))
         assert [r.status_code for r in codes] == [202, 202, 429]
         assert "too many uploads" in codes[2].json()["detail"] and "2 per minute" in codes[2].json()["detail"]
+        assert 1 <= int(codes[2].headers["Retry-After"]) <= 60
         files, data = multipart(write_files(tmp_path / "o"), captured_at="2026-03-09T08:00:00Z")
         assert client.post(url, files=files, data=data, headers=auth(other_key)).status_code == 202  # per key
         # reads are not rate limited
@@ -206,6 +207,46 @@ def test_upload_rate_limit_is_429_per_key(settings, farm_key, tmp_path):
         )
         incoming = limited.resolved_storage_dir / ".incoming"
         assert list(incoming.iterdir()) == []
+
+
+def test_rate_limit_is_shared_by_api_processes_through_redis(settings, farm_key, tmp_path):
+    """Two API processes (two apps) behind one load balancer share one budget per key in Redis."""
+    from fastapi.testclient import TestClient
+
+    from service.api.app import create_app
+    from tests.conftest import REDIS_URL, need_server
+
+    url = need_server("redis", REDIS_URL)
+    limited = settings.model_copy(update={"upload_rate_per_minute": 3, "rate_limit_url": url})
+    with TestClient(create_app(limited)) as a, TestClient(create_app(limited)) as b:
+        pid = a.post("/api/v1/plants", json={"code": "RATE-2"}, headers=auth(farm_key)).json()["id"]
+        codes = []
+        for i, client in enumerate([a, b, a, b]):
+            files, data = multipart(write_files(tmp_path / f"s{i}", 1.0 + i / 10),
+                                    captured_at=f"2026-04-0{i + 1}T08:00:00Z")
+            r = client.post(f"/api/v1/plants/{pid}/scans", files=files, data=data, headers=auth(farm_key))
+            codes.append(r.status_code)
+        assert codes == [202, 202, 202, 429]
+
+
+def test_rate_limiters_slide_and_fail_open():
+    import time
+
+    from service.api.ratelimit import MemoryRateLimiter, RedisRateLimiter
+    from tests.conftest import REDIS_URL
+
+    limiters = [MemoryRateLimiter(window_s=0.5)]
+    if REDIS_URL:
+        limiters.append(RedisRateLimiter(REDIS_URL, window_s=0.5, prefix=f"test:{time.time_ns()}:"))
+    for lim in limiters:
+        assert [lim.hit("k", 2) for _ in range(2)] == [None, None]
+        wait = lim.hit("k", 2)
+        assert wait is not None and 0 < wait <= 0.5, type(lim).__name__
+        assert lim.hit("other", 2) is None  # per key
+        time.sleep(0.6)
+        assert lim.hit("k", 2) is None, "the window slides"
+    dead = RedisRateLimiter("redis://127.0.0.1:1/0")  # nothing listens there
+    assert dead.hit("k", 1) is None and dead.hit("k", 1) is None  # an upload is never lost to the limiter
 
 
 def test_webhook_urls_cannot_target_internal_addresses(client, farm_key):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import time
+import math
 from typing import Any
 
 from fastapi import APIRouter, Request
@@ -68,12 +68,11 @@ def get_scan(p: Principal, scan_id: str) -> Scan:
 
 def _rate_limit(p: Principal) -> None:
     state = p.uow.state
-    now = time.monotonic()
-    window = [t for t in state.rate.get(p.key.id, []) if now - t < 60.0]
-    if len(window) >= state.settings.upload_rate_per_minute:
-        raise ApiError(429, f"too many uploads: at most {state.settings.upload_rate_per_minute} per minute per key")
-    window.append(now)
-    state.rate[p.key.id] = window
+    limit = state.settings.upload_rate_per_minute
+    wait_s = state.rate_limiter.hit(p.key.id, limit)
+    if wait_s is not None:
+        raise ApiError(429, f"too many uploads: at most {limit} per minute per key; retry in {math.ceil(wait_s)} s",
+                       headers={"Retry-After": str(max(1, math.ceil(wait_s)))})
 
 
 async def _upload(request: Request, p: Principal, plant_id: str | None) -> Response:
