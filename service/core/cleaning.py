@@ -118,19 +118,23 @@ def clean_points(
 
 
 def local_range_fit(
-    d: np.ndarray, weights: np.ndarray, *, window: int = 9, where: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    d: np.ndarray, weights: np.ndarray, *, window: int = 9, where: np.ndarray | None = None,
+    slopes: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Per-pixel local linear fit of the range image ``d`` (h, w) mm over pixels with ``weights`` True.
 
     Returns (fit, d_dcol, d_drow, support): the fitted range at every pixel centre (NaN where the
     window holds fewer than 4 weighted pixels or is degenerate), its derivatives per pixel step along
     columns and rows, and the number of supporting pixels. ``where`` (h, w) bool limits the solve.
+    ``slopes=False`` leaves the derivatives NaN (not computed; the fit is the same).
     """
     wgt = weights.astype(np.float64)
     ref = float(np.median(d[weights])) if weights.any() else 0.0
     dd = np.where(weights, d - ref, 0.0)
     h, w = d.shape
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    # pixel coordinates as a row (1, w) and a column (h, 1): broadcast, never materialized
+    xx = np.arange(w, dtype=np.float64)[None, :]
+    yy = np.arange(h, dtype=np.float64)[:, None]
     # the nine moment images in one (9, h, w) stack, box-filtered by a single call over the two image
     # axes (size 1 on the stack axis: each image is filtered exactly as on its own, in one C pass)
     mom = np.empty((9, h, w))
@@ -152,7 +156,8 @@ def local_range_fit(
     gy = np.full((h, w), np.nan)
     if not sel.any():
         return fit, gx, gy, support
-    x, y = xx[sel], yy[sel]
+    rows, cols = np.nonzero(sel)
+    x, y = cols.astype(np.float64), rows.astype(np.float64)
     sw_, sx_, sy_ = s_w[sel], s_x[sel], s_y[sel]
     # moments centred on each pixel
     a01 = sx_ - x * sw_
@@ -179,17 +184,19 @@ def local_range_fit(
     if near.any():
         ok[near] = adet[near] > 1e-6 * sw_c[near] ** 3
     inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), np.nan)
-    c11 = sw_ * a22 - a02 * a02
-    c12 = a01 * a02 - sw_ * a12
-    c22 = sw_ * a11 - a01 * a01
     fit[sel] = (c00 * sd_ + c01 * b1 + c02 * b2) * inv + ref
-    gx[sel] = (c01 * sd_ + c11 * b1 + c12 * b2) * inv
-    gy[sel] = (c02 * sd_ + c12 * b1 + c22 * b2) * inv
+    if slopes:
+        c11 = sw_ * a22 - a02 * a02
+        c12 = a01 * a02 - sw_ * a12
+        c22 = sw_ * a11 - a01 * a01
+        gx[sel] = (c01 * sd_ + c11 * b1 + c12 * b2) * inv
+        gy[sel] = (c02 * sd_ + c12 * b1 + c22 * b2) * inv
     # degenerate windows (a 1-pixel-wide strip, e.g. a thin leaf tip): weighted mean, zero slope
     deg = ~ok & (sw_ > 0)
     if deg.any():
         idx = np.flatnonzero(sel)[deg]
         fit.flat[idx] = sd_[deg] / sw_[deg] + ref
-        gx.flat[idx] = 0.0
-        gy.flat[idx] = 0.0
+        if slopes:
+            gx.flat[idx] = 0.0
+            gy.flat[idx] = 0.0
     return fit, gx, gy, support

@@ -186,13 +186,51 @@ def grid_tangents(
             out[bad] = fill
         return out
 
+    if at is not None and np.array_equal(at, mask):
+        # only at the ``at`` pixels: the same differences and products on far fewer elements
+        ii, jj = np.nonzero(at)
+        r_at, d_at = rays[ii, jj], rng_fit[ii, jj][:, None]
+        ru_a, rv_a = _deriv_at(rays, ii, jj, 1), _deriv_at(rays, ii, jj, 0)
+        return d_dcol[ii, jj][:, None] * r_at + d_at * ru_a, d_drow[ii, jj][:, None] * r_at + d_at * rv_a
     ru, rv = deriv(1), deriv(0)
-    if at is not None:  # only at the ``at`` pixels: the same products on far fewer elements
+    if at is not None:
         r_at, d_at = rays[at], rng_fit[at][:, None]
         return d_dcol[at][:, None] * r_at + d_at * ru[at], d_drow[at][:, None] * r_at + d_at * rv[at]
     pu = d_dcol[..., None] * rays + rng_fit[..., None] * ru
     pv = d_drow[..., None] * rays + rng_fit[..., None] * rv
     return pu, pv
+
+
+def _deriv_at(rays: np.ndarray, ii: np.ndarray, jj: np.ndarray, axis: int) -> np.ndarray:
+    """``grid_tangents``' ray derivative along ``axis`` (1: columns, 0: rows) at pixels (ii, jj) (K,)
+    only (the mask pixels, whose median fills the undefined ones): the same element-wise operations
+    as the full-grid version, so the values are identical."""
+    n = rays.shape[axis]
+    pos = ii if axis == 0 else jj
+    out = np.full((ii.size, 3), np.nan)
+
+    def ray(sel: np.ndarray, shift: int) -> np.ndarray:
+        return rays[ii[sel] + shift, jj[sel]] if axis == 0 else rays[ii[sel], jj[sel] + shift]
+
+    if n >= 2:
+        first, last = pos == 0, pos == n - 1
+        mid = np.flatnonzero(~(first | last))
+        if mid.size:
+            r_c = ray(mid, 0)
+            fwd, bwd = ray(mid, 1) - r_c, r_c - ray(mid, -1)
+            both = np.isfinite(fwd[:, 0]) & np.isfinite(bwd[:, 0])
+            out[mid] = np.where(both[:, None], 0.5 * (fwd + bwd), np.where(np.isfinite(fwd), fwd, bwd))
+        e = np.flatnonzero(first)
+        if e.size:
+            out[e] = ray(e, 1) - ray(e, 0)
+        e = np.flatnonzero(last)
+        if e.size:
+            out[e] = ray(e, 0) - ray(e, -1)
+    bad = ~np.isfinite(out[:, 0])
+    if bad.any():
+        good = ~bad
+        out[bad] = np.median(out[good], axis=0) if good.any() else np.zeros(3)
+    return out
 
 
 def smooth_heights(uv: np.ndarray, h: np.ndarray, *, k: int = 16) -> np.ndarray:

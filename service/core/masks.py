@@ -83,13 +83,50 @@ def leaf_regions(labels: np.ndarray) -> list[tuple[int, tuple[slice, slice]]]:
     return [(i + 1, s) for i, s in enumerate(objs) if s is not None]
 
 
+def _disc_rows(px: float) -> list[int]:
+    """Half-widths k(dy) of the disc of pixel offsets within ``px``: |dx| <= k(dy) for dy = -R..R, with
+    the disc membership sqrt(dx^2 + dy^2) <= px decided in float64 exactly as the Euclidean distance
+    transform compares it (so the erosion equals ``distance_transform_edt(mask) > px``)."""
+    r = int(np.floor(px))
+    rows = []
+    for dy in range(-r, r + 1):
+        k = 0
+        while np.sqrt(float(dy * dy + (k + 1) * (k + 1))) <= px:
+            k += 1
+        rows.append(k)
+    return rows
+
+
 def erode(mask: np.ndarray, px: float) -> np.ndarray:
-    """Mask pixels farther than ``px`` pixels (Euclidean) from any pixel outside the mask."""
+    """Mask pixels farther than ``px`` pixels (Euclidean) from any pixel outside the mask.
+
+    mask : (h, w) bool; outside the array counts as outside the mask. Equal to
+    ``distance_transform_edt(pad(mask, 1))[1:-1, 1:-1] > px``; for small ``px`` (<= 6) computed as the
+    AND of the disc's shifted copies (row erosions of growing half-width, then shifted rows), which is
+    several times faster than the distance transform on leaf crops.
+    """
+    m = np.asarray(mask, dtype=bool)
     if px <= 0:
-        return mask.copy()
-    padded = np.pad(mask, 1)
-    dt = ndimage.distance_transform_edt(padded)
-    return np.asarray(dt[1:-1, 1:-1] > px)
+        return m.copy()
+    if px > 6 or m.ndim != 2:
+        padded = np.pad(m, 1)
+        dt = ndimage.distance_transform_edt(padded)
+        return np.asarray(dt[1:-1, 1:-1] > px)
+    rows = _disc_rows(px)
+    r = len(rows) // 2
+    kmax = max(rows)
+    h, w = m.shape
+    pad = np.zeros((h + 2 * r, w + 2 * kmax), dtype=bool)
+    pad[r : r + h, kmax : kmax + w] = m
+    # horizontal erosions: hor[k][i, j] = all of pad[i, j - k .. j + k] (columns of the unpadded image)
+    hor = [pad[:, kmax : kmax + w]]
+    for k in range(1, kmax + 1):
+        hor.append(hor[-1] & pad[:, kmax - k : kmax - k + w] & pad[:, kmax + k : kmax + k + w])
+    out = hor[rows[r]][r : r + h].copy()
+    for i, k in enumerate(rows):
+        if i != r:
+            out &= hor[k][i : i + h]
+    return out
 
 
 def extract_leaf(

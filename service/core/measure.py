@@ -54,7 +54,7 @@ from scipy.spatial import cKDTree
 from service.core import cleaning, leaf_size
 from service.core.camera_estimate import estimate_camera_center
 from service.core.masks import erode, extract_leaf, leaf_regions
-from service.core.plane import PlaneFit, PlaneFitter, fit_leaf_plane, fit_plane_pca
+from service.core.plane import PlaneFit, PlaneFitter, degenerate_points, fit_leaf_plane, fit_plane_pca
 from service.core.types import PIPELINE_VERSION, LeafMeasurement, ScanCloud, ScanMeasurement
 
 
@@ -258,8 +258,9 @@ def measure_leaf(
     if organized:
         assert pixels is not None
         pix = np.asarray(pixels, dtype=np.int64)
-        r0, c0 = pix.min(axis=0)
-        rr, cc = pix[:, 0] - r0, pix[:, 1] - c0
+        rr, cc = pix[:, 0], pix[:, 1]
+        r0, c0 = rr.min(), cc.min()  # column reductions: much faster than pix.min(axis=0)
+        rr, cc = rr - r0, cc - c0
         hh, ww = int(rr.max()) + 1, int(cc.max()) + 1
         mask = np.zeros((hh, ww), dtype=bool)
         mask[rr, cc] = True
@@ -291,15 +292,28 @@ def measure_leaf(
     else:
         fit_pts = core_pts
     centre = core_pts.mean(axis=0)
-    planes: dict[str, PlaneFit] = {}
-    for key, f in (("main", fitter), ("length", length_fitter), ("width", width_fitter)):
-        if f is None:
-            continue
+    # Natural reference plane (organized, refine_plane, one plane): the main plane is the mean-surface-
+    # normal plane, which does not depend on the fitted one, so the fitter runs only as its fallback
+    # (when the mean normal is undefined). The points must still span a plane, as the fitter requires.
+    lazy_main = organized and refine_plane and length_fitter is None and width_fitter is None
+    if lazy_main and degenerate_points(fit_pts):
+        return _nan_leaf(label, n_core, [*flags, "fit_failed"], centroid=centre)
+
+    def fitted(f: PlaneFitter) -> PlaneFit | None:
         res = f(fit_pts, threshold_mm=params.threshold_mm, rng=rng)
         if not res or not isinstance(res, PlaneFit) or not np.isfinite(res.normal).all():
+            return None
+        return _oriented(res, centre, cam)
+
+    planes: dict[str, PlaneFit] = {}
+    for key, f in (("main", fitter), ("length", length_fitter), ("width", width_fitter)):
+        if f is None or (key == "main" and lazy_main):
+            continue
+        fit_k = fitted(f)
+        if fit_k is None:
             return _nan_leaf(label, n_core, [*flags, "fit_failed"], centroid=centre)
-        planes[key] = _oriented(res, centre, cam)
-    main = planes["main"]
+        planes[key] = fit_k
+    main: PlaneFit | None = planes.get("main")
 
     if organized:
         diff = grid - cam
@@ -309,7 +323,9 @@ def measure_leaf(
         # put eroded border pixels back where their range agrees with the local surface of the kept
         # ones; the window reaches 4 x erosion px (a tip loses erosion / sin(half tip angle) pixels)
         reach = max(win, int(2 * np.ceil(4 * params.erosion_px) + 1))
-        wide, _, _, _ = cleaning.local_range_fit(rng_img, keep, window=reach, where=mask & valid)
+        wide, _, _, _ = cleaning.local_range_fit(
+            rng_img, keep, window=reach, where=mask & valid, slopes=False
+        )
         res_r = (rng_img - wide)[keep]
         res_r = res_r[np.isfinite(res_r)]
         sigma_r = 1.4826 * float(np.median(np.abs(res_r - np.median(res_r)))) if res_r.size else 0.0
@@ -323,7 +339,7 @@ def measure_leaf(
             ext |= accept
             if it + 1 < params.ring_grow_iterations:
                 wide, _, _, _ = cleaning.local_range_fit(
-                    rng_img, ext, window=reach, where=mask & valid & ~ext
+                    rng_img, ext, window=reach, where=mask & valid & ~ext, slopes=False
                 )
         fit, gx, gy, _ = cleaning.local_range_fit(rng_img, ext, window=win, where=mask)
         good = ext & np.isfinite(fit)
@@ -348,8 +364,12 @@ def measure_leaf(
             gy = sgy / wgt
         gx = np.where(area_px & np.isfinite(gx), gx, 0.0)
         gy = np.where(area_px & np.isfinite(gy), gy, 0.0)
-        pd_grid = cam + d_hat[..., None] * rays
+        # denoised points, at the area pixels only (NaN elsewhere; nothing reads them there)
+        pd_grid = np.full(rays.shape, np.nan)
+        pd_area = cam + d_hat[area_px][:, None] * rays[area_px]
+        pd_grid[area_px] = pd_area
         ext_pts = pd_grid[ext]
+        c_ext = ext_pts.mean(axis=0)
         spacing = cleaning.neighbour_spacing(pd_grid, ext)
         pu_a, pv_a = leaf_size.grid_tangents(rays, d_hat, gx, gy, area_px, at=area_px)
         ext_a = ext[area_px]  # ext is a subset of area_px: its pixels among the area pixels
@@ -357,14 +377,20 @@ def measure_leaf(
         cr = _cross3(pu_a, pv_a)
         if refine_plane:
             # natural reference plane: perpendicular to the area-weighted mean surface normal
-            towards = np.einsum("ij,ij->i", cr, cam - pd_grid[area_px])
+            towards = np.einsum("ij,ij->i", cr, cam - pd_area)
             nsum = (cr * np.sign(towards)[:, None]).sum(axis=0)
             if np.isfinite(nsum).all() and np.linalg.norm(nsum) > 0:
                 nm = nsum / np.linalg.norm(nsum)
-                c_ext = ext_pts.mean(axis=0)  # ext_pts = pd_grid[ext]
-                main = PlaneFit(
-                    nm, -float(nm @ c_ext), main.inliers, main.rms_mm, main.n_iterations, main.method
-                )
+                off = -float(nm @ c_ext)
+                # inliers / rms of this plane over the cleaned points are computed below (dist)
+                if main is None:
+                    main = PlaneFit(nm, off, np.zeros(0, dtype=bool), NAN, 0, "natural")
+                else:
+                    main = PlaneFit(nm, off, main.inliers, main.rms_mm, main.n_iterations, main.method)
+        if main is None:  # mean normal undefined: the fitted plane after all
+            main = fitted(fitter)
+            if main is None:
+                return _nan_leaf(label, n_core, [*flags, "fit_failed"], centroid=centre)
         area = float(np.linalg.norm(cr, axis=1).sum())
         proj_area = float(np.abs(cr @ main.normal).sum())
         r_ext = rays[ext]
@@ -372,7 +398,9 @@ def measure_leaf(
         noise_end = sigma_r * lev
         mask_sigma = params.mask_sigma_px
     else:
+        assert main is not None  # fitted above: the natural plane is for organized scans only
         ext_pts = core_pts
+        c_ext = ext_pts.mean(axis=0)
         d1, _ = cKDTree(ext_pts).query(ext_pts, k=2)
         spacing = float(np.median(d1[:, 1]))
         r_ext = ext_pts - cam
@@ -415,7 +443,7 @@ def measure_leaf(
         surface_length_mm=float(max(surf, ex_len.length)) if np.isfinite(surf) else NAN,
         area_mm2=float(area),
         projected_area_mm2=float(proj_area),
-        centroid_mm=tuple(float(x) for x in ext_pts.mean(axis=0)),  # type: ignore[arg-type]
+        centroid_mm=tuple(float(x) for x in c_ext),  # type: ignore[arg-type]
         normal=tuple(float(x) for x in main.normal),  # type: ignore[arg-type]
         n_points=n_core,
         inlier_ratio=inlier_ratio,

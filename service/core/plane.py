@@ -89,6 +89,18 @@ def _lsq(p: np.ndarray) -> tuple[np.ndarray, float, np.ndarray] | None:
     return n, float(-n @ c), s[::-1]
 
 
+def degenerate_points(points: np.ndarray) -> FitFailure | None:
+    """The failure every fitter here returns for ``points`` (N, 3) mm that do not span a plane (fewer
+    than 3, non-finite, collinear or coincident), or None when they do."""
+    p = _check(points)
+    if isinstance(p, FitFailure):
+        return p
+    n_pts = p.shape[0]
+    if _lsq(p - np.ones(n_pts) @ p / n_pts) is None:
+        return FitFailure("degenerate points (collinear or coincident)")
+    return None
+
+
 def fit_plane_pca(
     points: np.ndarray, *, threshold_mm: float = 2.0, rng: np.random.Generator | None = None
 ) -> PlaneFit | FitFailure:

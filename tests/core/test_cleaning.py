@@ -41,3 +41,15 @@ def test_local_range_fit_is_exact_on_linear_ranges_and_reduces_noise():
     noisy = d + np.random.default_rng(2).normal(0, 1.0, d.shape)
     fit, _, _, _ = local_range_fit(noisy, m, window=9, where=m)
     assert np.std((fit - d)[m]) < 0.3
+
+
+def test_local_range_fit_without_slopes_gives_the_same_fit():
+    rng = np.random.default_rng(4)
+    h, w = 25, 31
+    rr, cc = np.mgrid[0:h, 0:w].astype(float)
+    d = 450 + 0.3 * cc + 0.002 * rr**2 + rng.normal(0, 1.0, (h, w))
+    m = rng.random((h, w)) < 0.8
+    fit, gx, gy, sup = local_range_fit(d, m, window=7, where=m)
+    fit2, gx2, gy2, sup2 = local_range_fit(d, m, window=7, where=m, slopes=False)
+    assert np.array_equal(fit, fit2, equal_nan=True) and np.array_equal(sup, sup2)
+    assert np.isfinite(gx[m]).any() and np.isnan(gx2).all() and np.isnan(gy2).all()

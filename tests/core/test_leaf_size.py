@@ -2,6 +2,7 @@ import numpy as np
 
 from service.core.leaf_size import (
     delaunay_area,
+    grid_tangents,
     main_axes,
     plane_basis,
     project_on_plane,
@@ -50,3 +51,27 @@ def test_step_along():
     jac = np.array([[0.3, 0.0], [0.0, 0.6]])  # 0.3 mm per column, 0.6 mm per row
     assert np.isclose(step_along(jac, np.array([1.0, 0])), 0.3)
     assert np.isclose(step_along(jac, np.array([0.0, 1])), 0.6)
+
+
+def test_grid_tangents_of_a_frontal_plane_and_the_mask_only_path():
+    # pinhole rays (f = 1000 px) onto the plane z = 500 mm: one pixel step moves 0.5 mm in x or y
+    h, w = 20, 30
+    rr, cc = np.mgrid[0:h, 0:w].astype(float)
+    v = np.stack([(cc - 15) / 1000, (rr - 10) / 1000, np.ones((h, w))], -1)
+    rays = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    d = 500 / rays[..., 2]
+    gy, gx = np.gradient(d)
+    mask = np.zeros((h, w), bool)
+    mask[2:18, 0:25] = True  # touches the left edge: one-sided differences there
+    pu, pv = grid_tangents(rays, d, gx, gy, mask, at=mask)
+    assert np.allclose(pu, [0.5, 0, 0], atol=1e-4) and np.allclose(pv, [0, 0.5, 0], atol=1e-4)
+    # the mask-only path equals the full-grid result at the mask pixels, missing rays included
+    rng = np.random.default_rng(5)
+    rays2 = rays.copy()
+    rays2[rng.random((h, w)) < 0.15] = np.nan
+    fu, fv = grid_tangents(rays2, d, gx, gy, mask)
+    au, av = grid_tangents(rays2, d, gx, gy, mask, at=mask)
+    assert np.array_equal(au, fu[mask], equal_nan=True) and np.array_equal(av, fv[mask], equal_nan=True)
+    # undefined derivatives are filled from the mask's median: finite wherever the pixel's own ray is
+    own = np.isfinite(rays2[mask][:, 0])
+    assert np.isfinite(au[own]).all() and np.isfinite(av[own]).all() and np.isnan(au[~own]).all()

@@ -53,3 +53,18 @@ def test_erode_removes_two_rings():
     e = erode(m, 2)
     assert e.sum() == 12 * 12 and e[4:16, 4:16].all()
     assert np.array_equal(erode(m, 0), m)
+
+
+def test_erode_equals_the_euclidean_distance_transform():
+    from scipy import ndimage
+
+    rng = np.random.default_rng(3)
+    for px in (0.5, 1.0, 1.5, 2.0, 2.3, 3.0, 4.5, 6.0, 7.5):
+        for k in range(8):
+            h, w = rng.integers(1, 40, 2)
+            m = ndimage.binary_opening(rng.random((h, w)) < 0.75) if k % 2 else rng.random((h, w)) < 0.9
+            ref = ndimage.distance_transform_edt(np.pad(m, 1))[1:-1, 1:-1] > px
+            assert np.array_equal(erode(m, px), ref), (px, k)
+    # a 3 x 3 block: its centre is 2 px from the outside, the others 1 px
+    block = np.ones((3, 3), bool)
+    assert erode(block, 1.5).sum() == 1 and erode(block, 1.5)[1, 1] and not erode(block, 2).any()

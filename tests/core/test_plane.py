@@ -1,7 +1,14 @@
 import numpy as np
 import pytest
 
-from service.core.plane import FitFailure, PlaneFit, fit_leaf_plane, fit_plane, fit_plane_pca
+from service.core.plane import (
+    FitFailure,
+    PlaneFit,
+    degenerate_points,
+    fit_leaf_plane,
+    fit_plane,
+    fit_plane_pca,
+)
 
 
 def _plane_points(rng, n=3000, noise=0.5, normal=(0.3, -0.2, 0.93), offset=-480.0):
@@ -78,3 +85,11 @@ def test_seeded_fit_is_reproducible():
 def test_degenerate_inputs_give_failure(fitter, pts):
     res = fitter(pts, threshold_mm=2.0, rng=np.random.default_rng(0))
     assert isinstance(res, FitFailure) and not res and res.reason
+    pre = degenerate_points(pts)  # the same verdict without fitting
+    assert isinstance(pre, FitFailure) and not pre and pre.reason
+
+
+def test_degenerate_points_accepts_a_plane():
+    p, _, _ = _plane_points(np.random.default_rng(6))
+    assert degenerate_points(p) is None
+    assert degenerate_points(p[:3]) is None  # three points in general position span a plane
