@@ -14,6 +14,8 @@ Mask R-CNN is trained on season ``--train-seed`` and every detector is tested on
 * recall and precision at mask IoU 0.5 (recall over leaves >= 80 % visible and not cut by the border;
   a detection of any truth leaf is not a false positive);
 * seconds per scan (detection only, this machine, wall clock);
+* a failure breakdown of the misses and false positives (:func:`failure_breakdown`; stem and petiole
+  pixels from the simulator's plant state);
 * pipeline: ``service.adapters.fitters.measure(cloud, detections.to_label_image(), method="leafgrow")``,
   detections matched to truth leaves at mask IoU >= 0.5, length/width RMSE (mm) and R^2 against the
   truth's natural-state projected length/width, on matched leaves >= 80 % visible. The "truth masks"
@@ -100,6 +102,140 @@ def _pipeline(scan: Any, det: Detections | None, measure: Any) -> list[tuple[flo
     return rows
 
 
+# -- failure breakdown ------------------------------------------------------------------------------
+MISS_KINDS = ("merged", "split", "cut by occluder", "partial", "too small", "not found")
+FP_KINDS = ("stem", "petiole", "fragment", "merged", "duplicate", "background")
+SMALL_FRACTION = 0.0007  # a truth leaf under this share of the image pixels (1600 px at 1920x1200) is small
+
+
+def organ_map(scan: Any, state: Any, image_mask: np.ndarray) -> np.ndarray:
+    """(H, W) int8: 1 stem, 2 petiole, 0 otherwise, for the non-leaf pixels of ``image_mask`` whose 3D
+    point lies within 2.5 mm of the stem's / a petiole's surface (the simulator's plant state)."""
+    from scipy.spatial import cKDTree
+
+    out = np.zeros(scan.labels.shape, np.int8)
+    sel = image_mask & (scan.labels == 0) & np.isfinite(scan.cloud.xyz).all(axis=2)
+    if not sel.any():
+        return out
+    samples, radius, kind = [], [], []
+    tubes = []
+    if state.stem_path is not None:
+        r = state.stem_radius if state.stem_radius is not None else 3.0
+        tubes.append((state.stem_path, r, 1))
+    tubes += [(path, r, 2) for path, r in state.petioles]
+    for path, r, k in tubes:
+        path = np.asarray(path, float)
+        rr = np.broadcast_to(np.asarray(r, float), (len(path),))
+        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        t = np.concatenate([[0.0], np.cumsum(seg)])
+        ts = np.arange(0.0, t[-1] + 1e-9, 0.5)
+        samples.append(np.stack([np.interp(ts, t, path[:, j]) for j in range(3)], axis=1))
+        radius.append(np.interp(ts, t, rr))
+        kind.append(np.full(ts.size, k, np.int8))
+    if not samples:
+        return out
+    tree = cKDTree(np.concatenate(samples))
+    rad, knd = np.concatenate(radius), np.concatenate(kind)
+    d, i = tree.query(scan.cloud.xyz[sel].astype(np.float64), k=1)
+    near = d - rad[i] <= 2.5
+    vals = np.where(near, knd[i], 0).astype(np.int8)
+    out[sel] = vals
+    return out
+
+
+def _organ_maps(test: list[Any], args: argparse.Namespace) -> list[np.ndarray]:
+    """The stem/petiole pixel map of every test scan, from the simulator's plant states."""
+    from service.core.detection.classical import ClassicalParams, vegetation_mask
+    from service.synthetic import SimConfig
+    from service.synthetic.season import make_plants
+
+    cfg = SimConfig().at_resolution(args.width, args.height)
+    plants = make_plants(args.test_plants, args.test_weeks, seed=args.test_seed, config=cfg)
+    by_id = {p.plant_id: p for p in plants}
+    veg = ClassicalParams()
+    return [organ_map(s, by_id[s.plant_id].state(s.week), vegetation_mask(s.image, veg)) for s in test]
+
+
+def failure_breakdown(
+    det: Detections, truth: np.ndarray, evaluated: np.ndarray, organs: np.ndarray
+) -> tuple[dict[str, int], dict[str, int]]:
+    """Why evaluated truth leaves are missed and why detections are false positives (at mask IoU 0.5).
+
+    Misses: ``merged`` (a detection holds most of the leaf and a good part of another leaf), ``split`` (two
+    or more detections each hold a part), ``cut by occluder`` (split or partial, and stem/petiole pixels
+    cross the leaf's outline), ``partial`` (one detection holds less than half), ``too small``, ``not found``.
+    False positives: ``stem`` / ``petiole`` (mostly such pixels), ``merged`` (covers two leaves),
+    ``fragment`` (a piece of a leaf), ``duplicate`` (mostly inside a detection that matched), ``background``.
+    """
+    from scipy import ndimage as ndi
+
+    truth = truth.astype(np.int64)
+    n_lab = int(truth.max()) + 1
+    m = match_detections(det, truth, iou_threshold=0.5)
+    matched_t = {int(t): int(d) for d, t in m.pairs}
+    areas = np.bincount(truth.ravel(), minlength=n_lab)
+    inter = np.zeros((len(det), n_lab), np.int64)
+    for i in range(len(det)):
+        inter[i] = np.bincount(truth[det.masks[i]].ravel(), minlength=n_lab)
+    det_area = det.masks.reshape(len(det), -1).sum(axis=1) if len(det) else np.zeros(0, np.int64)
+    miss = dict.fromkeys(MISS_KINDS, 0)
+    small = SMALL_FRACTION * truth.size
+    for t in (int(v) for v in evaluated):
+        if t in matched_t:
+            continue
+        cover = inter[:, t] / max(areas[t], 1) if len(det) else np.zeros(0)
+        parts = np.nonzero(cover >= 0.15)[0]
+        if cover.size == 0 or cover.max() < 0.15:
+            miss["too small" if areas[t] < small else "not found"] += 1
+            continue
+        best = int(np.argmax(cover))
+        if cover[best] >= 0.5:
+            others = inter[best].copy()
+            others[[0, t]] = 0
+            u = int(np.argmax(others))
+            if others[u] >= 0.25 * areas[u] or others[u] >= 0.2 * det_area[best]:
+                miss["merged"] += 1
+            else:
+                miss["partial"] += 1  # holds the leaf but bleeds into the background / stems
+            continue
+        rows, cols = np.nonzero(truth == t)
+        r0, r1 = max(rows.min() - 20, 0), min(rows.max() + 21, truth.shape[0])
+        c0, c1 = max(cols.min() - 20, 0), min(cols.max() + 21, truth.shape[1])
+        tm = truth[r0:r1, c0:c1] == t
+        hull = ndi.binary_closing(tm, structure=np.ones((3, 3)), iterations=10) & ~tm
+        if np.count_nonzero(hull & (organs[r0:r1, c0:c1] > 0)) >= 20:
+            miss["cut by occluder"] += 1
+        elif len(parts) >= 2:
+            miss["split"] += 1
+        else:
+            miss["partial"] += 1
+    fp = dict.fromkeys(FP_KINDS, 0)
+    for i in (int(v) for v in m.unmatched_detections):
+        row = inter[i]
+        leaf_px = int(row[1:].sum())
+        a = max(int(det_area[i]), 1)
+        if leaf_px < 0.5 * a:
+            st = int(np.count_nonzero(det.masks[i] & (organs == 1)))
+            pe = int(np.count_nonzero(det.masks[i] & (organs == 2)))
+            if st + pe >= 0.3 * (a - leaf_px):
+                fp["stem" if st >= pe else "petiole"] += 1
+            else:
+                fp["background"] += 1
+            continue
+        r = row.copy()
+        r[0] = 0
+        u = int(np.argmax(r))
+        r2 = r.copy()
+        r2[u] = 0
+        if r2.max() >= 0.25 * a:
+            fp["merged"] += 1
+        elif u in matched_t and np.count_nonzero(det.masks[i] & det.masks[matched_t[u]]) >= 0.5 * a:
+            fp["duplicate"] += 1
+        else:
+            fp["fragment"] += 1
+    return miss, fp
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="480x300 scans, small seasons, tiny Mask R-CNN")
@@ -120,6 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--save-weights", default=None, help="keep the trained checkpoint here")
     ap.add_argument("--no-maskrcnn", action="store_true")
     ap.add_argument("--no-pipeline", action="store_true", help="skip the leaf-size part")
+    ap.add_argument("--no-breakdown", action="store_true", help="skip the failure breakdown")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--device", default=None)
     args = ap.parse_args(argv)
@@ -184,6 +321,7 @@ def main(argv: list[str] | None = None) -> int:
             from service.adapters.fitters import measure
         except ImportError as e:
             print(f"pipeline part skipped: {e}")
+    organs = _organ_maps(test, args) if not args.no_breakdown else None
     rows_out = []
     for name, det in detectors:
         res = evaluate_coco(
@@ -191,9 +329,17 @@ def main(argv: list[str] | None = None) -> int:
         )
         tp = nt = nd = fp = 0
         sizes: list[tuple[float, float, float, float]] = []
-        for s in test:
+        miss_total = dict.fromkeys(MISS_KINDS, 0)
+        fp_total = dict.fromkeys(FP_KINDS, 0)
+        for k, s in enumerate(test):
             d = det.detect(s.image, s.cloud if name == "classical" else None)
             rp = recall_precision(d, s.labels.astype(np.int64), evaluate_labels=_evaluated_labels(s))
+            if organs is not None:
+                mi, fi = failure_breakdown(d, s.labels, _evaluated_labels(s), organs[k])
+                for key in mi:
+                    miss_total[key] += mi[key]
+                for key in fi:
+                    fp_total[key] += fi[key]
             tp, nt, nd, fp = (
                 tp + rp.true_positives,
                 nt + rp.n_truth,
@@ -203,6 +349,11 @@ def main(argv: list[str] | None = None) -> int:
             if measure is not None:
                 sizes += _pipeline(s, d, measure)
         rows_out.append((name, res, tp / max(nt, 1), 1 - fp / max(nd, 1), nt, sizes))
+        if organs is not None:
+            print(f"{name}: {nt - tp} of {nt} evaluated leaves missed: "
+                  + ", ".join(f"{v} {k}" for k, v in miss_total.items()))  # fmt: skip
+            print(f"{name}: {fp} of {nd} detections false: "
+                  + ", ".join(f"{v} {k}" for k, v in fp_total.items()))  # fmt: skip
     if measure is not None:
         sizes = []
         for s in test:

@@ -56,7 +56,8 @@ class ClassicalParams:
     normal_jump_deg: float = 35.0  # smoothed normals differing more than this between neighbours: a fold/edge
     normal_smooth_px: float = 1.5  # Gaussian sigma for the cloud before normals
     use_normals: bool = True
-    split_ratio: float = 0.3  # a distance-transform maximum is a separate leaf if its dynamic >= ratio * peak
+    edge_min_px: int = 6  # 3D boundary pieces (8-connected) smaller than this are noise, not boundaries
+    split_ratio: float = 0.2  # a distance-transform maximum is a separate leaf if its dynamic >= ratio * peak
     split_min_px: float = 2.0  # ... and >= this many pixels
     min_area_px: int = 80  # minimum instance area at the working resolution
     max_elongation: float = 5.0  # without a cloud: major/minor axis ratio above which a region is a stem
@@ -183,7 +184,15 @@ def _surface_edges(
         cy &= good[step:] & good[:-step]
         edges[:, step // 2 : -step // 2 or None] |= cx  # mark the pixel between the two compared ones
         edges[step // 2 : -step // 2 or None] |= cy
-    return edges & mask, sm
+    edges &= mask
+    if params.edge_min_px > 1 and edges.any():
+        # isolated speckles (a noisy or flying pixel jumps against all its neighbours) are not
+        # boundaries: they would punch holes into leaves and split them in the watershed
+        el, ne = ndi.label(edges, structure=np.ones((3, 3)))
+        big = np.bincount(el.ravel()) >= params.edge_min_px
+        big[0] = False
+        edges = big[el]
+    return edges, sm
 
 
 def _lateral_pitch(xyz: np.ndarray, mask: np.ndarray, camera: CameraModel | None, f: int) -> float:
