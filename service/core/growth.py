@@ -197,6 +197,13 @@ def fit_logistic(
     return LogisticModel(float(popt[0]), float(popt[1]), float(popt[2]), rmse, n, cov)
 
 
+def fit_logistic_many(
+    series: Sequence[tuple[np.ndarray | Sequence[float], np.ndarray | Sequence[float], np.ndarray | Sequence[float] | None]],
+) -> list[LogisticModel | GrowthFitFailure]:
+    """:func:`fit_logistic` of each ``(t_days (N,), values (N,), sigma (N,) or None)`` in ``series``."""
+    return [fit_logistic(t, y, sigma=s) for t, y, s in series]
+
+
 def weekly_growth_rate(
     t_days: np.ndarray | Sequence[float], values: np.ndarray | Sequence[float], *, window: int = 4
 ) -> float:

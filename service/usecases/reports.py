@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
-from datetime import datetime
+from collections.abc import Sequence
+from datetime import datetime, timedelta
 from typing import Any
 
 import numpy as np
@@ -20,7 +22,17 @@ SIGMA = {"length_mm": "length_sigma_mm", "width_mm": "width_sigma_mm", "surface_
 UNRELIABLE = {"border", "occluded", "too_few_points", "fit_failed"}
 
 
-def obs_dict(o: LeafObservation) -> dict[str, Any]:
+# Columns of an observation in the growth report (a Core select: rows, not ORM entities, which cost a lot
+# per row). The labels are the LeafObservation attribute names, so a row reads like an observation.
+_OBS = LeafObservation.__table__.c
+OBS_COLUMNS = (_OBS.id, _OBS.scan_id, _OBS.captured_at, _OBS.length_mm, _OBS.width_mm, _OBS.surface_length_mm,
+               _OBS.area_mm2, _OBS.projected_area_mm2, _OBS.length_sigma_mm, _OBS.width_sigma_mm,
+               _OBS.centroid_mm, _OBS.flags, _OBS.match_confidence, _OBS.method, _OBS.pipeline_version,
+               _OBS.leaf_id)  # fmt: skip
+
+
+def obs_dict(o: Any) -> dict[str, Any]:
+    """One observation (a LeafObservation, or a row of ``OBS_COLUMNS``) as the API shows it."""
     return {
         "observation_id": o.id, "scan_id": o.scan_id, "captured_at": o.captured_at.isoformat(),
         "length_mm": o.length_mm, "width_mm": o.width_mm, "surface_length_mm": o.surface_length_mm,
@@ -31,96 +43,149 @@ def obs_dict(o: LeafObservation) -> dict[str, Any]:
     }
 
 
-def _model_key(good: list[LeafObservation], metric: str) -> str:
-    import hashlib
-
+def _model_key(good: Sequence[Any], metric: str) -> str:
     h = hashlib.sha1(metric.encode())
-    for o in good:
-        h.update(f"{o.id}:{getattr(o, metric)!r}:{o.captured_at.isoformat()};".encode())
+    h.update("".join(f"{o.id}:{getattr(o, metric)!r}:{o.captured_at.isoformat()};" for o in good).encode())
     return h.hexdigest()
 
 
-def _good(obs: list[LeafObservation], metric: str) -> list[LeafObservation]:
-    return [o for o in obs if getattr(o, metric) is not None and not (set(o.flags or ()) & UNRELIABLE)]
+def _good(obs: Sequence[Any], metric: str) -> list[Any]:
+    return [o for o in obs if getattr(o, metric) is not None and not (o.flags and not UNRELIABLE.isdisjoint(o.flags))]
 
 
-def cached_leaf_model(leaf: Leaf | None, obs: list[LeafObservation], metric: str) -> dict[str, Any]:
+def cached_leaf_model(leaf: Leaf | None, obs: Sequence[Any], metric: str) -> dict[str, Any]:
     """The leaf's growth model for ``metric``, fitted once per set of observations and kept on the leaf
-    row (a logistic fit costs tens of ms; the growth endpoint reads many leaves)."""
+    row (a logistic fit costs milliseconds; the growth endpoint reads many leaves)."""
     if leaf is None:
         return leaf_model(obs, metric)
     key = _model_key(_good(obs, metric), metric)
-    cache = dict(leaf.models or {})
-    hit = cache.get(metric)
-    if isinstance(hit, dict) and hit.get("key") == key:
-        return dict(hit["model"])
+    hit = _cache_hit(leaf.models, metric, key)
+    if hit is not None:
+        return hit
     model = leaf_model(obs, metric)
-    cache[metric] = {"key": key, "model": model}
-    leaf.models = cache  # written with the request's (or the pipeline's) commit
+    _store(leaf, metric, key, model)
     return model
 
 
-def leaf_model(obs: list[LeafObservation], metric: str) -> dict[str, Any]:
-    good = _good(obs, metric)
-    if not good:
-        return {"model": "logistic", "ok": False, "reason": "no_valid_observations"}
+def _cache_hit(models: dict[str, Any] | None, metric: str, key: str) -> dict[str, Any] | None:
+    hit = (models or {}).get(metric)
+    if isinstance(hit, dict) and hit.get("key") == key:
+        return dict(sorted(hit["model"].items()))  # JSONB reorders keys: keep the bytes (and ETag) stable
+    return None
+
+
+def _store(leaf: Leaf, metric: str, key: str, model: dict[str, Any]) -> None:
+    cache = dict(leaf.models or {})
+    cache[metric] = {"key": key, "model": model}
+    leaf.models = cache  # written with the request's (or the pipeline's) commit
+
+
+def _fit_input(good: Sequence[Any], metric: str) -> tuple[list[datetime], np.ndarray, np.ndarray, np.ndarray | None]:
     times = [o.captured_at for o in good]
     t = growth_core.days_since(times)
     y = np.array([float(getattr(o, metric)) for o in good])
     sig_col = SIGMA.get(metric)
     sigma = np.array([float(getattr(o, sig_col) or np.nan) for o in good]) if sig_col else None
-    fit = growth_core.fit_logistic(t, y, sigma=sigma)
+    return times, t, y, sigma
+
+
+def _model_out(fit: Any, times: list[datetime], t: np.ndarray, y: np.ndarray, metric: str) -> dict[str, Any]:
     out = fit.to_dict()
     out.pop("cov", None)
     if fit:
-        origin = min(times)
-        out["inflection_date"] = (origin + _days(float(fit.inflection_day))).isoformat()  # type: ignore[union-attr]
+        out["inflection_date"] = (min(times) + timedelta(days=float(fit.inflection_day))).isoformat()
     out["weekly_growth_rate"] = _f(growth_core.weekly_growth_rate(t, y))
     out["metric"] = metric
-    return out
+    return dict(sorted(out.items()))
 
 
-def _days(d: float) -> Any:
-    from datetime import timedelta
+def leaf_model(obs: Sequence[Any], metric: str) -> dict[str, Any]:
+    return leaf_models([obs], metric)[0]
 
-    return timedelta(days=d)
+
+def leaf_models(series: Sequence[Sequence[Any]], metric: str) -> list[dict[str, Any]]:
+    """The growth model of each leaf's observations (LeafObservations or ``OBS_COLUMNS`` rows), all
+    fitted in one batch (``growth.fit_logistic_many``)."""
+    out: list[dict[str, Any] | None] = [None] * len(series)
+    inputs = []
+    for i, obs in enumerate(series):
+        good = _good(obs, metric)
+        if not good:
+            out[i] = {"model": "logistic", "ok": False, "reason": "no_valid_observations"}  # sorted keys
+        else:
+            inputs.append((i, _fit_input(good, metric)))
+    fits = growth_core.fit_logistic_many([(t, y, sigma) for _, (_, t, y, sigma) in inputs])
+    for (i, (times, t, y, _)), fit in zip(inputs, fits, strict=True):
+        out[i] = _model_out(fit, times, t, y, metric)
+    return [o for o in out if o is not None]
 
 
 def plant_growth(s: Session, plant: Plant, metric: str, start: datetime | None, end: datetime | None) -> dict[str, Any]:
-    q = select(LeafObservation).where(LeafObservation.plant_id == plant.id, LeafObservation.leaf_id.is_not(None))
+    """The growth report of one plant: every leaf's observations, model (cached on the leaf row; the
+    missing ones fitted in one batch and stored) and alerts, and the plant's heights. Reads rows, not
+    ORM entities, in four queries."""
+    obs_q = select(*OBS_COLUMNS).where(_OBS.plant_id == plant.id, _OBS.leaf_id.is_not(None))
     if start:
-        q = q.where(LeafObservation.captured_at >= start)
+        obs_q = obs_q.where(_OBS.captured_at >= start)
     if end:
-        q = q.where(LeafObservation.captured_at <= end)
-    by_leaf: dict[str, list[LeafObservation]] = {}
-    for o in s.scalars(q.order_by(LeafObservation.captured_at)):
+        obs_q = obs_q.where(_OBS.captured_at <= end)
+    by_leaf: dict[str, list[Any]] = {}
+    for o in s.execute(obs_q.order_by(_OBS.captured_at)):
         by_leaf.setdefault(o.leaf_id or "", []).append(o)
-    leaves = {lf.id: lf for lf in s.scalars(select(Leaf).where(Leaf.plant_id == plant.id))}
+    lc = Leaf.__table__.c
+    leaves = {r.id: r for r in s.execute(select(lc.id, lc.number, lc.status, lc.models).where(lc.plant_id == plant.id))}
+    ac = Alert.__table__.c
     alerts_by_leaf: dict[str, list[dict[str, Any]]] = {}
-    for a in s.scalars(select(Alert).where(Alert.plant_id == plant.id, Alert.leaf_id.is_not(None))):
+    for a in s.execute(select(ac.id, ac.kind, ac.status, ac.scan_id, ac.created_at, ac.leaf_id)
+                       .where(ac.plant_id == plant.id, ac.leaf_id.is_not(None))):  # fmt: skip
         alerts_by_leaf.setdefault(a.leaf_id or "", []).append(
             {"id": a.id, "kind": a.kind, "status": a.status, "scan_id": a.scan_id, "created_at": a.created_at.isoformat()}
         )
+    ordered = sorted(by_leaf.items(), key=lambda kv: leaves[kv[0]].number if kv[0] in leaves else 0)
+    models: dict[str, dict[str, Any]] = {}
+    misses: list[tuple[str, str, list[Any]]] = []  # (leaf id, cache key, observations)
+    for leaf_id, obs in ordered:
+        lf = leaves.get(leaf_id)
+        if lf is None:
+            misses.append((leaf_id, "", obs))
+            continue
+        key = _model_key(_good(obs, metric), metric)
+        hit = _cache_hit(lf.models, metric, key)
+        if hit is None:
+            misses.append((leaf_id, key, obs))
+        else:
+            models[leaf_id] = hit
+    if misses:
+        fitted = leaf_models([obs for _, _, obs in misses], metric)
+        rows = {lf.id: lf for lf in s.scalars(select(Leaf).where(Leaf.id.in_([m[0] for m in misses if m[1]])))}
+        for (leaf_id, key, _), model in zip(misses, fitted, strict=True):
+            models[leaf_id] = model
+            if leaf_id in rows:
+                _store(rows[leaf_id], metric, key, model)
     out_leaves = []
-    for leaf_id, obs in sorted(by_leaf.items(), key=lambda kv: leaves[kv[0]].number if kv[0] in leaves else 0):
+    for leaf_id, obs in ordered:
         lf = leaves.get(leaf_id)
         out_leaves.append({
             "leaf_id": leaf_id, "number": lf.number if lf else None, "name": f"L{lf.number}" if lf else None,
             "status": lf.status if lf else "unknown", "observations": [obs_dict(o) for o in obs],
-            "model": cached_leaf_model(lf, obs, metric), "alerts": alerts_by_leaf.get(leaf_id, []),
-        })
-    hq = select(PlantObservation).where(PlantObservation.plant_id == plant.id)
+            "model": models[leaf_id], "alerts": alerts_by_leaf.get(leaf_id, []),
+        })  # fmt: skip
+    pc = PlantObservation.__table__.c
+    hq = select(pc.scan_id, pc.captured_at, pc.height_mm, pc.leaf_count).where(pc.plant_id == plant.id)
     if start:
-        hq = hq.where(PlantObservation.captured_at >= start)
+        hq = hq.where(pc.captured_at >= start)
     if end:
-        hq = hq.where(PlantObservation.captured_at <= end)
-    heights = [{"scan_id": h.scan_id, "captured_at": h.captured_at.isoformat(), "height_mm": h.height_mm,
-                "leaf_count": h.leaf_count} for h in s.scalars(hq.order_by(PlantObservation.captured_at))]
-    hv = [(h["captured_at"], h["height_mm"]) for h in heights if h["height_mm"] is not None]
+        hq = hq.where(pc.captured_at <= end)
+    heights, h_times, h_values = [], [], []
+    for h in s.execute(hq.order_by(pc.captured_at)):
+        heights.append({"scan_id": h.scan_id, "captured_at": h.captured_at.isoformat(), "height_mm": h.height_mm,
+                        "leaf_count": h.leaf_count})  # fmt: skip
+        if h.height_mm is not None:
+            h_times.append(h.captured_at)
+            h_values.append(h.height_mm)
     rate = math.nan
-    if len(hv) >= 2:
-        t = growth_core.days_since([datetime.fromisoformat(c) for c, _ in hv])
-        rate = growth_core.weekly_growth_rate(t, [v for _, v in hv])
+    if len(h_values) >= 2:
+        rate = growth_core.weekly_growth_rate(growth_core.days_since(h_times), h_values)
     return {"plant_id": plant.id, "plant_code": plant.code, "metric": metric, "leaves": out_leaves,
             "height": heights, "height_weekly_growth_rate_mm": _f(rate)}
 

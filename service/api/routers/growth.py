@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
 from datetime import datetime
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import func, select
@@ -66,21 +68,42 @@ def show_leaf(leaf_id: str, p: Reader) -> dict[str, Any]:
 
 
 @router.get("/plants/{plant_id}/growth", responses={404: {"description": "not found"},
-                                                    200: {"content": {"text/csv": {}}}})
+                                                    200: {"content": {"text/csv": {}}},
+                                                    304: {"description": "not modified (If-None-Match)"}})
 def plant_growth(
-    plant_id: str, p: Reader, metric: Metric = "length_mm",
+    request: Request, plant_id: str, p: Reader, metric: Metric = "length_mm",
     from_: datetime | None = Query(None, alias="from"), to: datetime | None = None,
     format: Literal["json", "csv"] = "json",
 ) -> Any:
-    """Growth curves: every leaf's observations and logistic model, and the plant's height."""
+    """Growth curves: every leaf's observations and logistic model, and the plant's height.
+
+    The body is serialised here (plain dicts, one ``json.dumps``), not validated and re-encoded by the
+    framework; it carries an ``ETag`` (hash of the body) and a conditional GET with a matching
+    ``If-None-Match`` answers 304 without a body."""
     plant = get_plant(p, plant_id)
     start = _utc(from_)
     end = _utc(to)
     report = reports.plant_growth(p.session, plant, metric, start, end)
     if format == "csv":
-        return Response(reports.growth_csv(report), media_type="text/csv",
-                        headers={"Content-Disposition": f'attachment; filename="{plant.code}-growth.csv"'})
-    return report
+        body = reports.growth_csv(report).encode()
+        media = "text/csv"
+        headers = {"Content-Disposition": f'attachment; filename="{plant.code}-growth.csv"'}
+    else:
+        body = json.dumps(report, ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode()
+        media, headers = "application/json", {}
+    etag = '"' + hashlib.sha1(body).hexdigest() + '"'
+    headers |= {"ETag": etag, "Cache-Control": "private, no-cache"}
+    tags = _etags(request.headers.get("if-none-match"))
+    if etag in tags or "*" in tags:
+        return Response(status_code=304, headers=headers)
+    return Response(body, media_type=media, headers=headers)
+
+
+def _etags(header: str | None) -> set[str]:
+    """The entity tags of an If-None-Match header (weak ones compare equal to strong ones; ``*`` too)."""
+    if not header:
+        return set()
+    return {t.strip().removeprefix("W/") for t in header.split(",")}
 
 
 def _utc(dt: datetime | None) -> datetime | None:
@@ -118,7 +141,7 @@ def _refresh_track(p: Admin, leaf: Leaf) -> None:
     last = obs[-1]
     leaf.first_seen_at, leaf.last_seen_at = obs[0].captured_at, last.captured_at
     leaf.centroid_mm = [c if c is not None else 0.0 for c in last.centroid_mm]
-    leaf.normal = list(last.normal) if last.normal else None
+    leaf.normal = cast("list[float]", list(last.normal)) if last.normal else None
     leaf.length_mm, leaf.width_mm = last.length_mm, last.width_mm
     from service.usecases.process_scan import plant_scan_index
 
