@@ -12,9 +12,12 @@ from fastapi import FastAPI
 from service.adapters.storage import LocalStorage
 from service.api.deps import AppState
 from service.api.errors import document_errors, install_error_handlers
+from service.api.observability import install_observability
 from service.api.ratelimit import make_rate_limiter
+from service.api.routers import alerts, growth, health, plants, scans, webhooks
 from service.config import Settings, get_settings
 from service.usecases.dispatch import get_dispatcher, shutdown_dispatcher
+from service.web import mount_dashboard
 
 log = logging.getLogger("leafgrow.api")
 API_PREFIX = "/api/v1"
@@ -52,32 +55,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     install_error_handlers(app)
     document_errors(app)
-    try:
-        from service.api.observability import install_observability
-    except ImportError:
-        pass
-    else:
-        install_observability(app)
-
-    from service.api.routers import health, plants, scans
-
+    install_observability(app)
     app.include_router(health.router)
-    for r in (plants.router, scans.router):
+    for r in (plants.router, scans.router, growth.router, alerts.router, webhooks.router):
         app.include_router(r, prefix=API_PREFIX)
-    for optional in ("growth", "alerts", "webhooks"):
-        try:
-            module = __import__(f"service.api.routers.{optional}", fromlist=["router"])
-        except ModuleNotFoundError as exc:
-            if exc.name != f"service.api.routers.{optional}":
-                raise
-            continue
-        app.include_router(module.router, prefix=API_PREFIX)
-    try:
-        from service.web import mount_dashboard
-    except ImportError:
-        pass
-    else:
-        mount_dashboard(app)
+    mount_dashboard(app)
     return app
 
 
