@@ -26,7 +26,8 @@ LEAVES = [  # (cx_px, cy_px, a_mm, b_mm, z_mm, angle_rad)
 def make_scan(length_scale: float | tuple[float, ...] = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """xyz (H, W, 3) float32 mm, rgb (H, W, 3) uint8, labels (H, W) uint16.
 
-    ``length_scale`` scales every leaf's length (semi-axis a), or each leaf's own with one value per leaf."""
+    ``length_scale`` scales every leaf's length (semi-axis a), or each leaf's own with one value per leaf
+    (0: the leaf is absent)."""
     scales = (length_scale,) * len(LEAVES) if isinstance(length_scale, (int, float)) else tuple(length_scale)
     assert len(scales) == len(LEAVES), "one length scale per leaf"
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
@@ -37,6 +38,8 @@ def make_scan(length_scale: float | tuple[float, ...] = 1.0) -> tuple[np.ndarray
     rgb = np.zeros((H, W, 3), np.uint8)
     rgb[...] = (110, 80, 50)
     for k, (cx, cy, a, b, zk, ang) in enumerate(LEAVES, start=1):
+        if scales[k - 1] == 0:  # this leaf is absent from the scan
+            continue
         a = a * scales[k - 1]
         dx = (xx - cx) * PITCH_MM
         dy = (yy - cy) * PITCH_MM

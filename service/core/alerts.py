@@ -57,6 +57,7 @@ class AlertRules:
     use_model_band: bool = True
     height_drop_fraction: float = 0.10
     disappear_after_scans: int = 2
+    disappear_min_observations: int = 2  # a track seen fewer times is a stray detection, not a leaf to miss
     overdue_days: float = 8.0
     band_min_points: int = 5  # earlier valid observations needed before the model band is used
     band_min_drop_sigmas: float = 1.0  # a below-band value must also drop by this many sigmas
@@ -69,6 +70,8 @@ class AlertRules:
             raise ValueError("drop fractions must be in [0, 1)")
         if self.sigma_factor < 0 or self.band_min_drop_sigmas < 0 or self.min_sigma_mm < 0:
             raise ValueError("sigma factors must be >= 0")
+        if self.disappear_min_observations < 1:
+            raise ValueError("disappear_min_observations >= 1 required")
         if self.disappear_after_scans < 1 or self.band_min_points < 4 or self.lookback_scans < 1:
             raise ValueError("disappear_after_scans >= 1, lookback_scans >= 1, band_min_points >= 4 required")
         if self.lookback_mode not in ("mean", "max"):
@@ -314,13 +317,18 @@ def evaluate_disappearance(
     *,
     scan_id: str | None = None,
     track_id: str | None = None,
+    times_seen: int | None = None,
 ) -> list[AlertCandidate]:
     """``leaf_disappeared`` when the track was unseen in the last ``disappear_after_scans`` scans
-    (``current - last_seen >= disappear_after_scans``). Indices are positions in the plant's scan
-    sequence; ``scan_id`` (the current scan) and ``track_id`` only go into the evidence."""
+    (``current - last_seen >= disappear_after_scans``) after being seen at least
+    ``disappear_min_observations`` times (``times_seen``; unknown = enough): a track seen once is far more
+    likely a stray detection than a leaf that fell. Indices are positions in the plant's scan sequence;
+    ``scan_id`` (the current scan) and ``track_id`` only go into the evidence."""
     r = rules or AlertRules()
     missed = int(current_scan_index) - int(track_last_seen_scan_index)
     if missed < r.disappear_after_scans:
+        return []
+    if times_seen is not None and times_seen < r.disappear_min_observations:
         return []
     who = f"Leaf {track_id}" if track_id else "A leaf"
     msg = f"{who} has not been seen for {missed} scans"
@@ -330,6 +338,7 @@ def evaluate_disappearance(
         "current_scan_index": int(current_scan_index),
         "missed_scans": missed,
         "threshold_scans": r.disappear_after_scans,
+        "times_seen": times_seen,
     }
     return [AlertCandidate("leaf_disappeared", msg, ev, scan_id)]
 

@@ -10,7 +10,7 @@ import logging
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from service.config import Settings
@@ -291,10 +291,14 @@ def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
     current = plant_scan_index(s, plant.id, scan.captured_at)
     latest = current >= plant_scan_index(s, plant.id, utcnow()) - 1
     if latest:
+        seen = dict(s.execute(select(LeafObservation.leaf_id, func.count()).where(
+            LeafObservation.plant_id == plant.id, LeafObservation.leaf_id.is_not(None))
+            .group_by(LeafObservation.leaf_id)).tuples().all())
         for leaf in s.scalars(select(Leaf).where(Leaf.plant_id == plant.id, Leaf.status != "merged")):
             if leaf.id in touched:
                 continue
-            for cand in alert_rules.evaluate_disappearance(leaf.last_seen_scan_index, current, rules):
+            for cand in alert_rules.evaluate_disappearance(leaf.last_seen_scan_index, current, rules,
+                                                           track_id=f"L{leaf.number}", times_seen=seen.get(leaf.id, 0)):
                 a = open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=leaf.id, scan_id=scan.id, cand=cand)
                 if a:
                     created.append(a)

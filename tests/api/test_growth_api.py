@@ -214,3 +214,24 @@ def test_caliper_measurements_give_the_accuracy_report(client, season):
     assert client.get("/api/v1/accuracy", headers=h).json()["length_mm"]["n"] == 2
     r = client.post(f"/api/v1/leaves/{season['leaf_ids'][0]}/manual", json={"note": "no value"}, headers=h)
     assert r.status_code == 422 and "length_mm" in r.text
+
+
+def test_a_leaf_gone_for_two_scans_raises_one_disappeared_alert(client, farm_key, tmp_path: Path):
+    h = auth(farm_key)
+    plant_id = client.post("/api/v1/plants", json={"code": "G2"}, headers=h).json()["id"]
+    # leaf 2 is seen twice, then gone; a third leaf-free week later, still one alert
+    for week, scales in enumerate([(1.0, 1.0), (1.1, 1.05), (1.2, 0), (1.3, 0), (1.4, 0)]):
+        files, data = multipart(
+            write_files(tmp_path / f"w{week}", scales), captured_at=f"2026-06-0{week + 1}T08:00:00Z"
+        )
+        r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
+        assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
+        alerts = client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
+        gone = [a for a in alerts if a["kind"] == "leaf_disappeared"]
+        assert len(gone) == (1 if week >= 3 else 0), (week, gone)
+    (a,) = gone
+    leaves = {
+        lf["leaf_id"]: lf for lf in client.get(f"/api/v1/plants/{plant_id}/leaves", headers=h).json()["items"]
+    }
+    assert leaves[a["leaf_id"]]["observation_count"] == 2 and leaves[a["leaf_id"]]["name"] in a["message"]
+    assert a["evidence"]["missed_scans"] == 2 and a["evidence"]["times_seen"] == 2

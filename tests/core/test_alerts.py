@@ -112,6 +112,13 @@ def test_disappearance_and_overdue() -> None:
     (a,) = evaluate_disappearance(5, 7, scan_id="s7", track_id="L3")
     assert a.kind == "leaf_disappeared" and a.scan_id == "s7" and a.evidence["missed_scans"] == 2
     assert evaluate_disappearance(5, 7, AlertRules(disappear_after_scans=3)) == []
+    # a track seen only once (a stray detection) is not missed; twice or more it is
+    assert evaluate_disappearance(5, 7, times_seen=1) == []
+    (b,) = evaluate_disappearance(5, 7, times_seen=2, track_id="L4")
+    assert b.evidence["times_seen"] == 2 and "L4" in b.message
+    assert len(evaluate_disappearance(5, 7, AlertRules(disappear_min_observations=1), times_seen=1)) == 1
+    with pytest.raises(ValueError):
+        AlertRules(disappear_min_observations=0)
     last = T0
     assert evaluate_overdue(last, T0 + timedelta(days=8)) == []
     (o,) = evaluate_overdue(last, T0 + timedelta(days=8, hours=1))
