@@ -14,20 +14,36 @@ Scores: *link accuracy* = share of observations (after the first scan) that join
 observation was the same true leaf, or start a new track when the true leaf is new; *purity* = share of
 observations whose track's majority true leaf is their own; plus the counts of ID switches and of
 spurious new tracks. Also compares with a naive peer (no pose correction) measured in the same run.
+For simulated seasons the wrong links are broken down by cause (first that applies): ``wilt`` (the
+leaf's compound leaf is wilting), ``gap`` (the leaf was missed in the previous scan), ``young`` (last
+seen < 30 mm long), ``new`` (a leaf seen for the first time), ``shrink`` (shrink event), ``sibling``
+(confused with a leaflet of the same compound leaf), ``other``.
+
+The simulated detections carry the leaf's long axis by default (the measurement measures it,
+``LeafMeasurement.axis``); ``--no-axis`` also reports the tracker without it.
+
+Parameter search (``--search N``): a seeded hill climb over the :class:`TrackingParams` settings on the
+simulated seasons of ``--train-seed`` (sim truth + noise, robot frame), then the found settings and the
+defaults are scored on ``--seed`` (held out; never tuned on). ``--params JSON`` overrides the defaults.
 
     .venv/bin/python bench/tracking.py --source all --plants 8 --weeks 10
+    .venv/bin/python bench/tracking.py --source sim --plants 4 --weeks 8 --search 150 --train-seed 1
 """
 
 from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import math
 import os
+import pickle
+import random
 import sys
 import time
+from collections import Counter
 from collections.abc import Hashable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +59,33 @@ from service.core.tracking import (  # noqa: E402
     updated_tracks,
 )
 
-ScanObs = tuple[list[LeafDetection], list[Hashable]]  # detections and their true leaf ids
+
+@dataclass(frozen=True)
+class TruthInfo:
+    """What the simulator knows about a true leaf in one scan (for the failure breakdown)."""
+
+    compound_id: str
+    length_mm: float
+    wilting: bool
+    shrinking: bool
+
+
+# detections, their true leaf ids, and (simulator only) the scan's true leaves by id
+ScanObs = tuple[list[LeafDetection], list[Hashable], dict[Hashable, TruthInfo]]
+CAUSES = ("wilt", "gap", "young", "new", "shrink", "sibling", "other")
+
+
+def _truth_info(leaves: Sequence[Any]) -> dict[Hashable, TruthInfo]:
+    out: dict[Hashable, TruthInfo] = {}
+    for lf in leaves:
+        ev = [e for e in _get(lf, "events", []) or [] if e.get("active")]
+        out[_get(lf, "leaf_id")] = TruthInfo(
+            compound_id=str(_get(lf, "compound_id", "")),
+            length_mm=float(_get(lf, "length_mm", math.nan)),
+            wilting=any(e.get("type") == "wilt" for e in ev),
+            shrinking=any(e.get("type") == "shrink" for e in ev),
+        )
+    return out
 
 
 @dataclass
@@ -59,10 +101,16 @@ class Score:
     wrong: int = 0
     mature_links: int = 0  # links of leaves last seen >= 30 mm long
     mature_ok: int = 0
+    causes: Counter[str] = field(default_factory=Counter)  # wrong links by cause (simulator only)
 
     def add(self, o: Score) -> None:
         for k in self.__dataclass_fields__:
             setattr(self, k, getattr(self, k) + getattr(o, k))
+
+    def causes_text(self) -> str:
+        if not self.causes:
+            return ""
+        return "wrong by cause: " + " ".join(f"{c} {self.causes[c]}" for c in CAUSES if self.causes[c])
 
     @property
     def link_accuracy(self) -> float:
@@ -85,8 +133,10 @@ def score_season(scans: Iterable[ScanObs], params: TrackingParams | None = None)
     seen: set[Hashable] = set()
     last_len: dict[Hashable, float] = {}
     track_truth: dict[str, list[Hashable]] = {}
+    last_scan: dict[Hashable, int] = {}
+    prev_info: dict[Hashable, TruthInfo] = {}
     sc = Score()
-    for s_i, (dets, truth) in enumerate(scans):
+    for s_i, (dets, truth, info) in enumerate(scans):
         res = track_scan(tracks, dets, scan_index=s_i, params=params)
         n_old = len(tracks)
         tracks = updated_tracks(tracks, dets, res, new_id=lambda: f"t{next(counter)}")
@@ -114,13 +164,46 @@ def score_season(scans: Iterable[ScanObs], params: TrackingParams | None = None)
                 if not ok:
                     sc.wrong += 1
                     sc.low_conf_wrong += a.confidence < 0.5
+                    if info:
+                        other = last_truth.get(a.track_id) if a.track_id is not None else None
+                        sc.causes[_cause(leaf, other, s_i, info, prev_info, seen, last_scan)] += 1
             last_truth[tid] = leaf
             last_len[leaf] = dets[pos[a.detection_index]].length_mm
             track_truth.setdefault(tid, []).append(leaf)
             seen.add(leaf)
+            last_scan[leaf] = s_i
+        prev_info = info
     sc.pure = sum(max(v.count(x) for x in set(v)) for v in track_truth.values())
     sc.n_obs = sum(len(v) for v in track_truth.values())
     return sc
+
+
+def _cause(
+    leaf: Hashable,
+    other: Hashable | None,
+    s_i: int,
+    info: dict[Hashable, TruthInfo],
+    prev_info: dict[Hashable, TruthInfo],
+    seen: set[Hashable],
+    last_scan: dict[Hashable, int],
+) -> str:
+    """Why a wrong link happened (the first cause that applies; see the module docstring)."""
+    me, before = info[leaf], prev_info.get(leaf)
+    if me.wilting or (before is not None and before.wilting):
+        return "wilt"
+    if leaf in seen and last_scan[leaf] < s_i - 1:
+        return "gap"
+    if before is not None and before.length_mm < 30.0:
+        return "young"
+    if leaf not in seen:
+        return "new"
+    if me.shrinking:
+        return "shrink"
+    if other is not None:
+        o = info.get(other) or prev_info.get(other)
+        if o is not None and o.compound_id == me.compound_id:
+            return "sibling"
+    return "other"
 
 
 NAIVE = TrackingParams(estimate_transform=False)
@@ -169,7 +252,7 @@ def _noisy_detections(
             LeafDetection(len(dets), tuple(c.tolist()), tuple(n.tolist()), L, W, True, tuple(flags), axis)  # type: ignore[arg-type]
         )
         truth.append(_get(lf, "leaf_id"))
-    return dets, truth
+    return dets, truth, _truth_info(leaves)
 
 
 def _sim_config(full_res: bool) -> Any:
@@ -192,6 +275,35 @@ def _sim_scans_by_plant(
     return out
 
 
+def _cached(cache: Path | None, key: str, make: Any) -> Any:
+    """``make()``, or its pickled result under ``cache`` (opt-in, for iterating; delete to refresh)."""
+    if cache is None:
+        return make()
+    f = cache / f"{key}.pkl"
+    if f.exists():
+        with f.open("rb") as fh:
+            return pickle.load(fh)  # noqa: S301 - our own cache files
+    out = make()
+    cache.mkdir(parents=True, exist_ok=True)
+    with f.open("wb") as fh:
+        pickle.dump(out, fh)
+    return out
+
+
+def _sim_truth(
+    n_plants: int, n_weeks: int, seed: int, full_res: bool, cache: Path | None
+) -> dict[Any, list[tuple[np.ndarray, list[dict[str, Any]]]]]:
+    """Per plant, per week: (robot pose error (4, 4), the truth leaves) of a simulated season."""
+
+    def make() -> dict[Any, list[tuple[np.ndarray, list[dict[str, Any]]]]]:
+        return {
+            pid: [(pose_error(s, full_res), list(s.truth["leaves"])) for s in scans]
+            for pid, scans in _sim_scans_by_plant(n_plants, n_weeks, seed, full_res).items()
+        }
+
+    return _cached(cache, f"simtruth_s{seed}_p{n_plants}_w{n_weeks}_{'full' if full_res else 'half'}", make)
+
+
 def pose_error(scan: Any, full_res: bool = False) -> np.ndarray:
     """(4, 4) world -> "reported world" motion of a robot that trusts its NOMINAL pose while the camera
     really is at the jittered one: p_reported = P_nominal @ inv(P_actual) @ p_world. (The simulator's
@@ -201,9 +313,9 @@ def pose_error(scan: Any, full_res: bool = False) -> np.ndarray:
     return nominal_pose(_sim_config(full_res)) @ np.linalg.inv(np.asarray(scan.camera.pose, dtype=float))
 
 
-def _moved_leaves(scan: Any, E: np.ndarray) -> list[dict[str, Any]]:
+def _moved_leaves(leaves: Sequence[dict[str, Any]], E: np.ndarray) -> list[dict[str, Any]]:
     out = []
-    for lf in scan.truth["leaves"]:
+    for lf in leaves:
         d = dict(lf)
         d["centroid_mm"] = (E[:3, :3] @ np.asarray(lf["centroid_mm"], dtype=float) + E[:3, 3]).tolist()
         d["normal"] = (E[:3, :3] @ np.asarray(lf["normal"], dtype=float)).tolist()
@@ -214,48 +326,67 @@ def _moved_leaves(scan: Any, E: np.ndarray) -> list[dict[str, Any]]:
     return out
 
 
+def _sim_seasons(
+    truth: dict[Any, list[tuple[np.ndarray, list[dict[str, Any]]]]],
+    seed: int,
+    args: argparse.Namespace,
+    *,
+    robot_frame: bool,
+    use_axis: bool,
+) -> list[list[ScanObs]]:
+    """Noisy detections of every scan (seeded by ``seed``), in the robot's frame or the exact one."""
+    rng = np.random.default_rng(seed)
+    seasons: list[list[ScanObs]] = []
+    for scans in truth.values():
+        season = []
+        for E, leaves in scans:
+            season.append(
+                _noisy_detections(
+                    _moved_leaves(leaves, E if robot_frame else np.eye(4)),
+                    rng,
+                    pos_sigma=args.pos_sigma,
+                    angle_sigma_deg=args.angle_sigma,
+                    size_sigma=args.size_sigma,
+                    miss_rate=args.miss_rate,
+                    min_visible=args.min_visible,
+                    use_axis=use_axis,
+                )  # fmt: skip
+            )
+        seasons.append(season)
+    return seasons
+
+
 def run_sim(n_plants: int, n_weeks: int, seed: int, args: argparse.Namespace) -> None:
     t0 = time.perf_counter()
     try:
-        by_plant = _sim_scans_by_plant(n_plants, n_weeks, seed, args.full_res)
+        truth = _sim_truth(n_plants, n_weeks, seed, args.full_res, args.cache)
     except ImportError as e:
         print(f"[sim] simulator not available ({e}); skipped")
         return
     t_sim = time.perf_counter() - t0
-    for mode in ("robot trusts nominal pose (jitter uncorrected)", "exact world frame"):
-        rng = np.random.default_rng(seed)
-        seasons: list[list[ScanObs]] = []
-        for scans in by_plant.values():
-            season = []
-            for s in scans:
-                E = pose_error(s, args.full_res) if mode.startswith("robot") else np.eye(4)
-                season.append(
-                    _noisy_detections(
-                        _moved_leaves(s, E),
-                        rng,
-                        pos_sigma=args.pos_sigma,
-                        angle_sigma_deg=args.angle_sigma,
-                        size_sigma=args.size_sigma,
-                        miss_rate=args.miss_rate,
-                        min_visible=args.min_visible,
-                        use_axis=args.axis,
-                    )  # fmt: skip
-                )
-            seasons.append(season)
-        n_scans = sum(len(x) for x in seasons)
-        _report(
-            f"sim truth+noise, {mode}",
-            seasons,
-            extra=f"{len(seasons)} plants {n_scans} scans, sim {t_sim:.0f} s",
-        )
+    extra = f"{len(truth)} plants {sum(len(x) for x in truth.values())} scans, sim {t_sim:.0f} s"
+    runs = [("robot trusts nominal pose (jitter uncorrected)", True, True)]
+    if args.no_axis:
+        runs.append(("robot frame, no leaf axis", True, False))
+    runs.append(("exact world frame", False, True))
+    for name, robot, axis in runs:
+        seasons = _sim_seasons(truth, seed, args, robot_frame=robot, use_axis=axis)
+        _report(f"sim truth+noise, {name}", seasons, args.peers, extra=extra)
 
 
-def _report(name: str, seasons: list[list[ScanObs]], extra: str = "") -> None:
-    for label, params in (("leafgrow", TrackingParams()), ("naive (no pose correction)", NAIVE)):
-        sc = Score()
+def _score_all(seasons: Sequence[Sequence[ScanObs]], params: TrackingParams) -> Score:
+    sc = Score()
+    for season in seasons:
+        sc.add(score_season(season, params))
+    return sc
+
+
+def _report(
+    name: str, seasons: list[list[ScanObs]], peers: Sequence[tuple[str, TrackingParams]], extra: str = ""
+) -> None:
+    for label, params in peers:
         t0 = time.perf_counter()
-        for season in seasons:
-            sc.add(score_season(season, params))
+        sc = _score_all(seasons, params)
         dt = time.perf_counter() - t0
         n_scans = sum(len(s) for s in seasons)
         print(
@@ -263,19 +394,79 @@ def _report(name: str, seasons: list[list[ScanObs]], extra: str = "") -> None:
             f"purity {100 * sc.purity:6.2f} %  leaves >=30 mm {100 * sc.mature_accuracy:6.2f} % "
             f"({sc.mature_ok}/{sc.mature_links})  switches {sc.switches}  spurious new {sc.spurious_new}  "
             f"missed new {sc.missed_new}  wrong with conf<0.5 {sc.low_conf_wrong}/{sc.wrong}  "
-            f"{1000 * dt / max(n_scans, 1):.1f} ms/scan  {extra}"
+            f"{sc.causes_text()}  {1000 * dt / max(n_scans, 1):.1f} ms/scan  {extra}"
         )
 
 
-def run_toy(n_plants: int, n_weeks: int, seed: int, jitter_mm: float, jitter_deg: float) -> None:
+# the settings the parameter search may change, with their ranges
+SEARCH_SPACE: dict[str, tuple[float, float]] = {
+    "sigma_radial_mm": (5, 25), "sigma_tangential_mm": (5, 25), "sigma_vertical_mm": (5, 25),
+    "gate_sigmas": (3, 7), "max_residual_mm": (50, 150), "sigma_angle_deg": (8, 40),
+    "gate_angle_deg": (40, 90), "sigma_axis_deg": (6, 40), "gate_axis_deg": (30, 90),
+    "growth_max_log": (1.0, 2.0), "growth_mid_mm": (12, 35), "growth_width_mm": (3, 12),
+    "sigma_log_size": (0.1, 0.5), "sigma_log_size_young": (0.05, 0.6), "min_size_ratio": (0.3, 0.7),
+    "max_size_ratio": (4, 12), "new_track_cost": (10, 40), "radial_per_mm": (0.5, 2.5),
+    "up_per_mm": (-0.2, 1.2), "growth_sigma_radial": (0.1, 1.2), "growth_sigma_tangential": (0.1, 1.2),
+    "growth_sigma_vertical": (0.1, 1.2), "growth_norm_weight": (0, 2), "up_young_mm": (-10, 30),
+    "local_radius_mm": (10, 80), "local_size_log_sigma": (0.2, 2.0), "local_prior_weight": (0.05, 3),
+    "local_max_cost": (4, 25), "local_sigma_shrink": (0, 0.95),
+}  # fmt: skip
+
+
+def search_params(
+    seasons: Sequence[Sequence[ScanObs]], start: TrackingParams, n_iter: int, *, seed: int = 0
+) -> tuple[TrackingParams, float]:
+    """Seeded hill climb: each step changes 1-3 settings of the best so far by a Gaussian step (a
+    quarter of the range) and keeps the change when the link accuracy on ``seasons`` rises."""
+    rng = random.Random(seed)
+    best, best_acc = start, _score_all(seasons, start).link_accuracy
+    print(f"[search] start {100 * best_acc:.2f} %", flush=True)
+    for it in range(n_iter):
+        kw: dict[str, Any] = {}
+        for k in rng.sample(sorted(SEARCH_SPACE), rng.choice([1, 1, 2, 3])):
+            lo, hi = SEARCH_SPACE[k]
+            kw[k] = min(hi, max(lo, float(getattr(best, k)) + rng.gauss(0, 0.25) * (hi - lo)))
+        cand = replace(best, **kw)
+        acc = _score_all(seasons, cand).link_accuracy
+        if acc > best_acc:
+            best, best_acc = cand, acc
+            print(
+                f"[search] {it}: {100 * acc:.2f} % {json.dumps({k: round(v, 3) for k, v in kw.items()})}",
+                flush=True,
+            )
+    return best, best_acc
+
+
+def run_search(args: argparse.Namespace) -> None:
+    train = _sim_seasons(
+        _sim_truth(args.plants, args.weeks, args.train_seed, args.full_res, args.cache), args.train_seed, args,
+        robot_frame=True, use_axis=True,
+    )  # fmt: skip
+    start = args.peers[0][1]
+    best, acc = search_params(train, start, args.search, seed=args.train_seed)
+    changed = {
+        k: round(float(getattr(best, k)), 4) for k in SEARCH_SPACE if getattr(best, k) != getattr(start, k)
+    }
+    print(f"[search] train seed {args.train_seed}: {100 * acc:.2f} %; changed: {json.dumps(changed)}")
+    test = _sim_seasons(
+        _sim_truth(args.plants, args.weeks, args.seed, args.full_res, args.cache), args.seed, args,
+        robot_frame=True, use_axis=True,
+    )  # fmt: skip
+    _report(f"held-out seed {args.seed}", test, [("start settings", start), ("searched settings", best)])
+
+
+def run_toy(
+    n_plants: int, n_weeks: int, seed: int, jitter_mm: float, jitter_deg: float,
+    peers: Sequence[tuple[str, TrackingParams]],
+) -> None:  # fmt: skip
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "core"))
     from test_tracking import toy_season  # noqa: PLC0415
 
-    seasons = []
+    seasons: list[list[ScanObs]] = []
     for p in range(n_plants):
         seasons.append(
             [
-                (s.detections, list(s.truth))
+                (s.detections, list(s.truth), {})
                 for s in toy_season(
                     seed * 1000 + p,
                     weeks=n_weeks,
@@ -285,31 +476,21 @@ def run_toy(n_plants: int, n_weeks: int, seed: int, jitter_mm: float, jitter_deg
                 )
             ]
         )
-    _report(f"toy +-{jitter_mm:g}mm +-{jitter_deg:g}deg", seasons)
+    _report(f"toy +-{jitter_mm:g}mm +-{jitter_deg:g}deg", seasons, peers)
 
 
 # ----------------------------------------------------------------------------------------------------
 # measured leaves (real measurement pipeline on simulated scans)
 
 
-def run_measured(n_plants: int, n_weeks: int, seed: int, full_res: bool = False) -> None:
-    try:
-        from service.adapters.fitters import measure  # noqa: PLC0415
-    except ImportError as e:
-        print(f"[measured] service.adapters.fitters.measure not available ({e}); skipped")
-        return
-    try:
-        by_plant = _sim_scans_by_plant(n_plants, n_weeks, seed, full_res)
-    except ImportError as e:
-        print(f"[measured] simulator not available ({e}); skipped")
-        return
+def _measured_seasons(n_plants: int, n_weeks: int, seed: int, full_res: bool) -> list[list[ScanObs]]:
+    from service.adapters.fitters import measure  # noqa: PLC0415
+    from service.core.types import ScanCloud  # noqa: PLC0415
+
     seasons: list[list[ScanObs]] = []
-    t0 = time.perf_counter()
-    for scans in by_plant.values():
+    for scans in _sim_scans_by_plant(n_plants, n_weeks, seed, full_res).values():
         season: list[ScanObs] = []
         for s in scans:
-            from service.core.types import ScanCloud  # noqa: PLC0415
-
             E = pose_error(s, full_res)
             xyz = np.asarray(s.cloud.xyz, dtype=np.float64) @ E[:3, :3].T + E[:3, 3]
             cloud = ScanCloud(xyz=xyz.astype(np.float32), rgb=s.cloud.rgb, camera=s.cloud.camera)
@@ -322,9 +503,28 @@ def run_measured(n_plants: int, n_weeks: int, seed: int, full_res: bool = False)
                     continue
                 dets.append(LeafDetection.from_measurement(i, leaf))
                 truth.append(by_label[int(leaf.label)])
-            season.append((dets, truth))
+            season.append((dets, truth, _truth_info(s.truth["leaves"])))
         seasons.append(season)
-    _report("measured (fitters.measure)", seasons, extra=f"measure {time.perf_counter() - t0:.0f} s")
+    return seasons
+
+
+def run_measured(
+    n_plants: int, n_weeks: int, seed: int, args: argparse.Namespace, full_res: bool = False
+) -> None:
+    try:
+        import service.adapters.fitters  # noqa: F401, PLC0415
+        import service.synthetic  # noqa: F401, PLC0415
+    except ImportError as e:
+        print(f"[measured] measurement or simulator not available ({e}); skipped")
+        return
+    from service.core.types import PIPELINE_VERSION  # noqa: PLC0415
+
+    t0 = time.perf_counter()
+    key = f"measured_s{seed}_p{n_plants}_w{n_weeks}_{'full' if full_res else 'half'}_{PIPELINE_VERSION}"
+    seasons = _cached(args.cache, key, lambda: _measured_seasons(n_plants, n_weeks, seed, full_res))
+    _report(
+        "measured (fitters.measure)", seasons, args.peers, extra=f"measure {time.perf_counter() - t0:.0f} s"
+    )
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -354,7 +554,7 @@ def _organs(path: Path, classes: set[int] | None) -> tuple[list[LeafDetection], 
     return dets, truth
 
 
-def run_real(root: Path) -> None:
+def run_real(root: Path, peers: Sequence[tuple[str, TrackingParams]]) -> None:
     d = root / "tomatopgt"
     f1, f2 = d / "BFS_05082025_annotated_ext.txt", d / "BFS_05152025_annotated_ext.txt"
     if not (f1.exists() and f2.exists()):
@@ -366,7 +566,7 @@ def run_real(root: Path) -> None:
     # the greenhouse plants the default mm gates are made for.
     for name, classes in (("compound leaves (class 3)", {3}),):
         s1, s2 = _organs(f1, classes), _organs(f2, classes)
-        for pname, params in (("default params", TrackingParams()),):
+        for pname, params in (("default params", peers[0][1]),):
             res0 = track_scan([], s1[0], scan_index=0, params=params)
             tracks = updated_tracks([], s1[0], res0, new_id=iter(f"t{k}" for k in range(1000)).__next__)
             tid_truth = {tr.track_id: s1[1][k] for k, tr in enumerate(tracks)}
@@ -399,8 +599,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--size-sigma", type=float, default=0.04, help="relative length/width noise")
     ap.add_argument("--miss-rate", type=float, default=0.03, help="random missed detections")
     ap.add_argument(
-        "--axis", action="store_true", help="give detections the leaf's long axis (not measured yet)"
+        "--no-axis", action="store_true", help="also score simulated detections without the leaf's long axis"
     )
+    ap.add_argument("--params", default="", help="JSON object of TrackingParams overrides for leafgrow")
+    ap.add_argument("--search", type=int, default=0, help="parameter search steps on --train-seed")
+    ap.add_argument("--train-seed", type=int, default=1, help="season seed of the parameter search")
+    ap.add_argument("--cache", type=Path, default=None, help="cache simulated/measured seasons here")
     ap.add_argument("--full-res", action="store_true", help="render at 1920x1200 (default 960x600)")
     ap.add_argument("--min-visible", type=float, default=0.3, help="leaves less visible are not detected")
     args = ap.parse_args(argv)
@@ -409,15 +613,25 @@ def main(argv: Sequence[str] | None = None) -> int:
             "LEAFGROW_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
         )
     )
+    params = TrackingParams.from_dict(json.loads(args.params)) if args.params else TrackingParams()
+    args.peers = [
+        ("leafgrow", params),
+        ("naive (no pose correction)", replace(params, estimate_transform=False)),
+    ]
+    if args.search:
+        if args.train_seed == args.seed:
+            ap.error("--train-seed must differ from --seed (the held-out season)")
+        run_search(args)
+        return 0
     if args.source in ("all", "toy"):
-        run_toy(args.plants, args.weeks, args.seed, 10.0, 2.0)
-        run_toy(args.plants, args.weeks, args.seed, 15.0, 3.0)
+        run_toy(args.plants, args.weeks, args.seed, 10.0, 2.0, args.peers)
+        run_toy(args.plants, args.weeks, args.seed, 15.0, 3.0, args.peers)
     if args.source in ("all", "sim"):
         run_sim(args.plants, args.weeks, args.seed, args)
     if args.source in ("all", "measured"):
-        run_measured(args.plants, args.weeks, args.seed, args.full_res)
+        run_measured(args.plants, args.weeks, args.seed, args, args.full_res)
     if args.source in ("all", "real"):
-        run_real(root)
+        run_real(root, args.peers)
     return 0
 
 

@@ -181,36 +181,36 @@ class TrackingParams:
     # assignment: position residual (after pose correction and growth motion) in the plant's
     # cylindrical directions around its vertical axis: radial (outward), tangential, vertical
     sigma_radial_mm: float = 10.0
-    sigma_tangential_mm: float = 10.0
-    sigma_vertical_mm: float = 12.0  # stem elongation lifts whole upper parts between scans
+    sigma_tangential_mm: float = 11.1
+    sigma_vertical_mm: float = 9.2  # stem elongation lifts whole upper parts between scans
     gate_sigmas: float = 4.0  # Mahalanobis gate for active tracks
     reactivate_gate_sigmas: float = 5.0  # ... and for inactive ones
-    max_residual_mm: float = 80.0  # absolute cap on the position residual (per sqrt(scan gap))
+    max_residual_mm: float = 116.0  # absolute cap on the position residual (per sqrt(scan gap))
     sigma_angle_deg: float = 18.0  # normal angle residual scale
-    gate_angle_deg: float = 75.0  # max normal angle (sign-insensitive); only between finite normals
+    gate_angle_deg: float = 90.0  # max normal angle (sign-insensitive); only between finite normals
     sigma_axis_deg: float = 15.0  # leaf long-axis angle residual scale (when both sides know it)
-    gate_axis_deg: float = 60.0
+    gate_axis_deg: float = 50.4
     # size prior: expected log(length_new / length_old) per scan falls with the leaf's length L,
     # growth_max_log / (1 + exp((L - growth_mid_mm) / growth_width_mm)): young leaves grow fast, mature
     # ones not at all (defaults fitted to the simulator's tomato leaflets, weekly scans)
-    growth_max_log: float = 1.45
+    growth_max_log: float = 1.37
     growth_mid_mm: float = 21.0
-    growth_width_mm: float = 6.0
+    growth_width_mm: float = 8.95
     sigma_log_size: float = 0.25  # log-size residual scale of a mature leaf (noise, species spread)
     sigma_log_size_young: float = 0.25  # ... added for a young, fast-growing one
     min_size_ratio: float = 0.45  # gate: size_new >= ratio * size_old (skipped for unreliable sizes)
-    max_size_ratio: float = 4.0  # gate: size_new <= ratio * size_old
-    new_track_cost: float = 20.0  # cost of explaining a detection by a new track (~4.5 sigma)
+    max_size_ratio: float = 8.0  # gate: size_new <= ratio * size_old
+    new_track_cost: float = 28.7  # cost of explaining a detection by a new track (~4.5 sigma)
     reactivation_penalty: float = 2.0  # extra cost for matching an inactive track
     inactive_after_scans: int = 2  # unseen for this many scans -> "inactive"
     max_gap_scans: int = 4  # position/size uncertainty grows with sqrt(scans since seen), up to this
     # growth motion model: a leaf whose length grew by dL mm is expected dL * radial_per_mm further out
     # from the plant axis and dL * up_per_mm higher, with growth_sigma_* extra sigma per mm of growth
     growth_motion: bool = True
-    radial_per_mm: float = 1.5
+    radial_per_mm: float = 1.22
     up_per_mm: float = 0.35
-    growth_sigma_radial: float = 0.5  # extra sigma per mm of growth
-    growth_sigma_tangential: float = 0.4
+    growth_sigma_radial: float = 1.08  # extra sigma per mm of growth
+    growth_sigma_tangential: float = 0.45
     growth_sigma_vertical: float = 0.45
     growth_norm_weight: float = 1.0  # weight of the Gaussian normalisation term of wide (growth) sigmas
     # group motion: a second pass moves groups of unmatched tracks (leaflets of one compound leaf that
@@ -222,6 +222,17 @@ class TrackingParams:
     max_group_shift_mm: float = 120.0
     max_groups: int = 3
     group_weak_cost: float = 9.0  # first-pass matches costlier than this may join a group
+    up_young_mm: float = 0.0  # extra rise of a young leaf (x its youngness 0..1 from the size prior)
+    # local motion consensus: after a first assignment, each track's prediction is shifted by the
+    # (leave-one-out) weighted mean residual of its matched neighbours (near in space and in size:
+    # leaflets of one compound leaf move together), and the assignment is solved again
+    local_motion: bool = True
+    local_iterations: int = 2
+    local_radius_mm: float = 40.0  # Gaussian scale of the neighbour weight over track distance
+    local_size_log_sigma: float = 0.67  # ... and over the log length ratio of the two tracks
+    local_prior_weight: float = 0.5  # pseudo-weight of "no extra motion" (shrinks weak consensus)
+    local_max_cost: float = 12.4  # only matches at most this costly are evidence
+    local_sigma_shrink: float = 0.47  # growth sigmas x (1 - this x support) when neighbours back the shift
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)  # world "up" of the scan frame
     plant_axis_xy: tuple[float, float] | None = None  # stem position (frame x, y); None: estimated
     # rigid pose correction
@@ -501,18 +512,43 @@ def cost_matrix(
     transform: np.ndarray | None = None,
     params: TrackingParams | None = None,
     offsets: np.ndarray | None = None,
+    shift: np.ndarray | None = None,
+    support: np.ndarray | None = None,
 ) -> np.ndarray:
     """(M detections, N tracks) chi-square-like matching costs after moving the tracks by ``transform``;
     ``inf`` where a gate fails.
 
     offsets : (N, 3) mm, a predicted displacement per track (NaN rows: none), from the local group
     motion of :func:`track_scan`'s second pass; where given it replaces the growth-motion displacement
-    (growth then only widens the position sigmas) and the track is not charged the inactive penalty."""
+    (growth then only widens the position sigmas) and the track is not charged the inactive penalty.
+    shift : (N, 3) mm, an extra displacement per track added to the prediction (the local motion
+    consensus of the neighbouring tracks, see :func:`local_motion`); support : (N,) in [0, 1], how much
+    of that shift is backed by neighbours: the growth part of the position sigmas shrinks by
+    ``1 - local_sigma_shrink * support``."""
+    return _cost_terms(
+        tracks, detections, scan_index=scan_index, transform=transform, params=params,
+        offsets=offsets, shift=shift, support=support,
+    )[0]  # fmt: skip
+
+
+def _cost_terms(
+    tracks: Sequence[TrackState],
+    detections: Sequence[LeafDetection],
+    *,
+    scan_index: int,
+    transform: np.ndarray | None = None,
+    params: TrackingParams | None = None,
+    offsets: np.ndarray | None = None,
+    shift: np.ndarray | None = None,
+    support: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`cost_matrix` plus the position residuals (M, N, 3) mm of every pair against its
+    prediction *without* ``shift``, and the tracks' positions (N, 3) in the current frame."""
     p = params or TrackingParams()
     T = np.eye(4) if transform is None else np.asarray(transform, dtype=float)
     m, n = len(detections), len(tracks)
     if m == 0 or n == 0:
-        return np.full((m, n), np.inf)
+        return np.full((m, n), np.inf), np.full((m, n, 3), np.nan), np.zeros((n, 3))
     tc = _apply(T, np.array([t.centroid_mm for t in tracks], dtype=float))
     tn = _unit_rows(np.array([t.normal for t in tracks], dtype=float) @ T[:3, :3].T)
     dc = np.array([d.centroid_mm for d in detections], dtype=float)
@@ -542,18 +578,29 @@ def cost_matrix(
         has_off = np.isfinite(off).all(axis=1)
         pred = pred + np.where(has_off[:, None], off, 0.0)[None, :, :]
     if p.growth_motion:
-        # growing leaflets move outward from the stem (and up) roughly in proportion to their growth
+        # growing leaflets move outward from the stem (and up) roughly in proportion to their growth;
+        # young ones near the apex also rise with the elongating stem (up_young_mm x youngness)
+        young = expected_log_growth(tl[0], np.ones(n), params=p)[0] / max(p.growth_max_log, 1e-9)
         gm = grow[:, :, None] * (p.radial_per_mm * u[None, :, :] + p.up_per_mm * up[None, None, :])
+        gm = gm + (p.up_young_mm * young)[None, :, None] * up[None, None, :]
         pred = pred + np.where(has_off[None, :, None], 0.0, gm)
     if not p.growth_motion:
         grow = np.zeros_like(grow)
-    res = dc[:, None, :] - pred  # (m, n, 3)
+    res0 = dc[:, None, :] - pred  # (m, n, 3)
+    res = res0
+    gs = grow
+    if shift is not None:
+        sh = np.nan_to_num(np.asarray(shift, dtype=float).reshape(n, 3))
+        res = res0 - sh[None, :, :]
+    if support is not None:
+        sup = np.clip(np.nan_to_num(np.asarray(support, dtype=float).reshape(n)), 0.0, 1.0)
+        gs = grow * (1.0 - p.local_sigma_shrink * sup)[None, :]
     r_rad = np.einsum("mnk,nk->mn", res, u)
     r_tan = np.einsum("mnk,nk->mn", res, tang)
     r_up = res @ up
-    s_rad = np.sqrt(p.sigma_radial_mm**2 + (p.growth_sigma_radial * grow) ** 2) * sq
-    s_tan = np.sqrt(p.sigma_tangential_mm**2 + (p.growth_sigma_tangential * grow) ** 2) * sq
-    s_up = np.sqrt(p.sigma_vertical_mm**2 + (p.growth_sigma_vertical * grow) ** 2) * sq
+    s_rad = np.sqrt(p.sigma_radial_mm**2 + (p.growth_sigma_radial * gs) ** 2) * sq
+    s_tan = np.sqrt(p.sigma_tangential_mm**2 + (p.growth_sigma_tangential * gs) ** 2) * sq
+    s_up = np.sqrt(p.sigma_vertical_mm**2 + (p.growth_sigma_vertical * gs) ** 2) * sq
     maha2 = (r_rad / s_rad) ** 2 + (r_tan / s_tan) ** 2 + (r_up / s_up) ** 2
     # normalisation: explaining a pair by a lot of growth (wide sigmas) is less likely
     lognorm = (
@@ -594,7 +641,7 @@ def cost_matrix(
     lo, hi = math.log(p.min_size_ratio), math.log(p.max_size_ratio) + math.log(2.0) * (gap - 1)
     ok &= ~lr_ok | (((lr >= lo) | ~reliable) & (lr <= hi))
     cost = np.where(ok, cost, np.inf)
-    return cost
+    return cost, res0, tc
 
 
 def _solve(C: np.ndarray, new_track_cost: float) -> tuple[np.ndarray, np.ndarray]:
@@ -680,6 +727,52 @@ def _local_offsets(
     return out if found else None
 
 
+def local_motion(
+    C: np.ndarray,
+    res: np.ndarray,
+    positions: np.ndarray,
+    lengths: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    *,
+    params: TrackingParams | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Leave-one-out motion consensus of neighbouring tracks.
+
+    C : (M, N) costs; res : (M, N, 3) mm residuals of every pair against its prediction;
+    positions : (N, 3) mm track positions (current frame); lengths : (N,) mm (NaN: unknown);
+    rows, cols : an assignment (cols >= N: new track). Matches costing at most ``local_max_cost`` are
+    evidence; track j gets shift_j = sum_k w_jk res_k / (sum_k w_jk + local_prior_weight) over the
+    other matched tracks k, w_jk = exp(-d_jk^2 / (2 local_radius^2)) exp(-dlogL^2 / (2 s^2)) / (1 +
+    cost_k / 6), and support_j = sum_k w_jk / (sum_k w_jk + local_prior_weight).
+    Returns (shift (N, 3) mm, support (N,) in [0, 1)).
+    """
+    p = params or TrackingParams()
+    n = C.shape[1]
+    shift = np.zeros((n, 3))
+    support = np.zeros(n)
+    ev = [(int(i), int(j)) for i, j in zip(rows.tolist(), cols.tolist(), strict=True) if j < n]
+    ev = [(i, j) for i, j in ev if np.isfinite(C[i, j]) and C[i, j] <= p.local_max_cost]
+    if not ev:
+        return shift, support
+    ei = np.array([i for i, _ in ev])
+    ej = np.array([j for _, j in ev])
+    r_k = res[ei, ej]  # (K, 3)
+    w_k = 1.0 / (1.0 + C[ei, ej] / 6.0)
+    d2 = ((positions[:, None, :] - positions[None, ej, :]) ** 2).sum(-1)  # (N, K)
+    logl = np.log(np.where(np.isfinite(lengths) & (lengths > 0), lengths, np.nan))
+    dl = logl[:, None] - logl[None, ej]
+    w = np.exp(-0.5 * d2 / p.local_radius_mm**2) * np.exp(
+        -0.5 * np.nan_to_num(dl / p.local_size_log_sigma) ** 2
+    )
+    w = w * w_k[None, :]
+    w[ej, np.arange(len(ej))] = 0.0  # leave one out: a track's own match is no evidence for itself
+    ws = w.sum(axis=1)
+    shift = (w @ r_k) / (ws + p.local_prior_weight)[:, None]
+    support = ws / (ws + p.local_prior_weight)
+    return shift, support
+
+
 def track_scan(
     tracks: Sequence[TrackState],
     detections: Sequence[LeafDetection],
@@ -710,6 +803,15 @@ def track_scan(
     matched_tracks: set[int] = set()
     if m:
         r, c = _solve(C, p.new_track_cost)
+        if p.local_motion and n >= 2:
+            lengths = np.array([t.length_mm for t in tracks], dtype=float)
+            C0, res, pos = _cost_terms(tracks, locatable, scan_index=scan_index, transform=T, params=p)
+            for _ in range(p.local_iterations):
+                sh, sup = local_motion(C, res, pos, lengths, r, c, params=p)
+                C = cost_matrix(
+                    tracks, locatable, scan_index=scan_index, transform=T, params=p, shift=sh, support=sup
+                )
+                r, c = _solve(C, p.new_track_cost)
         if p.group_motion and n >= 2:
             off = _local_offsets(tracks, locatable, C, r, c, T, p)
             if off is not None:

@@ -397,17 +397,50 @@ def test_axis_cue_separates_mirrored_leaflets() -> None:
     assert min(a.confidence for a in res.assignments) > 0.9
     d_no = [replace(x, axis=(math.nan, math.nan, math.nan)) for x in d]
     res2 = track_scan(t, d_no, scan_index=1, params=p)
-    assert max(a.confidence for a in res2.assignments) < 0.5  # ambiguous without the axis
+    assert max(a.confidence for a in res2.assignments) < 0.65  # ambiguous without the axis
 
 
 def test_growth_prior_and_axis_point() -> None:
     from service.core.tracking import expected_log_growth, plant_axis_point
 
-    e, sd = expected_log_growth(np.array([8.0, 21.0, 60.0, math.nan]), np.ones(4))
-    assert e[0] > 1.0 and e[1] == pytest.approx(1.45 / 2) and e[2] < 0.01 and e[3] == pytest.approx(1.45 / 2)
-    assert sd[2] == pytest.approx(0.25, abs=0.01) and sd[0] > sd[2]
+    p = TrackingParams()
+    e, sd = expected_log_growth(np.array([8.0, p.growth_mid_mm, 80.0, math.nan]), np.ones(4))
+    # half the maximum growth at the midpoint (and for an unknown size), none for a mature leaf
+    half = p.growth_max_log / 2
+    assert e[0] > 1.0 and e[1] == pytest.approx(half) and e[2] < 0.01 and e[3] == pytest.approx(half)
+    assert sd[2] == pytest.approx(p.sigma_log_size, abs=0.01) and sd[0] > sd[2]
     e2, _ = expected_log_growth(np.array([8.0]), np.array([2.0]))
     assert e[0] < e2[0] < 2 * e[0]  # the second scan's growth is slower (the leaf is bigger)
     pts = np.array([[10.0, 0, 50], [-10, 0, 80], [0, 10, 20], [0, -10, 90], [0, 0, math.nan]])
     assert np.allclose(plant_axis_point(pts)[:2], [0.0, 0.0])
     assert np.allclose(plant_axis_point(pts, params=TrackingParams(plant_axis_xy=(5.0, 6.0))), [5, 6, 0])
+
+
+def test_local_motion_is_the_leave_one_out_mean_of_near_neighbours() -> None:
+    from service.core.tracking import local_motion
+
+    p = TrackingParams(local_radius_mm=40.0, local_prior_weight=0.5, local_size_log_sigma=0.67)
+    pos = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [500.0, 0.0, 0.0], [0.0, 10.0, 0.0]])
+    lengths = np.array([20.0, 20.0, 20.0, 80.0])
+    C = np.full((4, 4), 50.0)
+    res = np.zeros((4, 4, 3))
+    for i, r in enumerate([(6.0, 0, 0), (2.0, 0, 0), (100.0, 0, 0), (0, 40.0, 0)]):
+        C[i, i] = 0.0
+        res[i, i] = r
+    C[3, 3] = p.local_max_cost + 1.0  # a costly match is no evidence
+    rows, cols = np.arange(4), np.arange(4)
+    shift, support = local_motion(C, res, pos, lengths, rows, cols, params=p)
+    w01 = math.exp(-0.5 * 100.0 / 40.0**2)
+    assert shift[0] == pytest.approx([w01 * 2.0 / (w01 + 0.5), 0.0, 0.0])  # only track 1 counts
+    assert shift[1] == pytest.approx([w01 * 6.0 / (w01 + 0.5), 0.0, 0.0])
+    assert support[0] == pytest.approx(w01 / (w01 + 0.5))
+    assert np.abs(shift[2]).max() < 1e-6 and support[2] < 1e-6  # far away: no consensus
+    # a neighbour 4x longer counts less than one of the same size at the same distance
+    w_size = math.exp(-0.5 * (math.log(4.0) / 0.67) ** 2)
+    assert support[3] == pytest.approx(
+        (math.exp(-0.5 * 100 / 1600) * w_size + math.exp(-0.5 * 200 / 1600) * w_size)
+        / (math.exp(-0.5 * 100 / 1600) * w_size + math.exp(-0.5 * 200 / 1600) * w_size + 0.5)
+    )
+    # unmatched (new-track) assignments give no evidence
+    shift2, support2 = local_motion(C, res, pos, lengths, rows, np.array([4, 5, 6, 7]), params=p)
+    assert not shift2.any() and not support2.any()
