@@ -27,6 +27,20 @@ def _cli(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
                           text=True, timeout=120)
 
 
+def wait_until_up(proc: subprocess.Popen[str], url: str, timeout_s: float = 60.0) -> None:
+    """Poll ``url`` until it answers 200; fail with the server's output if it exits first."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if httpx.get(url, timeout=1).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+        assert time.monotonic() < deadline, "server did not start"
+        time.sleep(0.2)
+
+
 def test_serve_subprocess_upload_and_measure(tmp_path: Path):
     env = dict(os.environ, LEAFGROW_DATA_DIR=str(tmp_path / "data"))
     env.pop("LEAFGROW_BROKER_URL", None)
@@ -39,16 +53,7 @@ def test_serve_subprocess_upload_and_measure(tmp_path: Path):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         base = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-            assert time.monotonic() < deadline, "server did not start"
-            time.sleep(0.2)
+        wait_until_up(proc, f"{base}/healthz")
         h = {"Authorization": f"Bearer {key}"}
         assert httpx.get(f"{base}/readyz").json()["status"] == "ok"
         plant = httpx.post(f"{base}/api/v1/plants", json={"code": "E2E-1"}, headers=h).json()

@@ -6,14 +6,13 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
 import pytest
 
 from tests.conftest import PG_URL, REDIS_URL, drop_pg_database, fresh_pg_database, need_server
-from tests.e2e.test_serve import ROOT, _cli, _free_port
+from tests.e2e.test_serve import ROOT, _cli, _free_port, wait_until_up
 from tests.scanfiles import multipart, write_files
 
 pytestmark = [pytest.mark.postgres, pytest.mark.redis]
@@ -50,16 +49,7 @@ def test_two_api_processes_share_the_database_and_the_rate_limit(pg_template: st
             text=True,
         )
         base = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 90
-        while True:
-            try:
-                if httpx.get(f"{base}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-            assert time.monotonic() < deadline, "server did not start"
-            time.sleep(0.3)
+        wait_until_up(proc, f"{base}/readyz", timeout_s=90)
         plant = httpx.post(f"{base}/api/v1/plants", json={"code": "W-1"}, headers=h).json()
         codes = []
         for i in range(5):  # fresh connections: the kernel spreads them over both processes
