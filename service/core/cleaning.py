@@ -45,9 +45,18 @@ def _main_components(n: int, a: np.ndarray, b: np.ndarray, min_fraction: float) 
 
 
 def neighbour_spacing(points_grid: np.ndarray, mask: np.ndarray) -> float:
-    """Median 3D distance (mm) between 4-neighbouring pixels both in ``mask``."""
-    dh = _norm3(points_grid[:, 1:] - points_grid[:, :-1])[mask[:, 1:] & mask[:, :-1]]
-    dv = _norm3(points_grid[1:] - points_grid[:-1])[mask[1:] & mask[:-1]]
+    """Median 3D distance (mm) between 4-neighbouring pixels both in ``mask``.
+
+    Only the pairs inside ``mask`` are differenced (flat indices, row-major as boolean indexing):
+    ``points_grid`` may hold anything outside the mask.
+    """
+    h, w = mask.shape
+    flat = points_grid.reshape(-1, 3)
+    r, c = np.nonzero(mask[:, 1:] & mask[:, :-1])
+    fh = r * w + c
+    dh = _norm3(np.take(flat, fh + 1, axis=0) - np.take(flat, fh, axis=0))
+    fv = np.flatnonzero(mask[1:] & mask[:-1])  # (h - 1, w) row-major = full-grid flat index
+    dv = _norm3(np.take(flat, fv + w, axis=0) - np.take(flat, fv, axis=0))
     d = np.concatenate([dh, dv])
     return float(np.median(d)) if d.size else float("nan")
 

@@ -20,6 +20,21 @@ from service.core.plane import PlaneFit, fit_plane
 from service.core.types import ScanCloud
 
 
+def _median_is_negative(d: np.ndarray) -> bool:
+    """``np.median(d) < 0`` for finite (N,) ``d``, N >= 1, by counting (O(N), no partition): with k
+    values below zero the median is negative when k > N / 2; when k == N / 2 (even N) the two middle
+    values are the largest negative and the smallest non-negative one, and their mean decides."""
+    n = d.size
+    neg = d < 0
+    k = int(np.count_nonzero(neg))
+    if 2 * k > n:
+        return True
+    if 2 * k < n or k == 0:
+        return False
+    lo, hi = float(d[neg].max()), float(d[~neg].min())
+    return bool(np.mean([lo, hi]) < 0)
+
+
 def plant_height(
     cloud: ScanCloud,
     plant_mask: np.ndarray | None = None,
@@ -55,12 +70,14 @@ def plant_height(
     else:
         plant_idx = None
         ground_cand = valid_s
-    cand_all = sub[ground_cand].astype(np.float64)
-    if cand_all.shape[0] < min_ground_points:
+    cand_idx = np.flatnonzero(ground_cand)
+    if cand_idx.size < min_ground_points:
         return float("nan")
-    if cand_all.shape[0] > max_points:  # random subset (with replacement: O(max_points))
-        cand_all = cand_all[rng.integers(0, cand_all.shape[0], size=max_points)]
-    cand = cand_all
+    if cand_idx.size > max_points:  # random subset (with replacement: O(max_points))
+        cand_idx = cand_idx[rng.integers(0, cand_idx.size, size=max_points)]
+    # gather only the chosen sub-grid points (the same points as indexing all candidates first)
+    rows_s, cols_s = np.divmod(cand_idx, ground_cand.shape[1])
+    cand = sub[rows_s, cols_s].astype(np.float64)
     fit = fit_plane(cand, threshold_mm=threshold_mm, rng=rng, max_iterations=500)
     if not isinstance(fit, PlaneFit):
         return float("nan")
@@ -68,12 +85,14 @@ def plant_height(
     if n_in < min(min_ground_points, cand.shape[0]) or n_in < min_ground_fraction * cand.shape[0]:
         return float("nan")
     if plant_idx is not None:
-        pp = xyz.reshape(-1, 3)[plant_idx].astype(np.float64)
-        pp = pp[np.isfinite(pp.sum(axis=1))]
-        if pp.shape[0] == 0:
-            return float("nan")
+        pp = np.take(xyz.reshape(-1, 3), plant_idx, axis=0).astype(np.float64)
+        # a point's distance is finite exactly when its coordinates are (mm values cannot overflow):
+        # filtering the distances is the same as filtering the points first, at a third of the work
         d = pp @ fit.normal + fit.offset_mm
-        if np.median(d) < 0:
+        d = d[np.isfinite(d)]
+        if d.size == 0:
+            return float("nan")
+        if _median_is_negative(d):
             d = -d
     else:
         allp = sub[valid_s].astype(np.float64)

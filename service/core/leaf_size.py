@@ -188,10 +188,13 @@ def grid_tangents(
 
     if at is not None and np.array_equal(at, mask):
         # only at the ``at`` pixels: the same differences and products on far fewer elements
-        ii, jj = np.nonzero(at)
-        r_at, d_at = rays[ii, jj], rng_fit[ii, jj][:, None]
+        f = np.flatnonzero(at)
+        ii, jj = np.divmod(f, at.shape[1])
+        r_at = np.take(rays.reshape(-1, 3), f, axis=0)
+        d_at = np.take(rng_fit, f)[:, None]
         ru_a, rv_a = _deriv_at(rays, ii, jj, 1), _deriv_at(rays, ii, jj, 0)
-        return d_dcol[ii, jj][:, None] * r_at + d_at * ru_a, d_drow[ii, jj][:, None] * r_at + d_at * rv_a
+        pu_at = np.take(d_dcol, f)[:, None] * r_at + d_at * ru_a
+        return pu_at, np.take(d_drow, f)[:, None] * r_at + d_at * rv_a
     ru, rv = deriv(1), deriv(0)
     if at is not None:
         r_at, d_at = rays[at], rng_fit[at][:, None]
@@ -205,31 +208,27 @@ def _deriv_at(rays: np.ndarray, ii: np.ndarray, jj: np.ndarray, axis: int) -> np
     """``grid_tangents``' ray derivative along ``axis`` (1: columns, 0: rows) at pixels (ii, jj) (K,)
     only (the mask pixels, whose median fills the undefined ones): the same element-wise operations
     as the full-grid version, so the values are identical."""
+    h, w = rays.shape[:2]
     n = rays.shape[axis]
-    pos = ii if axis == 0 else jj
     out = np.full((ii.size, 3), np.nan)
-
-    def ray(sel: np.ndarray, shift: int) -> np.ndarray:
-        return rays[ii[sel] + shift, jj[sel]] if axis == 0 else rays[ii[sel], jj[sel] + shift]
-
-    if n >= 2:
+    if n >= 2 and ii.size:
+        flat = rays.reshape(-1, 3)
+        pos = ii if axis == 0 else jj
+        step = w if axis == 0 else 1
+        f = ii * w + jj
         first, last = pos == 0, pos == n - 1
-        mid = np.flatnonzero(~(first | last))
-        if mid.size:
-            r_c = ray(mid, 0)
-            fwd, bwd = ray(mid, 1) - r_c, r_c - ray(mid, -1)
-            both = np.isfinite(fwd[:, 0]) & np.isfinite(bwd[:, 0])
-            out[mid] = np.where(both[:, None], 0.5 * (fwd + bwd), np.where(np.isfinite(fwd), fwd, bwd))
-        e = np.flatnonzero(first)
-        if e.size:
-            out[e] = ray(e, 1) - ray(e, 0)
-        e = np.flatnonzero(last)
-        if e.size:
-            out[e] = ray(e, 0) - ray(e, -1)
+        r_c = np.take(flat, f, axis=0)
+        fwd = np.take(flat, np.where(last, f, f + step), axis=0) - r_c  # r[i + 1] - r[i] (not at the end)
+        bwd = r_c - np.take(flat, np.where(first, f, f - step), axis=0)  # r[i] - r[i - 1] (not at 0)
+        both = np.isfinite(fwd[:, 0]) & np.isfinite(bwd[:, 0])
+        inner = np.where(both[:, None], 0.5 * (fwd + bwd), np.where(np.isfinite(fwd), fwd, bwd))
+        out = np.where(first[:, None], fwd, np.where(last[:, None], bwd, inner))
     bad = ~np.isfinite(out[:, 0])
     if bad.any():
         good = ~bad
-        out[bad] = np.median(out[good], axis=0) if good.any() else np.zeros(3)
+        # per-component medians (one contiguous row each: the same values as a median over axis 0,
+        # several times faster than it on a (K, 3) array)
+        out[bad] = np.median(np.ascontiguousarray(out[good].T), axis=1) if good.any() else np.zeros(3)
     return out
 
 

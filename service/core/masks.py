@@ -62,6 +62,25 @@ def _hull_count(own: np.ndarray, front: np.ndarray) -> int:
     return int(np.count_nonzero(inside[fr - r0, fc - c0]))
 
 
+def _dilate_square(m: np.ndarray, r: int) -> np.ndarray:
+    """Dilation of (h, w) bool ``m`` by the (2r + 1)^2 square (= ``r`` iterations of the 3 x 3 one,
+    outside the array empty), as running ORs along rows then columns."""
+    if r <= 0:
+        return m.copy()
+    h, w = m.shape
+    cols = np.zeros((h, w + 2 * r), dtype=bool)
+    cols[:, r : r + w] = m
+    row_or = cols[:, 0:w].copy()
+    for k in range(1, 2 * r + 1):
+        row_or |= cols[:, k : k + w]
+    rows = np.zeros((h + 2 * r, w), dtype=bool)
+    rows[r : r + h] = row_or
+    out = rows[0:h].copy()
+    for k in range(1, 2 * r + 1):
+        out |= rows[k : k + h]
+    return out
+
+
 @dataclass(frozen=True)
 class LeafPixels:
     label: int
@@ -155,7 +174,7 @@ def extract_leaf(
     flags: list[str] = []
     if box[0].start == 0 or box[1].start == 0 or box[0].stop == h_img or box[1].stop == w_img:
         flags.append("border")
-    ring = ndimage.binary_dilation(own, structure=np.ones((3, 3), bool), iterations=ring_px) & ~own
+    ring = _dilate_square(own, ring_px) & ~own
     occluded = False
     if ring.any():
         # Hidden means something borders the mask *in front of* it: another leaf or any surface nearer to

@@ -163,8 +163,11 @@ def _end_steps(
             steps = list(np.where(ng > 0, 1.0 / ng, NAN))
     except np.linalg.LinAlgError:
         steps = [leaf_size.step_along(j, e) for j in jac]
-    steps_a = np.array([x for x in steps if np.isfinite(x)])
-    return float(np.median(steps_a)) if steps_a.size else NAN
+    fin = sorted(float(x) for x in steps if np.isfinite(x))
+    if not fin:
+        return NAN
+    m = len(fin) // 2  # median of a handful of values (np.median's value, without its overhead)
+    return fin[m] if len(fin) % 2 else (fin[m - 1] + fin[m]) / 2.0
 
 
 def _extent(
@@ -178,13 +181,18 @@ def _extent(
     k = min(5, s.size)
     if pu is not None and pv is not None:
         axis3, perp3 = axes[0] @ basis, axes[1] @ basis
-        o_s = np.argsort(s)
-        o_t = np.argsort(t)
+        # the k outermost points at each end (their median step is order-free: a partition suffices)
+        if s.size > 2 * k:
+            lo_s, hi_s = np.argpartition(s, k - 1)[:k], np.argpartition(s, s.size - k)[-k:]
+            lo_t, hi_t = np.argpartition(t, k - 1)[:k], np.argpartition(t, t.size - k)[-k:]
+        else:
+            o_s, o_t = np.argsort(s), np.argsort(t)
+            lo_s, hi_s, lo_t, hi_t = o_s[:k], o_s[-k:], o_t[:k], o_t[-k:]
         pads = [
-            0.5 * _end_steps(axis3, perp3, pu, pv, o_s[:k], 0),
-            0.5 * _end_steps(axis3, perp3, pu, pv, o_s[-k:], 0),
-            0.5 * _end_steps(axis3, perp3, pu, pv, o_t[:k], 1),
-            0.5 * _end_steps(axis3, perp3, pu, pv, o_t[-k:], 1),
+            0.5 * _end_steps(axis3, perp3, pu, pv, lo_s, 0),
+            0.5 * _end_steps(axis3, perp3, pu, pv, hi_s, 0),
+            0.5 * _end_steps(axis3, perp3, pu, pv, lo_t, 1),
+            0.5 * _end_steps(axis3, perp3, pu, pv, hi_t, 1),
         ]
         pads = [p if np.isfinite(p) else 0.5 * spacing for p in pads]
     else:

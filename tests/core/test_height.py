@@ -37,3 +37,21 @@ def test_no_ground_gives_nan():
     xyz = xyz.copy()
     xyz[~plant] = np.nan
     assert np.isnan(plant_height(ScanCloud(xyz=xyz, rgb=rgb), plant, rng=np.random.default_rng(0)))
+
+
+def test_median_sign_by_counting_matches_numpy():
+    from service.core.height import _median_is_negative
+
+    rng = np.random.default_rng(8)
+    cases = [
+        np.array([-1.0]),
+        np.array([0.0]),
+        np.array([-3.0, 1.0]),
+        np.array([-1.0, 3.0]),
+        np.array([-2.0, 2.0]),
+    ]
+    for _ in range(300):
+        n = int(rng.integers(1, 12))
+        cases.append(rng.integers(-3, 4, n).astype(float) + rng.choice([0.0, 0.5], n))
+    for d in cases:
+        assert _median_is_negative(d) == bool(np.median(d) < 0), d

@@ -68,3 +68,20 @@ def test_erode_equals_the_euclidean_distance_transform():
     # a 3 x 3 block: its centre is 2 px from the outside, the others 1 px
     block = np.ones((3, 3), bool)
     assert erode(block, 1.5).sum() == 1 and erode(block, 1.5)[1, 1] and not erode(block, 2).any()
+
+
+def test_square_dilation_equals_iterated_3x3_dilation():
+    from scipy import ndimage
+
+    from service.core.masks import _dilate_square
+
+    rng = np.random.default_rng(7)
+    for r in (0, 1, 2, 3):
+        for _ in range(6):
+            h, w = rng.integers(1, 30, 2)
+            m = rng.random((h, w)) < 0.1
+            ref = ndimage.binary_dilation(m, structure=np.ones((3, 3), bool), iterations=r) if r else m
+            assert np.array_equal(_dilate_square(m, r), ref), r
+    one = np.zeros((7, 7), bool)
+    one[0, 0] = True
+    assert _dilate_square(one, 2).sum() == 9  # clipped at the array's corner
