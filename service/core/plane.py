@@ -7,9 +7,11 @@ Plane convention: ``normal @ p + offset_mm = 0`` with ``normal`` a unit (3,) vec
   on a random scoring subset of M <= 2048 points); the number of iterations adapts to the best inlier
   ratio w found so far, k = log(1 - confidence) / log(1 - w^3), capped by ``max_iterations``, checked
   after every ``chunk`` hypotheses of a batch (early termination; the samples of a batch are drawn at
-  once, so the random stream is the same whatever the stop). The best
-  hypothesis is refined by least squares (SVD of the centred inliers, all points), re-selecting inliers
-  three times (LO step).
+  once, so the random stream is the same whatever the stop; their planes are computed for the whole
+  batch in one pass). The best hypothesis is refined by least squares (eigenvectors of the inliers'
+  scatter, all points), re-selecting inliers up to three times (LO step); the inliers' sum and scatter
+  are those of all points (computed once) minus those of the few outliers, so no refit gathers the
+  inliers. The degeneracy test (collinear or coincident points) uses the same all-points scatter.
 * ``fit_leaf_plane``: the method "leafgrow" used for leaves. ``fit_plane`` first (robust to outliers),
   then iteratively re-weighted least squares with an adaptive band ``max(threshold, 3 * 1.4826 * MAD)``
   of the residuals, so that a curved leaf keeps all its points and the plane is the leaf's own
@@ -122,6 +124,17 @@ def fit_plane_pca(
     return PlaneFit(n, d, np.abs(r) <= threshold_mm, float(np.sqrt(np.mean(r**2))), 0, "pca")
 
 
+def _eig_plane(cov: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """(normal, offset) of the least-squares plane with centroid ``c`` and scatter ``cov`` (3, 3), or
+    None when degenerate (the same test as ``_lsq``)."""
+    w, v = np.linalg.eigh(cov)
+    s = np.sqrt(np.clip(w, 0.0, None))
+    if not np.isfinite(s[2]) or s[2] <= 1e-12 or s[1] <= 1e-6 * s[2]:
+        return None
+    n = v[:, 0]
+    return n, float(-n @ c)
+
+
 def fit_plane(
     points: np.ndarray,
     *,
@@ -145,13 +158,16 @@ def fit_plane(
         score_pts = pc[rng.integers(0, n_pts, size=max_score_points)]
     else:
         score_pts = pc
-    if _lsq(score_pts) is None:
+    # all points' sum and scatter: the degeneracy test now, the inliers' moments in the LO step later
+    sum_all = np.ones(n_pts) @ pc
+    scat_all = pc.T @ pc
+    c_all = sum_all / n_pts
+    if _eig_plane(scat_all - n_pts * np.outer(c_all, c_all), c_all) is None:
         return FitFailure("degenerate points (collinear or coincident)")
     m = score_pts.shape[0]
     best_cost = np.inf
     best_n = np.zeros(3)
     best_d = 0.0
-    best_w = 0.0
     needed = float(max_iterations)
     done = 0
     log_fail = math.log(max(1e-12, 1.0 - confidence))
@@ -159,23 +175,33 @@ def fit_plane(
         b = int(min(batch, max_iterations - done))
         idx = rng.integers(0, m, size=(b, 3))
         # The batch's samples are drawn at once (one generator call: the random stream does not depend
-        # on when the loop stops), but scored in chunks of ``chunk`` hypotheses, so that the adaptive
-        # count k stops the search at the first chunk boundary past k instead of at the batch's end
-        # (at a typical leaf inlier ratio k is ~5-20, far below a batch of 64).
+        # on when the loop stops) and their planes computed at once, but scored in chunks of ``chunk``
+        # hypotheses, so that the adaptive count k stops the search at the first chunk boundary past k
+        # instead of at the batch's end (at a typical leaf inlier ratio k is ~5-20, far below 64).
+        a0 = score_pts[idx[:, 0]]
+        u, v = score_pts[idx[:, 1]] - a0, score_pts[idx[:, 2]] - a0
+        nrm_b = np.empty((b, 3))
+        np.subtract(u[:, 1] * v[:, 2], u[:, 2] * v[:, 1], out=nrm_b[:, 0])
+        np.subtract(u[:, 2] * v[:, 0], u[:, 0] * v[:, 2], out=nrm_b[:, 1])
+        np.subtract(u[:, 0] * v[:, 1], u[:, 1] * v[:, 0], out=nrm_b[:, 2])
+        length_b = np.sqrt(np.einsum("ij,ij->i", nrm_b, nrm_b))
+        ok_b = length_b > 1e-9
+        with np.errstate(invalid="ignore", divide="ignore"):
+            nrm_b /= length_b[:, None]
+        off_b = -np.einsum("ij,ij->i", nrm_b, a0)
         for lo in range(0, b, chunk):
             if done >= min(needed, max_iterations):
                 break
-            sub = idx[lo : lo + chunk]
-            done += sub.shape[0]
-            a0, a1, a2 = score_pts[sub[:, 0]], score_pts[sub[:, 1]], score_pts[sub[:, 2]]
-            nrm = np.cross(a1 - a0, a2 - a0)
-            length = np.sqrt(np.einsum("ij,ij->i", nrm, nrm))
-            ok = length > 1e-9
+            hi = min(lo + chunk, b)
+            done += hi - lo
+            ok = ok_b[lo:hi]
             if not ok.any():
                 continue
-            nrm = nrm[ok] / length[ok, None]
-            off = -np.einsum("ij,ij->i", nrm, a0[ok])
-            r = score_pts @ nrm.T + off  # (m, b')
+            nrm, off = nrm_b[lo:hi], off_b[lo:hi]
+            if not ok.all():
+                nrm, off = nrm[ok], off[ok]
+            r = score_pts @ nrm.T  # (m, b')
+            r += off
             r *= r
             np.minimum(r, t2, out=r)
             cost = r.sum(axis=0)
@@ -189,21 +215,28 @@ def fit_plane(
     if best_cost == np.inf:
         return FitFailure("no non-degenerate 3-point sample found")
     n, d = best_n, best_d
+    # LO: least-squares refit on the inliers, re-select, up to three times. The inliers' scatter is
+    # that of all points minus that of the outliers (few), so no refit gathers the inliers.
     r_all = pc @ n + d  # residuals of all points to the current (n, d), reused for the final RMS
     inl = np.abs(r_all) <= threshold_mm
-    for _ in range(3):  # LO: least-squares refit on the inliers, re-select
-        if np.count_nonzero(inl) < 3:
+    n_in = int(np.count_nonzero(inl))
+    for _ in range(3):
+        if n_in < 3:
             break
-        res = _lsq(pc[inl])
+        out_pts = np.compress(~inl, pc, axis=0)  # = pc[~inl], several times faster
+        c = (sum_all - np.ones(out_pts.shape[0]) @ out_pts) / n_in
+        cov = scat_all - out_pts.T @ out_pts - n_in * np.outer(c, c)
+        res = _eig_plane(cov, c)
         if res is None:
             break
-        n, d, _ = res
+        n, d = res
         r_all = pc @ n + d
         new = np.abs(r_all) <= threshold_mm
         if np.array_equal(new, inl):
             break
         inl = new
-    if np.count_nonzero(inl) < 3:
+        n_in = int(np.count_nonzero(inl))
+    if n_in < 3:
         return FitFailure("fewer than 3 inliers")
     r = r_all[inl]
     offset = d - float(n @ centre)
