@@ -180,10 +180,10 @@ class TrackingParams:
 
     # assignment: position residual (after pose correction and growth motion) in the plant's
     # cylindrical directions around its vertical axis: radial (outward), tangential, vertical
-    sigma_radial_mm: float = 10.0
-    sigma_tangential_mm: float = 11.1
-    sigma_vertical_mm: float = 9.2  # stem elongation lifts whole upper parts between scans
-    gate_sigmas: float = 4.0  # Mahalanobis gate for active tracks
+    sigma_radial_mm: float = 15.4
+    sigma_tangential_mm: float = 20.3
+    sigma_vertical_mm: float = 8.35  # stem elongation lifts whole upper parts between scans
+    gate_sigmas: float = 5.24  # Mahalanobis gate for active tracks
     reactivate_gate_sigmas: float = 5.0  # ... and for inactive ones
     max_residual_mm: float = 116.0  # absolute cap on the position residual (per sqrt(scan gap))
     sigma_angle_deg: float = 18.0  # normal angle residual scale
@@ -194,13 +194,13 @@ class TrackingParams:
     # growth_max_log / (1 + exp((L - growth_mid_mm) / growth_width_mm)): young leaves grow fast, mature
     # ones not at all (defaults fitted to the simulator's tomato leaflets, weekly scans)
     growth_max_log: float = 1.37
-    growth_mid_mm: float = 21.0
-    growth_width_mm: float = 8.95
-    sigma_log_size: float = 0.25  # log-size residual scale of a mature leaf (noise, species spread)
+    growth_mid_mm: float = 19.3
+    growth_width_mm: float = 11.1
+    sigma_log_size: float = 0.115  # log-size residual scale of a mature leaf (noise, species spread)
     sigma_log_size_young: float = 0.25  # ... added for a young, fast-growing one
     min_size_ratio: float = 0.45  # gate: size_new >= ratio * size_old (skipped for unreliable sizes)
-    max_size_ratio: float = 8.0  # gate: size_new <= ratio * size_old
-    new_track_cost: float = 28.7  # cost of explaining a detection by a new track (~4.5 sigma)
+    max_size_ratio: float = 10.8  # gate: size_new <= ratio * size_old
+    new_track_cost: float = 23.5  # cost of explaining a detection by a new track (~4.5 sigma)
     reactivation_penalty: float = 2.0  # extra cost for matching an inactive track
     inactive_after_scans: int = 2  # unseen for this many scans -> "inactive"
     max_gap_scans: int = 4  # position/size uncertainty grows with sqrt(scans since seen), up to this
@@ -208,11 +208,11 @@ class TrackingParams:
     # from the plant axis and dL * up_per_mm higher, with growth_sigma_* extra sigma per mm of growth
     growth_motion: bool = True
     radial_per_mm: float = 1.22
-    up_per_mm: float = 0.35
-    growth_sigma_radial: float = 1.08  # extra sigma per mm of growth
-    growth_sigma_tangential: float = 0.45
+    up_per_mm: float = 0.65
+    growth_sigma_radial: float = 1.11  # extra sigma per mm of growth
+    growth_sigma_tangential: float = 0.61
     growth_sigma_vertical: float = 0.45
-    growth_norm_weight: float = 1.0  # weight of the Gaussian normalisation term of wide (growth) sigmas
+    growth_norm_weight: float = 0.97  # weight of the Gaussian normalisation term of wide (growth) sigmas
     # group motion: a second pass moves groups of unmatched tracks (leaflets of one compound leaf that
     # drooped, wilted or grew together) by their own robust rigid motion onto unmatched detections
     group_motion: bool = False  # off by default: helps wilting, slightly hurts elsewhere (bench)
@@ -228,10 +228,10 @@ class TrackingParams:
     # leaflets of one compound leaf move together), and the assignment is solved again
     local_motion: bool = True
     local_iterations: int = 2
-    local_radius_mm: float = 40.0  # Gaussian scale of the neighbour weight over track distance
-    local_size_log_sigma: float = 0.67  # ... and over the log length ratio of the two tracks
-    local_prior_weight: float = 0.5  # pseudo-weight of "no extra motion" (shrinks weak consensus)
-    local_max_cost: float = 12.4  # only matches at most this costly are evidence
+    local_radius_mm: float = 66.0  # Gaussian scale of the neighbour weight over track distance
+    local_size_log_sigma: float = 1.04  # ... and over the log length ratio of the two tracks
+    local_prior_weight: float = 0.33  # pseudo-weight of "no extra motion" (shrinks weak consensus)
+    local_max_cost: float = 20.8  # only matches at most this costly are evidence
     local_sigma_shrink: float = 0.47  # growth sigmas x (1 - this x support) when neighbours back the shift
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)  # world "up" of the scan frame
     plant_axis_xy: tuple[float, float] | None = None  # stem position (frame x, y); None: estimated
