@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import math
 import os
 import random
 import signal
@@ -203,6 +204,34 @@ def fill(url: str, plants: int, leaves: int, weeks: int, *, seed: int = 0) -> di
         set(leaf_plant[pick])), "counts": counts, "fill_s": time.perf_counter() - t0}  # fmt: skip
 
 
+def reuse(url: str) -> dict[str, Any]:
+    """A database filled by an earlier run (``--keep``): a new API key, its plants and the plants with leaf
+    alerts; every cached growth model is dropped, so cold reads are cold again."""
+    from sqlalchemy import create_engine, select, text
+
+    from service.db.models import Farm
+    from service.db.session import dispose_engines, session_scope
+    from service.usecases.farms import issue_key
+
+    with session_scope(url) as s:
+        farm = s.scalars(select(Farm).where(Farm.name == "Scale greenhouse")).one()
+        farm_id, key = farm.id, issue_key(s, farm, name="scale benchmark", scopes="admin").key
+    dispose_engines()
+    eng = create_engine(url)
+    with eng.begin() as c:
+        c.execute(text("UPDATE leaves SET models = NULL WHERE models IS NOT NULL"))
+        plants = [r[0] for r in c.execute(text("SELECT id FROM plants ORDER BY id"))]
+        alert_plants = [r[0] for r in c.execute(text(
+            "SELECT DISTINCT plant_id FROM alerts WHERE leaf_id IS NOT NULL ORDER BY plant_id"))]  # fmt: skip
+        counts = {t: int(c.execute(text(f"SELECT count(*) FROM {t}")).scalar_one())
+                  for t in ("plants", "leaves", "leaf_observations", "alerts")}  # fmt: skip
+    with eng.connect().execution_options(isolation_level="AUTOCOMMIT") as c:
+        c.execute(text("VACUUM ANALYZE leaves"))
+    eng.dispose()
+    return {"farm_id": farm_id, "key": key, "plant_ids": plants, "alert_plants": alert_plants, "counts": counts,
+            "fill_s": 0.0}  # fmt: skip
+
+
 def explain(url: str, plant_id: str, farm_id: str) -> list[tuple[str, str]]:
     """EXPLAIN (ANALYZE, BUFFERS) of the queries behind /growth and /alerts?plant_id= for one plant."""
     from sqlalchemy import create_engine, text
@@ -273,17 +302,24 @@ def _free_port() -> int:
 
 
 def start_server(
-    url: str, data_dir: Path, broker: str | None, log: Path
+    url: str, data_dir: Path, broker: str | None, log: Path, src: Path | None = None
 ) -> tuple[subprocess.Popen[bytes], str]:
+    """``leafgrow serve`` on a free loopback port; ``src``: run the ``service`` package of another
+    checkout (e.g. a ``git worktree`` of an older commit, for before/after figures in the same run)."""
     port = _free_port()
     env = dict(os.environ, LEAFGROW_DATABASE_URL=url, LEAFGROW_DATA_DIR=str(data_dir),
                LEAFGROW_UPLOAD_RATE_PER_MINUTE="100000", LEAFGROW_MAX_UPLOAD_MB="500")  # fmt: skip
     env.pop("LEAFGROW_BROKER_URL", None)
     if broker:
         env["LEAFGROW_BROKER_URL"] = broker
+    cmd = [str(ROOT / ".venv" / "bin" / "leafgrow")]
+    if src is not None:  # PYTHONPATH comes before the editable install's finder
+        env["PYTHONPATH"] = str(src)
+        cmd = [str(ROOT / ".venv" / "bin" / "python"), "-c", "import sys; from service.cli import main; "
+               "sys.argv[0] = 'leafgrow'; sys.exit(main())"]  # fmt: skip
     fh = open(log, "wb")  # noqa: SIM115 (closed with the process)
-    proc = subprocess.Popen([str(ROOT / ".venv" / "bin" / "leafgrow"), "serve", "--host", "127.0.0.1", "--port",
-                             str(port), "--no-migrate"], env=env, stdout=fh, stderr=subprocess.STDOUT)  # fmt: skip
+    proc = subprocess.Popen([*cmd, "serve", "--host", "127.0.0.1", "--port", str(port), "--no-migrate"], env=env,
+                            cwd=str(src or ROOT), stdout=fh, stderr=subprocess.STDOUT)  # fmt: skip
     base = f"http://127.0.0.1:{port}"
     import httpx
 
@@ -311,10 +347,16 @@ def stop_server(proc: subprocess.Popen[bytes]) -> None:
 
 
 def load(
-    base: str, key: str, paths: list[str], *, threads: int, requests: int, seconds: float
+    base: str, key: str, paths: list[str], *, threads: int, requests: int, seconds: float, pid: int | None = None,
+    in_order: bool = False,
 ) -> dict[str, Any]:
-    """GET the paths (picked at random) from ``threads`` clients until ``requests`` or ``seconds``."""
+    """GET the paths (picked at random, or each in turn with ``in_order``) from ``threads`` clients until
+    ``requests`` or ``seconds``.
+    With the server's ``pid``: its CPU time (user + system, all threads) per request, and the load average."""
     import httpx
+    import psutil
+
+    cpu0 = sum(psutil.Process(pid).cpu_times()[:2]) if pid else math.nan
 
     lat: list[float] = []
     errors: list[str] = []
@@ -330,8 +372,9 @@ def load(
                     if budget[0] <= 0:
                         return
                     budget[0] -= 1
+                    i = budget[0]
                 t0 = time.perf_counter()
-                resp = c.get(r.choice(paths))
+                resp = c.get(paths[i % len(paths)] if in_order else r.choice(paths))
                 dt = time.perf_counter() - t0
                 with lock:
                     lat.append(dt)
@@ -345,8 +388,9 @@ def load(
     for t in ts:
         t.join()
     wall = time.perf_counter() - t0
+    cpu = sum(psutil.Process(pid).cpu_times()[:2]) - cpu0 if pid else math.nan
     ms = np.array(lat) * 1000.0
-    return {"n": len(lat), "errors": len(errors), "first_error": errors[0] if errors else None, "wall_s": wall,
+    return {"server_cpu_ms": 1000 * cpu / max(len(lat), 1), "loadavg": os.getloadavg()[0], "n": len(lat), "errors": len(errors), "first_error": errors[0] if errors else None, "wall_s": wall,
             "rps": len(lat) / wall if wall else 0.0, "p50": float(np.percentile(ms, 50)) if len(ms) else float("nan"),
             "p95": float(np.percentile(ms, 95)) if len(ms) else float("nan"),
             "p99": float(np.percentile(ms, 99)) if len(ms) else float("nan"),
@@ -458,18 +502,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plants", type=int, default=10_000)
     ap.add_argument("--leaves", type=int, default=30)
     ap.add_argument("--weeks", type=int, default=4)
-    ap.add_argument("--threads", type=int, default=4)
-    ap.add_argument("--requests", type=int, default=2000, help="per route")
-    ap.add_argument("--seconds", type=float, default=60.0, help="per route")
+    ap.add_argument("--clients", default="1,2,4", help="concurrent clients per measurement, comma-separated")
+    ap.add_argument("--requests", type=int, default=2000, help="per route and client count")
+    ap.add_argument("--seconds", type=float, default=60.0, help="per route and client count")
     ap.add_argument("--upload-mb", type=float, default=60.0)
     ap.add_argument("--uploads", type=int, default=3)
+    ap.add_argument("--no-upload", action="store_true", help="skip the upload-memory part")
     ap.add_argument(
         "--quick", action="store_true", help="200 plants, 300 requests / 15 s per route, one 20 MB upload"
     )
     ap.add_argument("--keep", action="store_true", help="keep the database")
+    ap.add_argument("--database-url", help="reuse a database filled by an earlier --keep run (kept; cached "
+                    "growth models are dropped first)")  # fmt: skip
+    ap.add_argument("--server-src", type=Path, help="serve the service package of another checkout (a git "
+                    "worktree of an older commit) for before/after figures on the same data")  # fmt: skip
     args = ap.parse_args(argv)
     if args.quick:
         args.plants, args.requests, args.seconds, args.upload_mb, args.uploads = 200, 300, 15.0, 20.0, 1
+    clients = [int(x) for x in str(args.clients).split(",") if x.strip()]
     if not args.admin_url:
         print('no PostgreSQL: pass --admin-url or run `eval "$(bash scripts/services.sh)"`', file=sys.stderr)
         return 2
@@ -478,33 +528,43 @@ def main(argv: list[str] | None = None) -> int:
 
     from service.db.migrate import upgrade
 
-    name = f"lg_scale_{uuid.uuid4().hex[:8]}"
     admin = create_engine(args.admin_url, isolation_level="AUTOCOMMIT")
-    with admin.connect() as c:
-        c.execute(text(f'CREATE DATABASE "{name}"'))
-    url = make_url(args.admin_url).set(database=name).render_as_string(hide_password=False)
+    if args.database_url:
+        url, name, args.keep = args.database_url, str(make_url(args.database_url).database), True
+    else:
+        name = f"lg_scale_{uuid.uuid4().hex[:8]}"
+        with admin.connect() as c:
+            c.execute(text(f'CREATE DATABASE "{name}"'))
+        url = make_url(args.admin_url).set(database=name).render_as_string(hide_password=False)
     proc = None
     try:
-        upgrade(url)
-        print(f"database {name}: filling {args.plants} plants x {args.leaves} leaves x {args.weeks} weeks ...",
-              flush=True)  # fmt: skip
-        info = fill(url, args.plants, args.leaves, args.weeks)
-        print(
-            f"  filled in {info['fill_s']:.1f} s: "
-            + ", ".join(f"{k} {v:,}" for k, v in info["counts"].items())
-        )
+        if args.database_url:
+            info = reuse(url)
+            print(f"database {name} (reused, growth models dropped): "
+                  + ", ".join(f"{k} {v:,}" for k, v in info["counts"].items()), flush=True)  # fmt: skip
+        else:
+            upgrade(url)
+            print(f"database {name}: filling {args.plants} plants x {args.leaves} leaves x {args.weeks} weeks ...",
+                  flush=True)  # fmt: skip
+            info = fill(url, args.plants, args.leaves, args.weeks)
+            print(
+                f"  filled in {info['fill_s']:.1f} s: "
+                + ", ".join(f"{k} {v:,}" for k, v in info["counts"].items())
+            )
         pid_probe = info["alert_plants"][0]
         for qname, plan in explain(url, pid_probe, info["farm_id"]):
             print(f"  EXPLAIN {qname}:\n{plan}")
-        b = breakdown(url, pid_probe)
-        print(f"  in-process /growth for one plant ({b['leaves']:.0f} leaves): total {b['plant_growth_ms']:.1f} ms = "
-              f"observations query {b['observations_query_ms']:.1f} ms + logistic fits {b['leaf_models_ms']:.1f} ms "
-              f"({b['per_leaf_fit_ms']:.1f} ms per leaf) + the rest", flush=True)  # fmt: skip
+        if args.server_src is None:  # in this process, so with this checkout's code
+            b = breakdown(url, pid_probe)
+            print(f"  in-process /growth for one plant ({b['leaves']:.0f} leaves): total {b['plant_growth_ms']:.1f} ms "
+                  f"= observations query {b['observations_query_ms']:.1f} ms + logistic fits {b['leaf_models_ms']:.1f} "
+                  f"ms ({b['per_leaf_fit_ms']:.1f} ms per leaf) + the rest", flush=True)  # fmt: skip
         with tempfile.TemporaryDirectory(prefix="leafgrow-scale-") as tmp:
             broker = args.redis
-            proc, base = start_server(url, Path(tmp) / "data", broker, Path(tmp) / "server.log")
+            proc, base = start_server(url, Path(tmp) / "data", broker, Path(tmp) / "server.log", args.server_src)
             mode = f"Celery broker {broker} (no worker: uploads only)" if broker else "in-process tasks"
-            print(f"server pid {proc.pid} at {base} ({mode})")
+            src = f"code from {args.server_src}" if args.server_src else "code from this checkout"
+            print(f"server pid {proc.pid} at {base} ({mode}; {src}); {os.cpu_count()} CPUs", flush=True)
             plants = info["plant_ids"]
             rnd = random.Random(1)
             sample = [plants[rnd.randrange(len(plants))] for _ in range(5000)]
@@ -517,34 +577,31 @@ def main(argv: list[str] | None = None) -> int:
             }  # fmt: skip
             for rname, paths in routes.items():
                 warmup = list(dict.fromkeys(paths))[:50] if rname.startswith("growth, models") else paths[:20]
-                load(base, info["key"], warmup, threads=1, requests=len(warmup), seconds=120)  # warm up
-                for threads in (1, args.threads):
-                    r = load(
-                        base,
-                        info["key"],
-                        paths,
-                        threads=threads,
-                        requests=args.requests,
-                        seconds=args.seconds,
-                    )
+                # warm up: each cached plant once (its models fitted and stored), so none is cold later
+                load(base, info["key"], warmup, threads=1, requests=len(warmup), seconds=300, in_order=True)
+                for threads in clients:
+                    r = load(base, info["key"], paths, threads=threads, requests=args.requests,
+                             seconds=args.seconds, pid=proc.pid)  # fmt: skip
                     ok = "ok" if r["p95"] <= 50.0 else "ABOVE 50 ms target"
                     print(f"  {rname:26s} threads={threads}: n={r['n']} errors={r['errors']} p50={r['p50']:.1f} ms "
                           f"p95={r['p95']:.1f} ms p99={r['p99']:.1f} ms mean={r['mean']:.1f} ms "
-                          f"{r['rps']:.0f} req/s [{ok}]" + (f" first error: {r['first_error']}" if r["errors"] else ""),
+                          f"{r['rps']:.0f} req/s, server CPU {r['server_cpu_ms']:.1f} ms/req, load avg "
+                          f"{r['loadavg']:.1f} [{ok}]" + (f" first error: {r['first_error']}" if r["errors"] else ""),
                           flush=True)  # fmt: skip
-            cloud = Path(tmp) / "cloud.ply"
-            w, h = make_cloud(cloud, args.upload_mb)
-            print(f"upload: organized cloud {w}x{h}, {cloud.stat().st_size / 1e6:.1f} MB")
-            extra = make_images(Path(tmp), w, h)
-            for label, ex, day0 in (("cloud only", None, 60), ("cloud + image + masks", extra, 90)):
-                for i, u in enumerate(upload_memory(base, info["key"], plants[0], cloud, proc.pid, args.uploads, ex,
-                                                    day0)):  # fmt: skip
-                    growth = u["rss_peak"] - u["rss_before"]
-                    ok = "ok" if growth < 20.0 else "ABOVE 20 MB target"
-                    print(f"  {label} upload {i + 1}: {u['mb']:.1f} MB in {u['s']:.2f} s ({u['mb_per_s']:.0f} MB/s); "
-                          f"server RSS {u['rss_before']:.0f} -> peak {u['rss_peak']:.0f} -> {u['rss_after']:.0f} MB "
-                          f"(peak growth {growth:.1f} MB, kept {u['rss_after'] - u['rss_before']:.1f} MB) [{ok}]",
-                          flush=True)  # fmt: skip
+            if not args.no_upload:
+                cloud = Path(tmp) / "cloud.ply"
+                w, h = make_cloud(cloud, args.upload_mb)
+                print(f"upload: organized cloud {w}x{h}, {cloud.stat().st_size / 1e6:.1f} MB")
+                extra = make_images(Path(tmp), w, h)
+                for label, ex, day0 in (("cloud only", None, 60), ("cloud + image + masks", extra, 90)):
+                    for i, u in enumerate(upload_memory(base, info["key"], plants[0], cloud, proc.pid, args.uploads, ex,
+                                                        day0)):  # fmt: skip
+                        growth = u["rss_peak"] - u["rss_before"]
+                        ok = "ok" if growth < 20.0 else "ABOVE 20 MB target"
+                        print(f"  {label} upload {i + 1}: {u['mb']:.1f} MB in {u['s']:.2f} s ({u['mb_per_s']:.0f} MB/s); "
+                              f"server RSS {u['rss_before']:.0f} -> peak {u['rss_peak']:.0f} -> {u['rss_after']:.0f} MB "
+                              f"(peak growth {growth:.1f} MB, kept {u['rss_after'] - u['rss_before']:.1f} MB) [{ok}]",
+                              flush=True)  # fmt: skip
             stop_server(proc)
             proc = None
     finally:

@@ -19,7 +19,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from scipy.optimize import OptimizeWarning, curve_fit
-from scipy.stats import theilslopes
 
 MIN_POINTS = 4
 
@@ -219,8 +218,15 @@ def weekly_growth_rate(
         return math.nan
     if len(t) == 2:
         return float((y[1] - y[0]) / (t[1] - t[0]) * 7.0)
-    slope = theilslopes(y, t)[0]
-    return float(slope * 7.0)
+    return float(_theil_sen_slope(t, y) * 7.0)
+
+
+def _theil_sen_slope(t: np.ndarray, y: np.ndarray) -> float:
+    """Median of the pairwise slopes over pairs with distinct times: ``scipy.stats.theilslopes(y, t)[0]``
+    without its confidence interval and wrappers (~100x cheaper for the few points of a growth series)."""
+    dt = t[:, None] - t
+    pos = dt > 0
+    return float(np.median((y[:, None] - y)[pos] / dt[pos]))
 
 
 def as_utc(ts: datetime) -> datetime:

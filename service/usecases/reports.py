@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 from collections.abc import Sequence
 from datetime import datetime, timedelta
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import Text, cast, select
 from sqlalchemy.orm import Session
 
 from service.core import growth as growth_core
@@ -22,17 +23,8 @@ SIGMA = {"length_mm": "length_sigma_mm", "width_mm": "width_sigma_mm", "surface_
 UNRELIABLE = {"border", "occluded", "too_few_points", "fit_failed"}
 
 
-# Columns of an observation in the growth report (a Core select: rows, not ORM entities, which cost a lot
-# per row). The labels are the LeafObservation attribute names, so a row reads like an observation.
-_OBS = LeafObservation.__table__.c
-OBS_COLUMNS = (_OBS.id, _OBS.scan_id, _OBS.captured_at, _OBS.length_mm, _OBS.width_mm, _OBS.surface_length_mm,
-               _OBS.area_mm2, _OBS.projected_area_mm2, _OBS.length_sigma_mm, _OBS.width_sigma_mm,
-               _OBS.centroid_mm, _OBS.flags, _OBS.match_confidence, _OBS.method, _OBS.pipeline_version,
-               _OBS.leaf_id)  # fmt: skip
-
-
-def obs_dict(o: Any) -> dict[str, Any]:
-    """One observation (a LeafObservation, or a row of ``OBS_COLUMNS``) as the API shows it."""
+def obs_dict(o: LeafObservation) -> dict[str, Any]:
+    """One observation as the API shows it."""
     return {
         "observation_id": o.id, "scan_id": o.scan_id, "captured_at": o.captured_at.isoformat(),
         "length_mm": o.length_mm, "width_mm": o.width_mm, "surface_length_mm": o.surface_length_mm,
@@ -43,26 +35,44 @@ def obs_dict(o: Any) -> dict[str, Any]:
     }
 
 
-def _model_key(good: Sequence[Any], metric: str) -> str:
+# The growth report reads rows, not ORM entities (which cost a lot per row), and the JSON columns as text
+# (parsed here: ``[]`` for the usual empty flags costs nothing). Same order as obs_dict's keys.
+_OBS = LeafObservation.__table__.c
+_OBS_COLUMNS = (_OBS.id, _OBS.scan_id, _OBS.captured_at, _OBS.length_mm, _OBS.width_mm, _OBS.surface_length_mm,
+                _OBS.area_mm2, _OBS.projected_area_mm2, _OBS.length_sigma_mm, _OBS.width_sigma_mm,
+                cast(_OBS.centroid_mm, Text), cast(_OBS.flags, Text), _OBS.match_confidence, _OBS.method,
+                _OBS.pipeline_version, _OBS.leaf_id)  # fmt: skip
+
+
+def _json_list(text: str | None) -> Any:
+    if text is None:
+        return None
+    return [] if text == "[]" else json.loads(text)
+
+
+def _model_key(good: Sequence[dict[str, Any]], metric: str) -> str:
+    """Hash of the observations a model is fitted to (ids, values, times) for the cache on the leaf row."""
     h = hashlib.sha1(metric.encode())
-    h.update("".join(f"{o.id}:{getattr(o, metric)!r}:{o.captured_at.isoformat()};" for o in good).encode())
+    h.update("".join(f"{o['observation_id']}:{o[metric]!r}:{o['captured_at']};" for o in good).encode())
     return h.hexdigest()
 
 
-def _good(obs: Sequence[Any], metric: str) -> list[Any]:
-    return [o for o in obs if getattr(o, metric) is not None and not (o.flags and not UNRELIABLE.isdisjoint(o.flags))]
+def _good(obs: Sequence[dict[str, Any]], metric: str) -> list[dict[str, Any]]:
+    """The observations (obs_dict form) a model is fitted to: a value and no unreliable flag."""
+    return [o for o in obs if o[metric] is not None and not (o["flags"] and not UNRELIABLE.isdisjoint(o["flags"]))]
 
 
-def cached_leaf_model(leaf: Leaf | None, obs: Sequence[Any], metric: str) -> dict[str, Any]:
+def cached_leaf_model(leaf: Leaf | None, obs: Sequence[LeafObservation], metric: str) -> dict[str, Any]:
     """The leaf's growth model for ``metric``, fitted once per set of observations and kept on the leaf
     row (a logistic fit costs milliseconds; the growth endpoint reads many leaves)."""
+    series = [obs_dict(o) for o in obs]
     if leaf is None:
-        return leaf_model(obs, metric)
-    key = _model_key(_good(obs, metric), metric)
+        return _leaf_models([series], metric)[0]
+    key = _model_key(_good(series, metric), metric)
     hit = _cache_hit(leaf.models, metric, key)
     if hit is not None:
         return hit
-    model = leaf_model(obs, metric)
+    model = _leaf_models([series], metric)[0]
     _store(leaf, metric, key, model)
     return model
 
@@ -80,83 +90,80 @@ def _store(leaf: Leaf, metric: str, key: str, model: dict[str, Any]) -> None:
     leaf.models = cache  # written with the request's (or the pipeline's) commit
 
 
-def _fit_input(good: Sequence[Any], metric: str) -> tuple[list[datetime], np.ndarray, np.ndarray, np.ndarray | None]:
-    times = [o.captured_at for o in good]
-    t = growth_core.days_since(times)
-    y = np.array([float(getattr(o, metric)) for o in good])
-    sig_col = SIGMA.get(metric)
-    sigma = np.array([float(getattr(o, sig_col) or np.nan) for o in good]) if sig_col else None
-    return times, t, y, sigma
+def leaf_model(obs: Sequence[LeafObservation], metric: str) -> dict[str, Any]:
+    """The growth model of one leaf's observations (fitted now, not cached)."""
+    return _leaf_models([[obs_dict(o) for o in obs]], metric)[0]
 
 
-def _model_out(fit: Any, times: list[datetime], t: np.ndarray, y: np.ndarray, metric: str) -> dict[str, Any]:
-    out = fit.to_dict()
-    out.pop("cov", None)
-    if fit:
-        out["inflection_date"] = (min(times) + timedelta(days=float(fit.inflection_day))).isoformat()
-    out["weekly_growth_rate"] = _f(growth_core.weekly_growth_rate(t, y))
-    out["metric"] = metric
-    return dict(sorted(out.items()))
-
-
-def leaf_model(obs: Sequence[Any], metric: str) -> dict[str, Any]:
-    return leaf_models([obs], metric)[0]
-
-
-def leaf_models(series: Sequence[Sequence[Any]], metric: str) -> list[dict[str, Any]]:
-    """The growth model of each leaf's observations (LeafObservations or ``OBS_COLUMNS`` rows), all
-    fitted in one batch (``growth.fit_logistic_many``)."""
-    out: list[dict[str, Any] | None] = [None] * len(series)
-    inputs = []
-    for i, obs in enumerate(series):
+def _leaf_models(series: Sequence[Sequence[dict[str, Any]]], metric: str) -> list[dict[str, Any]]:
+    """The growth model of each leaf's observations (obs_dict form), fitted in one batch
+    (``growth.fit_logistic_many``). Keys in sorted order (as read back from the cache)."""
+    out: list[dict[str, Any]] = []
+    todo = []
+    for obs in series:
         good = _good(obs, metric)
         if not good:
-            out[i] = {"model": "logistic", "ok": False, "reason": "no_valid_observations"}  # sorted keys
-        else:
-            inputs.append((i, _fit_input(good, metric)))
-    fits = growth_core.fit_logistic_many([(t, y, sigma) for _, (_, t, y, sigma) in inputs])
-    for (i, (times, t, y, _)), fit in zip(inputs, fits, strict=True):
-        out[i] = _model_out(fit, times, t, y, metric)
-    return [o for o in out if o is not None]
+            out.append({"model": "logistic", "ok": False, "reason": "no_valid_observations"})  # sorted keys
+            continue
+        times = [datetime.fromisoformat(o["captured_at"]) for o in good]
+        sig_col = SIGMA.get(metric)
+        y = np.array([float(o[metric]) for o in good])
+        sigma = np.array([float(o[sig_col] or np.nan) for o in good]) if sig_col else None
+        todo.append((len(out), times, growth_core.days_since(times), y, sigma))
+        out.append({})
+    fits = growth_core.fit_logistic_many([(t, y, sigma) for _, _, t, y, sigma in todo])
+    for (i, times, t, y, _), fit in zip(todo, fits, strict=True):
+        m = fit.to_dict()
+        m.pop("cov", None)
+        if isinstance(fit, growth_core.LogisticModel):
+            m["inflection_date"] = (min(times) + timedelta(days=float(fit.inflection_day))).isoformat()
+        m["weekly_growth_rate"] = _f(growth_core.weekly_growth_rate(t, y))
+        m["metric"] = metric
+        out[i] = dict(sorted(m.items()))
+    return out
 
 
 def plant_growth(s: Session, plant: Plant, metric: str, start: datetime | None, end: datetime | None) -> dict[str, Any]:
     """The growth report of one plant: every leaf's observations, model (cached on the leaf row; the
-    missing ones fitted in one batch and stored) and alerts, and the plant's heights. Reads rows, not
-    ORM entities, in four queries."""
-    obs_q = select(*OBS_COLUMNS).where(_OBS.plant_id == plant.id, _OBS.leaf_id.is_not(None))
+    missing ones fitted in one batch and stored) and alerts, and the plant's heights. Four queries of
+    plain rows."""
+    obs_q = select(*_OBS_COLUMNS).where(_OBS.plant_id == plant.id, _OBS.leaf_id.is_not(None))
     if start:
         obs_q = obs_q.where(_OBS.captured_at >= start)
     if end:
         obs_q = obs_q.where(_OBS.captured_at <= end)
-    by_leaf: dict[str, list[Any]] = {}
-    for o in s.execute(obs_q.order_by(_OBS.captured_at)):
-        by_leaf.setdefault(o.leaf_id or "", []).append(o)
+    by_leaf: dict[str, list[dict[str, Any]]] = {}
+    for oid, scan, at, L, W, SL, A, PA, Ls, Ws, cen, flags, mc, meth, pv, leaf in s.execute(
+            obs_q.order_by(_OBS.captured_at)).all():  # fmt: skip
+        by_leaf.setdefault(leaf or "", []).append({
+            "observation_id": oid, "scan_id": scan, "captured_at": at.isoformat(), "length_mm": L, "width_mm": W,
+            "surface_length_mm": SL, "area_mm2": A, "projected_area_mm2": PA, "length_sigma_mm": Ls,
+            "width_sigma_mm": Ws, "centroid_mm": _json_list(cen), "flags": _json_list(flags) or [],
+            "match_confidence": mc, "method": meth, "pipeline_version": pv})  # fmt: skip
     lc = Leaf.__table__.c
-    leaves = {r.id: r for r in s.execute(select(lc.id, lc.number, lc.status, lc.models).where(lc.plant_id == plant.id))}
+    leaves = {r[0]: r for r in s.execute(select(lc.id, lc.number, lc.status, lc.models)
+                                         .where(lc.plant_id == plant.id)).all()}  # fmt: skip
     ac = Alert.__table__.c
     alerts_by_leaf: dict[str, list[dict[str, Any]]] = {}
-    for a in s.execute(select(ac.id, ac.kind, ac.status, ac.scan_id, ac.created_at, ac.leaf_id)
-                       .where(ac.plant_id == plant.id, ac.leaf_id.is_not(None))):  # fmt: skip
-        alerts_by_leaf.setdefault(a.leaf_id or "", []).append(
-            {"id": a.id, "kind": a.kind, "status": a.status, "scan_id": a.scan_id, "created_at": a.created_at.isoformat()}
+    for aid, kind, status, scan, created, leaf in s.execute(
+            select(ac.id, ac.kind, ac.status, ac.scan_id, ac.created_at, ac.leaf_id)
+            .where(ac.plant_id == plant.id, ac.leaf_id.is_not(None))).all():  # fmt: skip
+        alerts_by_leaf.setdefault(leaf or "", []).append(
+            {"id": aid, "kind": kind, "status": status, "scan_id": scan, "created_at": created.isoformat()}
         )
     ordered = sorted(by_leaf.items(), key=lambda kv: leaves[kv[0]].number if kv[0] in leaves else 0)
     models: dict[str, dict[str, Any]] = {}
-    misses: list[tuple[str, str, list[Any]]] = []  # (leaf id, cache key, observations)
+    misses: list[tuple[str, str, list[dict[str, Any]]]] = []  # (leaf id, cache key or "", observations)
     for leaf_id, obs in ordered:
         lf = leaves.get(leaf_id)
-        if lf is None:
-            misses.append((leaf_id, "", obs))
-            continue
-        key = _model_key(_good(obs, metric), metric)
-        hit = _cache_hit(lf.models, metric, key)
+        key = _model_key(_good(obs, metric), metric) if lf is not None else ""
+        hit = _cache_hit(lf.models, metric, key) if lf is not None else None
         if hit is None:
             misses.append((leaf_id, key, obs))
         else:
             models[leaf_id] = hit
     if misses:
-        fitted = leaf_models([obs for _, _, obs in misses], metric)
+        fitted = _leaf_models([obs for _, _, obs in misses], metric)
         rows = {lf.id: lf for lf in s.scalars(select(Leaf).where(Leaf.id.in_([m[0] for m in misses if m[1]])))}
         for (leaf_id, key, _), model in zip(misses, fitted, strict=True):
             models[leaf_id] = model
@@ -167,7 +174,7 @@ def plant_growth(s: Session, plant: Plant, metric: str, start: datetime | None, 
         lf = leaves.get(leaf_id)
         out_leaves.append({
             "leaf_id": leaf_id, "number": lf.number if lf else None, "name": f"L{lf.number}" if lf else None,
-            "status": lf.status if lf else "unknown", "observations": [obs_dict(o) for o in obs],
+            "status": lf.status if lf else "unknown", "observations": obs,
             "model": models[leaf_id], "alerts": alerts_by_leaf.get(leaf_id, []),
         })  # fmt: skip
     pc = PlantObservation.__table__.c
@@ -177,12 +184,11 @@ def plant_growth(s: Session, plant: Plant, metric: str, start: datetime | None, 
     if end:
         hq = hq.where(pc.captured_at <= end)
     heights, h_times, h_values = [], [], []
-    for h in s.execute(hq.order_by(pc.captured_at)):
-        heights.append({"scan_id": h.scan_id, "captured_at": h.captured_at.isoformat(), "height_mm": h.height_mm,
-                        "leaf_count": h.leaf_count})  # fmt: skip
-        if h.height_mm is not None:
-            h_times.append(h.captured_at)
-            h_values.append(h.height_mm)
+    for scan, at, height, count in s.execute(hq.order_by(pc.captured_at)).all():
+        heights.append({"scan_id": scan, "captured_at": at.isoformat(), "height_mm": height, "leaf_count": count})
+        if height is not None:
+            h_times.append(at)
+            h_values.append(height)
     rate = math.nan
     if len(h_values) >= 2:
         rate = growth_core.weekly_growth_rate(growth_core.days_since(h_times), h_values)

@@ -99,3 +99,17 @@ def test_time_helpers() -> None:
     assert list(s.values) == [10.0, 20.0, 30.0, 40.0] and str(s.index.tz) == "UTC"
     tab = weekly_table(s)
     assert len(tab) == 4 and tab["growth_per_week"].iloc[1:].tolist() == [10.0, 10.0, 10.0]
+
+
+def test_weekly_growth_rate_equals_scipy_theil_sen() -> None:
+    from scipy.stats import theilslopes
+
+    rng = np.random.default_rng(11)
+    for n in (3, 4, 5, 8):
+        for _ in range(50):
+            t = np.sort(rng.choice(np.arange(0, 70, 3.5), size=n, replace=True))  # repeated times too
+            if t.max() == t.min():
+                continue
+            y = 20 + 1.5 * t + rng.normal(0, 4, n)
+            y[rng.integers(n)] += rng.choice([-30.0, 30.0])  # an outlier
+            assert weekly_growth_rate(t, y, window=n) == pytest.approx(7.0 * theilslopes(y, t)[0], rel=1e-12)
