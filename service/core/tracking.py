@@ -233,6 +233,13 @@ class TrackingParams:
     local_prior_weight: float = 0.33  # pseudo-weight of "no extra motion" (shrinks weak consensus)
     local_max_cost: float = 20.8  # only matches at most this costly are evidence
     local_sigma_shrink: float = 0.47  # growth sigmas x (1 - this x support) when neighbours back the shift
+    # second-order refinement: swaps of the detections of two neighbouring tracks are kept when they
+    # lower cost + pair_weight x sum over neighbouring matched pairs of w_jk (1 - cos angle) / 2, the
+    # angle between the two tracks' relative position and that of their detections (a left/right
+    # pair keeps its left/right order while it grows); w_jk = exp(-d^2 / (2 pair_radius^2))
+    pair_weight: float = 8.0
+    pair_radius_mm: float = 30.0
+    pair_min_mm: float = 4.0  # closer tracks give no direction
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)  # world "up" of the scan frame
     plant_axis_xy: tuple[float, float] | None = None  # stem position (frame x, y); None: estimated
     # rigid pose correction
@@ -773,6 +780,101 @@ def local_motion(
     return shift, support
 
 
+def _pair_refine(
+    C: np.ndarray, tc: np.ndarray, dc: np.ndarray, rows: np.ndarray, cols: np.ndarray, p: TrackingParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pairwise (second-order) consistency by local search on the first-order assignment.
+
+    Objective: sum of the matched costs + ``new_track_cost`` per new track + ``pair_weight`` x sum over
+    neighbouring matched tracks j, k of w_jk (1 - cos a_jk) / 2, a_jk the angle between the tracks'
+    relative position and that of their detections (see ``TrackingParams.pair_weight``). Moves: two
+    matched tracks swap detections; a detection moves to an unmatched track; a new-track detection
+    takes a track whose detection then starts a new track. tc : (N, 3) track positions, dc : (M, 3)
+    detection positions, both mm in the current frame. Returns the improved (rows, cols)."""
+    m, n = C.shape
+    det_of: dict[int, int] = {}
+    for i, j in zip(rows.tolist(), cols.tolist(), strict=True):
+        if j < n and np.isfinite(C[i, j]):
+            det_of[int(j)] = int(i)
+    d = np.linalg.norm(tc[:, None, :] - tc[None, :, :], axis=2)
+    W = np.where(d >= p.pair_min_mm, np.exp(-0.5 * (d / p.pair_radius_mm) ** 2), 0.0)
+    np.fill_diagonal(W, 0.0)
+    W[W < 1e-3] = 0.0
+    nbrs = [np.nonzero(W[j])[0].tolist() for j in range(n)]
+    fin = np.isfinite(C)
+
+    def pen(j: int, k: int, ij: int, ik: int) -> float:
+        v = dc[ij] - dc[ik]
+        u = tc[j] - tc[k]
+        nv, nu = float(np.linalg.norm(v)), float(np.linalg.norm(u))
+        if nv < 1e-9 or nu < 1e-9:
+            return 0.0
+        return float(W[j, k]) * (1.0 - float(v @ u) / (nv * nu)) / 2.0
+
+    def energy(S: set[int], a: dict[int, int]) -> float:
+        """Unary cost of the tracks in S plus the pair terms touching S (each pair once)."""
+        e = 0.0
+        for j in S:
+            if j not in a:
+                continue
+            e += float(C[a[j], j])
+            for k in nbrs[j]:
+                if k in a and (k not in S or k > j):
+                    e += p.pair_weight * pen(j, k, a[j], a[k])
+        return e
+
+    def try_move(S: set[int], after: dict[int, int], new_delta: float) -> bool:
+        nonlocal det_of
+        if energy(S, after) + new_delta < energy(S, det_of) - 1e-9:
+            det_of = after
+            return True
+        return False
+
+    for _ in range(3):
+        changed = False
+        for j in range(n):
+            if j not in det_of:
+                # an unmatched track may take a neighbour's detection (the neighbour loses it)
+                for k in nbrs[j]:
+                    i = det_of.get(k)
+                    if i is not None and fin[i, j]:
+                        after = dict(det_of)
+                        del after[k]
+                        after[j] = i
+                        if try_move({j, k}, after, 0.0):
+                            changed = True
+                            break
+                continue
+            i = det_of[j]
+            for k in nbrs[j]:
+                mk = det_of.get(k)
+                if k > j and mk is not None and fin[mk, j] and fin[i, k]:
+                    after = dict(det_of)
+                    after[j], after[k] = mk, i
+                    if try_move({j, k}, after, 0.0):
+                        changed = True
+                        i = det_of[j]
+        # a detection that started a new track may take a track whose detection then starts one
+        taken = set(det_of.values())
+        for i in range(m):
+            if i in taken:
+                continue
+            for j in np.nonzero(fin[i])[0].tolist():
+                if j in det_of:
+                    after = dict(det_of)
+                    after[j] = i
+                    if try_move({j}, after, 0.0):
+                        taken = set(det_of.values())
+                        changed = True
+                        break
+        if not changed:
+            break
+    out_cols = np.array([n + i for i in range(m)])  # default: each detection its own "new" column
+    for j, i in det_of.items():
+        out_cols[i] = j
+    return np.arange(m), out_cols
+
+
 def track_scan(
     tracks: Sequence[TrackState],
     detections: Sequence[LeafDetection],
@@ -812,6 +914,10 @@ def track_scan(
                     tracks, locatable, scan_index=scan_index, transform=T, params=p, shift=sh, support=sup
                 )
                 r, c = _solve(C, p.new_track_cost)
+        if p.pair_weight > 0 and n >= 2:
+            dc = np.array([d.centroid_mm for d in locatable], dtype=float)
+            tc = _apply(T, np.array([t.centroid_mm for t in tracks], dtype=float))
+            r, c = _pair_refine(C, tc, dc, r, c, p)
         if p.group_motion and n >= 2:
             off = _local_offsets(tracks, locatable, C, r, c, T, p)
             if off is not None:

@@ -444,3 +444,20 @@ def test_local_motion_is_the_leave_one_out_mean_of_near_neighbours() -> None:
     # unmatched (new-track) assignments give no evidence
     shift2, support2 = local_motion(C, res, pos, lengths, rows, np.array([4, 5, 6, 7]), params=p)
     assert not shift2.any() and not support2.any()
+
+
+def test_pair_refine_keeps_the_left_right_order_of_neighbours() -> None:
+    from service.core.tracking import _pair_refine, _solve
+
+    # two tracks 10 mm apart; on cost alone the crossed assignment is cheaper (2 + 2 < 3 + 3)
+    C = np.array([[3.0, 2.0], [2.0, 3.0]])
+    tc = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    dc = np.array([[1.0, 0.0, 0.0], [11.0, 0.0, 0.0]])
+    r, c = _solve(C, 20.0)
+    assert c.tolist() == [1, 0]
+    p = TrackingParams(pair_weight=8.0, pair_radius_mm=30.0)
+    r2, c2 = _pair_refine(C, tc, dc, r, c, p)
+    assert r2.tolist() == [0, 1] and c2.tolist() == [0, 1]  # the order along x is kept
+    # a weak pair term does not outweigh the cost difference
+    r3, c3 = _pair_refine(C, tc, dc, r, c, replace(p, pair_weight=1.0))
+    assert c3.tolist() == [1, 0]
