@@ -13,7 +13,8 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    h-maximum whose dynamic is a fraction of the component's thickness;
 5. per instance: an opening scaled to its own half-width strips attached stem stubs; stem pieces are
    rejected by their 3D shape (robust PCA of the smoothed points: narrower than ``stem_max_width_mm``
-   and elongated), or without a cloud by 2D width/elongation; branched pieces by compactness;
+   and elongated), or without a cloud by 2D width/elongation; branched pieces by compactness; small
+   regions (young leaflets) only when they stand alone on at most one stalk, judged by their 2D shape;
    boundary/edge pixels and short thin tips go back to the nearest instance; everything goes through
    :func:`service.core.detection.postprocess.postprocess`.
 
@@ -49,7 +50,7 @@ class ClassicalParams:
     sat_min: float = 0.15
     val_min: float = 0.12
     hole_area_px: int = 30  # holes smaller than this inside the vegetation mask are filled
-    stem_width_mm: float = 5.0  # structures thinner than this are stems/petioles (with a cloud)
+    stem_width_mm: float = 4.4  # structures thinner than this (petioles ~3.8 mm) are removed (with a cloud)
     stem_width_px: float = 6.0  # the same without a cloud, in working pixels
     depth_jump_mm: float = 4.0  # neighbouring 3D points farther apart than max(this, ratio * pitch) ...
     depth_jump_ratio: float = 5.0  # ... are on different surfaces
@@ -59,7 +60,11 @@ class ClassicalParams:
     edge_min_px: int = 6  # 3D boundary pieces (8-connected) smaller than this are noise, not boundaries
     split_ratio: float = 0.2  # a distance-transform maximum is a separate leaf if its dynamic >= ratio * peak
     split_min_px: float = 2.0  # ... and >= this many pixels
-    min_area_px: int = 80  # minimum instance area at the working resolution
+    min_area_px: int = 80  # minimum instance area at the working resolution ...
+    min_isolated_area_px: int = 20  # ... down to this for a region standing alone (a young leaflet) ...
+    isolated_max_contact: float = 0.3  # ... with at most this share of its outer ring on other regions
+    small_max_stalks: int = 1  # ... and hanging from at most this many thin attachments
+    small_max_elongation: float = 3.0  # ... and not more elongated than this (2D major / minor axis)
     max_elongation: float = 5.0  # without a cloud: major/minor axis ratio above which a region is a stem
     stem_max_width_mm: float = 12.0  # with a cloud: a region narrower than this in 3D ...
     stem_min_elongation: float = 2.5  # ... and more elongated than this is a stem piece
@@ -327,7 +332,7 @@ class ClassicalDetector:
         # give the boundary/edge pixels to the nearest instance, inside the leafy mask only
         lab = np.where(leafy, expand_labels(lab, distance=p.edge_assign_px), 0).astype(np.int32)
         # reject thin/elongated pieces and tiny ones
-        lab, keep_ids, scores = _accept_regions(lab, opened, radius, p, smooth)
+        lab, keep_ids, scores = _accept_regions(lab, opened, veg, radius, p, smooth)
         if not keep_ids:
             return empty
         # upsample to full resolution and refine with the full-resolution vegetation mask
@@ -344,7 +349,7 @@ class ClassicalDetector:
         )
         return postprocess(
             det,
-            min_area_px=int(p.min_area_px * f * f * 0.5),
+            min_area_px=int(p.min_isolated_area_px * f * f * 0.5),
             nms_iou=p.nms_iou,
             max_detections=p.max_detections,
         )
@@ -378,6 +383,7 @@ def _shape_3d(points: np.ndarray) -> tuple[float, float]:
 def _accept_regions(
     lab: np.ndarray,
     opened: np.ndarray,
+    veg: np.ndarray,
     stem_radius: float,
     p: ClassicalParams,
     xyz: np.ndarray | None,
@@ -388,7 +394,10 @@ def _accept_regions(
     petiole stubs (the largest piece is kept, its edges restored); then the region is rejected when it
     is tiny, mostly stubs, or stem-like: in 3D narrower than ``stem_max_width_mm`` and elongated more
     than ``stem_min_elongation`` (with a cloud), or in 2D thinner than the stem / elongated more than
-    ``max_elongation`` (without).
+    ``max_elongation`` (without). A region smaller than ``min_area_px`` (down to
+    ``min_isolated_area_px``) is kept only as a young leaflet: standing alone (at most
+    ``isolated_max_contact`` of its outer ring on other regions), hanging from at most
+    ``small_max_stalks`` thin attachments, compact in 2D (its 3D shape would be depth noise).
     """
     out = np.zeros_like(lab)
     ids: list[int] = []
@@ -405,8 +414,20 @@ def _accept_regions(
         )
         m = lab[sl] == k
         area = int(m.sum())
-        if area < p.min_area_px:
+        if area < p.min_isolated_area_px:
             continue
+        small = area < p.min_area_px
+        if small:
+            # a small region is a young leaflet only when it stands alone (background or petioles
+            # around it); one that touches other regions is a fragment of a leaf
+            ring = ndi.binary_dilation(m, iterations=2) & ~m
+            others = np.count_nonzero((lab[sl] != 0) & (lab[sl] != k) & ring)
+            if others > p.isolated_max_contact * max(int(ring.sum()), 1):
+                continue
+            # ... hanging from at most one stalk: a piece of the stem network (a junction, a stem
+            # segment between two gaps) has vegetation leaving it in several places
+            if ndi.label(ring & veg[sl], structure=np.ones((3, 3)))[1] > p.small_max_stalks:
+                continue
         dt = ndi.distance_transform_edt(m)
         thick = float(dt.max())
         r = p.strip_ratio * thick
@@ -419,18 +440,22 @@ def _accept_regions(
                 core = cl == int(np.argmax(sizes))
             m = m & (ndi.distance_transform_edt(~core) <= r * (1.0 + p.tip_restore_ratio) + 1.5)
             area = int(m.sum())
-            if area < p.min_area_px:
+            if area < p.min_isolated_area_px:
                 continue
-        if np.count_nonzero(m & opened[sl]) < p.min_core_fraction * area:
+        if np.count_nonzero(m & opened[sl]) < (0.4 if small else p.min_core_fraction) * area:
             continue  # mostly stem stubs around a small junction blob
         rr, cc = np.nonzero(m)
         cov = np.cov(np.stack([rr, cc]).astype(np.float64)) if area > 2 else np.eye(2)
         ev = np.sort(np.linalg.eigvalsh(cov))
         elong2d = float(np.sqrt(ev[1] / max(ev[0], 1e-9)))
         width3d, elong3d = (float("nan"), float("nan"))
-        if xyz is not None:
+        if xyz is not None and not small:
             width3d, elong3d = _shape_3d(xyz[sl][m])
-        if np.isfinite(width3d):
+        if small:
+            # a few points across, the 3D shape is depth noise: the 2D shape decides
+            if elong2d > p.small_max_elongation:
+                continue
+        elif np.isfinite(width3d):
             if width3d < p.stem_max_width_mm and elong3d > p.stem_min_elongation:
                 continue
         else:
