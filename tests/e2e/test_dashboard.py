@@ -456,3 +456,39 @@ def test_acknowledge_an_alert(tab: Tab, live: Live) -> None:
     acked = live.get("/api/v1/alerts?status=acknowledged").json()["items"]
     assert [a["id"] for a in acked] == [alert_id]
     tab.page.wait_for_selector("#nav-alerts", state="hidden")
+
+
+@pytest.mark.browser
+def test_correct_the_tracker_from_the_plant_page(tab: Tab, live: Live) -> None:
+    """Split a leaf's curve from its last scan, then merge the new leaf back: the table, the chart and the
+    API follow each step (the module's data is left as it was, but for the merged-away track)."""
+    leaves = live.get(f"/api/v1/plants/{live.plant_id}/leaves").json()["items"]
+    first = leaves[0]
+    tab.goto(f"#/plants/{live.plant_id}")
+    tab.page.wait_for_selector("#growth-chart[data-state=ready]")
+    tab.page.click(f"details[data-fix='{first['leaf_id']}'] summary")
+    sel = f"select[data-split-from='{first['leaf_id']}']"
+    last_date = tab.page.eval_on_selector(sel, "s => s.options[s.options.length - 1].value")
+    tab.page.select_option(sel, last_date)
+    tab.page.click(f"button[data-split='{first['leaf_id']}']")
+    tab.page.wait_for_function("() => document.querySelectorAll('#leaves-table tbody tr').length === 3")
+    tab.page.wait_for_selector("#growth-chart[data-state=ready]")
+    after = live.get(f"/api/v1/plants/{live.plant_id}/leaves").json()["items"]
+    assert len(after) == 3
+    new = next(lf for lf in after if lf["leaf_id"] not in {x["leaf_id"] for x in leaves})
+    assert new["observation_count"] == 1 and new["first_seen_at"][:10] == last_date[:10]
+    kinds = tab.page.evaluate("document.getElementById('growth-chart').data.map(t => t.meta && t.meta.kind)")
+    assert kinds.count("leaf") == 3
+    # merging into a leaf seen in the same scan is refused with the API's reason
+    tab.page.click(f"details[data-fix='{new['leaf_id']}'] summary")
+    tab.page.select_option(f"select[data-merge-into='{new['leaf_id']}']", leaves[1]["leaf_id"])
+    tab.page.click(f"button[data-merge='{new['leaf_id']}']")
+    tab.page.wait_for_selector("text=both leaves were observed in the same scan")
+    tab.errors[:] = [e for e in tab.errors if "409" not in e]  # the refused POST is a console error
+    tab.page.select_option(f"select[data-merge-into='{new['leaf_id']}']", first["leaf_id"])
+    tab.page.click(f"button[data-merge='{new['leaf_id']}']")
+    tab.page.wait_for_function("() => document.querySelectorAll('#leaves-table tbody tr').length === 2")
+    back = live.get(f"/api/v1/plants/{live.plant_id}/leaves").json()["items"]
+    assert [(lf["leaf_id"], lf["observation_count"]) for lf in back] == [
+        (lf["leaf_id"], lf["observation_count"]) for lf in leaves
+    ]

@@ -308,7 +308,8 @@ async function renderPlant(pg, plantId) {
     if (finishedChanged) {
       state.growth = {};
       const gl = await growthFor("length_mm");
-      leavesBox.replaceChildren(lv.items.length ? leavesTable(lv.items, gl, alerts.items) : h("p", { class: "empty" }, "No leaves measured yet."));
+      const corrected = () => { state.scans = null; return refresh(); };
+      leavesBox.replaceChildren(lv.items.length ? leavesTable(lv.items, gl, alerts.items, corrected) : h("p", { class: "empty" }, "No leaves measured yet."));
       await drawChart();
     }
     scansBox.replaceChildren(scans.items.length ? scanTable(scans.items, { progress: scans.items.some((s) => s.status === "queued" || s.status === "processing") }) : h("p", { class: "empty" }, "No scans yet."));
@@ -417,14 +418,53 @@ function escapeHtml(s) {
   return String(s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
 }
 
-function leavesTable(items, growthLen, alerts) {
+// Tracker corrections for one leaf: split its curve from a date on (the tracker joined two leaves), or
+// merge it into another leaf (the tracker split one leaf). The API refuses what cannot be true (409).
+function correctionBox(lf, items, obsDates, onDone) {
+  const msg = h("span", { class: "small fix-msg" });
+  const fail = (e) => {
+    if (e instanceof ApiError && e.status === 401) return;
+    msg.textContent = e.status === 403 ? "This key can only read; an admin key is needed to correct leaves." : e.message;
+    msg.style.color = "var(--red)";
+  };
+  const run = async (btn, path, body) => {
+    btn.disabled = true;
+    msg.textContent = "Saving…";
+    msg.style.color = "";
+    try {
+      await api(path, { method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body) });
+      await onDone();
+    } catch (e) {
+      btn.disabled = false;
+      fail(e);
+    }
+  };
+  const splitDates = obsDates.slice(1);
+  const splitSel = h("select", { dataset: { splitFrom: lf.leaf_id }, "aria-label": `split ${lf.name} from` },
+    splitDates.map((d) => h("option", { value: d }, fmtDate(d))));
+  const splitBtn = h("button", { class: "btn secondary", type: "button", dataset: { split: lf.leaf_id },
+    onclick: () => run(splitBtn, `/leaves/${lf.leaf_id}/split`, { from_captured_at: splitSel.value }) }, "Split");
+  const others = items.filter((o) => o.leaf_id !== lf.leaf_id && o.status !== "merged");
+  const mergeSel = h("select", { dataset: { mergeInto: lf.leaf_id }, "aria-label": `merge ${lf.name} into` },
+    others.map((o) => h("option", { value: o.leaf_id }, o.name)));
+  const mergeBtn = h("button", { class: "btn secondary", type: "button", dataset: { merge: lf.leaf_id },
+    onclick: () => run(mergeBtn, `/leaves/${lf.leaf_id}/merge`, { into: mergeSel.value }) }, "Merge");
+  return h("details", { class: "fix", dataset: { fix: lf.leaf_id } }, h("summary", {}, "Correct"),
+    h("div", { class: "fix-body" },
+      splitDates.length ? h("label", {}, "New leaf from ", splitSel, " ", splitBtn) : h("span", { class: "small muted" }, "Seen once: nothing to split."),
+      others.length ? h("label", {}, "Same leaf as ", mergeSel, " ", mergeBtn) : null,
+      msg));
+}
+
+function leavesTable(items, growthLen, alerts, onCorrected) {
   const models = new Map(growthLen.leaves.map((l) => [l.leaf_id, l.model]));
+  const dates = new Map(growthLen.leaves.map((l) => [l.leaf_id, l.observations.map((o) => o.captured_at)]));
   const openByLeaf = new Map();
   alerts.filter((a) => a.status === "open" && a.leaf_id).forEach((a) => openByLeaf.set(a.leaf_id, (openByLeaf.get(a.leaf_id) || 0) + 1));
   return h("table", { id: "leaves-table" },
     h("thead", {}, h("tr", {}, h("th", {}, "Leaf"), h("th", {}, "Status"), h("th", {}, "First seen"), h("th", {}, "Last seen"),
       h("th", { class: "num" }, "Length"), h("th", { class: "num" }, "Width"), h("th", { class: "num" }, "Area"),
-      h("th", { class: "num" }, "Length gain / week"), h("th", { class: "num" }, "Expected length"), h("th", {}, "Notes"))),
+      h("th", { class: "num" }, "Length gain / week"), h("th", { class: "num" }, "Expected length"), h("th", {}, "Notes"), h("th", {}, "Tracking"))),
     h("tbody", {}, items.map((lf) => {
       const l = lf.latest || {};
       const m = models.get(lf.leaf_id) || {};
@@ -438,7 +478,8 @@ function leavesTable(items, growthLen, alerts) {
         h("td", { class: "num" }, fmtNum(l.area_mm2 != null ? l.area_mm2 / 100 : null, "cm²")),
         h("td", { class: "num" }, m.weekly_growth_rate != null ? fmtNum(m.weekly_growth_rate, "mm") : "—"),
         h("td", { class: "num" }, m.ok ? fmtNum(m.final_size, "mm") : "—"),
-        h("td", { class: "wrap" }, open ? h("span", { class: "badge bad" }, `${open} alert${open > 1 ? "s" : ""}`) : null, " ", h("span", { class: "small muted" }, flagText(l.flags))));
+        h("td", { class: "wrap" }, open ? h("span", { class: "badge bad" }, `${open} alert${open > 1 ? "s" : ""}`) : null, " ", h("span", { class: "small muted" }, flagText(l.flags))),
+        h("td", {}, correctionBox(lf, items, dates.get(lf.leaf_id) || [], onCorrected)));
     })));
 }
 
