@@ -58,7 +58,7 @@ class ClassicalParams:
     normal_smooth_px: float = 1.5  # Gaussian sigma for the cloud before normals
     use_normals: bool = True
     edge_min_px: int = 6  # 3D boundary pieces (8-connected) smaller than this are noise, not boundaries
-    split_ratio: float = 0.2  # a distance-transform maximum is a separate leaf if its dynamic >= ratio * peak
+    split_ratio: float = 0.3  # two basins are two leaves if their neck is < (1 - this) x the smaller's peak
     split_min_px: float = 2.0  # ... and >= this many pixels
     min_area_px: int = 80  # minimum instance area at the working resolution ...
     min_isolated_area_px: int = 20  # ... down to this for a region standing alone (a young leaflet) ...
@@ -225,37 +225,69 @@ def _lateral_pitch(xyz: np.ndarray, mask: np.ndarray, camera: CameraModel | None
 
 
 def _split_touching(core: np.ndarray, params: ClassicalParams) -> np.ndarray:
-    """Label image of ``core``: one label per distance-transform peak with a large enough dynamic."""
+    """Label image of ``core``: touching leaves split at the necks of the distance transform.
+
+    A watershed of the distance transform from its maxima (dynamic >= 1 px) over-segments; neighbouring
+    basins are then joined, highest saddle first, unless the neck between them is narrow for the smaller
+    of the two: saddle < (1 - ``split_ratio``) x its peak and peak - saddle >= ``split_min_px``. The test
+    is relative to each leaf's own width, so a small leaflet touching a big leaf is split off too.
+    """
     dt = ndi.distance_transform_edt(core).astype(np.float64)
-    comp, n = ndi.label(core)
-    markers = np.zeros(core.shape, np.int32)
-    next_id = 1
-    for k, sl in enumerate(ndi.find_objects(comp), start=1):
-        if sl is None:
+    if not core.any():
+        return np.zeros(core.shape, np.int32)
+    mx = h_maxima(dt, 1.0).astype(bool) & core
+    markers, nm = ndi.label(mx, structure=np.ones((3, 3)))
+    # components without a marker (plateaus thinner than the dynamic) get one at their maximum
+    comp, nc = ndi.label(core)
+    has = np.zeros(nc + 1, bool)
+    has[comp[mx]] = True
+    if not has[1:].all():
+        for k in np.nonzero(~has[1:])[0] + 1:
+            nm += 1
+            markers[comp == k] = nm
+    ws = watershed(-dt, markers, mask=core).astype(np.int32)
+    if nm < 2:
+        return ws
+    peak = np.zeros(nm + 1)
+    np.maximum.at(peak, ws.ravel(), dt.ravel())
+    # saddle between two basins: the highest min(dt) over their 4-neighbour pixel pairs
+    a = np.concatenate([ws[:, 1:].ravel(), ws[1:].ravel()])
+    b = np.concatenate([ws[:, :-1].ravel(), ws[:-1].ravel()])
+    d = np.minimum(
+        np.concatenate([dt[:, 1:].ravel(), dt[1:].ravel()]),
+        np.concatenate([dt[:, :-1].ravel(), dt[:-1].ravel()]),
+    )
+    sel = (a != b) & (a > 0) & (b > 0)
+    lo, hi, d = np.minimum(a[sel], b[sel]), np.maximum(a[sel], b[sel]), d[sel]
+    if not sel.any():
+        return ws  # no two basins touch
+    key = lo.astype(np.int64) * (nm + 1) + hi
+    order = np.lexsort((-d, key))
+    key, d = key[order], d[order]
+    first = np.r_[True, key[1:] != key[:-1]]
+    key, saddle = key[first], d[first]
+    parent = np.arange(nm + 1)
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = int(parent[i])
+        return i
+
+    gpeak = peak.copy()
+    keep_ratio = 1.0 - params.split_ratio
+    for j in np.argsort(-saddle, kind="stable"):
+        ra, rb = root(int(key[j] // (nm + 1))), root(int(key[j] % (nm + 1)))
+        if ra == rb:
             continue
-        sub = comp[sl] == k
-        d = np.where(sub, dt[sl], 0.0)
-        peak = float(d.max())
-        h = max(params.split_min_px, params.split_ratio * peak)
-        if peak <= h:
-            markers[sl][sub] = next_id
-            next_id += 1
-            continue
-        mx = h_maxima(d, h).astype(bool) & sub
-        # maxima of one ridge can be split by a pixel of rounding: join maxima closer than half the peak
-        grown = (ndi.distance_transform_edt(~mx) <= max(2.0, 0.5 * peak)) & sub
-        ml, nm = ndi.label(grown, structure=np.ones((3, 3)))
-        ml[~mx] = 0
-        if nm <= 1:
-            markers[sl][sub] = next_id
-            next_id += 1
-            continue
-        tgt = markers[sl]
-        tgt[ml > 0] = ml[ml > 0] + next_id - 1
-        next_id += nm
-    if n == 0:
-        return markers
-    return watershed(-dt, markers, mask=core).astype(np.int32)
+        small = min(gpeak[ra], gpeak[rb])
+        sd = float(saddle[j])
+        if sd < keep_ratio * small and small - sd >= params.split_min_px:
+            continue  # a real neck: two leaves
+        parent[rb] = ra
+        gpeak[ra] = max(gpeak[ra], gpeak[rb])
+    roots = np.array([root(i) for i in range(nm + 1)])
+    return roots[ws].astype(np.int32)
 
 
 class ClassicalDetector:
@@ -332,7 +364,7 @@ class ClassicalDetector:
         # give the boundary/edge pixels to the nearest instance, inside the leafy mask only
         lab = np.where(leafy, expand_labels(lab, distance=p.edge_assign_px), 0).astype(np.int32)
         # reject thin/elongated pieces and tiny ones
-        lab, keep_ids, scores = _accept_regions(lab, opened, veg, radius, p, smooth)
+        lab, keep_ids, scores = _accept_regions(lab, opened, veg, radius, pitch, p, smooth)
         if not keep_ids:
             return empty
         # upsample to full resolution and refine with the full-resolution vegetation mask
@@ -385,6 +417,7 @@ def _accept_regions(
     opened: np.ndarray,
     veg: np.ndarray,
     stem_radius: float,
+    pitch: float,
     p: ClassicalParams,
     xyz: np.ndarray | None,
 ) -> tuple[np.ndarray, list[int], list[float]]:
@@ -457,6 +490,9 @@ def _accept_regions(
                 continue
         elif np.isfinite(width3d):
             if width3d < p.stem_max_width_mm and elong3d > p.stem_min_elongation:
+                continue
+            # flying pixels at the stem's sides inflate its 3D width: a long, narrow 2D band is a stem
+            if elong2d > p.max_elongation and 4.0 * np.sqrt(max(ev[0], 0.0)) * pitch < p.stem_max_width_mm:
                 continue
         else:
             if elong2d > p.max_elongation or thick < stem_radius + 0.5:
