@@ -246,7 +246,15 @@ def _noisy_detections(
         axis: tuple[float, ...] = (math.nan, math.nan, math.nan)
         if use_axis and _get(lf, "tip_mm") is not None:
             ax = np.asarray(_get(lf, "tip_mm"), dtype=float) - np.asarray(_get(lf, "base_mm"), dtype=float)
-            ax = ax / np.linalg.norm(ax) + rng.normal(0, math.radians(angle_sigma_deg), 3)
+            # a cut-off / hidden leaf's axis is that of its visible part: noisier, and now and then
+            # any in-plane direction (as measured on this bench's measured seasons: clean 3 deg
+            # median; occluded 8 deg, 7 % beyond 50 deg; border 6 deg, 29 % beyond 50 deg)
+            p_bad = 0.3 if "border" in flags else (0.08 if flags else 0.0)
+            if rng.random() < p_bad:
+                ax = np.cross(n, rng.normal(size=3))
+            else:
+                sig = angle_sigma_deg * (1.4 if flags else 1.0)
+                ax = ax / np.linalg.norm(ax) + rng.normal(0, math.radians(sig), 3)
             axis = tuple((ax / np.linalg.norm(ax)).tolist())
         dets.append(
             LeafDetection(len(dets), tuple(c.tolist()), tuple(n.tolist()), L, W, True, tuple(flags), axis)  # type: ignore[arg-type]

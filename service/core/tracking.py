@@ -30,18 +30,30 @@ on a chi-square-like cost, with gates and a private "new track" alternative for 
 * size: log length ratio against a size-dependent growth prior (young leaves grow fast, mature ones
   not at all; shrinking is gated unless the detection is flagged ``border``/``occluded``);
 * orientation: the sign-less angle between plane normals, and between leaf long axes when both sides
-  carry one (``axis``; optional, LeafMeasurement has no such field yet);
-* optional second pass (``group_motion``): tracks left unmatched or matched poorly are registered as
+  carry one (``axis``, measured: ``LeafMeasurement.axis``); a cut-off/hidden detection's axis is that
+  of its visible part, so it is down-weighted (``axis_unreliable_weight``), never gates and does not
+  replace the track's axis;
+* local motion consensus (``local_motion``, on): leaflets of one compound leaf move together (the
+  rachis grows, turns, rises), so after a first assignment each track's prediction is shifted by the
+  leave-one-out weighted mean residual of its matched neighbours (near in space and size) and the
+  position sigmas shrink where neighbours back the shift; the assignment is solved again (twice);
+* second-order refinement (``pair_weight``, on): a local search over swaps/moves of the assignment on
+  cost + a pairwise term that penalises neighbouring tracks whose detections lie in a different
+  direction from each other than the tracks did (a left/right leaflet pair keeps its order);
+* optional pass (``group_motion``, off): tracks left unmatched or matched poorly are registered as
   groups (leaflets of one compound leaf that drooped or recovered) with a large-rotation RANSAC.
+
+The defaults come from a seeded hill climb (``bench/tracking.py --search``) on simulated training
+seasons (seeds 1, 3, 4) and measured ones (seeds 1, 3); seeds 0 and 2 are held out.
 
 The match confidence is the assignment's likelihood share against every competing explanation of the
 same detection and track (other tracks, other detections, a new track); it is 0..1 and falls when two
 leaves are close together.
 
 Measured on the simulator (bench/tracking.py): the pose correction itself works (naive matching without
-it loses ~25 points of accuracy under the default jitter), but week-to-week motion of young, fast
-growing leaflets (40-75 mm a week) and of wilting compound leaves (50-90 mm down and back) remains the
-main error source: see the bench for the current figures.
+it loses 10-25 points of accuracy under the default jitter), but week-to-week motion of young, fast
+growing leaflets (40-75 mm a week, 2-5x longer) and of wilting compound leaves (50-90 mm down and
+back) remains the main error source: see the bench's breakdown by cause for the current figures.
 
 Tracks unseen for ``inactive_after_scans`` scans become ``"inactive"``; they are still candidates (with
 a wider position gate and a small cost penalty) and come back to ``"active"`` when seen again.
@@ -55,7 +67,7 @@ After a manual correction in the database (merge, split, relink of observations)
 observation (they are in that scan's frame, which is the frame the next scan is compared against when
 that scan is the plant's latest; otherwise use the latest scan's observation or move it with the stored
 transforms), ``length_mm``/``width_mm`` from the latest observation that was valid and neither
-``border`` nor ``occluded``, ``axis`` from the latest observation that has one (else NaN),
+``border`` nor ``occluded``, ``axis`` from the latest such observation that has one (else NaN),
 ``last_seen_scan`` = that observation's scan index, and ``status`` = ``"active"`` if
 ``latest_scan_index - last_seen_scan < inactive_after_scans`` else ``"inactive"``. No other history is
 kept in a track state, so a rebuilt state is exactly what the tracker would have produced.
@@ -139,8 +151,9 @@ class LeafDetection:
     valid : the leaf was measured (size usable); flags : the measurement's quality flags
     (``border``/``occluded`` make the size unreliable for matching and for the track state);
     axis : optional (3,) unit vector along the leaf's length (base->tip or the in-plane major axis,
-    sign ignored). LeafMeasurement has no such field yet; when given it separates neighbouring
-    leaflets (e.g. the left/right pair of a compound leaf) far better than the normal does.
+    sign ignored; ``LeafMeasurement.axis``); it separates neighbouring leaflets (e.g. the left/right
+    pair of a compound leaf) far better than the normal does. On a cut-off/hidden detection it is
+    the visible part's axis and counts less (``TrackingParams.axis_unreliable_weight``).
     """
 
     index: int
@@ -190,6 +203,11 @@ class TrackingParams:
     gate_angle_deg: float = 90.0  # max normal angle (sign-insensitive); only between finite normals
     sigma_axis_deg: float = 15.0  # leaf long-axis angle residual scale (when both sides know it)
     gate_axis_deg: float = 50.4
+    # a cut-off / hidden detection's axis is that of its visible part: its axis term is weighted by
+    # this and never gates (and it does not replace the track's axis)
+    axis_unreliable_weight: float = 0.3
+    axis_unreliable_gate: bool = False
+    axis_from_unreliable: bool = False
     # size prior: expected log(length_new / length_old) per scan falls with the leaf's length L,
     # growth_max_log / (1 + exp((L - growth_mid_mm) / growth_width_mm)): young leaves grow fast, mature
     # ones not at all (defaults fitted to the simulator's tomato leaflets, weekly scans)
@@ -296,6 +314,7 @@ class TrackingResult:
     skipped_detections: list[int] = field(default_factory=list)
     n_transform_inliers: int = 0
     inactive_after_scans: int = 2
+    axis_from_unreliable: bool = False  # TrackingParams.axis_from_unreliable, for updated_tracks
 
     def track_of(self, detection_index: int) -> str | None:
         for a in self.assignments:
@@ -312,6 +331,7 @@ class TrackingResult:
             "skipped_detections": list(self.skipped_detections),
             "n_transform_inliers": int(self.n_transform_inliers),
             "inactive_after_scans": int(self.inactive_after_scans),
+            "axis_from_unreliable": bool(self.axis_from_unreliable),
         }
 
 
@@ -631,8 +651,11 @@ def _cost_terms(
     with np.errstate(invalid="ignore"):
         aang = np.degrees(np.arccos(np.clip(np.abs(da @ ta.T), 0.0, 1.0)))
     aok = np.isfinite(aang)
-    cost = cost + np.where(aok, (np.nan_to_num(aang) / p.sigma_axis_deg) ** 2, 0.0)
-    ok &= ~aok | (aang <= p.gate_axis_deg)
+    rel_d = np.array([d.size_reliable for d in detections])[:, None]
+    aw = np.where(rel_d, 1.0, p.axis_unreliable_weight)
+    cost = cost + np.where(aok, aw * (np.nan_to_num(aang) / p.sigma_axis_deg) ** 2, 0.0)
+    gated = aok if p.axis_unreliable_gate else aok & rel_d
+    ok &= ~gated | (aang <= p.gate_axis_deg)
     # sizes: log growth against the size prior of the track's length
     ts = np.array([_size(t.length_mm, t.width_mm) for t in tracks])[None, :]
     ds = np.array([_size(d.length_mm, d.width_mm) for d in detections])[:, None]
@@ -949,6 +972,7 @@ def track_scan(
         skipped_detections=sorted(skipped),
         n_transform_inliers=n_in,
         inactive_after_scans=p.inactive_after_scans,
+        axis_from_unreliable=p.axis_from_unreliable,
     )
 
 
@@ -983,7 +1007,7 @@ def updated_tracks(
                     last_seen_scan=k,
                     status="active",
                     axis=d.axis
-                    if np.isfinite(d.axis).all()
+                    if np.isfinite(d.axis).all() and (reliable or result.axis_from_unreliable)
                     else _vec3(T[:3, :3] @ np.array(t.axis, dtype=float)),
                 )
             )

@@ -461,3 +461,21 @@ def test_pair_refine_keeps_the_left_right_order_of_neighbours() -> None:
     # a weak pair term does not outweigh the cost difference
     r3, c3 = _pair_refine(C, tc, dc, r, c, replace(p, pair_weight=1.0))
     assert c3.tolist() == [1, 0]
+
+
+def test_hidden_leaf_axis_neither_gates_nor_replaces_the_track_axis() -> None:
+    # a hidden leaf's measured axis is that of its visible part (here across the leaf)
+    t = [TrackState("a", (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 60.0, 35.0, 0, axis=(1.0, 0.0, 0.0))]
+    d = LeafDetection(
+        0, (2.0, 0.0, 0.0), (0.0, 0.0, 1.0), 40.0, 30.0, flags=("occluded",), axis=(0.0, 1.0, 0.0)
+    )
+    res = track_scan(t, [d], scan_index=1)
+    assert res.assignments[0].track_id == "a"
+    assert updated_tracks(t, [d], res, new_id=lambda: "n")[0].axis == (1.0, 0.0, 0.0)
+    # the same 90 degree axis on a fully seen leaf of the same size is gated: a different leaf
+    d2 = replace(d, length_mm=60.0, width_mm=35.0, flags=())
+    assert track_scan(t, [d2], scan_index=1).assignments[0].track_id is None
+    d3 = replace(d2, axis=(0.995, 0.0998, 0.0))  # ~6 degrees off: the same leaf, its axis is taken
+    res3 = track_scan(t, [d3], scan_index=1)
+    assert res3.assignments[0].track_id == "a"
+    assert updated_tracks(t, [d3], res3, new_id=lambda: "n")[0].axis == (0.995, 0.0998, 0.0)
