@@ -126,19 +126,24 @@ def _jacobian(t: np.ndarray, K: float, r: float, t0: float) -> np.ndarray:
     return np.stack([s, K * ds * (t - t0), -K * ds * r], axis=1)
 
 
-def fit_logistic(
+@dataclass(frozen=True)
+class _Problem:
+    """A cleaned series (t, y, s: (n,); s None without sigma), its bounds (3,) and starting points (k, 3)."""
+
+    t: np.ndarray
+    y: np.ndarray
+    s: np.ndarray | None
+    lower: list[float]
+    upper: list[float]
+    starts: list[list[float]]
+
+
+def _prepare(
     t_days: np.ndarray | Sequence[float],
     values: np.ndarray | Sequence[float],
-    *,
-    sigma: np.ndarray | Sequence[float] | None = None,
-) -> LogisticModel | GrowthFitFailure:
-    """Fit a logistic growth curve to ``values`` (N,) observed at ``t_days`` (N,).
-
-    sigma : (N,) per-observation standard deviations (weights; non-finite/<=0 ones are replaced by
-    the median). Non-finite points are dropped. Bounds: 0 < final_size <= 20 * max(values),
-    1e-3 <= rate <= 5 per day, inflection within 3 spans of the data. Returns GrowthFitFailure
-    ("too_few_points", "no_spread", "not_converged") instead of raising.
-    """
+    sigma: np.ndarray | Sequence[float] | None,
+) -> _Problem | GrowthFitFailure:
+    """Drop non-finite points, fill bad sigmas, set the bounds and the starting points (see fit_logistic)."""
     t = np.asarray(t_days, dtype=float).ravel()
     y = np.asarray(values, dtype=float).ravel()
     if t.shape != y.shape:
@@ -172,6 +177,27 @@ def fit_logistic(
         t0 = float(ts[idx]) if kf < 2 else float(ts[-1])
         for r0 in (4.0 / span, 8.0 / span, 1.0 / span):
             starts.append([K0, min(max(r0, 1.1e-3), 4.9), min(max(t0, lower[2] + 1e-6), upper[2] - 1e-6)])
+    return _Problem(t, y, s, lower, upper, starts)
+
+
+def fit_logistic(
+    t_days: np.ndarray | Sequence[float],
+    values: np.ndarray | Sequence[float],
+    *,
+    sigma: np.ndarray | Sequence[float] | None = None,
+) -> LogisticModel | GrowthFitFailure:
+    """Fit a logistic growth curve to ``values`` (N,) observed at ``t_days`` (N,).
+
+    sigma : (N,) per-observation standard deviations (weights; non-finite/<=0 ones are replaced by
+    the median). Non-finite points are dropped. Bounds: 0 < final_size <= 20 * max(values),
+    1e-3 <= rate <= 5 per day, inflection within 3 spans of the data. Returns GrowthFitFailure
+    ("too_few_points", "no_spread", "not_converged") instead of raising.
+    """
+    prob = _prepare(t_days, values, sigma)
+    if isinstance(prob, GrowthFitFailure):
+        return prob
+    t, y, s, lower, upper, starts = prob.t, prob.y, prob.s, prob.lower, prob.upper, prob.starts
+    n = int(len(t))
     best: tuple[float, np.ndarray, np.ndarray] | None = None
     for p0 in starts:
         try:
@@ -196,11 +222,128 @@ def fit_logistic(
     return LogisticModel(float(popt[0]), float(popt[1]), float(popt[2]), rmse, n, cov)
 
 
-def fit_logistic_many(
-    series: Sequence[tuple[np.ndarray | Sequence[float], np.ndarray | Sequence[float], np.ndarray | Sequence[float] | None]],
-) -> list[LogisticModel | GrowthFitFailure]:
-    """:func:`fit_logistic` of each ``(t_days (N,), values (N,), sigma (N,) or None)`` in ``series``."""
-    return [fit_logistic(t, y, sigma=s) for t, y, s in series]
+Series = tuple[np.ndarray | Sequence[float], np.ndarray | Sequence[float], np.ndarray | Sequence[float] | None]
+
+
+def fit_logistic_many(series: Sequence[Series], *, max_iter: int = 300) -> list[LogisticModel | GrowthFitFailure]:
+    """:func:`fit_logistic` of each ``(t_days (N,), values (N,), sigma (N,) or None)`` in ``series``, all
+    starting points of all series solved together (numpy, no Python loop per series).
+
+    Same model, data cleaning, bounds, starting points, best-start choice and covariance as
+    :func:`fit_logistic`; the solver is a bounded (projected, active-set) Levenberg-Marquardt on the
+    weighted residuals instead of ``curve_fit``'s trust-region reflective, run for at most ``max_iter``
+    iterations. Where the best start converged to a minimum inside the bounds (the usual case) that is
+    the same minimum ``curve_fit`` finds (tested); a series whose best start ends on a bound, has not
+    converged or has unidentifiable parameters gets ``fit_logistic``'s answer, so the result does not
+    differ in those harder cases."""
+    out: list[LogisticModel | GrowthFitFailure | None] = [None] * len(series)
+    probs: list[tuple[int, _Problem]] = []
+    for i, (t, y, sg) in enumerate(series):
+        prob = _prepare(t, y, sg)
+        if isinstance(prob, GrowthFitFailure):
+            out[i] = prob
+        else:
+            probs.append((i, prob))
+    if probs:
+        for (i, prob), fit in zip(probs, _solve_batch([p for _, p in probs], max_iter), strict=True):
+            out[i] = fit if fit is not None else fit_logistic(prob.t, prob.y, sigma=prob.s)
+    return [o for o in out if o is not None]
+
+
+def _model_and_jacobian(t: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """f (M, N) and df/dp (M, N, 3) of the logistic for M parameter rows p (M, 3) at times t (M, N)."""
+    K, r, t0 = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+    d = t - t0
+    e = np.exp(np.clip(-r * d, -500.0, 500.0))
+    sg = 1.0 / (1.0 + e)
+    ds = sg * sg * e
+    return K * sg, np.stack([sg, K * ds * d, -K * ds * r], axis=2)
+
+
+def _solve_batch(probs: Sequence[_Problem], max_iter: int) -> list[LogisticModel | None]:
+    """Solve every start of every problem together; the best start of each problem as a model, or None
+    where it did not converge inside the box (a bound active, or still descending after ``max_iter``) or
+    its parameters are ill-determined (condition number of the Jacobian scaled by the parameters above
+    1e4: typical growth series are below 4e3)."""
+    k = len(probs[0].starts)  # the same number of starts for every series
+    B, N = len(probs), max(len(p.t) for p in probs)
+    M = B * k
+    t = np.zeros((B, N))
+    y = np.zeros((B, N))
+    w = np.zeros((B, N))  # 1 / sigma; 0 pads the shorter series
+    for b, pr in enumerate(probs):
+        n = len(pr.t)
+        t[b, :n], y[b, :n] = pr.t, pr.y
+        w[b, :n] = 1.0 if pr.s is None else 1.0 / pr.s
+    t, y, w = (np.repeat(a, k, axis=0) for a in (t, y, w))
+    lo = np.repeat(np.array([pr.lower for pr in probs]), k, axis=0)
+    hi = np.repeat(np.array([pr.upper for pr in probs]), k, axis=0)
+    p = np.clip(np.array([st for pr in probs for st in pr.starts], dtype=float), lo, hi)
+    f, J = _model_and_jacobian(t, p)
+    cost = np.sum((w * (y - f)) ** 2, axis=1)
+    lam = np.full(M, 1.0)  # start cautious (short steps), like a small trust region
+    done = ~np.isfinite(cost)
+    converged = np.zeros(M, dtype=bool)
+    eye = np.eye(3)
+    idx = np.arange(M)
+    with np.errstate(all="ignore"):
+        for _ in range(max_iter):
+            idx = idx[~done[idx]]
+            if not idx.size:
+                break
+            ti, yi, wi, pi, fi, Ji = t[idx], y[idx], w[idx], p[idx], f[idx], J[idx]
+            Jw = Ji * wi[:, :, None]
+            r = wi * (yi - fi)
+            A = np.einsum("mni,mnj->mij", Jw, Jw)
+            g = np.einsum("mni,mn->mi", Jw, r)  # descent direction of the cost (= -gradient / 2)
+            dA = np.maximum(np.einsum("mii->mi", A), 1e-300)
+            # Gauss-Newton predicted decrease, scaled: tiny -> a minimum (the test curve_fit's gtol makes)
+            gn = np.einsum("mi,mi->m", g / dA, g)
+            conv = gn <= 1e-14 * cost[idx] + 1e-300
+            converged[idx] = conv
+            done[idx] = conv
+            H = A + eye * (lam[idx, None] * dA)[:, :, None]
+            bad = ~np.isfinite(H).all(axis=(1, 2)) | ~np.isfinite(g).all(axis=1)
+            H[bad], g[bad] = eye, 0.0
+            p_new = np.clip(pi + np.linalg.solve(H, g[:, :, None])[:, :, 0], lo[idx], hi[idx])
+            f_new, J_new = _model_and_jacobian(ti, p_new)
+            c_new = np.sum((wi * (yi - f_new)) ** 2, axis=1)
+            better = (c_new < cost[idx]) & np.isfinite(c_new) & ~conv
+            sel = idx[better]
+            p[sel], f[sel], J[sel], cost[sel] = p_new[better], f_new[better], J_new[better], c_new[better]
+            lam[idx] = np.where(better, np.maximum(lam[idx] / 4.0, 1e-9), lam[idx] * 4.0)
+            done[idx] |= lam[idx] > 1e14  # no step improves any more
+    # the best start of each series (first one on ties, like fit_logistic)
+    cost_b = np.where(np.isfinite(cost), cost, np.inf).reshape(B, k)
+    best = np.argmin(cost_b, axis=1)
+    rows = np.arange(B) * k + best
+    pb, cb = p[rows], cost_b[np.arange(B), best]
+    _, Jb = _model_and_jacobian(t[rows], pb)
+    span = hi[rows] - lo[rows]
+    interior = np.all((pb - lo[rows] > 1e-7 * span) & (hi[rows] - pb > 1e-7 * span), axis=1)
+    ok = np.isfinite(cb) & converged[rows] & interior
+    out: list[LogisticModel | None] = []
+    for b, pr in enumerate(probs):
+        if not ok[b]:
+            out.append(None)
+            continue
+        n = len(pr.t)
+        Jw = Jb[b, :n] * w[rows[b], :n, None]
+        scaled = np.linalg.svd(Jw * np.abs(pb[b]), compute_uv=False)
+        if not scaled[-1] > 1e-4 * scaled[0]:  # parameters ill-determined (e.g. a step): curve_fit decides
+            out.append(None)
+            continue
+        # curve_fit's covariance: pseudo-inverse of Jw^T Jw via the SVD, scaled by cost / (n - 3)
+        _, sv, VT = np.linalg.svd(Jw, full_matrices=False)
+        keep_sv = sv > np.finfo(float).eps * max(Jw.shape) * sv[0]
+        sv, VT = sv[keep_sv], VT[keep_sv]
+        pcov = (VT.T / sv**2) @ VT
+        pcov = pcov * (cb[b] / (n - 3)) if n > 3 else np.full((3, 3), np.inf)
+        res = pr.y - logistic(pr.t, *pb[b])
+        rmse = float(np.sqrt(np.mean(res**2)))
+        cov = tuple(tuple(float(x) for x in row) for row in pcov)
+        out.append(LogisticModel(float(pb[b, 0]), float(pb[b, 1]), float(pb[b, 2]), rmse, n, cov))
+    return out
 
 
 def weekly_growth_rate(

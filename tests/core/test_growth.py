@@ -13,6 +13,7 @@ from service.core.growth import (
     LogisticModel,
     days_since,
     fit_logistic,
+    fit_logistic_many,
     growth_series,
     logistic,
     weekly_growth_rate,
@@ -113,3 +114,57 @@ def test_weekly_growth_rate_equals_scipy_theil_sen() -> None:
             y = 20 + 1.5 * t + rng.normal(0, 4, n)
             y[rng.integers(n)] += rng.choice([-30.0, 30.0])  # an outlier
             assert weekly_growth_rate(t, y, window=n) == pytest.approx(7.0 * theilslopes(y, t)[0], rel=1e-12)
+
+
+def _random_series(
+    rng: np.random.Generator, count: int
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+    """Weekly series of 4-11 points from logistic curves in every phase (early exponential, middle,
+    plateau), 0.5-8 % noise, with and without sigmas."""
+    out = []
+    for _ in range(count):
+        n = int(rng.integers(4, 12))
+        t = np.sort(rng.choice(np.arange(0, 90, 7.0), n, replace=False)) + rng.uniform(0, 0.5, n)
+        K, r, t0 = rng.uniform(20, 300), rng.uniform(0.03, 0.6), rng.uniform(-10, 80)
+        y = logistic(t, K, r, t0) * (1 + rng.normal(0, rng.choice([0.005, 0.02, 0.08]), n))
+        y = np.abs(y + rng.normal(0, 0.5, n)) + 0.1
+        out.append((t, y, None if rng.random() < 0.3 else rng.uniform(0.3, 2.0, n)))
+    return out
+
+
+def test_batch_fit_agrees_with_fit_logistic() -> None:
+    rng = np.random.default_rng(3)
+    series = _random_series(rng, 40)
+    series += [
+        ([0, 7, 14], [1, 2, 3], None),
+        ([3, 3, 3, 3], [1, 2, 3, 4], None),
+        ([0, 7, math.nan, 21], [1, 2, 3, 4], None),
+    ]
+    got = fit_logistic_many(series)
+    assert len(got) == len(series)
+    for (t, y, sg), m in zip(series, got, strict=True):
+        ref = fit_logistic(t, y, sigma=sg)
+        assert type(m) is type(ref)
+        if not isinstance(ref, LogisticModel):
+            assert m == ref
+            continue
+        assert isinstance(m, LogisticModel) and m.n == ref.n
+        w = 1.0 if sg is None else 1.0 / np.asarray(sg) ** 2
+        score = [float(np.sum(w * (np.asarray(y) - x.predict(t)) ** 2)) for x in (m, ref)]
+        assert score[0] <= score[1] * (1 + 1e-6) + 1e-12
+        assert np.allclose(m.params, ref.params, rtol=2e-3, atol=1e-6)
+        assert m.rmse == pytest.approx(ref.rmse, rel=1e-3, abs=1e-9)
+        c, cr = np.asarray(m.cov), np.asarray(ref.cov)
+        assert np.allclose(c, cr, rtol=0.05, atol=1e-4 * np.abs(cr).max())
+
+
+def test_batch_fit_recovers_known_curves_of_a_plant() -> None:
+    rng = np.random.default_rng(5)
+    t = np.arange(0, 71, 7.0)
+    truth = [(rng.uniform(60, 200), rng.uniform(0.08, 0.2), rng.uniform(20, 45)) for _ in range(30)]
+    series = [(t, logistic(t, *p) + rng.normal(0, 0.5, t.size), np.full(t.size, 0.5)) for p in truth]
+    assert fit_logistic_many([]) == []
+    for m, (K, r, t0) in zip(fit_logistic_many(series), truth, strict=True):
+        assert isinstance(m, LogisticModel)
+        assert m.final_size == pytest.approx(K, rel=0.03) and m.rate_per_day == pytest.approx(r, rel=0.15)
+        assert m.inflection_day == pytest.approx(t0, abs=2.0) and m.rmse < 1.0
