@@ -64,7 +64,7 @@ class ClassicalParams:
     min_isolated_area_px: int = 20  # ... down to this for a region standing alone (a young leaflet) ...
     isolated_max_contact: float = 0.3  # ... with at most this share of its outer ring on other regions
     small_max_stalks: int = 1  # ... and hanging from at most this many thin attachments
-    small_max_elongation: float = 3.0  # ... and not more elongated than this (2D major / minor axis)
+    small_max_elongation: float = 2.5  # ... and not more elongated than this (2D major / minor axis)
     max_elongation: float = 5.0  # without a cloud: major/minor axis ratio above which a region is a stem
     stem_max_width_mm: float = 12.0  # with a cloud: a region narrower than this in 3D ...
     stem_min_elongation: float = 2.5  # ... and more elongated than this is a stem piece
@@ -359,6 +359,11 @@ class ClassicalDetector:
             touches = np.zeros(n_thin + 1, bool)
             touches[np.unique(thin_lab[ndi.binary_dilation(leafy) & (thin_lab > 0)])] = True
             leafy |= (short & touches)[thin_lab]
+            # free-standing thin pieces of a leaflet's size: young leaflets narrower than the disk
+            sizes = np.bincount(thin_lab.ravel(), minlength=n_thin + 1)
+            lone = ~touches & (sizes >= p.min_isolated_area_px) & (sizes < p.min_area_px)
+            lone[0] = False
+            leafy |= lone[thin_lab]
         core = leafy & ~ndi.binary_dilation(edges)
         lab = _split_touching(core, p)
         # give the boundary/edge pixels to the nearest instance, inside the leafy mask only
@@ -475,7 +480,7 @@ def _accept_regions(
             area = int(m.sum())
             if area < p.min_isolated_area_px:
                 continue
-        if np.count_nonzero(m & opened[sl]) < (0.4 if small else p.min_core_fraction) * area:
+        if not small and np.count_nonzero(m & opened[sl]) < p.min_core_fraction * area:
             continue  # mostly stem stubs around a small junction blob
         rr, cc = np.nonzero(m)
         cov = np.cov(np.stack([rr, cc]).astype(np.float64)) if area > 2 else np.eye(2)
