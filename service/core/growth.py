@@ -230,11 +230,11 @@ def fit_logistic_many(series: Sequence[Series], *, max_iter: int = 300) -> list[
     starting points of all series solved together (numpy, no Python loop per series).
 
     Same model, data cleaning, bounds, starting points, best-start choice and covariance as
-    :func:`fit_logistic`; the solver is a bounded (projected, active-set) Levenberg-Marquardt on the
-    weighted residuals instead of ``curve_fit``'s trust-region reflective, run for at most ``max_iter``
-    iterations. Where the best start converged to a minimum inside the bounds (the usual case) that is
-    the same minimum ``curve_fit`` finds (tested); a series whose best start ends on a bound, has not
-    converged or has unidentifiable parameters gets ``fit_logistic``'s answer, so the result does not
+    :func:`fit_logistic`; the solver is Levenberg-Marquardt on the weighted residuals (steps clipped to
+    the bounds) instead of ``curve_fit``'s trust-region reflective, for at most ``max_iter`` iterations.
+    Where the best start converged to a minimum inside the bounds (the usual case) that is the minimum
+    ``curve_fit`` finds (tested); a series whose best start ends on a bound, has not converged or has
+    ill-determined parameters gets ``fit_logistic``'s answer, so the result does not
     differ in those harder cases."""
     out: list[LogisticModel | GrowthFitFailure | None] = [None] * len(series)
     probs: list[tuple[int, _Problem]] = []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -10,7 +11,7 @@ from datetime import datetime, timedelta
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Text, cast, select
+from sqlalchemy import Select, Text, bindparam, cast, select
 from sqlalchemy.orm import Session
 
 from service.core import growth as growth_core
@@ -123,41 +124,54 @@ def _leaf_models(series: Sequence[Sequence[dict[str, Any]]], metric: str) -> lis
     return out
 
 
+@functools.cache
+def _statements(windowed_start: bool, windowed_end: bool) -> tuple[Select[Any], Select[Any], Select[Any]]:
+    """The growth report's three queries, built once (binds: plant_id, start, end): observations; leaves
+    with their leaf alerts (left join: one row per alert, or one with no alert); heights."""
+    pc, lc, ac = PlantObservation.__table__.c, Leaf.__table__.c, Alert.__table__.c
+    obs = select(*_OBS_COLUMNS).where(_OBS.plant_id == bindparam("plant_id"), _OBS.leaf_id.is_not(None))
+    heights = select(pc.scan_id, pc.captured_at, pc.height_mm, pc.leaf_count).where(pc.plant_id == bindparam("plant_id"))
+    if windowed_start:
+        obs, heights = obs.where(_OBS.captured_at >= bindparam("start")), heights.where(pc.captured_at >= bindparam("start"))
+    if windowed_end:
+        obs, heights = obs.where(_OBS.captured_at <= bindparam("end")), heights.where(pc.captured_at <= bindparam("end"))
+    leaves = (
+        select(lc.id, lc.number, lc.status, lc.models, ac.id, ac.kind, ac.status, ac.scan_id, ac.created_at)
+        .select_from(Leaf.__table__.outerjoin(Alert.__table__, (ac.leaf_id == lc.id) & (ac.plant_id == lc.plant_id)))
+        .where(lc.plant_id == bindparam("plant_id"))
+        .order_by(lc.number, ac.created_at, ac.id)
+    )  # fmt: skip
+    return obs.order_by(_OBS.captured_at), leaves, heights.order_by(pc.captured_at)
+
+
 def plant_growth(s: Session, plant: Plant, metric: str, start: datetime | None, end: datetime | None) -> dict[str, Any]:
     """The growth report of one plant: every leaf's observations, model (cached on the leaf row; the
-    missing ones fitted in one batch and stored) and alerts, and the plant's heights. Four queries of
+    missing ones fitted in one batch and stored) and alerts, and the plant's heights. Three queries of
     plain rows."""
-    obs_q = select(*_OBS_COLUMNS).where(_OBS.plant_id == plant.id, _OBS.leaf_id.is_not(None))
-    if start:
-        obs_q = obs_q.where(_OBS.captured_at >= start)
-    if end:
-        obs_q = obs_q.where(_OBS.captured_at <= end)
+    obs_q, leaves_q, heights_q = _statements(start is not None, end is not None)
+    params: dict[str, Any] = {"plant_id": plant.id, "start": start, "end": end}
     by_leaf: dict[str, list[dict[str, Any]]] = {}
-    for oid, scan, at, L, W, SL, A, PA, Ls, Ws, cen, flags, mc, meth, pv, leaf in s.execute(
-            obs_q.order_by(_OBS.captured_at)).all():  # fmt: skip
+    for oid, scan, at, L, W, SL, A, PA, Ls, Ws, cen, flags, mc, meth, pv, leaf in s.execute(obs_q, params).all():
         by_leaf.setdefault(leaf or "", []).append({
             "observation_id": oid, "scan_id": scan, "captured_at": at.isoformat(), "length_mm": L, "width_mm": W,
             "surface_length_mm": SL, "area_mm2": A, "projected_area_mm2": PA, "length_sigma_mm": Ls,
             "width_sigma_mm": Ws, "centroid_mm": _json_list(cen), "flags": _json_list(flags) or [],
             "match_confidence": mc, "method": meth, "pipeline_version": pv})  # fmt: skip
-    lc = Leaf.__table__.c
-    leaves = {r[0]: r for r in s.execute(select(lc.id, lc.number, lc.status, lc.models)
-                                         .where(lc.plant_id == plant.id)).all()}  # fmt: skip
-    ac = Alert.__table__.c
+    leaves: dict[str, tuple[int, str, Any]] = {}  # id -> (number, status, models)
     alerts_by_leaf: dict[str, list[dict[str, Any]]] = {}
-    for aid, kind, status, scan, created, leaf in s.execute(
-            select(ac.id, ac.kind, ac.status, ac.scan_id, ac.created_at, ac.leaf_id)
-            .where(ac.plant_id == plant.id, ac.leaf_id.is_not(None))).all():  # fmt: skip
-        alerts_by_leaf.setdefault(leaf or "", []).append(
-            {"id": aid, "kind": kind, "status": status, "scan_id": scan, "created_at": created.isoformat()}
-        )
-    ordered = sorted(by_leaf.items(), key=lambda kv: leaves[kv[0]].number if kv[0] in leaves else 0)
+    for lid, number, lstatus, lmodels, aid, kind, astatus, scan, created in s.execute(leaves_q, params).all():
+        leaves[lid] = (number, lstatus, lmodels)
+        if aid is not None:
+            alerts_by_leaf.setdefault(lid, []).append(
+                {"id": aid, "kind": kind, "status": astatus, "scan_id": scan, "created_at": created.isoformat()}
+            )
+    ordered = sorted(by_leaf.items(), key=lambda kv: leaves[kv[0]][0] if kv[0] in leaves else 0)
     models: dict[str, dict[str, Any]] = {}
     misses: list[tuple[str, str, list[dict[str, Any]]]] = []  # (leaf id, cache key or "", observations)
     for leaf_id, obs in ordered:
         lf = leaves.get(leaf_id)
         key = _model_key(_good(obs, metric), metric) if lf is not None else ""
-        hit = _cache_hit(lf.models, metric, key) if lf is not None else None
+        hit = _cache_hit(lf[2], metric, key) if lf is not None else None
         if hit is None:
             misses.append((leaf_id, key, obs))
         else:
@@ -173,18 +187,12 @@ def plant_growth(s: Session, plant: Plant, metric: str, start: datetime | None, 
     for leaf_id, obs in ordered:
         lf = leaves.get(leaf_id)
         out_leaves.append({
-            "leaf_id": leaf_id, "number": lf.number if lf else None, "name": f"L{lf.number}" if lf else None,
-            "status": lf.status if lf else "unknown", "observations": obs,
+            "leaf_id": leaf_id, "number": lf[0] if lf else None, "name": f"L{lf[0]}" if lf else None,
+            "status": lf[1] if lf else "unknown", "observations": obs,
             "model": models[leaf_id], "alerts": alerts_by_leaf.get(leaf_id, []),
         })  # fmt: skip
-    pc = PlantObservation.__table__.c
-    hq = select(pc.scan_id, pc.captured_at, pc.height_mm, pc.leaf_count).where(pc.plant_id == plant.id)
-    if start:
-        hq = hq.where(pc.captured_at >= start)
-    if end:
-        hq = hq.where(pc.captured_at <= end)
     heights, h_times, h_values = [], [], []
-    for scan, at, height, count in s.execute(hq.order_by(pc.captured_at)).all():
+    for scan, at, height, count in s.execute(heights_q, params).all():
         heights.append({"scan_id": scan, "captured_at": at.isoformat(), "height_mm": height, "leaf_count": count})
         if height is not None:
             h_times.append(at)
