@@ -5,10 +5,13 @@
    30 x 4 = 1 200 000 leaf observations), plus the plant observations, scans, leaf tracks and an alert on
    ~2 % of the leaves; then ANALYZE.
 2. Start ``leafgrow serve`` as a subprocess on loopback (LEAFGROW_DATABASE_URL = that database) and load
-   it from this process with ``--threads`` httpx clients (bounded by ``--requests`` and ``--seconds``):
-   ``GET /api/v1/plants/{id}/growth`` and ``GET /api/v1/alerts?plant_id=`` for random plants. Prints
-   p50 / p95 / p99 and throughput; target p95 <= 50 ms for one plant's growth curve. EXPLAIN ANALYZE of
-   the queries behind both routes is printed for one plant (with the index each one uses).
+   it from this process with each of ``--clients`` (default 1, 2, 4) concurrent httpx clients (bounded by
+   ``--requests`` and ``--seconds``): ``GET /api/v1/plants/{id}/growth`` for random plants (mostly cold:
+   no cached growth model), the same for 50 plants whose models are cached (as after the pipeline
+   wrote them; each is read once first), and ``GET /api/v1/alerts?plant_id=``. Prints p50 / p95 / p99,
+   throughput, the server's CPU time per request and the load average (the machine is shared); target
+   p95 <= 50 ms for one plant's growth curve. EXPLAIN ANALYZE of the queries behind both routes is
+   printed for one plant (with the index each one uses).
 3. Upload a ``--upload-mb`` MB organized PLY (default 60) ``--uploads`` times and report the server's
    RSS before, peak during and after each upload (psutil, sampled every 10 ms); target growth < 20 MB.
    With a Redis at ``--redis`` the server queues jobs to Celery (no worker), so the upload is measured
@@ -17,6 +20,13 @@
     eval "$(bash scripts/services.sh)"
     .venv/bin/python bench/scale.py --quick            # 200 plants, 15 s of load, a 20 MB upload
     .venv/bin/python bench/scale.py                    # the full season (takes minutes to fill)
+    .venv/bin/python bench/scale.py --keep --no-upload # fill once, keep the database, then on the same data:
+    .venv/bin/python bench/scale.py --no-upload --database-url URL --server-src /tmp/old  # older code
+    .venv/bin/python bench/scale.py --no-upload --database-url URL --uvicorn-workers 2    # what-if
+
+``--server-src`` serves the ``service`` package of another checkout (``git archive <commit> service |
+tar -x -C /tmp/old``), for before/after figures on the same data and machine; ``--database-url`` drops the
+cached growth models first, so cold reads are cold again.
 
 The admin URL comes from ``--admin-url`` or LEAFGROW_TEST_POSTGRES_URL; the database is dropped at the end
 unless ``--keep``.
@@ -283,8 +293,7 @@ def breakdown(url: str, plant_id: str, repeat: int = 5) -> dict[str, float]:
             for o in obs:
                 by_leaf.setdefault(o.leaf_id or "", []).append(o)
             t0 = time.perf_counter()
-            for leaf_obs in by_leaf.values():
-                reports.leaf_model(leaf_obs, "length_mm")
+            reports.leaf_models(list(by_leaf.values()), "length_mm")  # one batch, as a cold request does
             fits.append(time.perf_counter() - t0)
     n_leaves = max(len(by_leaf), 1)
     return {"plant_growth_ms": 1000 * statistics.median(full), "observations_query_ms": 1000 * statistics.median(queries),
@@ -302,10 +311,12 @@ def _free_port() -> int:
 
 
 def start_server(
-    url: str, data_dir: Path, broker: str | None, log: Path, src: Path | None = None
+    url: str, data_dir: Path, broker: str | None, log: Path, src: Path | None = None, workers: int = 0
 ) -> tuple[subprocess.Popen[bytes], str]:
     """``leafgrow serve`` on a free loopback port; ``src``: run the ``service`` package of another
-    checkout (e.g. a ``git worktree`` of an older commit, for before/after figures in the same run)."""
+    checkout (e.g. a ``git worktree`` of an older commit, for before/after figures in the same run);
+    ``workers`` > 0: ``uvicorn --factory service.api.app:create_app --workers N`` instead (a what-if:
+    ``leafgrow serve`` has no ``--workers`` option)."""
     port = _free_port()
     env = dict(os.environ, LEAFGROW_DATABASE_URL=url, LEAFGROW_DATA_DIR=str(data_dir),
                LEAFGROW_UPLOAD_RATE_PER_MINUTE="100000", LEAFGROW_MAX_UPLOAD_MB="500")  # fmt: skip
@@ -317,9 +328,12 @@ def start_server(
         env["PYTHONPATH"] = str(src)
         cmd = [str(ROOT / ".venv" / "bin" / "python"), "-c", "import sys; from service.cli import main; "
                "sys.argv[0] = 'leafgrow'; sys.exit(main())"]  # fmt: skip
+    args = ["serve", "--host", "127.0.0.1", "--port", str(port), "--no-migrate"]
+    if workers > 0:
+        cmd = [str(ROOT / ".venv" / "bin" / "python"), "-m", "uvicorn", "--factory", "service.api.app:create_app"]
+        args = ["--host", "127.0.0.1", "--port", str(port), "--workers", str(workers), "--log-level", "warning"]
     fh = open(log, "wb")  # noqa: SIM115 (closed with the process)
-    proc = subprocess.Popen([*cmd, "serve", "--host", "127.0.0.1", "--port", str(port), "--no-migrate"], env=env,
-                            cwd=str(src or ROOT), stdout=fh, stderr=subprocess.STDOUT)  # fmt: skip
+    proc = subprocess.Popen([*cmd, *args], env=env, cwd=str(src or ROOT), stdout=fh, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     import httpx
 
@@ -356,7 +370,13 @@ def load(
     import httpx
     import psutil
 
-    cpu0 = sum(psutil.Process(pid).cpu_times()[:2]) if pid else math.nan
+    def cpu_s() -> float:  # the server and its worker processes
+        if not pid:
+            return math.nan
+        root = psutil.Process(pid)
+        return sum(sum(p.cpu_times()[:2]) for p in [root, *root.children(recursive=True)])
+
+    cpu0 = cpu_s()
 
     lat: list[float] = []
     errors: list[str] = []
@@ -388,7 +408,7 @@ def load(
     for t in ts:
         t.join()
     wall = time.perf_counter() - t0
-    cpu = sum(psutil.Process(pid).cpu_times()[:2]) - cpu0 if pid else math.nan
+    cpu = cpu_s() - cpu0
     ms = np.array(lat) * 1000.0
     return {"server_cpu_ms": 1000 * cpu / max(len(lat), 1), "loadavg": os.getloadavg()[0], "n": len(lat), "errors": len(errors), "first_error": errors[0] if errors else None, "wall_s": wall,
             "rps": len(lat) / wall if wall else 0.0, "p50": float(np.percentile(ms, 50)) if len(ms) else float("nan"),
@@ -514,6 +534,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--keep", action="store_true", help="keep the database")
     ap.add_argument("--database-url", help="reuse a database filled by an earlier --keep run (kept; cached "
                     "growth models are dropped first)")  # fmt: skip
+    ap.add_argument("--uvicorn-workers", type=int, default=0, help="what-if: serve with `uvicorn --workers N` "
+                    "(leafgrow serve runs one process)")  # fmt: skip
     ap.add_argument("--server-src", type=Path, help="serve the service package of another checkout (a git "
                     "worktree of an older commit) for before/after figures on the same data")  # fmt: skip
     args = ap.parse_args(argv)
@@ -561,9 +583,14 @@ def main(argv: list[str] | None = None) -> int:
                   f"ms ({b['per_leaf_fit_ms']:.1f} ms per leaf) + the rest", flush=True)  # fmt: skip
         with tempfile.TemporaryDirectory(prefix="leafgrow-scale-") as tmp:
             broker = args.redis
-            proc, base = start_server(url, Path(tmp) / "data", broker, Path(tmp) / "server.log", args.server_src)
+            proc, base = start_server(url, Path(tmp) / "data", broker, Path(tmp) / "server.log", args.server_src,
+                                      args.uvicorn_workers)  # fmt: skip
             mode = f"Celery broker {broker} (no worker: uploads only)" if broker else "in-process tasks"
             src = f"code from {args.server_src}" if args.server_src else "code from this checkout"
+            if args.uvicorn_workers:
+                src += f", uvicorn --workers {args.uvicorn_workers} (what-if)"
+            else:
+                src += ", leafgrow serve: one process"
             print(f"server pid {proc.pid} at {base} ({mode}; {src}); {os.cpu_count()} CPUs", flush=True)
             plants = info["plant_ids"]
             rnd = random.Random(1)

@@ -96,6 +96,11 @@ def leaf_model(obs: Sequence[LeafObservation], metric: str) -> dict[str, Any]:
     return _leaf_models([[obs_dict(o) for o in obs]], metric)[0]
 
 
+def leaf_models(series: Sequence[Sequence[LeafObservation]], metric: str) -> list[dict[str, Any]]:
+    """The growth models of several leaves' observations, fitted now in one batch (not cached)."""
+    return _leaf_models([[obs_dict(o) for o in obs] for obs in series], metric)
+
+
 def _leaf_models(series: Sequence[Sequence[dict[str, Any]]], metric: str) -> list[dict[str, Any]]:
     """The growth model of each leaf's observations (obs_dict form), fitted in one batch
     (``growth.fit_logistic_many``). Keys in sorted order (as read back from the cache)."""
