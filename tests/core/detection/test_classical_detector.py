@@ -62,6 +62,36 @@ def test_stems_are_rejected() -> None:
     assert recall_precision(det, sc2.labels).recall == 1.0
 
 
+def test_young_leaflet_on_a_stalk_is_found() -> None:
+    # a leaflet of ~80 px (below the 80 px of an ordinary region at this resolution) hanging from one
+    # thin stalk, next to a normal leaf: both found, the stalk not part of the leaflet
+    sc = render(
+        [Leaf(150, 150, 120, 50, 0.0, 800.0), Leaf(330, 120, 16, 8, 0.4, 800.0)],
+        [Stem(260, 200, 323, 123, 2, 805.0)],
+        h=300,
+        w=480,
+        seed=7,
+    )
+    assert np.count_nonzero(sc.labels == 2) < 100
+    det = ClassicalDetector().detect(sc.image, sc.cloud)
+    m = match_detections(det, sc.labels)
+    assert len(det) == 2 and sorted(m.pairs[:, 1].tolist()) == [1, 2]
+    assert m.ious.min() > 0.8
+
+
+def test_small_leaf_touching_a_big_one_is_split() -> None:
+    # same depth, no 3D boundary: the neck is narrow for the small leaf, not for the big one
+    for length, width, x in [(40, 18, 262), (44, 20, 264), (50, 22, 262)]:
+        sc = render(
+            [Leaf(180, 150, 140, 60, 0.0, 800.0), Leaf(x, 150, length, width, 0.0, 801.0)], h=300, w=480
+        )
+        assert sc.visible_fraction.min() > 0.8
+        det = ClassicalDetector().detect(sc.image, sc.cloud)
+        m = match_detections(det, sc.labels)
+        assert len(det) == 2 and len(m.pairs) == 2, (length, width, x)
+        assert m.ious.min() > 0.8
+
+
 def test_empty_and_background_scenes() -> None:
     blank = np.zeros((120, 160, 3), np.uint8)
     assert len(ClassicalDetector().detect(blank)) == 0

@@ -46,13 +46,13 @@ def test_recall_and_precision_on_simulated_season(scans) -> None:  # type: ignor
         fp += rp.false_positives
     assert n_truth > 60
     recall, precision = tp / n_truth, 1 - fp / n_det
+    # measured 0.917 / 0.943 on this season with the current simulator (full-size scans: see the bench)
     assert recall >= 0.9, f"recall {recall:.3f}"
-    # target 0.9; measured 0.89 on this season with the current simulator (see the bench)
-    assert precision >= 0.87, f"precision {precision:.3f}"
+    assert precision >= 0.92, f"precision {precision:.3f}"
 
 
 def test_colour_only_still_finds_most_leaves(scans) -> None:  # type: ignore[no-untyped-def]
     scan = scans[-1]
     d = ClassicalDetector().detect(scan.image, None)
     rp = recall_precision(d, scan.labels.astype(np.int64), evaluate_labels=_evaluated(scan))
-    assert rp.recall >= 0.6 and rp.precision >= 0.7
+    assert rp.recall >= 0.8 and rp.precision >= 0.85  # measured 0.86 / 0.91
