@@ -41,6 +41,7 @@ from service.adapters.coco_dataset import CocoImage, evaluate_coco, write_coco  
 from service.core.detection import Detections, match_detections, recall_precision  # noqa: E402
 
 MIN_VISIBLE = 0.8
+SIZE_BINS_PX = (0, 500, 1600, 6000)  # recall is also printed per visible-size bin (pixels at 1920 x 1200)
 
 
 def _season(seed: int, plants: int, weeks: int, width: int, height: int) -> list[Any]:
@@ -329,11 +330,20 @@ def main(argv: list[str] | None = None) -> int:
         )
         tp = nt = nd = fp = 0
         sizes: list[tuple[float, float, float, float]] = []
+        by_size = np.zeros((len(SIZE_BINS_PX), 2), np.int64)  # (found, evaluated) per visible-size bin
         miss_total = dict.fromkeys(MISS_KINDS, 0)
         fp_total = dict.fromkeys(FP_KINDS, 0)
+        cpu = 0.0
         for k, s in enumerate(test):
+            c0 = time.process_time()
             d = det.detect(s.image, s.cloud if name == "classical" else None)
+            cpu += time.process_time() - c0
             rp = recall_precision(d, s.labels.astype(np.int64), evaluate_labels=_evaluated_labels(s))
+            found = set(int(t) for t in match_detections(d, s.labels.astype(np.int64)).pairs[:, 1])
+            px = {lf["label"]: lf["visible_pixels"] for lf in s.truth["leaves"] if lf.get("label")}
+            for t in _evaluated_labels(s):
+                b = int(np.searchsorted(SIZE_BINS_PX, px[int(t)] * 2304000 / s.labels.size, side="right")) - 1
+                by_size[b] += (int(t) in found, 1)
             if organs is not None:
                 mi, fi = failure_breakdown(d, s.labels, _evaluated_labels(s), organs[k])
                 for key in mi:
@@ -348,7 +358,11 @@ def main(argv: list[str] | None = None) -> int:
             )
             if measure is not None:
                 sizes += _pipeline(s, d, measure)
-        rows_out.append((name, res, tp / max(nt, 1), 1 - fp / max(nd, 1), nt, sizes))
+        rows_out.append((name, res, tp / max(nt, 1), 1 - fp / max(nd, 1), nt, sizes, cpu / max(len(test), 1)))
+        bins = [f"{lo}-{hi}" for lo, hi in zip(SIZE_BINS_PX[:-1], SIZE_BINS_PX[1:], strict=True)]
+        bins.append(f">={SIZE_BINS_PX[-1]}")
+        print(f"{name}: recall by visible size (px at 1920x1200): "
+              + ", ".join(f"{b} {f}/{n}" for b, (f, n) in zip(bins, by_size.tolist(), strict=True)))  # fmt: skip
         if organs is not None:
             print(f"{name}: {nt - tp} of {nt} evaluated leaves missed: "
                   + ", ".join(f"{v} {k}" for k, v in miss_total.items()))  # fmt: skip
@@ -358,12 +372,12 @@ def main(argv: list[str] | None = None) -> int:
         sizes = []
         for s in test:
             sizes += _pipeline(s, None, measure)
-        rows_out.append(("truth masks", None, float("nan"), float("nan"), 0, sizes))
+        rows_out.append(("truth masks", None, float("nan"), float("nan"), 0, sizes, float("nan")))
 
     print()
     print(f"{'detector':12s} {'AP':>6s} {'AP50':>6s} {'AP75':>6s} {'rec@.5':>7s} {'prec@.5':>7s} {'s/scan':>7s} "
-          f"{'n':>4s} {'lenRMSE':>8s} {'lenR2':>6s} {'widRMSE':>8s} {'widR2':>6s}")  # fmt: skip
-    for name, res, rec, prec, _nt, sizes in rows_out:
+          f"{'cpu s':>6s} {'n':>4s} {'lenRMSE':>8s} {'lenR2':>6s} {'widRMSE':>8s} {'widR2':>6s}")  # fmt: skip
+    for name, res, rec, prec, _nt, sizes, cpu in rows_out:
         a = np.asarray(sizes, dtype=float).reshape(-1, 4)
         if len(a):
             lr = float(np.sqrt(np.mean((a[:, 0] - a[:, 1]) ** 2)))
@@ -373,9 +387,9 @@ def main(argv: list[str] | None = None) -> int:
             lr = wr = l2 = w2 = float("nan")
         if res is not None:
             print(f"{name:12s} {res['AP']:6.1f} {res['AP50']:6.1f} {res['AP75']:6.1f} {rec:7.3f} {prec:7.3f} "
-                  f"{res['seconds_per_image']:7.3f} {len(a):4d} {lr:8.2f} {l2:6.3f} {wr:8.2f} {w2:6.3f}")  # fmt: skip
+                  f"{res['seconds_per_image']:7.3f} {cpu:6.3f} {len(a):4d} {lr:8.2f} {l2:6.3f} {wr:8.2f} {w2:6.3f}")  # fmt: skip
         else:
-            print(f"{name:12s} {'':6s} {'':6s} {'':6s} {'':7s} {'':7s} {'':7s} {len(a):4d} {lr:8.2f} {l2:6.3f} "
+            print(f"{name:12s} {'':6s} {'':6s} {'':6s} {'':7s} {'':7s} {'':7s} {'':6s} {len(a):4d} {lr:8.2f} {l2:6.3f} "
                   f"{wr:8.2f} {w2:6.3f}")  # fmt: skip
     print(f"\nleaves >= {MIN_VISIBLE:.0%} visible, not truncated, in the test season: {rows_out[0][4]}")
     print(
