@@ -22,12 +22,13 @@ seen < 30 mm long), ``new`` (a leaf seen for the first time), ``shrink`` (shrink
 The simulated detections carry the leaf's long axis by default (the measurement measures it,
 ``LeafMeasurement.axis``); ``--no-axis`` also reports the tracker without it.
 
-Parameter search (``--search N``): a seeded hill climb over the :class:`TrackingParams` settings on the
-simulated seasons of ``--train-seed`` (sim truth + noise, robot frame), then the found settings and the
-defaults are scored on ``--seed`` (held out; never tuned on). ``--params JSON`` overrides the defaults.
+Parameter search (``--search N``): a seeded hill climb over the :class:`TrackingParams` settings on
+training seasons (simulated seeds ``--train-seeds``, 4 plants x 8 weeks, sim truth + noise in the robot
+frame; measured seeds ``--train-measured``, 3 plants x 6 weeks), then the start and the found settings
+are scored on ``--seed`` (held out; never tuned on). ``--params JSON`` overrides the defaults.
 
     .venv/bin/python bench/tracking.py --source all --plants 8 --weeks 10
-    .venv/bin/python bench/tracking.py --source sim --plants 4 --weeks 8 --search 150 --train-seed 1
+    .venv/bin/python bench/tracking.py --search 100 --seed 0 --cache /tmp/leafgrow-bench
 """
 
 from __future__ import annotations
@@ -406,7 +407,8 @@ def _report(
         )
 
 
-# the settings the parameter search may change, with their ranges
+# the settings the parameter search may change, with their ranges (in this order: it fixes the
+# search's random stream)
 SEARCH_SPACE: dict[str, tuple[float, float]] = {
     "sigma_radial_mm": (5, 25), "sigma_tangential_mm": (5, 25), "sigma_vertical_mm": (5, 25),
     "gate_sigmas": (3, 7), "max_residual_mm": (50, 150), "sigma_angle_deg": (8, 40),
@@ -417,7 +419,8 @@ SEARCH_SPACE: dict[str, tuple[float, float]] = {
     "up_per_mm": (-0.2, 1.2), "growth_sigma_radial": (0.1, 1.2), "growth_sigma_tangential": (0.1, 1.2),
     "growth_sigma_vertical": (0.1, 1.2), "growth_norm_weight": (0, 2), "up_young_mm": (-10, 30),
     "local_radius_mm": (10, 80), "local_size_log_sigma": (0.2, 2.0), "local_prior_weight": (0.05, 3),
-    "local_max_cost": (4, 25), "local_sigma_shrink": (0, 0.95),
+    "local_max_cost": (4, 25), "local_sigma_shrink": (0, 0.95), "axis_unreliable_weight": (0, 1),
+    "pair_weight": (0, 20), "pair_radius_mm": (10, 60),
 }  # fmt: skip
 
 
@@ -425,15 +428,17 @@ def search_params(
     seasons: Sequence[Sequence[ScanObs]], start: TrackingParams, n_iter: int, *, seed: int = 0
 ) -> tuple[TrackingParams, float]:
     """Seeded hill climb: each step changes 1-3 settings of the best so far by a Gaussian step (a
-    quarter of the range) and keeps the change when the link accuracy on ``seasons`` rises."""
+    quarter of the range, clipped to it) and keeps the change when the link accuracy over all
+    ``seasons`` rises."""
     rng = random.Random(seed)
     best, best_acc = start, _score_all(seasons, start).link_accuracy
     print(f"[search] start {100 * best_acc:.2f} %", flush=True)
     for it in range(n_iter):
         kw: dict[str, Any] = {}
-        for k in rng.sample(sorted(SEARCH_SPACE), rng.choice([1, 1, 2, 3])):
+        for k in rng.sample(list(SEARCH_SPACE), rng.choice([1, 1, 2, 3])):
             lo, hi = SEARCH_SPACE[k]
-            kw[k] = min(hi, max(lo, float(getattr(best, k)) + rng.gauss(0, 0.25) * (hi - lo)))
+            cur = kw.get(k, getattr(best, k))
+            kw[k] = min(hi, max(lo, float(cur) + rng.gauss(0, 0.25) * (hi - lo)))
         cand = replace(best, **kw)
         acc = _score_all(seasons, cand).link_accuracy
         if acc > best_acc:
@@ -445,22 +450,46 @@ def search_params(
     return best, best_acc
 
 
+def _seeds(text: str) -> list[int]:
+    return [int(x) for x in text.split(",") if x.strip()]
+
+
 def run_search(args: argparse.Namespace) -> None:
-    train = _sim_seasons(
-        _sim_truth(args.plants, args.weeks, args.train_seed, args.full_res, args.cache), args.train_seed, args,
-        robot_frame=True, use_axis=True,
-    )  # fmt: skip
+    """Search on the training seasons (simulated seeds ``--train-seeds``, 4 plants x 8 weeks, and
+    measured seeds ``--train-measured``, 3 plants x 6 weeks), then score the start and the found
+    settings on the held-out seed ``--seed`` (same sizes)."""
+    train: list[list[ScanObs]] = []
+    for sd in _seeds(args.train_seeds):
+        truth = _sim_truth(4, 8, sd, args.full_res, args.cache)
+        train += _sim_seasons(truth, sd, args, robot_frame=True, use_axis=True)
+    for sd in _seeds(args.train_measured):
+        key = f"measured_s{sd}_p3_w6_{'full' if args.full_res else 'half'}_{_pipeline_version()}"
+        train += _cached(args.cache, key, lambda sd=sd: _measured_seasons(3, 6, sd, args.full_res))
     start = args.peers[0][1]
-    best, acc = search_params(train, start, args.search, seed=args.train_seed)
+    best, acc = search_params(train, start, args.search, seed=0)
     changed = {
         k: round(float(getattr(best, k)), 4) for k in SEARCH_SPACE if getattr(best, k) != getattr(start, k)
     }
-    print(f"[search] train seed {args.train_seed}: {100 * acc:.2f} %; changed: {json.dumps(changed)}")
+    print(f"[search] training {100 * acc:.2f} %; changed: {json.dumps(changed)}")
     test = _sim_seasons(
-        _sim_truth(args.plants, args.weeks, args.seed, args.full_res, args.cache), args.seed, args,
-        robot_frame=True, use_axis=True,
-    )  # fmt: skip
-    _report(f"held-out seed {args.seed}", test, [("start settings", start), ("searched settings", best)])
+        _sim_truth(4, 8, args.seed, args.full_res, args.cache),
+        args.seed,
+        args,
+        robot_frame=True,
+        use_axis=True,
+    )
+    _report(f"held-out sim seed {args.seed}", test, [("start settings", start), ("searched settings", best)])
+    key = f"measured_s{args.seed}_p3_w6_{'full' if args.full_res else 'half'}_{_pipeline_version()}"
+    mtest = _cached(args.cache, key, lambda: _measured_seasons(3, 6, args.seed, args.full_res))
+    _report(
+        f"held-out measured seed {args.seed}", mtest, [("start settings", start), ("searched settings", best)]
+    )
+
+
+def _pipeline_version() -> str:
+    from service.core.types import PIPELINE_VERSION  # noqa: PLC0415
+
+    return PIPELINE_VERSION
 
 
 def run_toy(
@@ -525,10 +554,8 @@ def run_measured(
     except ImportError as e:
         print(f"[measured] measurement or simulator not available ({e}); skipped")
         return
-    from service.core.types import PIPELINE_VERSION  # noqa: PLC0415
-
     t0 = time.perf_counter()
-    key = f"measured_s{seed}_p{n_plants}_w{n_weeks}_{'full' if full_res else 'half'}_{PIPELINE_VERSION}"
+    key = f"measured_s{seed}_p{n_plants}_w{n_weeks}_{'full' if full_res else 'half'}_{_pipeline_version()}"
     seasons = _cached(args.cache, key, lambda: _measured_seasons(n_plants, n_weeks, seed, full_res))
     _report(
         "measured (fitters.measure)", seasons, args.peers, extra=f"measure {time.perf_counter() - t0:.0f} s"
@@ -610,8 +637,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--no-axis", action="store_true", help="also score simulated detections without the leaf's long axis"
     )
     ap.add_argument("--params", default="", help="JSON object of TrackingParams overrides for leafgrow")
-    ap.add_argument("--search", type=int, default=0, help="parameter search steps on --train-seed")
-    ap.add_argument("--train-seed", type=int, default=1, help="season seed of the parameter search")
+    ap.add_argument("--search", type=int, default=0, help="parameter search steps on the training seeds")
+    ap.add_argument("--train-seeds", default="1,3,4", help="simulated training seasons of --search")
+    ap.add_argument("--train-measured", default="1,3", help="measured training seasons of --search")
     ap.add_argument("--cache", type=Path, default=None, help="cache simulated/measured seasons here")
     ap.add_argument("--full-res", action="store_true", help="render at 1920x1200 (default 960x600)")
     ap.add_argument("--min-visible", type=float, default=0.3, help="leaves less visible are not detected")
@@ -627,8 +655,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("naive (no pose correction)", replace(params, estimate_transform=False)),
     ]
     if args.search:
-        if args.train_seed == args.seed:
-            ap.error("--train-seed must differ from --seed (the held-out season)")
+        if args.seed in _seeds(args.train_seeds) + _seeds(args.train_measured):
+            ap.error("--seed (the held-out season) must not be a training seed")
         run_search(args)
         return 0
     if args.source in ("all", "toy"):

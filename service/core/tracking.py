@@ -193,9 +193,9 @@ class TrackingParams:
 
     # assignment: position residual (after pose correction and growth motion) in the plant's
     # cylindrical directions around its vertical axis: radial (outward), tangential, vertical
-    sigma_radial_mm: float = 15.4
-    sigma_tangential_mm: float = 20.3
-    sigma_vertical_mm: float = 8.35  # stem elongation lifts whole upper parts between scans
+    sigma_radial_mm: float = 20.8
+    sigma_tangential_mm: float = 19.95
+    sigma_vertical_mm: float = 7.5  # stem elongation lifts whole upper parts between scans
     gate_sigmas: float = 5.24  # Mahalanobis gate for active tracks
     reactivate_gate_sigmas: float = 5.0  # ... and for inactive ones
     max_residual_mm: float = 116.0  # absolute cap on the position residual (per sqrt(scan gap))
@@ -211,14 +211,14 @@ class TrackingParams:
     # size prior: expected log(length_new / length_old) per scan falls with the leaf's length L,
     # growth_max_log / (1 + exp((L - growth_mid_mm) / growth_width_mm)): young leaves grow fast, mature
     # ones not at all (defaults fitted to the simulator's tomato leaflets, weekly scans)
-    growth_max_log: float = 1.37
-    growth_mid_mm: float = 19.3
-    growth_width_mm: float = 11.1
+    growth_max_log: float = 1.81
+    growth_mid_mm: float = 21.9
+    growth_width_mm: float = 11.7
     sigma_log_size: float = 0.115  # log-size residual scale of a mature leaf (noise, species spread)
     sigma_log_size_young: float = 0.25  # ... added for a young, fast-growing one
-    min_size_ratio: float = 0.45  # gate: size_new >= ratio * size_old (skipped for unreliable sizes)
+    min_size_ratio: float = 0.44  # gate: size_new >= ratio * size_old (skipped for unreliable sizes)
     max_size_ratio: float = 10.8  # gate: size_new <= ratio * size_old
-    new_track_cost: float = 23.5  # cost of explaining a detection by a new track (~4.5 sigma)
+    new_track_cost: float = 22.3  # cost of explaining a detection by a new track (~4.7 sigma)
     reactivation_penalty: float = 2.0  # extra cost for matching an inactive track
     inactive_after_scans: int = 2  # unseen for this many scans -> "inactive"
     max_gap_scans: int = 4  # position/size uncertainty grows with sqrt(scans since seen), up to this
@@ -227,10 +227,10 @@ class TrackingParams:
     growth_motion: bool = True
     radial_per_mm: float = 1.22
     up_per_mm: float = 0.65
-    growth_sigma_radial: float = 1.11  # extra sigma per mm of growth
-    growth_sigma_tangential: float = 0.61
+    growth_sigma_radial: float = 1.2  # extra sigma per mm of growth
+    growth_sigma_tangential: float = 0.64
     growth_sigma_vertical: float = 0.45
-    growth_norm_weight: float = 0.97  # weight of the Gaussian normalisation term of wide (growth) sigmas
+    growth_norm_weight: float = 0.66  # weight of the Gaussian normalisation term of wide (growth) sigmas
     # group motion: a second pass moves groups of unmatched tracks (leaflets of one compound leaf that
     # drooped, wilted or grew together) by their own robust rigid motion onto unmatched detections
     group_motion: bool = False  # off by default: helps wilting, slightly hurts elsewhere (bench)
@@ -247,9 +247,9 @@ class TrackingParams:
     local_motion: bool = True
     local_iterations: int = 2
     local_radius_mm: float = 66.0  # Gaussian scale of the neighbour weight over track distance
-    local_size_log_sigma: float = 1.04  # ... and over the log length ratio of the two tracks
-    local_prior_weight: float = 0.33  # pseudo-weight of "no extra motion" (shrinks weak consensus)
-    local_max_cost: float = 20.8  # only matches at most this costly are evidence
+    local_size_log_sigma: float = 1.21  # ... and over the log length ratio of the two tracks
+    local_prior_weight: float = 0.355  # pseudo-weight of "no extra motion" (shrinks weak consensus)
+    local_max_cost: float = 25.0  # only matches at most this costly are evidence
     local_sigma_shrink: float = 0.47  # growth sigmas x (1 - this x support) when neighbours back the shift
     # second-order refinement: swaps of the detections of two neighbouring tracks are kept when they
     # lower cost + pair_weight x sum over neighbouring matched pairs of w_jk (1 - cos angle) / 2, the

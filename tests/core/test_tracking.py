@@ -407,7 +407,7 @@ def test_growth_prior_and_axis_point() -> None:
     e, sd = expected_log_growth(np.array([8.0, p.growth_mid_mm, 80.0, math.nan]), np.ones(4))
     # half the maximum growth at the midpoint (and for an unknown size), none for a mature leaf
     half = p.growth_max_log / 2
-    assert e[0] > 1.0 and e[1] == pytest.approx(half) and e[2] < 0.01 and e[3] == pytest.approx(half)
+    assert e[0] > 1.0 and e[1] == pytest.approx(half) and e[2] < 0.02 and e[3] == pytest.approx(half)
     assert sd[2] == pytest.approx(p.sigma_log_size, abs=0.01) and sd[0] > sd[2]
     e2, _ = expected_log_growth(np.array([8.0]), np.array([2.0]))
     assert e[0] < e2[0] < 2 * e[0]  # the second scan's growth is slower (the leaf is bigger)
