@@ -12,7 +12,7 @@ Definitions (all in mm, computed on the cleaned, along-ray denoised leaf points)
   No percentile trimming: strays are removed beforehand (``cleaning``), so a thin curled tip is kept.
 * width = the same extent perpendicular to the main axis, in the plane.
 * surface_length = midrib arc length: the height over the plane of a strip along the midrib is binned
-  along the main axis (bin medians), smoothed with a weighted least-squares cubic spline (knots every ~5 bins), extended linearly to the
+  along the main axis (bin medians), smoothed with a weighted least-squares cubic spline (knots every ~8 bins), extended linearly to the
   length's ends and integrated, L = integral of sqrt(1 + h'(s)^2) ds. This is what a caliper reads on the
   leaf flattened along its midrib (assumes the midrib is straight in the plane and the leaf does not fold
   back over itself along the axis).
@@ -128,7 +128,9 @@ def surface_length(
     try:
         from scipy.interpolate import LSQUnivariateSpline
 
-        n_knots = int(np.clip(len(sb_a) // 5, 1, 12))
+        # a knot every ~8 bins (at most 12): stiff enough that depth noise on small leaves does not
+        # turn into wiggles that lengthen the arc, free enough for S-shaped and strongly bent midribs
+        n_knots = int(np.clip(len(sb_a) // 8, 1, 12))
         knots = np.linspace(sb_a[0], sb_a[-1], n_knots + 2)[1:-1]
         spl = LSQUnivariateSpline(sb_a, hb_a, knots, w=wb_a, k=3)
         hg[inner] = spl(grid[inner])

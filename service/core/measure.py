@@ -90,7 +90,7 @@ class MeasureParams:
     outlier_std_ratio: float = 2.5
     cluster_radius_factor: float = 3.0  # unorganized: radius graph = factor x median NN distance
     denoise: bool = True  # along-ray local linear range fit (organized only)
-    denoise_window: int = 9
+    denoise_window: int = 13
     gradient_window: int = 21  # window of the slope fit used for pixel footprints (areas, pads)
     ring_grow_iterations: int = 1  # passes putting consistent eroded border pixels back
     ring_accept_sigma: float = 4.0  # eroded border pixels put back when within this many sigma
@@ -102,6 +102,14 @@ class MeasureParams:
     max_iterations: int = 1000
     confidence: float = 0.999
     plant_height: bool = True
+    # mask pixels whose depth is missing or was rejected (flying pixels at the outline, spikes, holes)
+    # count for the areas and extents at the local fit's range, wherever that fit has at least
+    # fill_min_support x window^2 kept pixels; False: only those of the eroded interior (the earlier rule)
+    fill_mask: bool = True
+    fill_min_support: float = 0.1
+    # ... and mask pixels without depth beyond the local fit's reach (projector shadows, grazing
+    # dropouts) at the range of a quadratic fitted to the leaf's kept pixels
+    fill_missing_depth: bool = True
     natural_plane: bool = True  # method leafgrow: project on the mean-surface-normal plane (organized)
 
     def to_dict(self) -> dict[str, Any]:
@@ -203,6 +211,34 @@ def _extent(
         length=s_hi - s_lo, width=t_hi - t_lo, s=s, t=t, h=h, s_lo=s_lo, s_hi=s_hi,
         step_len=pads[0] + pads[1], step_wid=pads[2] + pads[3], axis3=axes[0] @ basis,
     )  # fmt: skip
+
+
+def _quadratic_range(
+    d: np.ndarray, known: np.ndarray, at: np.ndarray, min_known: int = 30
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Range (and its column / row slopes) at the ``at`` pixels (K,) from a least-squares quadratic
+    d = c0 + c1 x + c2 y + c3 x^2 + c4 x y + c5 y^2 over the ``known`` pixels of the range image ``d``
+    (h, w) mm; None with fewer than ``min_known`` known pixels or a degenerate (e.g. one-row) support."""
+    rr, cc = np.nonzero(known & np.isfinite(d))
+    if rr.size < min_known:
+        return None
+    r_c, c_c = float(rr.mean()), float(cc.mean())
+    scale = max(float(np.ptp(rr)), float(np.ptp(cc)), 1.0)
+
+    def design(r: np.ndarray, c: np.ndarray) -> np.ndarray:
+        x, y = (c - c_c) / scale, (r - r_c) / scale
+        return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)
+
+    a = design(rr.astype(np.float64), cc.astype(np.float64))
+    coef, _, rank, _ = np.linalg.lstsq(a, d[rr, cc], rcond=None)
+    if rank < 6:
+        return None
+    r2, c2 = np.nonzero(at)
+    x, y = (c2 - c_c) / scale, (r2 - r_c) / scale
+    val = design(r2.astype(np.float64), c2.astype(np.float64)) @ coef
+    dx = (coef[1] + 2 * coef[3] * x + coef[4] * y) / scale  # per column step
+    dy = (coef[2] + coef[4] * x + 2 * coef[5] * y) / scale  # per row step
+    return val, dx, dy
 
 
 def _fill_rays(rays: np.ndarray, where: np.ndarray) -> np.ndarray:
@@ -349,13 +385,32 @@ def measure_leaf(
                 wide, _, _, _ = cleaning.local_range_fit(
                     rng_img, ext, window=reach, where=mask & valid & ~ext, slopes=False
                 )
-        fit, gx, gy, _ = cleaning.local_range_fit(rng_img, ext, window=win, where=mask)
+        fit, gx, gy, support = cleaning.local_range_fit(rng_img, ext, window=win, where=mask)
+        if params.fill_mask:
+            # a mask pixel not kept takes the local fit's range only with enough kept pixels around it
+            # (a handful of pixels at a window's corner extrapolate wildly)
+            weak = mask & ~ext & (support < params.fill_min_support * win * win)
+            if weak.any():
+                nan_w = np.where(weak, np.nan, 0.0)
+                fit, gx, gy = fit + nan_w, gx + nan_w, gy + nan_w
+        if params.fill_mask and params.fill_missing_depth:
+            # mask pixels beyond the local fit's reach (depth missing over a wide patch: projector
+            # shadow, grazing dropout): the leaf's range there from a quadratic in pixel coordinates
+            # fitted to the kept pixels (the leaf's smooth overall shape)
+            far = mask & ~valid & ~np.isfinite(fit)  # no depth at all (a rejected depth is not filled)
+            if far.any():
+                q = _quadratic_range(rng_img, ext, far)
+                if q is not None:
+                    fit[far], gx[far], gy[far] = q
         good = ext & np.isfinite(fit)
         d_hat = np.where(good, fit, rng_img) if params.denoise else rng_img
-        # area pixels: the kept ones plus interior mask pixels whose depth was missing or rejected
-        # (spikes, holes): the mask says leaf there, the local surface fit gives the geometry
-        interior = eroded & ~ext & np.isfinite(fit)
+        # area pixels: the kept ones plus mask pixels whose depth was missing or rejected (flying
+        # pixels, spikes, holes; without fill_mask only those of the eroded interior): the mask says
+        # leaf there, the surface fit gives the geometry. With fill_mask they count for the extents too.
+        interior = (mask if params.fill_mask else eroded) & ~ext & np.isfinite(fit)
         area_px = ext | interior
+        if params.fill_mask:
+            ext = area_px
         d_hat = np.where(interior, fit, d_hat)
         if interior.any():
             rays = np.where(interior[..., None] & ~np.isfinite(rays), _fill_rays(rays, interior), rays)

@@ -139,3 +139,34 @@ def test_narrow_leaf_bent_more_than_wide_keeps_its_width():
     assert abs(lf.length_mm - leaf.truth.length_natural) < 4.0  # 1.3 mm pixels at 4x4 binning
     assert pca.width_mm > leaf.truth.width_natural + 10
     assert abs(lf.surface_length_mm - 300) / 300 < 0.03
+
+
+def test_tip_without_depth_is_measured_from_the_mask():
+    # the last 20 % of the leaf (its tip side) has no depth at all, as in a projector shadow
+    from dataclasses import replace
+
+    leaf = render(LeafSpec(60, 30, pitch=0.3, distance=450), rng=np.random.default_rng(11))
+    m = leaf.labels == 1
+    _, cc = np.nonzero(m)
+    xyz = leaf.xyz.copy()
+    xyz[m & (np.arange(m.shape[1])[None, :] >= cc.max() - 0.2 * np.ptp(cc))] = np.nan
+    shadow = ScanCloud(xyz=xyz, rgb=None, camera=leaf.camera)
+    lab = m.astype(np.int32)
+    tr = leaf.truth
+    lf = measure_scan(shadow, lab, params=P).leaves[0]
+    assert abs(lf.length_mm - tr.length_natural) < 1.0 and abs(lf.width_mm - tr.width_natural) < 0.5
+    assert abs(lf.area_mm2 - tr.area) / tr.area < 0.02
+    # without the quadratic fill the shadowed part is lost
+    off = measure_scan(shadow, lab, params=replace(P, fill_missing_depth=False)).leaves[0]
+    assert off.length_mm < tr.length_natural - 8
+
+
+def test_flying_pixels_at_the_outline_do_not_shrink_the_area():
+    from dataclasses import replace
+
+    leaf = render(LeafSpec(60, 30, pitch=0.3, distance=450), rng=np.random.default_rng(11))
+    tr = leaf.truth
+    a = _measure(leaf)
+    b = _measure(leaf, params=replace(P, fill_mask=False))  # flying outline pixels dropped
+    assert abs(a.area_mm2 - tr.area) / tr.area < 0.004
+    assert b.area_mm2 < a.area_mm2 - 5
