@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from service.core.types import ScanCloud
+
 
 def estimate_camera_center(
     xyz: np.ndarray, *, max_points: int = 4000, seed: int = 0, max_reprojection_px: float = 0.5
@@ -63,3 +65,17 @@ def estimate_camera_center(
         return None  # centre at infinity: not a pinhole view
     center = c[:3] / c[3] / sx + mx
     return center if np.isfinite(center).all() else None
+
+
+def scan_camera_center(cloud: ScanCloud) -> np.ndarray:
+    """The camera centre (3,) mm of a scan in its cloud's frame: the pose's translation when the camera is
+    known; else the origin (Zivid-style exports are in the camera frame), unless the pixel grid shows a
+    clean pinhole camera clearly away from the origin (a scan in a world or robot-base frame)."""
+    if cloud.camera is not None:
+        return np.asarray(cloud.camera.pose, dtype=np.float64)[:3, 3].copy()
+    est = estimate_camera_center(cloud.xyz)
+    if est is not None:
+        pts = cloud.xyz[cloud.valid][::97].astype(np.float64)
+        if pts.size and np.linalg.norm(est) > 0.05 * float(np.median(np.linalg.norm(pts - est, axis=1))):
+            return est
+    return np.zeros(3)

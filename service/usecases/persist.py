@@ -7,9 +7,11 @@ serialises writers), so two workers finishing the same scan, or two scans of one
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from datetime import datetime
 from typing import Any
 
+import numpy as np
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
@@ -53,7 +55,14 @@ def persist_results(
     labels_size: int,
     timer: Any,
     settings: Settings,
+    sightline: Callable[[np.ndarray], list[str]] | None = None,
 ) -> str:
+    """Write one scan's results in one transaction: observations, tracks, models, alerts, webhook jobs.
+
+    ``sightline(places_mm)`` tells what the camera saw at given places of this scan (see
+    :func:`service.core.visibility.line_of_sight`); a leaf track unseen here raises ``leaf_disappeared``
+    only where the line of sight is clear (not where the leaf is hidden behind others or still visible
+    but undetected). Without it the rule goes by the scan count alone."""
     jobs = JobBuffer()
     with session_scope(url) as s:
         scan = s.get(Scan, scan_id)
@@ -87,7 +96,7 @@ def persist_results(
         _refresh_models(s, {tid for tid, _ in assignments.values()})
 
         timer.start("alerts")
-        new_alerts = _alerts(s, farm, plant, scan, rules, assignments)
+        new_alerts = _alerts(s, farm, plant, scan, rules, assignments, sightline)
         for alert in new_alerts:
             for hook in s.scalars(select(Webhook).where(Webhook.farm_id == farm.id, Webhook.active.is_(True))):
                 d = WebhookDelivery(farm_id=farm.id, webhook_id=hook.id, alert_id=alert.id)
@@ -265,7 +274,8 @@ def _jsonable(obj: Any) -> Any:
 
 
 def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
-            assignments: dict[int, tuple[str, float]]) -> list[Alert]:
+            assignments: dict[int, tuple[str, float]],
+            sightline: Callable[[np.ndarray], list[str]] | None = None) -> list[Alert]:
     from service.usecases.process_scan import plant_scan_index
 
     created: list[Alert] = []
@@ -294,12 +304,22 @@ def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
         seen = dict(s.execute(select(LeafObservation.leaf_id, func.count()).where(
             LeafObservation.plant_id == plant.id, LeafObservation.leaf_id.is_not(None))
             .group_by(LeafObservation.leaf_id)).tuples().all())
+        gone: list[tuple[Leaf, Any]] = []
         for leaf in s.scalars(select(Leaf).where(Leaf.plant_id == plant.id, Leaf.status != "merged")):
             if leaf.id in touched:
                 continue
             for cand in alert_rules.evaluate_disappearance(leaf.last_seen_scan_index, current, rules,
                                                            track_id=f"L{leaf.number}", times_seen=seen.get(leaf.id, 0)):
-                a = open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=leaf.id, scan_id=scan.id, cand=cand)
-                if a:
-                    created.append(a)
+                gone.append((leaf, cand))
+        if gone and sightline is not None:
+            places = np.array([[_nan(c) for c in (leaf.centroid_mm or (None, None, None))] for leaf, _ in gone])
+            sights = sightline(places)
+            for (_, cand), sight in zip(gone, sights, strict=True):
+                cand.evidence["line_of_sight"] = sight
+            gone = [(leaf, cand) for (leaf, cand), sight in zip(gone, sights, strict=True)
+                    if sight in ("clear", "unknown")]
+        for leaf, cand in gone:
+            a = open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=leaf.id, scan_id=scan.id, cand=cand)
+            if a:
+                created.append(a)
     return created

@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -98,7 +99,7 @@ def run(scan_id: str, force: bool = False, *, settings: Settings) -> str:
     timer = Timer()
     timer.start("reading")
     try:
-        result, labels, detector_info = _compute(scan_id, files, units, camera, settings, timer)
+        result, labels, detector_info, sightline = _compute(scan_id, files, units, camera, settings, timer)
     except BadScan as exc:
         _fail(url, scan_id, str(exc), storage_root=str(storage.root))
         _observe("failed", timer.seconds)
@@ -117,7 +118,7 @@ def run(scan_id: str, force: bool = False, *, settings: Settings) -> str:
     status = persist_results(
         url, scan_id, result, detector_info=detector_info, labels_key=labels_key,
         labels_sha=_sha(storage.path(labels_key)), labels_size=storage.path(labels_key).stat().st_size,
-        timer=timer, settings=settings,
+        timer=timer, settings=settings, sightline=sightline,
     )
     _observe(status, timer.seconds)
     return status
@@ -131,7 +132,7 @@ def _observe(status: str, stage_seconds: dict[str, float]) -> None:
 
 def _compute(
     scan_id: str, files: dict[str, Any], units: str, camera: dict[str, Any] | None, settings: Settings, timer: Timer
-) -> tuple[ScanMeasurement, np.ndarray, dict[str, Any]]:
+) -> tuple[ScanMeasurement, np.ndarray, dict[str, Any], Callable[[np.ndarray], list[str]]]:
     from service.adapters import scan_io
     from service.adapters.errors import ScanFormatError
 
@@ -174,7 +175,15 @@ def _compute(
     from service.adapters.fitters import measure
 
     result = measure(cloud, labels, method=settings.method, seed=settings.seed)
-    return result, labels, detector_info
+
+    def sightline(places_mm: np.ndarray) -> list[str]:
+        """What the camera sees where unseen leaf tracks were (hidden / surface / clear / unknown)."""
+        from service.core.camera_estimate import scan_camera_center
+        from service.core.visibility import line_of_sight
+
+        return list(line_of_sight(places_mm, cloud.xyz, scan_camera_center(cloud)))
+
+    return result, labels, detector_info, sightline
 
 
 def _detect(cloud: Any, settings: Settings) -> tuple[np.ndarray, dict[str, Any]]:

@@ -235,3 +235,20 @@ def test_a_leaf_gone_for_two_scans_raises_one_disappeared_alert(client, farm_key
     }
     assert leaves[a["leaf_id"]]["observation_count"] == 2 and leaves[a["leaf_id"]]["name"] in a["message"]
     assert a["evidence"]["missed_scans"] == 2 and a["evidence"]["times_seen"] == 2
+    assert a["evidence"]["line_of_sight"] == "clear"  # the camera sees the soil where the leaf was
+
+
+def test_a_leaf_hidden_behind_something_nearer_is_not_reported_gone(client, farm_key, tmp_path: Path):
+    h = auth(farm_key)
+    plant_id = client.post("/api/v1/plants", json={"code": "G3"}, headers=h).json()["id"]
+    for week, hidden in enumerate([(), (), (2,), (2,), (2,)]):
+        files, data = multipart(
+            write_files(tmp_path / f"w{week}", (1.0 + week / 10, 1.0), hidden=hidden),
+            captured_at=f"2026-07-0{week + 1}T08:00:00Z",
+        )
+        r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
+        assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
+    alerts = client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
+    assert [a for a in alerts if a["kind"] == "leaf_disappeared"] == []
+    leaves = client.get(f"/api/v1/plants/{plant_id}/leaves", headers=h).json()["items"]
+    assert sorted(lf["observation_count"] for lf in leaves) == [2, 5]  # leaf 2 unseen, its track kept

@@ -142,10 +142,15 @@ def _refresh_track(p: Admin, leaf: Leaf) -> None:
     leaf.first_seen_at, leaf.last_seen_at = obs[0].captured_at, last.captured_at
     leaf.centroid_mm = [c if c is not None else 0.0 for c in last.centroid_mm]
     leaf.normal = cast("list[float]", list(last.normal)) if last.normal else None
+    leaf.axis = list(last.axis) if last.axis else None
     leaf.length_mm, leaf.width_mm = last.length_mm, last.width_mm
+    from service.core.tracking import TrackingParams
     from service.usecases.process_scan import plant_scan_index
 
     leaf.last_seen_scan_index = plant_scan_index(p.session, leaf.plant_id, last.captured_at)
+    newest = plant_scan_index(p.session, leaf.plant_id, utcnow()) - 1  # the plant's latest scan
+    unseen = newest - leaf.last_seen_scan_index
+    leaf.status = "active" if unseen < TrackingParams().inactive_after_scans else "inactive"
 
 
 def _new_leaf(p: Admin, plant_id: str) -> Leaf:
