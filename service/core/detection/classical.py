@@ -15,6 +15,8 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    rejected by their 3D shape (robust PCA of the smoothed points: narrower than ``stem_max_width_mm``
    and elongated), or without a cloud by 2D width/elongation; branched pieces by compactness; small
    regions (young leaflets) only when they stand alone on at most one stalk, judged by their 2D shape;
+   what sticks out of a kept region's leaf surface (a quadratic height field) by more than
+   ``surface_out_mm`` (an attached stem or petiole piece) is cut off;
    boundary/edge pixels and short thin tips go back to the nearest instance; everything goes through
    :func:`service.core.detection.postprocess.postprocess`.
 
@@ -77,6 +79,7 @@ class ClassicalParams:
         1.0  # pixels up to (1 + this) x that radius beyond the opened leaf are kept (tips)
     )
     min_core_fraction: float = 0.6  # >= this share of a leaf's pixels survive the stem-removing opening
+    surface_out_mm: float = 6.0  # with a cloud: region pixels this far off the leaf's surface are cut
     nms_iou: float = 0.5
     max_detections: int = 200
 
@@ -507,10 +510,53 @@ def _accept_regions(
         fill = min(1.0, area / max(ellipse_area, 1.0))
         if fill < p.min_fill:
             continue  # branched or ragged: stem junctions, debris
+        if xyz is not None and not small and p.surface_out_mm > 0:
+            m = _off_surface_trimmed(m, xyz[sl], p)
         scores.append(float(np.clip(0.4 + 0.6 * fill, 0.0, 1.0)))
         ids.append(k)
         out[sl][m] = k
     return out, ids, scores
+
+
+def _off_surface_trimmed(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> np.ndarray:
+    """The region ``m`` without what sticks out of its leaf surface (an attached stem or petiole piece).
+
+    A quadratic height field over the region's best plane is fitted to its points (twice, on the 80 %
+    nearest), pixels farther than max(``surface_out_mm``, 4 x the fit's RMS) from it are dropped, and
+    the largest 8-connected piece is kept, unless that would drop half the region (then ``m`` as is).
+    m : (h, w) bool; xyz : (h, w, 3) mm (NaN where unknown; such pixels stay).
+    """
+    pts = xyz[m].astype(np.float64)
+    ok = np.isfinite(pts).all(axis=1)
+    if np.count_nonzero(ok) < 30:
+        return m
+    q = pts[ok]
+    c = q.mean(axis=0)
+    evec = np.linalg.eigh(np.cov((q - c).T))[1]
+    loc = (q - c) @ evec[:, ::-1]  # a, b in the plane, h along the normal
+    a, b, h = loc[:, 0], loc[:, 1], loc[:, 2]
+    design = np.stack([np.ones_like(a), a, b, a * a, a * b, b * b], axis=1)
+    use = np.ones(a.size, bool)
+    res = h
+    for _ in range(3):
+        coef = np.linalg.lstsq(design[use], h[use], rcond=None)[0]
+        res = np.abs(h - design @ coef)
+        use = res <= np.percentile(res, 80)
+    rms = float(np.sqrt(np.mean(res[use] ** 2)))
+    off = np.zeros(pts.shape[0], bool)
+    off[np.nonzero(ok)[0]] = res > max(p.surface_out_mm, 4.0 * rms)
+    if not off.any():
+        return m
+    keep = m.copy()
+    keep[np.nonzero(m)[0][off], np.nonzero(m)[1][off]] = False
+    lab, n = ndi.label(keep, structure=np.ones((3, 3)))
+    if n > 1:
+        sizes = np.bincount(lab.ravel())
+        sizes[0] = 0
+        keep = lab == int(np.argmax(sizes))
+    if keep.sum() < 0.5 * m.sum():
+        return m
+    return keep
 
 
 def _upsample_instances(

@@ -126,3 +126,25 @@ def test_bad_inputs() -> None:
     sc = render([], h=50, w=60)
     with pytest.raises(ValueError, match="does not match"):
         ClassicalDetector().detect(np.zeros((40, 60, 3), np.uint8), sc.cloud)
+
+
+def test_piece_off_the_leaf_surface_is_cut() -> None:
+    from service.core.detection.classical import ClassicalParams, _off_surface_trimmed
+
+    rng = np.random.default_rng(0)
+    h, w = 60, 80
+    rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
+    leaf = (rr - 30) ** 2 / 20**2 + (cc - 35) ** 2 / 28**2 < 1.0
+    stub = (cc >= 62) & (cc < 74) & (rr >= 26) & (rr < 34)  # a stem piece beside the leaf
+    m = leaf | stub
+    # a bent leaf (2 mm sag over its length) with 0.5 mm noise; the stub stands 15-25 mm above it
+    z0 = 0.0025 * (cc - 35) ** 2 + rng.normal(0, 0.5, (h, w))
+    z = z0.copy()
+    z[stub] += 15.0 + (cc[stub] - 62) * 1.0
+    xyz = np.stack([cc, rr, z], axis=-1)
+    out = _off_surface_trimmed(m, xyz, ClassicalParams())
+    assert out[leaf & ~stub].mean() > 0.99  # the bent leaf is kept whole
+    assert out[stub].mean() < 0.05  # the stub is cut
+    # nothing off the surface: unchanged
+    flat = np.stack([cc, rr, z0], axis=-1)
+    np.testing.assert_array_equal(_off_surface_trimmed(leaf, flat, ClassicalParams()), leaf)
