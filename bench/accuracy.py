@@ -103,10 +103,10 @@ def _surface_area(rows: list[dict], title: str) -> None:
         f"\n{title}  (n = {len(rows)}, bend {min(r['bend_deg'] for r in rows):.0f}-{max(r['bend_deg'] for r in rows):.0f} deg)"
     )
     print(
-        f"{'method':>11} | {'surface length vs flattened':^27} | {'area vs true 3D area':^20} | {'projected length':^16}"
+        f"{'method':>11} | {'surface length vs flattened':^34} | {'area vs true 3D area':^27} | {'projected length':^16}"
     )
     print(
-        f"{'':>11} | {'err%':>7} {'max err%':>9} {'RMSE':>8} | {'err%':>7} {'max err%':>10} | {'err% vs flat':>16}"
+        f"{'':>11} | {'err%':>7} {'p95':>6} {'max err%':>9} {'RMSE':>8} | {'err%':>7} {'p95':>6} {'max err%':>10} | {'err% vs flat':>16}"
     )
     for m in METHODS:
         ms = np.array([r[m].surface_length_mm for r in rows])
@@ -114,8 +114,9 @@ def _surface_area(rows: list[dict], title: str) -> None:
         ml = np.array([r[m].length_mm for r in rows])
         es = np.abs(ms - ts) / ts * 100
         ea = np.abs(ma - ta) / ta * 100
-        print(f"{m:>11} | {error_percent(ms, ts):7.2f} {np.nanmax(es):9.2f} {rmse(ms, ts):8.2f} | "
-              f"{error_percent(ma, ta):7.2f} {np.nanmax(ea):10.2f} | {error_percent(ml, ts):16.2f}")  # fmt: skip
+        print(f"{m:>11} | {error_percent(ms, ts):7.2f} {np.nanpercentile(es, 95):6.2f} {np.nanmax(es):9.2f} "
+              f"{rmse(ms, ts):8.2f} | {error_percent(ma, ta):7.2f} {np.nanpercentile(ea, 95):6.2f} "
+              f"{np.nanmax(ea):10.2f} | {error_percent(ml, ts):16.2f}")  # fmt: skip
     del tl
 
 

@@ -73,16 +73,23 @@ def clean_grid(
     n = int(mask.sum())
     if n == 0:
         return mask.copy()
-    dh = _norm3(points_grid[:, 1:] - points_grid[:, :-1])
-    dv = _norm3(points_grid[1:] - points_grid[:-1])
     mh = mask[:, 1:] & mask[:, :-1]
     mv = mask[1:] & mask[:-1]
-    all_d = np.concatenate([dh[mh], dv[mv]])
+    # neighbour distances of the pairs inside the mask only (flat indices, row-major = boolean order)
+    flat = points_grid.reshape(-1, 3)
+    r_h, c_h = np.nonzero(mh)
+    fh = r_h * w + c_h
+    d_h = _norm3(np.take(flat, fh + 1, axis=0) - np.take(flat, fh, axis=0))
+    fv = np.flatnonzero(mv)
+    d_v = _norm3(np.take(flat, fv + w, axis=0) - np.take(flat, fv, axis=0))
+    all_d = np.concatenate([d_h, d_v])
     if all_d.size == 0:
         return mask.copy()
     jump = max(jump_factor * float(np.median(all_d)), min_jump_mm)
-    eh = mh & (dh < jump)
-    ev = mv & (dv < jump)
+    eh = np.zeros_like(mh)
+    eh[r_h, c_h] = d_h < jump
+    ev = np.zeros_like(mv)
+    ev.flat[fv] = d_v < jump
     # exact components of the pixel graph with ndimage.label on a doubled grid: nodes at even
     # positions, kept edges in between (much faster than a sparse graph)
     g = np.zeros((2 * h - 1, 2 * w - 1), dtype=bool)

@@ -16,8 +16,16 @@ Pipeline for one leaf (``measure_leaf``), after Xing et al. ("Look how they have
 4. Along-ray denoising (organized only): a local linear fit of the range in a ``denoise_window``
    window moves every point along its own camera ray. Eroded border pixels whose range agrees with
    the interior's local fit (window 4 x erosion, within ``ring_accept_sigma`` x the robust range
-   noise) are put back so the outline and pointed tips are not lost; flying pixels are not.
-   Interior mask pixels with missing or rejected depth count for the areas at the fitted range.
+   noise) are put back so the outline and pointed tips are not lost; flying pixels' depths are not.
+   The mask decides the outline (``fill_mask``): every mask pixel whose depth is missing or was
+   rejected (flying pixels at the outline, spikes, holes) counts for the areas and the extents at the
+   local fit's range on its ray, where that fit rests on at least ``fill_min_support`` x window^2 kept
+   pixels; mask pixels without any depth beyond its reach (a projector shadow or grazing dropout over
+   a tip) take the range of a quadratic in pixel coordinates fitted to the kept pixels
+   (``fill_missing_depth``). With ``fill_mask=False`` only the eroded interior's pixels are filled,
+   for the areas only.
+3b. (Method "leafgrow", organized) the natural plane does not depend on the fitted plane, so the
+   fitter only runs as its fallback (mean normal undefined); degenerate points still fail.
 5. Sizes (``leaf_size``): length/width = extents along/perpendicular to the main axis of the projection
    (+ half a pixel per end), surface length along the midrib (never below the length), areas from
    pixel footprints with slopes averaged over ``gradient_window`` pixels.
@@ -222,6 +230,8 @@ def _quadratic_range(
     rr, cc = np.nonzero(known & np.isfinite(d))
     if rr.size < min_known:
         return None
+    step = max(1, rr.size // 4000)  # a regular subset of the kept pixels: six coefficients
+    rr, cc = rr[::step], cc[::step]
     r_c, c_c = float(rr.mean()), float(cc.mean())
     scale = max(float(np.ptp(rr)), float(np.ptp(cc)), 1.0)
 
@@ -248,8 +258,10 @@ def _fill_rays(rays: np.ndarray, where: np.ndarray) -> np.ndarray:
     if ok.sum() < 3:
         return out
     rr, cc = np.nonzero(ok)
+    step = max(1, rr.size // 2000)  # the rays vary smoothly: a regular subset of 2000 fits as well
+    rr, cc = rr[::step], cc[::step]
     a = np.c_[np.ones(rr.size), cc, rr]
-    coef, *_ = np.linalg.lstsq(a, rays[ok], rcond=None)
+    coef, *_ = np.linalg.lstsq(a, rays[rr, cc], rcond=None)
     r2, c2 = np.nonzero(where & ~ok)
     v = np.c_[np.ones(r2.size), c2, r2] @ coef
     out[r2, c2] = v / np.linalg.norm(v, axis=1, keepdims=True)
@@ -367,10 +379,14 @@ def measure_leaf(
         # put eroded border pixels back where their range agrees with the local surface of the kept
         # ones; the window reaches 4 x erosion px (a tip loses erosion / sin(half tip angle) pixels)
         reach = max(win, int(2 * np.ceil(4 * params.erosion_px) + 1))
+        # the noise estimate needs the wide fit on a regular quarter of the kept pixels (every other
+        # row and column: plenty for a robust MAD), the put-back test on the candidates
+        noise_px = np.zeros_like(keep)
+        noise_px[::2, ::2] = keep[::2, ::2]
         wide, _, _, _ = cleaning.local_range_fit(
-            rng_img, keep, window=reach, where=mask & valid, slopes=False
+            rng_img, keep, window=reach, where=(mask & valid & ~keep) | noise_px, slopes=False
         )
-        res_r = (rng_img - wide)[keep]
+        res_r = (rng_img - wide)[noise_px]
         res_r = res_r[np.isfinite(res_r)]
         sigma_r = 1.4826 * float(np.median(np.abs(res_r - np.median(res_r)))) if res_r.size else 0.0
         tol = max(params.ring_accept_sigma * sigma_r, 0.5 * params.threshold_mm)
@@ -412,7 +428,8 @@ def measure_leaf(
         if params.fill_mask:
             ext = area_px
         d_hat = np.where(interior, fit, d_hat)
-        if interior.any():
+        no_ray = interior & ~np.isfinite(rays[..., 0])  # missing depth (rejected ones keep their ray)
+        if no_ray.any():
             rays = np.where(interior[..., None] & ~np.isfinite(rays), _fill_rays(rays, interior), rays)
         # surface slopes for the footprints: the local slopes averaged over a wider window (slope noise
         # inflates areas; its mean is unbiased)
