@@ -420,7 +420,7 @@ SEARCH_SPACE: dict[str, tuple[float, float]] = {
     "growth_sigma_vertical": (0.1, 1.2), "growth_norm_weight": (0, 2), "up_young_mm": (-10, 30),
     "local_radius_mm": (10, 80), "local_size_log_sigma": (0.2, 2.0), "local_prior_weight": (0.05, 3),
     "local_max_cost": (4, 25), "local_sigma_shrink": (0, 0.95), "axis_unreliable_weight": (0, 1),
-    "pair_weight": (0, 20), "pair_radius_mm": (10, 60),
+    "pair_weight": (0, 20), "pair_radius_mm": (10, 60), "sigma_young_mm": (0, 40),
 }  # fmt: skip
 
 

@@ -240,6 +240,7 @@ class TrackingParams:
     max_group_shift_mm: float = 120.0
     max_groups: int = 3
     group_weak_cost: float = 9.0  # first-pass matches costlier than this may join a group
+    sigma_young_mm: float = 0.0  # extra position sigma of a young track (x its youngness 0..1)
     up_young_mm: float = 0.0  # extra rise of a young leaf (x its youngness 0..1 from the size prior)
     # local motion consensus: after a first assignment, each track's prediction is shifted by the
     # (leave-one-out) weighted mean residual of its matched neighbours (near in space and in size:
@@ -258,6 +259,7 @@ class TrackingParams:
     pair_weight: float = 8.0
     pair_radius_mm: float = 30.0
     pair_min_mm: float = 4.0  # closer tracks give no direction
+    pair_moves: bool = True  # besides swaps, also moves to unmatched tracks / from new tracks
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)  # world "up" of the scan frame
     plant_axis_xy: tuple[float, float] | None = None  # stem position (frame x, y); None: estimated
     # rigid pose correction
@@ -604,10 +606,11 @@ def _cost_terms(
         off = np.asarray(offsets, dtype=float).reshape(n, 3)
         has_off = np.isfinite(off).all(axis=1)
         pred = pred + np.where(has_off[:, None], off, 0.0)[None, :, :]
+    # youngness 0..1 of each track (its expected growth next scan against the maximum)
+    young = expected_log_growth(tl[0], np.ones(n), params=p)[0] / max(p.growth_max_log, 1e-9)
     if p.growth_motion:
         # growing leaflets move outward from the stem (and up) roughly in proportion to their growth;
         # young ones near the apex also rise with the elongating stem (up_young_mm x youngness)
-        young = expected_log_growth(tl[0], np.ones(n), params=p)[0] / max(p.growth_max_log, 1e-9)
         gm = grow[:, :, None] * (p.radial_per_mm * u[None, :, :] + p.up_per_mm * up[None, None, :])
         gm = gm + (p.up_young_mm * young)[None, :, None] * up[None, None, :]
         pred = pred + np.where(has_off[None, :, None], 0.0, gm)
@@ -625,9 +628,10 @@ def _cost_terms(
     r_rad = np.einsum("mnk,nk->mn", res, u)
     r_tan = np.einsum("mnk,nk->mn", res, tang)
     r_up = res @ up
-    s_rad = np.sqrt(p.sigma_radial_mm**2 + (p.growth_sigma_radial * gs) ** 2) * sq
-    s_tan = np.sqrt(p.sigma_tangential_mm**2 + (p.growth_sigma_tangential * gs) ** 2) * sq
-    s_up = np.sqrt(p.sigma_vertical_mm**2 + (p.growth_sigma_vertical * gs) ** 2) * sq
+    yv = ((p.sigma_young_mm * young) ** 2)[None, :]  # young tracks move more, whatever they grew
+    s_rad = np.sqrt(p.sigma_radial_mm**2 + yv + (p.growth_sigma_radial * gs) ** 2) * sq
+    s_tan = np.sqrt(p.sigma_tangential_mm**2 + yv + (p.growth_sigma_tangential * gs) ** 2) * sq
+    s_up = np.sqrt(p.sigma_vertical_mm**2 + yv + (p.growth_sigma_vertical * gs) ** 2) * sq
     maha2 = (r_rad / s_rad) ** 2 + (r_tan / s_tan) ** 2 + (r_up / s_up) ** 2
     # normalisation: explaining a pair by a lot of growth (wide sigmas) is less likely
     lognorm = (
@@ -858,7 +862,7 @@ def _pair_refine(
         for j in range(n):
             if j not in det_of:
                 # an unmatched track may take a neighbour's detection (the neighbour loses it)
-                for k in nbrs[j]:
+                for k in nbrs[j] if p.pair_moves else []:
                     i = det_of.get(k)
                     if i is not None and fin[i, j]:
                         after = dict(det_of)
@@ -879,7 +883,7 @@ def _pair_refine(
                         i = det_of[j]
         # a detection that started a new track may take a track whose detection then starts one
         taken = set(det_of.values())
-        for i in range(m):
+        for i in range(m) if p.pair_moves else []:
             if i in taken:
                 continue
             for j in np.nonzero(fin[i])[0].tolist():
