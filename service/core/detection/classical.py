@@ -38,7 +38,7 @@ from service.core.detection.base import LEAF_LABEL, Detections
 from service.core.detection.postprocess import postprocess
 from service.core.types import CameraModel, ScanCloud
 
-CLASSICAL_VERSION = "1.0.0"
+CLASSICAL_VERSION = "1.1.0"
 
 
 @dataclass(frozen=True)
