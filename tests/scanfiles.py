@@ -24,13 +24,14 @@ LEAVES = [  # (cx_px, cy_px, a_mm, b_mm, z_mm, angle_rad)
 
 
 def make_scan(
-    length_scale: float | tuple[float, ...] = 1.0, hidden: tuple[int, ...] = ()
+    length_scale: float | tuple[float, ...] = 1.0, hidden: tuple[int, ...] = (), unlabelled: tuple[int, ...] = ()
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """xyz (H, W, 3) float32 mm, rgb (H, W, 3) uint8, labels (H, W) uint16.
 
     ``length_scale`` scales every leaf's length (semi-axis a), or each leaf's own with one value per leaf
     (0: the leaf is absent). Leaves numbered in ``hidden`` (1-based) are covered by a brown, non-leaf
-    surface 100 mm nearer to the camera (at the origin, looking along +z)."""
+    surface 100 mm nearer to the camera (at the origin, looking along +z); leaves in ``unlabelled`` are in
+    the cloud and the image but not in the masks (a leaf the detector missed)."""
     scales = (length_scale,) * len(LEAVES) if isinstance(length_scale, (int, float)) else tuple(length_scale)
     assert len(scales) == len(LEAVES), "one length scale per leaf"
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
@@ -53,7 +54,7 @@ def make_scan(
             z[inside] = zk - 100.0
             rgb[inside] = (95, 70, 45)
             continue
-        labels[inside] = k
+        labels[inside] = 0 if k in unlabelled else k
         z[inside] = zk
         rgb[inside] = (40, 150 + 10 * k, 40)
     xyz = np.stack([x_mm, y_mm, z], axis=-1).astype(np.float32)
@@ -68,10 +69,11 @@ def png_bytes(arr: np.ndarray) -> bytes:
 
 
 def write_files(
-    out: Path, length_scale: float | tuple[float, ...] = 1.0, hidden: tuple[int, ...] = ()
+    out: Path, length_scale: float | tuple[float, ...] = 1.0, hidden: tuple[int, ...] = (),
+    unlabelled: tuple[int, ...] = (),
 ) -> dict[str, Path]:
     out.mkdir(parents=True, exist_ok=True)
-    xyz, rgb, labels = make_scan(length_scale, hidden)
+    xyz, rgb, labels = make_scan(length_scale, hidden, unlabelled)
     cloud = write_ply(out / "cloud.ply", xyz.reshape(-1, 3), rgb.reshape(-1, 3), comments=(f"width {W}", f"height {H}"))
     (out / "image.png").write_bytes(png_bytes(rgb))
     (out / "masks.png").write_bytes(png_bytes(labels))

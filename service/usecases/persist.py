@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from dataclasses import replace
 from datetime import datetime
 from typing import Any
 
@@ -60,9 +61,10 @@ def persist_results(
     """Write one scan's results in one transaction: observations, tracks, models, alerts, webhook jobs.
 
     ``sightline(places_mm)`` tells what the camera saw at given places of this scan (see
-    :func:`service.core.visibility.line_of_sight`); a leaf track unseen here raises ``leaf_disappeared``
-    only where the line of sight is clear (not where the leaf is hidden behind others or still visible
-    but undetected). Without it the rule goes by the scan count alone."""
+    :func:`service.core.visibility.line_of_sight`): a leaf track unseen here raises no
+    ``leaf_disappeared`` where the camera sees a surface at the leaf's last place (the leaf, undetected),
+    and says so when that place is hidden behind nearer leaves. Without it the rule goes by the scan
+    count alone."""
     jobs = JobBuffer()
     with session_scope(url) as s:
         scan = s.get(Scan, scan_id)
@@ -314,10 +316,16 @@ def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
         if gone and sightline is not None:
             places = np.array([[_nan(c) for c in (leaf.centroid_mm or (None, None, None))] for leaf, _ in gone])
             sights = sightline(places)
-            for (_, cand), sight in zip(gone, sights, strict=True):
+            kept = []
+            for (leaf, cand), sight in zip(gone, sights, strict=True):
+                if sight == "surface":
+                    continue  # the camera sees a surface right there: most likely the leaf, undetected
                 cand.evidence["line_of_sight"] = sight
-            gone = [(leaf, cand) for (leaf, cand), sight in zip(gone, sights, strict=True)
-                    if sight in ("clear", "unknown")]
+                if sight == "hidden":
+                    cand = replace(cand, message=cand.message + "; its place is hidden behind other leaves now, "
+                                   "so it may still be there")
+                kept.append((leaf, cand))
+            gone = kept
         for leaf, cand in gone:
             a = open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=leaf.id, scan_id=scan.id, cand=cand)
             if a:

@@ -238,17 +238,27 @@ def test_a_leaf_gone_for_two_scans_raises_one_disappeared_alert(client, farm_key
     assert a["evidence"]["line_of_sight"] == "clear"  # the camera sees the soil where the leaf was
 
 
-def test_a_leaf_hidden_behind_something_nearer_is_not_reported_gone(client, farm_key, tmp_path: Path):
+@pytest.mark.parametrize(("how", "alerted"), [("hidden", True), ("unlabelled", False)])
+def test_what_the_camera_sees_where_a_missing_leaf_was(client, farm_key, tmp_path: Path, how, alerted):
+    """Leaf 2 goes missing from the masks for three scans, either hidden behind a nearer surface (it may
+    still be there: alerted, and said so) or still in plain view but not masked (a missed detection: not
+    reported gone)."""
     h = auth(farm_key)
     plant_id = client.post("/api/v1/plants", json={"code": "G3"}, headers=h).json()["id"]
-    for week, hidden in enumerate([(), (), (2,), (2,), (2,)]):
+    for week in range(5):
+        missing = {how: (2,)} if week >= 2 else {}
         files, data = multipart(
-            write_files(tmp_path / f"w{week}", (1.0 + week / 10, 1.0), hidden=hidden),
+            write_files(tmp_path / f"w{week}", (1.0 + week / 10, 1.0), **missing),
             captured_at=f"2026-07-0{week + 1}T08:00:00Z",
         )
         r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
         assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
     alerts = client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
-    assert [a for a in alerts if a["kind"] == "leaf_disappeared"] == []
+    gone = [a for a in alerts if a["kind"] == "leaf_disappeared"]
     leaves = client.get(f"/api/v1/plants/{plant_id}/leaves", headers=h).json()["items"]
     assert sorted(lf["observation_count"] for lf in leaves) == [2, 5]  # leaf 2 unseen, its track kept
+    if alerted:
+        (a,) = gone
+        assert a["evidence"]["line_of_sight"] == "hidden" and "hidden behind other leaves" in a["message"]
+    else:
+        assert gone == []
