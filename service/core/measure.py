@@ -20,9 +20,9 @@ Pipeline for one leaf (``measure_leaf``), after Xing et al. ("Look how they have
    The mask decides the outline (``fill_mask``): every mask pixel whose depth is missing or was
    rejected (flying pixels at the outline, spikes, holes) counts for the areas and the extents at the
    local fit's range on its ray, where that fit rests on at least ``fill_min_support`` x window^2 kept
-   pixels; mask pixels without any depth beyond its reach (a projector shadow or grazing dropout over
-   a tip) take the range of a quadratic in pixel coordinates fitted to the kept pixels
-   (``fill_missing_depth``). With ``fill_mask=False`` only the eroded interior's pixels are filled,
+   pixels; mask pixels beyond its reach take the range of a quadratic in pixel coordinates fitted to
+   the kept pixels when they have no depth (a projector shadow or grazing dropout over a tip) or their
+   own depth agrees with it within the put-back tolerance (a thin tip) (``fill_missing_depth``). With ``fill_mask=False`` only the eroded interior's pixels are filled,
    for the areas only.
 3b. (Method "leafgrow", organized) the natural plane does not depend on the fitted plane, so the
    fitter only runs as its fallback (mean normal undefined); degenerate points still fail.
@@ -115,8 +115,9 @@ class MeasureParams:
     # fill_min_support x window^2 kept pixels; False: only those of the eroded interior (the earlier rule)
     fill_mask: bool = True
     fill_min_support: float = 0.1
-    # ... and mask pixels without depth beyond the local fit's reach (projector shadows, grazing
-    # dropouts) at the range of a quadratic fitted to the leaf's kept pixels
+    # ... and mask pixels beyond the local fit's reach at the range of a quadratic fitted to the leaf's
+    # kept pixels: those without depth (projector shadows, grazing dropouts) and those whose own depth
+    # agrees with the quadratic (thin tips)
     fill_missing_depth: bool = True
     natural_plane: bool = True  # method leafgrow: project on the mean-surface-normal plane (organized)
 
@@ -413,11 +414,14 @@ def measure_leaf(
             # mask pixels beyond the local fit's reach (depth missing over a wide patch: projector
             # shadow, grazing dropout): the leaf's range there from a quadratic in pixel coordinates
             # fitted to the kept pixels (the leaf's smooth overall shape)
-            far = mask & ~valid & ~np.isfinite(fit)  # no depth at all (a rejected depth is not filled)
+            # no depth at all; and (thin tips) pixels whose own depth agrees with the quadratic
+            far = mask & ~np.isfinite(fit) & (~valid | ~ext)
             if far.any():
                 q = _quadratic_range(rng_img, ext, far)
                 if q is not None:
-                    fit[far], gx[far], gy[far] = q
+                    ok_q = ~valid[far] | (np.abs(rng_img[far] - q[0]) <= tol)
+                    idx = np.flatnonzero(far)[ok_q]
+                    fit.flat[idx], gx.flat[idx], gy.flat[idx] = q[0][ok_q], q[1][ok_q], q[2][ok_q]
         good = ext & np.isfinite(fit)
         d_hat = np.where(good, fit, rng_img) if params.denoise else rng_img
         # area pixels: the kept ones plus mask pixels whose depth was missing or rejected (flying
