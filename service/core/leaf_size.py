@@ -223,8 +223,15 @@ def _deriv_at(rays: np.ndarray, ii: np.ndarray, jj: np.ndarray, axis: int) -> np
         fwd = np.take(flat, np.where(last, f, f + step), axis=0) - r_c  # r[i + 1] - r[i] (not at the end)
         bwd = r_c - np.take(flat, np.where(first, f, f - step), axis=0)  # r[i] - r[i - 1] (not at 0)
         both = np.isfinite(fwd[:, 0]) & np.isfinite(bwd[:, 0])
-        inner = np.where(both[:, None], 0.5 * (fwd + bwd), np.where(np.isfinite(fwd), fwd, bwd))
-        out = np.where(first[:, None], fwd, np.where(last[:, None], bwd, inner))
+        out = fwd + bwd
+        out *= 0.5  # the central difference, right for most pixels; the few others fixed below
+        odd = np.flatnonzero(~both | first | last)
+        if odd.size:
+            f_o, b_o = fwd[odd], bwd[odd]
+            one_sided = np.where(np.isfinite(f_o), f_o, b_o)
+            val = np.where(both[odd][:, None], out[odd], one_sided)
+            val = np.where(first[odd][:, None], f_o, np.where(last[odd][:, None], b_o, val))
+            out[odd] = val
     bad = ~np.isfinite(out[:, 0])
     if bad.any():
         good = ~bad
