@@ -6,7 +6,7 @@ import functools
 import hashlib
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from datetime import datetime, timedelta
 from typing import Any
 
@@ -45,10 +45,15 @@ _OBS_COLUMNS = (_OBS.id, _OBS.scan_id, _OBS.captured_at, _OBS.length_mm, _OBS.wi
                 _OBS.pipeline_version, _OBS.leaf_id)  # fmt: skip
 
 
+# the C scanner behind json.loads, without its Python wrapper (not in the typeshed stubs)
+_scan_json: Callable[[str, int], tuple[Any, int]] = json.JSONDecoder().scan_once  # type: ignore[attr-defined]
+
+
 def _json_list(text: str | None) -> Any:
+    """A JSON column read as text (from the database's own JSON text: no leading whitespace)."""
     if text is None:
         return None
-    return [] if text == "[]" else json.loads(text)
+    return [] if text == "[]" else _scan_json(text, 0)[0]
 
 
 def _model_key(good: Sequence[dict[str, Any]], metric: str) -> str:
@@ -141,7 +146,7 @@ def _statements(windowed_start: bool, windowed_end: bool) -> tuple[Select[Any], 
     if windowed_end:
         obs, heights = obs.where(_OBS.captured_at <= bindparam("end")), heights.where(pc.captured_at <= bindparam("end"))
     leaves = (
-        select(lc.id, lc.number, lc.status, lc.models, ac.id, ac.kind, ac.status, ac.scan_id, ac.created_at)
+        select(lc.id, lc.number, lc.status, cast(lc.models, Text), ac.id, ac.kind, ac.status, ac.scan_id, ac.created_at)
         .select_from(Leaf.__table__.outerjoin(Alert.__table__, (ac.leaf_id == lc.id) & (ac.plant_id == lc.plant_id)))
         .where(lc.plant_id == bindparam("plant_id"))
         .order_by(lc.number, ac.created_at, ac.id)
@@ -165,7 +170,7 @@ def plant_growth(s: Session, plant: Plant, metric: str, start: datetime | None, 
     leaves: dict[str, tuple[int, str, Any]] = {}  # id -> (number, status, models)
     alerts_by_leaf: dict[str, list[dict[str, Any]]] = {}
     for lid, number, lstatus, lmodels, aid, kind, astatus, scan, created in s.execute(leaves_q, params).all():
-        leaves[lid] = (number, lstatus, lmodels)
+        leaves[lid] = (number, lstatus, lmodels and _scan_json(lmodels, 0)[0])
         if aid is not None:
             alerts_by_leaf.setdefault(lid, []).append(
                 {"id": aid, "kind": kind, "status": astatus, "scan_id": scan, "created_at": created.isoformat()}
