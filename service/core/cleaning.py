@@ -164,26 +164,26 @@ def local_range_fit(
     np.multiply(dd, xx, out=mom[7])
     np.multiply(dd, yy, out=mom[8])
     sums = ndimage.uniform_filter(mom, size=(1, window, window), mode="constant", cval=0.0)
-    s_w, s_x, s_y, s_xx, s_yy, s_xy, s_d, s_xd, s_yd = sums
-    support = s_w * window * window
+    support = sums[0] * window * window
     sel = (support >= 4.0 - 1e-6) if where is None else (where & (support >= 4.0 - 1e-6))
     fit = np.full((h, w), np.nan)
     gx = np.full((h, w), np.nan)
     gy = np.full((h, w), np.nan)
     if not sel.any():
         return fit, gx, gy, support
-    rows, cols = np.nonzero(sel)
+    idx_sel = np.flatnonzero(sel)
+    rows, cols = np.divmod(idx_sel, w)
     x, y = cols.astype(np.float64), rows.astype(np.float64)
-    sw_, sx_, sy_ = s_w[sel], s_x[sel], s_y[sel]
+    # the nine sums at the selected pixels in one gather (the same values as nine boolean selections)
+    sw_, sx_, sy_, sxx_, syy_, sxy_, sd_, sxd_, syd_ = np.take(sums.reshape(9, -1), idx_sel, axis=1)
     # moments centred on each pixel
     a01 = sx_ - x * sw_
     a02 = sy_ - y * sw_
-    a11 = s_xx[sel] - 2 * x * sx_ + x * x * sw_
-    a22 = s_yy[sel] - 2 * y * sy_ + y * y * sw_
-    a12 = s_xy[sel] - x * sy_ - y * sx_ + x * y * sw_
-    sd_ = s_d[sel]
-    b1 = s_xd[sel] - x * sd_
-    b2 = s_yd[sel] - y * sd_
+    a11 = sxx_ - 2 * x * sx_ + x * x * sw_
+    a22 = syy_ - 2 * y * sy_ + y * y * sw_
+    a12 = sxy_ - x * sy_ - y * sx_ + x * y * sw_
+    b1 = sxd_ - x * sd_
+    b2 = syd_ - y * sd_
     # Cramer's rule on the symmetric 3x3 system [[sw, a01, a02], [a01, a11, a12], [a02, a12, a22]]
     c00 = a11 * a22 - a12 * a12
     c01 = a02 * a12 - a01 * a22
@@ -200,17 +200,17 @@ def local_range_fit(
     if near.any():
         ok[near] = adet[near] > 1e-6 * sw_c[near] ** 3
     inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), np.nan)
-    fit[sel] = (c00 * sd_ + c01 * b1 + c02 * b2) * inv + ref
+    fit.flat[idx_sel] = (c00 * sd_ + c01 * b1 + c02 * b2) * inv + ref
     if slopes:
         c11 = sw_ * a22 - a02 * a02
         c12 = a01 * a02 - sw_ * a12
         c22 = sw_ * a11 - a01 * a01
-        gx[sel] = (c01 * sd_ + c11 * b1 + c12 * b2) * inv
-        gy[sel] = (c02 * sd_ + c12 * b1 + c22 * b2) * inv
+        gx.flat[idx_sel] = (c01 * sd_ + c11 * b1 + c12 * b2) * inv
+        gy.flat[idx_sel] = (c02 * sd_ + c12 * b1 + c22 * b2) * inv
     # degenerate windows (a 1-pixel-wide strip, e.g. a thin leaf tip): weighted mean, zero slope
     deg = ~ok & (sw_ > 0)
     if deg.any():
-        idx = np.flatnonzero(sel)[deg]
+        idx = idx_sel[deg]
         fit.flat[idx] = sd_[deg] / sw_[deg] + ref
         if slopes:
             gx.flat[idx] = 0.0
