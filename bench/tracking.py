@@ -28,7 +28,7 @@ frame; measured seeds ``--train-measured``, 3 plants x 6 weeks), then the start 
 are scored on ``--seed`` (held out; never tuned on). ``--params JSON`` overrides the defaults.
 
     .venv/bin/python bench/tracking.py --source all --plants 8 --weeks 10
-    .venv/bin/python bench/tracking.py --search 100 --seed 0 --cache /tmp/leafgrow-bench
+    .venv/bin/python bench/tracking.py --search 60 --seed 0 --cache /tmp/leafgrow-bench
 """
 
 from __future__ import annotations
@@ -451,20 +451,35 @@ def search_params(
 
 
 def _seeds(text: str) -> list[int]:
-    return [int(x) for x in text.split(",") if x.strip()]
+    return [int(x.split(":")[0]) for x in text.split(",") if x.strip()]
+
+
+def _seed_sizes(text: str, plants: int, weeks: int) -> list[tuple[int, int, int]]:
+    """ "1:8x10,3,4" -> [(1, 8, 10), (3, plants, weeks), (4, plants, weeks)]."""
+    out = []
+    for x in text.split(","):
+        if not x.strip():
+            continue
+        seed, _, size = x.partition(":")
+        p, w = (int(v) for v in size.split("x")) if size else (plants, weeks)
+        out.append((int(seed), p, w))
+    return out
 
 
 def run_search(args: argparse.Namespace) -> None:
-    """Search on the training seasons (simulated seeds ``--train-seeds``, 4 plants x 8 weeks, and
-    measured seeds ``--train-measured``, 3 plants x 6 weeks), then score the start and the found
-    settings on the held-out seed ``--seed`` (same sizes)."""
+    """Search on the training seasons (simulated seeds ``--train-seeds``, 4 plants x 8 weeks unless
+    given as SEED:PLANTSxWEEKS, and measured seeds ``--train-measured``, 3 plants x 6 weeks), then
+    score the start and the found settings on the held-out seed ``--seed`` (4 x 8 simulated, 3 x 6
+    measured)."""
     train: list[list[ScanObs]] = []
-    for sd in _seeds(args.train_seeds):
-        truth = _sim_truth(4, 8, sd, args.full_res, args.cache)
+    for sd, n_p, n_w in _seed_sizes(args.train_seeds, 4, 8):
+        truth = _sim_truth(n_p, n_w, sd, args.full_res, args.cache)
         train += _sim_seasons(truth, sd, args, robot_frame=True, use_axis=True)
-    for sd in _seeds(args.train_measured):
-        key = f"measured_s{sd}_p3_w6_{'full' if args.full_res else 'half'}_{_pipeline_version()}"
-        train += _cached(args.cache, key, lambda sd=sd: _measured_seasons(3, 6, sd, args.full_res))
+    for sd, n_p, n_w in _seed_sizes(args.train_measured, 3, 6):
+        key = f"measured_s{sd}_p{n_p}_w{n_w}_{'full' if args.full_res else 'half'}_{_pipeline_version()}"
+        train += _cached(
+            args.cache, key, lambda sd=sd, n_p=n_p, n_w=n_w: _measured_seasons(n_p, n_w, sd, args.full_res)
+        )
     start = args.peers[0][1]
     best, acc = search_params(train, start, args.search, seed=0)
     changed = {
@@ -638,7 +653,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     ap.add_argument("--params", default="", help="JSON object of TrackingParams overrides for leafgrow")
     ap.add_argument("--search", type=int, default=0, help="parameter search steps on the training seeds")
-    ap.add_argument("--train-seeds", default="1,3,4", help="simulated training seasons of --search")
+    ap.add_argument("--train-seeds", default="1:8x10,3,4", help="simulated training seasons of --search")
     ap.add_argument("--train-measured", default="1,3", help="measured training seasons of --search")
     ap.add_argument("--cache", type=Path, default=None, help="cache simulated/measured seasons here")
     ap.add_argument("--full-res", action="store_true", help="render at 1920x1200 (default 960x600)")

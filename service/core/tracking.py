@@ -193,14 +193,14 @@ class TrackingParams:
 
     # assignment: position residual (after pose correction and growth motion) in the plant's
     # cylindrical directions around its vertical axis: radial (outward), tangential, vertical
-    sigma_radial_mm: float = 17.9
+    sigma_radial_mm: float = 20.8
     sigma_tangential_mm: float = 19.95
     sigma_vertical_mm: float = 7.5  # stem elongation lifts whole upper parts between scans
-    gate_sigmas: float = 6.3  # Mahalanobis gate for active tracks
+    gate_sigmas: float = 5.24  # Mahalanobis gate for active tracks
     reactivate_gate_sigmas: float = 5.0  # ... and for inactive ones
     max_residual_mm: float = 116.0  # absolute cap on the position residual (per sqrt(scan gap))
     sigma_angle_deg: float = 18.0  # normal angle residual scale
-    gate_angle_deg: float = 83.0  # max normal angle (sign-insensitive); only between finite normals
+    gate_angle_deg: float = 90.0  # max normal angle (sign-insensitive); only between finite normals
     sigma_axis_deg: float = 15.0  # leaf long-axis angle residual scale (when both sides know it)
     gate_axis_deg: float = 50.4
     # a cut-off / hidden detection's axis is that of its visible part: its axis term is weighted by
@@ -211,11 +211,11 @@ class TrackingParams:
     # size prior: expected log(length_new / length_old) per scan falls with the leaf's length L,
     # growth_max_log / (1 + exp((L - growth_mid_mm) / growth_width_mm)): young leaves grow fast, mature
     # ones not at all (defaults fitted to the simulator's tomato leaflets, weekly scans)
-    growth_max_log: float = 1.96
-    growth_mid_mm: float = 22.7
+    growth_max_log: float = 1.81
+    growth_mid_mm: float = 21.9
     growth_width_mm: float = 11.7
     sigma_log_size: float = 0.115  # log-size residual scale of a mature leaf (noise, species spread)
-    sigma_log_size_young: float = 0.17  # ... added for a young, fast-growing one
+    sigma_log_size_young: float = 0.25  # ... added for a young, fast-growing one
     min_size_ratio: float = 0.44  # gate: size_new >= ratio * size_old (skipped for unreliable sizes)
     max_size_ratio: float = 10.8  # gate: size_new <= ratio * size_old
     new_track_cost: float = 22.3  # cost of explaining a detection by a new track (~4.7 sigma)
@@ -248,7 +248,7 @@ class TrackingParams:
     local_motion: bool = True
     local_iterations: int = 2
     local_radius_mm: float = 66.0  # Gaussian scale of the neighbour weight over track distance
-    local_size_log_sigma: float = 1.02  # ... and over the log length ratio of the two tracks
+    local_size_log_sigma: float = 1.21  # ... and over the log length ratio of the two tracks
     local_prior_weight: float = 0.355  # pseudo-weight of "no extra motion" (shrinks weak consensus)
     local_max_cost: float = 25.0  # only matches at most this costly are evidence
     local_sigma_shrink: float = 0.47  # growth sigmas x (1 - this x support) when neighbours back the shift
