@@ -16,7 +16,8 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    and elongated), or without a cloud by 2D width/elongation; branched pieces by compactness; small
    regions (young leaflets) only when they stand alone on at most one stalk, judged by their 2D shape;
    what sticks out of a kept region's leaf surface (a quadratic height field) by more than
-   ``surface_out_mm`` (an attached stem or petiole piece) is cut off;
+   ``surface_out_mm`` (an attached stem or petiole piece) is cut off; at full resolution, connected
+   pieces of a mask whose points lie far from the instance (another surface at its boundary) go too;
    boundary/edge pixels and short thin tips go back to the nearest instance; everything goes through
    :func:`service.core.detection.postprocess.postprocess`.
 
@@ -34,7 +35,7 @@ from scipy import ndimage as ndi
 from skimage.morphology import h_maxima
 from skimage.segmentation import expand_labels, watershed
 
-from service.core.detection.base import LEAF_LABEL, Detections
+from service.core.detection.base import LEAF_LABEL, Detections, masks_to_boxes
 from service.core.detection.postprocess import postprocess
 from service.core.types import CameraModel, ScanCloud
 
@@ -80,6 +81,9 @@ class ClassicalParams:
     )
     min_core_fraction: float = 0.6  # >= this share of a leaf's pixels survive the stem-removing opening
     surface_out_mm: float = 6.0  # with a cloud: region pixels this far off the leaf's surface are cut
+    far_chunk_ratio: float = 3.0  # with a cloud: pieces of a mask farther than this x its median ...
+    far_chunk_min_mm: float = 40.0  # ... (and this) from its median point ...
+    far_chunk_min_px: int = 20  # ... of at least this many full-resolution pixels are cut
     nms_iou: float = 0.5
     max_detections: int = 200
 
@@ -378,6 +382,12 @@ class ClassicalDetector:
         # upsample to full resolution and refine with the full-resolution vegetation mask
         veg_full = vegetation_mask(image, p)
         masks = _upsample_instances(lab, keep_ids, f, H, W, veg_full)
+        if cloud is not None and p.far_chunk_ratio > 0:
+            # a piece of another surface taken in at the boundary (where the working cloud had no
+            # smoothed points) would stretch the leaf's measured size
+            for i, (x0, y0, x1, y1) in enumerate(masks_to_boxes(masks).astype(int)):
+                crop = masks[i, y0:y1, x0:x1]
+                masks[i, y0:y1, x0:x1] = _without_far_chunks(crop, cloud.xyz[y0:y1, x0:x1], p)
         det = Detections(
             masks=masks,
             boxes=np.zeros((len(keep_ids), 4)),  # postprocess computes the tight boxes
@@ -518,11 +528,38 @@ def _accept_regions(
     return out, ids, scores
 
 
+def _without_far_chunks(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> np.ndarray:
+    """The mask ``m`` without connected pieces of pixels whose 3D points lie far from the instance.
+
+    Far: more than max(``far_chunk_min_mm``, ``far_chunk_ratio`` x the median distance) from the median
+    point. Only pieces of >= ``far_chunk_min_px`` such pixels go (another surface seen at the boundary);
+    scattered flying pixels stay for the measurement's own cleaning. m : (h, w) bool; xyz : (h, w, 3) mm.
+    """
+    pts = xyz[m].astype(np.float64)
+    ok = np.isfinite(pts).all(axis=1)
+    if np.count_nonzero(ok) < 30:
+        return m
+    med = np.median(pts[ok], axis=0)
+    d = np.linalg.norm(pts[ok] - med, axis=1)
+    thr = max(p.far_chunk_min_mm, p.far_chunk_ratio * float(np.median(d)))
+    far_pts = np.zeros(pts.shape[0], bool)
+    far_pts[np.nonzero(ok)[0]] = d > thr
+    if np.count_nonzero(far_pts) < p.far_chunk_min_px:
+        return m
+    far = np.zeros_like(m)
+    rr, cc = np.nonzero(m)
+    far[rr[far_pts], cc[far_pts]] = True
+    fl, n = ndi.label(far, structure=np.ones((3, 3)))
+    big = np.bincount(fl.ravel()) >= p.far_chunk_min_px
+    big[0] = False
+    return m & ~big[fl]
+
+
 def _off_surface_trimmed(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> np.ndarray:
     """The region ``m`` without what sticks out of its leaf surface (an attached stem or petiole piece).
 
-    A quadratic height field over the region's best plane is fitted to its points (twice, on the 80 %
-    nearest), pixels farther than max(``surface_out_mm``, 4 x the fit's RMS) from it are dropped, and
+    A quadratic height field over the region's best plane (trimmed PCA) is fitted to its points within
+    4 x ``surface_out_mm`` of that plane (three times, on the 80 % nearest), pixels farther than max(``surface_out_mm``, 4 x the fit's RMS) from it are dropped, and
     the largest 8-connected piece is kept, unless that would drop half the region (then ``m`` as is).
     m : (h, w) bool; xyz : (h, w, 3) mm (NaN where unknown; such pixels stay).
     """
@@ -531,12 +568,22 @@ def _off_surface_trimmed(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> 
     if np.count_nonzero(ok) < 30:
         return m
     q = pts[ok]
-    c = q.mean(axis=0)
-    evec = np.linalg.eigh(np.cov((q - c).T))[1]
+    # the plane first (trimmed PCA): a quadratic could bend towards a chunk of another surface
+    sub = q
+    c, evec = q.mean(axis=0), np.eye(3)
+    for _ in range(3):
+        c = sub.mean(axis=0)
+        evec = np.linalg.eigh(np.cov((sub - c).T))[1]
+        r = np.abs((sub - c) @ evec[:, 0])
+        sub = sub[r <= np.percentile(r, 80)]
+        if sub.shape[0] < 30:
+            return m
     loc = (q - c) @ evec[:, ::-1]  # a, b in the plane, h along the normal
     a, b, h = loc[:, 0], loc[:, 1], loc[:, 2]
     design = np.stack([np.ones_like(a), a, b, a * a, a * b, b * b], axis=1)
-    use = np.ones(a.size, bool)
+    use = np.abs(h) <= 4.0 * p.surface_out_mm  # bent leaves deviate from their plane by a few mm
+    if np.count_nonzero(use) < 30:
+        return m
     res = h
     for _ in range(3):
         coef = np.linalg.lstsq(design[use], h[use], rcond=None)[0]

@@ -148,3 +148,23 @@ def test_piece_off_the_leaf_surface_is_cut() -> None:
     # nothing off the surface: unchanged
     flat = np.stack([cc, rr, z0], axis=-1)
     np.testing.assert_array_equal(_off_surface_trimmed(leaf, flat, ClassicalParams()), leaf)
+
+
+def test_far_chunk_of_another_surface_is_cut_scattered_flying_pixels_stay() -> None:
+    from service.core.detection.classical import ClassicalParams, _without_far_chunks
+
+    rng = np.random.default_rng(1)
+    h, w = 80, 100
+    rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
+    m = (rr - 40) ** 2 / 30**2 + (cc - 45) ** 2 / 40**2 < 1.0  # a leaf 0.5 mm per pixel: 40 x 30 mm
+    z = 500.0 + rng.normal(0, 0.5, (h, w))
+    chunk = (rr >= 35) & (rr < 45) & (cc >= 80) & (cc < 86)  # 60 px of a surface 120 mm behind
+    m |= chunk
+    z[chunk] += 120.0
+    fly = np.zeros((h, w), bool)
+    fly[[20, 30, 50, 60], [30, 50, 40, 60]] = True  # single flying pixels halfway to the background
+    z[fly] += 60.0
+    xyz = np.stack([cc * 0.5, rr * 0.5, z], axis=-1)
+    out = _without_far_chunks(m, xyz, ClassicalParams())
+    assert not out[chunk].any()
+    assert out[fly].all() and np.array_equal(out, m & ~chunk)
