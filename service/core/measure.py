@@ -223,11 +223,12 @@ def _extent(
 
 
 def _quadratic_range(
-    d: np.ndarray, known: np.ndarray, at: np.ndarray, min_known: int = 30
+    d: np.ndarray, known: np.ndarray, at: np.ndarray, min_known: int = 30, *, linear: bool = False
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Range (and its column / row slopes) at the ``at`` pixels (K,) from a least-squares quadratic
     d = c0 + c1 x + c2 y + c3 x^2 + c4 x y + c5 y^2 over the ``known`` pixels of the range image ``d``
-    (h, w) mm; None with fewer than ``min_known`` known pixels or a degenerate (e.g. one-row) support."""
+    (h, w) mm (``linear``: the first three terms only, for extrapolating far beyond the known part);
+    None with fewer than ``min_known`` known pixels or a degenerate (e.g. one-row) support."""
     rr, cc = np.nonzero(known & np.isfinite(d))
     if rr.size < min_known:
         return None
@@ -238,15 +239,18 @@ def _quadratic_range(
 
     def design(r: np.ndarray, c: np.ndarray) -> np.ndarray:
         x, y = (c - c_c) / scale, (r - r_c) / scale
-        return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)
+        terms = [np.ones_like(x), x, y] if linear else [np.ones_like(x), x, y, x * x, x * y, y * y]
+        return np.stack(terms, axis=1)
 
     a = design(rr.astype(np.float64), cc.astype(np.float64))
     coef, _, rank, _ = np.linalg.lstsq(a, d[rr, cc], rcond=None)
-    if rank < 6:
+    if rank < a.shape[1]:
         return None
+    if linear:
+        coef = np.r_[coef, 0.0, 0.0, 0.0]
     r2, c2 = np.nonzero(at)
     x, y = (c2 - c_c) / scale, (r2 - r_c) / scale
-    val = design(r2.astype(np.float64), c2.astype(np.float64)) @ coef
+    val = design(r2.astype(np.float64), c2.astype(np.float64)) @ coef[: a.shape[1]]
     dx = (coef[1] + 2 * coef[3] * x + coef[4] * y) / scale  # per column step
     dy = (coef[2] + coef[4] * x + 2 * coef[5] * y) / scale  # per row step
     return val, dx, dy
@@ -417,7 +421,9 @@ def measure_leaf(
             # no depth at all; and (thin tips) pixels whose own depth agrees with the quadratic
             far = mask & ~np.isfinite(fit) & (~valid | ~ext)
             if far.any():
-                q = _quadratic_range(rng_img, ext, far)
+                # a quadratic extrapolated over more than the known part of the leaf runs away: a
+                # plane in pixel coordinates then
+                q = _quadratic_range(rng_img, ext, far, linear=2 * int(ext.sum()) < int(mask.sum()))
                 if q is not None:
                     ok_q = ~valid[far] | (np.abs(rng_img[far] - q[0]) <= tol)
                     idx = np.flatnonzero(far)[ok_q]

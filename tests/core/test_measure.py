@@ -170,3 +170,25 @@ def test_flying_pixels_at_the_outline_do_not_shrink_the_area():
     b = _measure(leaf, params=replace(P, fill_mask=False))  # flying outline pixels dropped
     assert abs(a.area_mm2 - tr.area) / tr.area < 0.004
     assert b.area_mm2 < a.area_mm2 - 5
+
+
+def test_quadratic_range_fill_reproduces_smooth_ranges():
+    from service.core.measure import _quadratic_range
+
+    h, w = 40, 50
+    rr, cc = np.mgrid[0:h, 0:w].astype(float)
+    d = 450 + 0.3 * cc - 0.2 * rr + 0.01 * cc**2 - 0.004 * cc * rr + 0.002 * rr**2
+    known = np.zeros((h, w), bool)
+    known[5:30, 5:35] = True
+    at = ~known
+    val, dx, dy = _quadratic_range(d, known, at)
+    assert np.allclose(val, d[at], atol=1e-6)
+    assert np.allclose(dx, (0.3 + 0.02 * cc - 0.004 * rr)[at], atol=1e-8)
+    assert np.allclose(dy, (-0.2 - 0.004 * cc + 0.004 * rr)[at], atol=1e-8)
+    plane = 450 + 0.3 * cc - 0.2 * rr
+    val, dx, dy = _quadratic_range(plane, known, at, linear=True)
+    assert np.allclose(val, plane[at], atol=1e-6) and np.allclose(dx, 0.3) and np.allclose(dy, -0.2)
+    assert _quadratic_range(d, np.zeros((h, w), bool), at) is None  # nothing known
+    one_row = np.zeros((h, w), bool)
+    one_row[10, :] = True
+    assert _quadratic_range(d, one_row, at) is None  # degenerate support
