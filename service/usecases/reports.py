@@ -188,7 +188,10 @@ def plant_growth(s: Session, plant: Plant, metric: str, start: datetime | None, 
             models[leaf_id] = hit
     if misses:
         fitted = _leaf_models([obs for _, _, obs in misses], metric)
-        rows = {lf.id: lf for lf in s.scalars(select(Leaf).where(Leaf.id.in_([m[0] for m in misses if m[1]])))}
+        # a date window's fit is not the leaf's model: cache only fits over all of a leaf's observations
+        windowed = start is not None or end is not None
+        keep = [] if windowed else [m[0] for m in misses if m[1]]
+        rows = {lf.id: lf for lf in s.scalars(select(Leaf).where(Leaf.id.in_(keep)))} if keep else {}
         for (leaf_id, key, _), model in zip(misses, fitted, strict=True):
             models[leaf_id] = model
             if leaf_id in rows:

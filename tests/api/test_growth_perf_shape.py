@@ -200,3 +200,17 @@ def test_csv_and_window(client, plant) -> None:
     assert [len(lf["observations"]) for lf in w["leaves"]] == [3, 3, 2]
     assert [x["captured_at"][:10] for x in w["height"]] == ["2026-03-16", "2026-03-23", "2026-03-30"]
     assert w["leaves"][0]["model"]["ok"] is False and w["leaves"][0]["model"]["reason"] == "too_few_points"
+
+
+def test_a_date_window_does_not_replace_the_cached_model(client, settings, plant) -> None:
+    url, path, h = settings.resolved_database_url, f"/api/v1/plants/{plant['plant_id']}/growth", plant["h"]
+    full = client.get(path, headers=h).json()
+
+    def cached() -> dict:
+        with session_scope(url) as s:
+            return {lf.id: lf.models for lf in s.scalars(select(Leaf).where(Leaf.plant_id == plant["plant_id"]))}
+
+    before = cached()
+    client.get(path, params={"from": "2026-03-16T00:00:00Z"}, headers=h)
+    assert cached() == before  # the window's fit was served, not stored
+    assert client.get(path, headers=h).json()["leaves"] == full["leaves"]
