@@ -71,6 +71,9 @@ class ClassicalParams:
     max_elongation: float = 5.0  # without a cloud: major/minor axis ratio above which a region is a stem
     stem_max_width_mm: float = 12.0  # with a cloud: a region narrower than this in 3D ...
     stem_min_elongation: float = 2.5  # ... and more elongated than this is a stem piece
+    stem_band_elongation: float = (
+        5.0  # a 2D band narrower than stem_max_width_mm and longer than this x its width
+    )
     min_fill: float = 0.6  # area / area of the inertia ellipse: leaves are compact, stem junctions are not
     strip_ratio: float = 0.35  # per-region opening radius (x its half-width) that cuts attached stems
     edge_assign_px: float = 5.0  # boundary/edge pixels up to this far from an instance join it
@@ -510,7 +513,10 @@ def _accept_regions(
             if width3d < p.stem_max_width_mm and elong3d > p.stem_min_elongation:
                 continue
             # flying pixels at the stem's sides inflate its 3D width: a long, narrow 2D band is a stem
-            if elong2d > p.max_elongation and 4.0 * np.sqrt(max(ev[0], 0.0)) * pitch < p.stem_max_width_mm:
+            if (
+                elong2d > p.stem_band_elongation
+                and 4.0 * np.sqrt(max(ev[0], 0.0)) * pitch < p.stem_max_width_mm
+            ):
                 continue
         else:
             if elong2d > p.max_elongation or thick < stem_radius + 0.5:
