@@ -132,7 +132,9 @@ class RelinkIn(BaseModel):
 
 
 def _refresh_track(p: Admin, leaf: Leaf) -> None:
-    """Recompute a track's state from its observations after a correction."""
+    """Rebuild a track's state from its observations after a correction, as the tracker would have left it
+    (the rule in :mod:`service.core.tracking`): place and normal from the latest observation; size and
+    axis from the latest one that was measured and neither cut off by the border nor occluded."""
     obs = list(p.session.scalars(select(LeafObservation).where(LeafObservation.leaf_id == leaf.id)
                                  .order_by(LeafObservation.captured_at)))
     if not obs:
@@ -142,8 +144,11 @@ def _refresh_track(p: Admin, leaf: Leaf) -> None:
     leaf.first_seen_at, leaf.last_seen_at = obs[0].captured_at, last.captured_at
     leaf.centroid_mm = [c if c is not None else 0.0 for c in last.centroid_mm]
     leaf.normal = cast("list[float]", list(last.normal)) if last.normal else None
-    leaf.axis = list(last.axis) if last.axis else None
-    leaf.length_mm, leaf.width_mm = last.length_mm, last.width_mm
+    reliable = [o for o in obs if o.length_mm is not None and not (set(o.flags or ()) & reports.UNRELIABLE)]
+    sized = reliable[-1] if reliable else last
+    leaf.length_mm, leaf.width_mm = sized.length_mm, sized.width_mm
+    with_axis = [o for o in reliable if o.axis and all(a is not None for a in o.axis)]
+    leaf.axis = list(with_axis[-1].axis) if with_axis else None
     from service.core.tracking import TrackingParams
     from service.usecases.process_scan import plant_scan_index
 
