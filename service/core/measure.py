@@ -60,7 +60,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from service.core import cleaning, leaf_size
-from service.core.camera_estimate import estimate_camera_center
+from service.core.camera_estimate import scan_camera_center
 from service.core.masks import erode, extract_leaf, leaf_regions
 from service.core.plane import PlaneFit, PlaneFitter, degenerate_points, fit_leaf_plane, fit_plane_pca
 from service.core.types import PIPELINE_VERSION, LeafMeasurement, ScanCloud, ScanMeasurement
@@ -583,19 +583,7 @@ def measure_scan(
         raise ValueError(
             f"labels are {labels.shape[1]}x{labels.shape[0]} but the cloud is {cloud.width}x{cloud.height}"
         )
-    if cloud.camera is not None:
-        cam = np.asarray(cloud.camera.pose, dtype=np.float64)[:3, 3]
-    else:
-        # No pose given. Zivid-style exports are in the camera frame (camera at the origin); a scan in
-        # another frame (world, robot base) shows it in its pixel grid: use the DLT estimate when it is a
-        # clean pinhole fit and clearly away from the origin (5 % of the viewing distance).
-        cam = np.zeros(3)
-        est = estimate_camera_center(cloud.xyz)
-        if est is not None:
-            valid = cloud.valid
-            dist = float(np.median(np.linalg.norm(cloud.xyz[valid][::97].astype(np.float64) - est, axis=1)))
-            if np.linalg.norm(est) > 0.05 * dist:
-                cam = est
+    cam = scan_camera_center(cloud)  # the pose, else the origin, else the pixel grid's pinhole centre
     leaves = []
     for lab, box in leaf_regions(labels):
         lp = extract_leaf(
