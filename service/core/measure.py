@@ -119,6 +119,9 @@ class MeasureParams:
     # kept pixels: those without depth (projector shadows, grazing dropouts) and those whose own depth
     # agrees with the quadratic (thin tips)
     fill_missing_depth: bool = True
+    # flag "depth_filled" when more than this share of the leaf's area pixels had no measured depth (their
+    # geometry comes from the fitted surface, not from the camera)
+    depth_filled_share: float = 0.5
     natural_plane: bool = True  # method leafgrow: project on the mean-surface-normal plane (organized)
 
     def to_dict(self) -> dict[str, Any]:
@@ -435,6 +438,8 @@ def measure_leaf(
         # leaf there, the surface fit gives the geometry. With fill_mask they count for the extents too.
         interior = (mask if params.fill_mask else eroded) & ~ext & np.isfinite(fit)
         area_px = ext | interior
+        if int((area_px & ~valid).sum()) > params.depth_filled_share * int(area_px.sum()):
+            flags.append("depth_filled")
         if params.fill_mask:
             ext = area_px
         d_hat = np.where(interior, fit, d_hat)

@@ -88,6 +88,7 @@ LEAF_FLAGS = (
     "too_few_points",  # fewer valid points than the minimum: no measurement
     "fit_failed",  # the plane fit failed (degenerate points)
     "low_inliers",  # less than half the points are plane inliers: curled or noisy leaf
+    "depth_filled",  # most of the leaf had no measured depth (shadow, dropout): its shape comes from the fit
 )
 
 

@@ -159,6 +159,12 @@ def test_tip_without_depth_is_measured_from_the_mask():
     # without the quadratic fill the shadowed part is lost
     off = measure_scan(shadow, lab, params=replace(P, fill_missing_depth=False)).leaves[0]
     assert off.length_mm < tr.length_natural - 8
+    # a fifth without depth is measured as usual; most of the leaf without depth is said so
+    assert "depth_filled" not in lf.flags
+    xyz2 = leaf.xyz.copy()
+    xyz2[m & (np.arange(m.shape[1])[None, :] >= cc.min() + 0.4 * np.ptp(cc))] = np.nan
+    dark = measure_scan(ScanCloud(xyz=xyz2, rgb=None, camera=leaf.camera), lab, params=P).leaves[0]
+    assert "depth_filled" in dark.flags and np.isfinite(dark.length_mm)
 
 
 def test_flying_pixels_at_the_outline_do_not_shrink_the_area():

@@ -24,7 +24,8 @@ const ALERT_KINDS = {
 };
 const FLAG_TEXT = {
   border: "touches the image edge", occluded: "partly hidden", too_few_points: "too few points",
-  fit_failed: "could not be measured", curled: "curled", low_inlier_ratio: "uneven surface",
+  fit_failed: "could not be measured", curled: "curled", low_inliers: "uneven surface",
+  depth_filled: "mostly without depth (shape from the fit)",
 };
 const UNRELIABLE = new Set(["border", "occluded", "too_few_points", "fit_failed"]);
 
