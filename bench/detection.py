@@ -3,6 +3,9 @@ simulated seasons, plus the whole pipeline's leaf-size accuracy with each detect
 
     .venv/bin/python bench/detection.py --quick          # 480x300, tiny Mask R-CNN (a few minutes, CPU)
     .venv/bin/python bench/detection.py --no-maskrcnn    # classical only, full 1920x1200 scans
+    # against an earlier classical detector, same scans and measurement
+    git show edc2376:service/core/detection/classical.py > /tmp/classical_before.py
+    .venv/bin/python bench/detection.py --no-maskrcnn --baseline /tmp/classical_before.py
     # the paper's recipe (GPU): 1920x1200 scans, 6000 iterations, batch 2, 800-1333 px inputs
     .venv/bin/python bench/detection.py --width 1920 --height 1200 --train-plants 6 --train-weeks 6 \\
         --iterations 6000 --batch-size 2 --lr 0.01 --min-size 800 --max-size 1333
@@ -144,6 +147,19 @@ def organ_map(scan: Any, state: Any, image_mask: np.ndarray) -> np.ndarray:
     return out
 
 
+def _load_baseline(path: str) -> Any:
+    """``ClassicalDetector()`` from a Python file (an earlier version of the classical detector)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("leafgrow_baseline_classical", path)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"cannot load {path}")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod.ClassicalDetector()
+
+
 def _organ_maps(test: list[Any], args: argparse.Namespace) -> list[np.ndarray]:
     """The stem/petiole pixel map of every test scan, from the simulator's plant states."""
     from service.core.detection.classical import ClassicalParams, vegetation_mask
@@ -257,6 +273,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--save-weights", default=None, help="keep the trained checkpoint here")
     ap.add_argument("--no-maskrcnn", action="store_true")
     ap.add_argument("--no-pipeline", action="store_true", help="skip the leaf-size part")
+    ap.add_argument(
+        "--baseline",
+        default=None,
+        help="also run the ClassicalDetector of this Python file (e.g. an older classical.py from git show), "
+        "same scans, same measurement",
+    )
     ap.add_argument("--no-breakdown", action="store_true", help="skip the failure breakdown")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--device", default=None)
@@ -274,6 +296,8 @@ def main(argv: list[str] | None = None) -> int:
     from service.adapters.detectors import get_detector
 
     detectors.append(("classical", get_detector("classical")))
+    if args.baseline:
+        detectors.append(("baseline", _load_baseline(args.baseline)))
     tmp = tempfile.TemporaryDirectory(prefix="leafgrow-bench-det-")
     work = Path(tmp.name)
     test_ann = _write(test, work / "test")
@@ -326,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
     rows_out = []
     for name, det in detectors:
         res = evaluate_coco(
-            test_ann, test_ann.parent, det, cloud_for=cloud_for if name == "classical" else None
+            test_ann, test_ann.parent, det, cloud_for=cloud_for if name in ("classical", "baseline") else None
         )
         tp = nt = nd = fp = 0
         sizes: list[tuple[float, float, float, float]] = []
@@ -336,7 +360,7 @@ def main(argv: list[str] | None = None) -> int:
         cpu = 0.0
         for k, s in enumerate(test):
             c0 = time.process_time()
-            d = det.detect(s.image, s.cloud if name == "classical" else None)
+            d = det.detect(s.image, s.cloud if name in ("classical", "baseline") else None)
             cpu += time.process_time() - c0
             rp = recall_precision(d, s.labels.astype(np.int64), evaluate_labels=_evaluated_labels(s))
             found = set(int(t) for t in match_detections(d, s.labels.astype(np.int64)).pairs[:, 1])
