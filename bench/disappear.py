@@ -9,10 +9,10 @@ unseen scans, three rules are judged side by side:
 
 * ``count``: unseen for 2 scans (the rule before; one alert per track until it is seen again);
 * ``+seen twice``: and the track had at least 2 observations (``AlertRules.disappear_min_observations``);
-* ``+no surface`` (the service's rule): and the camera does not see a surface at the track's last place
-  (``service.core.visibility.line_of_sight`` says ``hidden`` or ``clear``, not ``surface``: a surface
-  there is most likely the leaf itself, undetected);
-* ``+clear only``: stricter, the line of sight must be clear (nothing nearer either);
+* ``+no surface`` (the service with ``AlertRules.disappear_if_hidden``): and the camera does not see a
+  surface at the track's last place (``service.core.visibility.line_of_sight`` says ``hidden`` or
+  ``clear``, not ``surface``: a surface there is most likely the leaf itself, undetected);
+* ``+clear only`` (the service's default): the line of sight must be clear (nothing nearer either);
 * ``+no successor``: ``+seen twice``, and no track that started after this one was last seen lies within
   ``SUCCESSOR_MM`` of its place (the leaf most likely goes on under that new track).
 

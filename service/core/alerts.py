@@ -58,6 +58,9 @@ class AlertRules:
     height_drop_fraction: float = 0.10
     disappear_after_scans: int = 2
     disappear_min_observations: int = 2  # a track seen fewer times is a stray detection, not a leaf to miss
+    # also report a leaf whose last place is now hidden behind nearer leaves (it may still be there):
+    # finds twice the pruned leaves on simulated seasons, at half the precision (bench/disappear.py)
+    disappear_if_hidden: bool = False
     overdue_days: float = 8.0
     band_min_points: int = 5  # earlier valid observations needed before the model band is used
     band_min_drop_sigmas: float = 1.0  # a below-band value must also drop by this many sigmas

@@ -63,8 +63,8 @@ def persist_results(
     ``sightline(places_mm)`` tells what the camera saw at given places of this scan (see
     :func:`service.core.visibility.line_of_sight`): a leaf track unseen here raises no
     ``leaf_disappeared`` where the camera sees a surface at the leaf's last place (the leaf, undetected),
-    and says so when that place is hidden behind nearer leaves. Without it the rule goes by the scan
-    count alone."""
+    nor, unless the farm's rules say ``disappear_if_hidden``, where that place is hidden behind nearer
+    leaves (then the alert says so). Without it the rule goes by the scan count alone."""
     jobs = JobBuffer()
     with session_scope(url) as s:
         scan = s.get(Scan, scan_id)
@@ -320,6 +320,8 @@ def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
             for (leaf, cand), sight in zip(gone, sights, strict=True):
                 if sight == "surface":
                     continue  # the camera sees a surface right there: most likely the leaf, undetected
+                if sight == "hidden" and not rules.disappear_if_hidden:
+                    continue  # its place is behind nearer leaves now: it may well still be there
                 cand.evidence["line_of_sight"] = sight
                 if sight == "hidden":
                     cand = replace(cand, message=cand.message + "; its place is hidden behind other leaves now, "

@@ -238,12 +238,19 @@ def test_a_leaf_gone_for_two_scans_raises_one_disappeared_alert(client, farm_key
     assert a["evidence"]["line_of_sight"] == "clear"  # the camera sees the soil where the leaf was
 
 
-@pytest.mark.parametrize(("how", "alerted"), [("hidden", True), ("unlabelled", False)])
-def test_what_the_camera_sees_where_a_missing_leaf_was(client, farm_key, tmp_path: Path, how, alerted):
+@pytest.mark.parametrize(
+    ("how", "if_hidden", "alerted"),
+    [("hidden", False, False), ("hidden", True, True), ("unlabelled", True, False)],
+)
+def test_what_the_camera_sees_where_a_missing_leaf_was(
+    client, farm_key, tmp_path: Path, how, if_hidden, alerted
+):
     """Leaf 2 goes missing from the masks for three scans, either hidden behind a nearer surface (it may
-    still be there: alerted, and said so) or still in plain view but not masked (a missed detection: not
-    reported gone)."""
+    still be there: reported only when the farm asks for it, and said so) or still in plain view but not
+    masked (a missed detection: never reported gone)."""
     h = auth(farm_key)
+    r = client.put("/api/v1/farm/alert-rules", json={"disappear_if_hidden": if_hidden}, headers=h)
+    assert r.status_code == 200 and r.json()["disappear_if_hidden"] is if_hidden
     plant_id = client.post("/api/v1/plants", json={"code": "G3"}, headers=h).json()["id"]
     for week in range(5):
         missing = {how: (2,)} if week >= 2 else {}
