@@ -421,6 +421,8 @@ SEARCH_SPACE: dict[str, tuple[float, float]] = {
     "local_radius_mm": (10, 80), "local_size_log_sigma": (0.2, 2.0), "local_prior_weight": (0.05, 3),
     "local_max_cost": (4, 25), "local_sigma_shrink": (0, 0.95), "axis_unreliable_weight": (0, 1),
     "pair_weight": (0, 20), "pair_radius_mm": (10, 60), "sigma_young_mm": (0, 40),
+    "pair_unreliable_factor": (0.5, 8), "gap_carry_motion": (0, 1), "gap_sigma_exponent": (0, 0.6),
+    "unreliable_sigma_per_length": (0, 0.3), "local_base_shrink": (0, 0.3),
 }  # fmt: skip
 
 

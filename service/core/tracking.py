@@ -40,11 +40,20 @@ on a chi-square-like cost, with gates and a private "new track" alternative for 
 * second-order refinement (``pair_weight``, on): a local search over swaps/moves of the assignment on
   cost + a pairwise term that penalises neighbouring tracks whose detections lie in a different
   direction from each other than the tracks did (a left/right leaflet pair keeps its order);
+* cut-off/hidden detections (``border``/``occluded``): their centroid is the visible part's, so it
+  gets an extra position sigma (``unreliable_sigma_per_length`` x the track's length) and their pair
+  terms count ``pair_unreliable_factor`` times (an occluded leaflet otherwise takes the place of a
+  hidden sibling while its own track goes unmatched);
+* a track missed in a scan is carried along by ``gap_carry_motion`` x its matched neighbours' motion
+  consensus (:attr:`TrackingResult.carried_mm`, applied by :func:`updated_tracks`), and its
+  position sigmas grow only slowly with the scans since it was seen (``gap_sigma_exponent``);
 * optional pass (``group_motion``, off): tracks left unmatched or matched poorly are registered as
   groups (leaflets of one compound leaf that drooped or recovered) with a large-rotation RANSAC.
 
 The defaults come from a seeded hill climb (``bench/tracking.py --search``) on simulated training
-seasons (seeds 1, 3, 4) and measured ones (seeds 1, 3); seeds 0 and 2 are held out.
+seasons (seeds 1, 3, 4) and measured ones (seeds 1, 3); seeds 0 and 2 are held out. The five
+cut-off/gap settings above came from a further search over those settings alone on simulated seeds
+1 (8 plants x 10 weeks), 3 and 4.
 
 The match confidence is the assignment's likelihood share against every competing explanation of the
 same detection and track (other tracks, other detections, a new track); it is 0..1 and falls when two
@@ -252,6 +261,7 @@ class TrackingParams:
     local_prior_weight: float = 0.355  # pseudo-weight of "no extra motion" (shrinks weak consensus)
     local_max_cost: float = 25.0  # only matches at most this costly are evidence
     local_sigma_shrink: float = 0.47  # growth sigmas x (1 - this x support) when neighbours back the shift
+    local_base_shrink: float = 0.035  # position sigmas of the cost x (1 - this x support), gates unchanged
     # second-order refinement: swaps of the detections of two neighbouring tracks are kept when they
     # lower cost + pair_weight x sum over neighbouring matched pairs of w_jk (1 - cos angle) / 2, the
     # angle between the two tracks' relative position and that of their detections (a left/right
@@ -260,6 +270,12 @@ class TrackingParams:
     pair_radius_mm: float = 30.0
     pair_min_mm: float = 4.0  # closer tracks give no direction
     pair_moves: bool = True  # besides swaps, also moves to unmatched tracks / from new tracks
+    pair_unreliable_factor: float = 5.9  # pair term x this where either detection is cut-off/hidden
+    # a track missed in this scan is carried along by this share of its matched neighbours' motion
+    # consensus (:func:`local_motion`), so that it is where its compound leaf went when seen again
+    gap_carry_motion: float = 0.32
+    gap_sigma_exponent: float = 0.03  # position sigmas grow as (scans since seen) ** this
+    unreliable_sigma_per_length: float = 0.13  # extra position sigma of a cut-off/hidden detection, x L
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)  # world "up" of the scan frame
     plant_axis_xy: tuple[float, float] | None = None  # stem position (frame x, y); None: estimated
     # rigid pose correction
@@ -317,6 +333,9 @@ class TrackingResult:
     n_transform_inliers: int = 0
     inactive_after_scans: int = 2
     axis_from_unreliable: bool = False  # TrackingParams.axis_from_unreliable, for updated_tracks
+    # unmatched track id -> (3,) mm extra displacement (current frame) from its neighbours' motion
+    # (``TrackingParams.gap_carry_motion``), applied by :func:`updated_tracks`
+    carried_mm: dict[str, Vec3] = field(default_factory=dict)
 
     def track_of(self, detection_index: int) -> str | None:
         for a in self.assignments:
@@ -334,6 +353,7 @@ class TrackingResult:
             "n_transform_inliers": int(self.n_transform_inliers),
             "inactive_after_scans": int(self.inactive_after_scans),
             "axis_from_unreliable": bool(self.axis_from_unreliable),
+            "carried_mm": {k: list(v) for k, v in self.carried_mm.items()},
         }
 
 
@@ -586,7 +606,7 @@ def _cost_terms(
     # scans since last seen: position and size uncertainty grow with the gap (random-walk growth)
     gap = np.array([max(1, scan_index - t.last_seen_scan) for t in tracks], dtype=float)[None, :]
     gap = np.minimum(gap, p.max_gap_scans)
-    sq = np.sqrt(gap)  # (1, n)
+    sq = gap**p.gap_sigma_exponent  # (1, n)
     tl = np.array([t.length_mm for t in tracks], dtype=float)[None, :]
     dl_len = np.array([d.length_mm for d in detections], dtype=float)
     # mm of length growth; for a cut-off/hidden detection its (too small) length is a lower bound
@@ -629,10 +649,20 @@ def _cost_terms(
     r_tan = np.einsum("mnk,nk->mn", res, tang)
     r_up = res @ up
     yv = ((p.sigma_young_mm * young) ** 2)[None, :]  # young tracks move more, whatever they grew
+    if p.unreliable_sigma_per_length > 0:
+        # a cut-off/hidden detection's centroid is its visible part's: off by up to half a leaf
+        unrel_d = np.array([not d.size_reliable for d in detections])[:, None]
+        yv = yv + np.where(unrel_d, np.nan_to_num(p.unreliable_sigma_per_length * tl) ** 2, 0.0)
     s_rad = np.sqrt(p.sigma_radial_mm**2 + yv + (p.growth_sigma_radial * gs) ** 2) * sq
     s_tan = np.sqrt(p.sigma_tangential_mm**2 + yv + (p.growth_sigma_tangential * gs) ** 2) * sq
     s_up = np.sqrt(p.sigma_vertical_mm**2 + yv + (p.growth_sigma_vertical * gs) ** 2) * sq
     maha2 = (r_rad / s_rad) ** 2 + (r_tan / s_tan) ** 2 + (r_up / s_up) ** 2
+    maha2_cost = maha2
+    if support is not None and p.local_base_shrink > 0:
+        # where neighbours explain the common motion, the rest (the leaf's place in its group) is
+        # known better: the cost's sigmas shrink by 1 - local_base_shrink x support (not the gate's)
+        f = (1.0 - p.local_base_shrink * sup)[None, :]
+        maha2_cost = maha2 / f**2
     # normalisation: explaining a pair by a lot of growth (wide sigmas) is less likely
     lognorm = (
         2.0
@@ -642,8 +672,8 @@ def _cost_terms(
         )
     )
     gate = np.where(inactive, p.reactivate_gate_sigmas, p.gate_sigmas)[None, :]
-    cost = maha2 + lognorm + np.where(inactive & ~has_off, p.reactivation_penalty, 0.0)[None, :]
-    ok = (maha2 <= gate**2) & (np.linalg.norm(res, axis=2) <= p.max_residual_mm * sq)
+    cost = maha2_cost + lognorm + np.where(inactive & ~has_off, p.reactivation_penalty, 0.0)[None, :]
+    ok = (maha2 <= gate**2) & (np.linalg.norm(res, axis=2) <= p.max_residual_mm * np.sqrt(gap))
     # normals (sign-insensitive)
     cosang = np.abs(dn @ tn.T)
     ang = np.degrees(np.arccos(np.clip(cosang, 0.0, 1.0)))
@@ -808,7 +838,13 @@ def local_motion(
 
 
 def _pair_refine(
-    C: np.ndarray, tc: np.ndarray, dc: np.ndarray, rows: np.ndarray, cols: np.ndarray, p: TrackingParams
+    C: np.ndarray,
+    tc: np.ndarray,
+    dc: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    p: TrackingParams,
+    unreliable: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pairwise (second-order) consistency by local search on the first-order assignment.
 
@@ -817,7 +853,9 @@ def _pair_refine(
     relative position and that of their detections (see ``TrackingParams.pair_weight``). Moves: two
     matched tracks swap detections; a detection moves to an unmatched track; a new-track detection
     takes a track whose detection then starts a new track. tc : (N, 3) track positions, dc : (M, 3)
-    detection positions, both mm in the current frame. Returns the improved (rows, cols)."""
+    detection positions, both mm in the current frame; unreliable : (M,) bool, cut-off/hidden
+    detections (their pair terms count ``pair_unreliable_factor`` times). Returns the improved
+    (rows, cols)."""
     m, n = C.shape
     det_of: dict[int, int] = {}
     for i, j in zip(rows.tolist(), cols.tolist(), strict=True):
@@ -829,6 +867,7 @@ def _pair_refine(
     W[W < 1e-3] = 0.0
     nbrs = [np.nonzero(W[j])[0].tolist() for j in range(n)]
     fin = np.isfinite(C)
+    unrel = np.zeros(m, dtype=bool) if unreliable is None else np.asarray(unreliable, dtype=bool)
 
     def pen(j: int, k: int, ij: int, ik: int) -> float:
         v = dc[ij] - dc[ik]
@@ -836,7 +875,8 @@ def _pair_refine(
         nv, nu = float(np.linalg.norm(v)), float(np.linalg.norm(u))
         if nv < 1e-9 or nu < 1e-9:
             return 0.0
-        return float(W[j, k]) * (1.0 - float(v @ u) / (nv * nu)) / 2.0
+        f = p.pair_unreliable_factor if (unrel[ij] or unrel[ik]) else 1.0
+        return f * float(W[j, k]) * (1.0 - float(v @ u) / (nv * nu)) / 2.0
 
     def energy(S: set[int], a: dict[int, int]) -> float:
         """Unary cost of the tracks in S plus the pair terms touching S (each pair once)."""
@@ -930,6 +970,7 @@ def track_scan(
     m, n = C.shape
     assignments: list[Assignment] = []
     matched_tracks: set[int] = set()
+    carry: dict[str, Vec3] = {}
     if m:
         r, c = _solve(C, p.new_track_cost)
         if p.local_motion and n >= 2:
@@ -944,12 +985,24 @@ def track_scan(
         if p.pair_weight > 0 and n >= 2:
             dc = np.array([d.centroid_mm for d in locatable], dtype=float)
             tc = _apply(T, np.array([t.centroid_mm for t in tracks], dtype=float))
-            r, c = _pair_refine(C, tc, dc, r, c, p)
+            unrel = np.array([not d.size_reliable for d in locatable])
+            r, c = _pair_refine(C, tc, dc, r, c, p, unrel)
         if p.group_motion and n >= 2:
             off = _local_offsets(tracks, locatable, C, r, c, T, p)
             if off is not None:
                 C = cost_matrix(tracks, locatable, scan_index=scan_index, transform=T, params=p, offsets=off)
                 r, c = _solve(C, p.new_track_cost)
+        if p.gap_carry_motion > 0 and n >= 2:
+            # unmatched tracks follow their matched neighbours' unexplained motion
+            lengths = np.array([t.length_mm for t in tracks], dtype=float)
+            C0, res, pos = _cost_terms(tracks, locatable, scan_index=scan_index, transform=T, params=p)
+            sh, _ = local_motion(C, res, pos, lengths, r, c, params=p)
+            got = {
+                int(j) for i, j in zip(r.tolist(), c.tolist(), strict=True) if j < n and np.isfinite(C[i, j])
+            }
+            for j in range(n):
+                if j not in got and np.isfinite(sh[j]).all():
+                    carry[tracks[j].track_id] = _vec3(p.gap_carry_motion * sh[j])
         L = np.where(np.isfinite(C), np.exp(-0.5 * np.minimum(C, 700.0)), 0.0)
         L_new = math.exp(-0.5 * p.new_track_cost)
         row_sum = L.sum(axis=1)
@@ -977,6 +1030,7 @@ def track_scan(
         n_transform_inliers=n_in,
         inactive_after_scans=p.inactive_after_scans,
         axis_from_unreliable=p.axis_from_unreliable,
+        carried_mm=carry,
     )
 
 
@@ -1020,7 +1074,10 @@ def updated_tracks(
             out.append(
                 TrackState(
                     track_id=t.track_id,
-                    centroid_mm=_vec3(_apply(T, np.array(t.centroid_mm))),
+                    centroid_mm=_vec3(
+                        _apply(T, np.array(t.centroid_mm))
+                        + np.array(result.carried_mm.get(t.track_id, (0, 0, 0)))
+                    ),
                     normal=_vec3(T[:3, :3] @ np.array(t.normal, dtype=float)),
                     length_mm=t.length_mm,
                     width_mm=t.width_mm,

@@ -479,3 +479,54 @@ def test_hidden_leaf_axis_neither_gates_nor_replaces_the_track_axis() -> None:
     res3 = track_scan(t, [d3], scan_index=1)
     assert res3.assignments[0].track_id == "a"
     assert updated_tracks(t, [d3], res3, new_id=lambda: "n")[0].axis == (0.995, 0.0998, 0.0)
+
+
+def test_pair_term_counts_more_for_cut_off_or_hidden_detections() -> None:
+    from service.core.tracking import _pair_refine, _solve
+
+    # the crossed assignment is cheaper on cost alone, and a weak pair term does not undo it ...
+    C = np.array([[3.0, 2.0], [2.0, 3.0]])
+    tc = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
+    dc = np.array([[1.0, 0.0, 0.0], [11.0, 0.0, 0.0]])
+    r, c = _solve(C, 20.0)
+    p = TrackingParams(pair_weight=1.0, pair_radius_mm=30.0, pair_unreliable_factor=4.0)
+    assert _pair_refine(C, tc, dc, r, c, p, np.array([False, False]))[1].tolist() == [1, 0]
+    # ... unless one of the two detections is cut off / hidden: then the order along x is kept
+    assert _pair_refine(C, tc, dc, r, c, p, np.array([True, False]))[1].tolist() == [0, 1]
+    # (pair term: 4 x w x (1 - cos 180 deg) / 2 = 4 w > the cost difference 2)
+
+
+def test_position_sigma_grows_with_the_gap_as_its_exponent() -> None:
+    from service.core.tracking import cost_matrix
+
+    t = [TrackState("a", (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), math.nan, math.nan, 0)]
+    d = [LeafDetection(0, (0.0, 30.0, 0.0), (0.0, 0.0, 1.0), math.nan, math.nan)]
+    # stem at x = -100: "outward" is +x, so the 30 mm residual is all tangential
+    p = TrackingParams(plant_axis_xy=(-100.0, 0.0), estimate_transform=False)
+    for e, scale in ((0.5, 2.0), (0.25, math.sqrt(2.0)), (0.0, 1.0)):
+        C = cost_matrix(t, d, scan_index=4, params=replace(p, gap_sigma_exponent=e))
+        assert C[0, 0] == pytest.approx((30.0 / (p.sigma_tangential_mm * scale)) ** 2)
+
+
+def test_missed_track_is_carried_along_with_its_matched_neighbours() -> None:
+    # three leaflets of one compound leaf (and one far away); the compound leaf moves 8 mm in +y,
+    # the third leaflet and the far leaf are missed this scan
+    tracks = [
+        TrackState(f"t{k}", (x, 0.0, 0.0), (0.0, 0.0, 1.0), 50.0, 25.0, 0)
+        for k, x in enumerate((0.0, 10.0, 20.0, 500.0))
+    ]
+    dets = [
+        LeafDetection(0, (0.0, 8.0, 0.0), (0.0, 0.0, 1.0), 50.0, 25.0),
+        LeafDetection(1, (10.0, 8.0, 0.0), (0.0, 0.0, 1.0), 50.0, 25.0),
+    ]
+    p = TrackingParams(estimate_transform=False, plant_axis_xy=(0.0, -200.0))
+    res = track_scan(tracks, dets, scan_index=1, params=p)
+    assert [a.track_id for a in res.assignments] == ["t0", "t1"]
+    moved = {t.track_id: t.centroid_mm for t in updated_tracks(tracks, dets, res, new_id=lambda: "n")}
+    # carried by gap_carry_motion (0.32) x the neighbours' shrunk mean shift (< 8 mm)
+    assert 0.5 < moved["t2"][1] < p.gap_carry_motion * 8.0 + 1e-9
+    assert moved["t2"][0] == pytest.approx(20.0, abs=1e-6) and moved["t2"][2] == pytest.approx(0.0, abs=1e-6)
+    assert moved["t3"] == pytest.approx((500.0, 0.0, 0.0), abs=1e-3)  # no neighbours: not carried
+    res0 = track_scan(tracks, dets, scan_index=1, params=replace(p, gap_carry_motion=0.0))
+    moved0 = {t.track_id: t.centroid_mm for t in updated_tracks(tracks, dets, res0, new_id=lambda: "n")}
+    assert moved0["t2"] == (20.0, 0.0, 0.0)
