@@ -1,0 +1,33 @@
+"""`leafgrow demo --no-serve` (the main job on the embedded default), small: it simulates, uploads over HTTP
+to its own server, processes in-process, prints the summary and exits 0, leaving a consistent database."""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+from tests.e2e.test_serve import ROOT, _free_port
+
+
+def test_demo_runs_the_main_job_end_to_end(tmp_path: Path):
+    env = dict(os.environ)
+    for k in ("LEAFGROW_BROKER_URL", "LEAFGROW_DATABASE_URL", "LEAFGROW_DATA_DIR"):
+        env.pop(k, None)
+    data = tmp_path / "demo"
+    r = subprocess.run(
+        [sys.executable, "-m", "service.cli", "demo", "--no-serve", "--plants", "1", "--weeks", "3",
+         "--width", "480", "--height", "300", "--port", str(_free_port()), "--data-dir", str(data)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    out = r.stdout
+    assert "admin API key (shown once)" in out and "Summary" in out and "plant P01:" in out
+    assert "open alerts:" in out
+    db = sqlite3.connect(data / "leafgrow.db")
+    statuses = [s for (s,) in db.execute("select status from scans")]
+    assert statuses == ["done"] * 3
+    n_obs = db.execute("select count(*) from leaf_observations where leaf_id is not null").fetchone()[0]
+    assert n_obs >= 10  # a young tomato has a dozen leaflets or more in view
