@@ -25,8 +25,9 @@ on a chi-square-like cost, with gates and a private "new track" alternative for 
   radial, tangential, vertical, each with its own sigma. Growing leaflets move outward (and up) in
   proportion to their growth (on the simulator ~1.5 mm out per mm of length growth), so the prediction
   is ``centroid + dL * (radial_per_mm * outward + up_per_mm * up)`` with ``dL`` the pair's length
-  growth, and the sigmas widen with ``dL`` (plus the Gaussian normalisation, so that explaining a pair
-  by a lot of growth costs something);
+  growth, and the sigmas widen with ``dL`` (optionally plus the Gaussian normalisation,
+  ``growth_norm_weight``, so that explaining a pair by a lot of growth costs something; off by
+  default since the search that also fitted the cut-off/gap settings below);
 * size: log length ratio against a size-dependent growth prior (young leaves grow fast, mature ones
   not at all; shrinking is gated unless the detection is flagged ``border``/``occluded``);
 * orientation: the sign-less angle between plane normals, and between leaf long axes when both sides
@@ -53,7 +54,8 @@ on a chi-square-like cost, with gates and a private "new track" alternative for 
 The defaults come from a seeded hill climb (``bench/tracking.py --search``) on simulated training
 seasons (seeds 1, 3, 4) and measured ones (seeds 1, 3); seeds 0 and 2 are held out. The five
 cut-off/gap settings above came from a further search over those settings alone on simulated seeds
-1 (8 plants x 10 weeks), 3 and 4.
+1 (8 plants x 10 weeks), 3 and 4, then a search over all settings on the same seeds (its young-leaf
+size prior, sigma_log_size_young 0.095, was left out: it unlinks the real TomatoPGT pair).
 
 The match confidence is the assignment's likelihood share against every competing explanation of the
 same detection and track (other tracks, other detections, a new track); it is 0..1 and falls when two
@@ -202,8 +204,8 @@ class TrackingParams:
 
     # assignment: position residual (after pose correction and growth motion) in the plant's
     # cylindrical directions around its vertical axis: radial (outward), tangential, vertical
-    sigma_radial_mm: float = 20.8
-    sigma_tangential_mm: float = 19.95
+    sigma_radial_mm: float = 16.6
+    sigma_tangential_mm: float = 16.3
     sigma_vertical_mm: float = 7.5  # stem elongation lifts whole upper parts between scans
     gate_sigmas: float = 5.24  # Mahalanobis gate for active tracks
     reactivate_gate_sigmas: float = 5.0  # ... and for inactive ones
@@ -239,7 +241,7 @@ class TrackingParams:
     growth_sigma_radial: float = 1.2  # extra sigma per mm of growth
     growth_sigma_tangential: float = 0.64
     growth_sigma_vertical: float = 0.45
-    growth_norm_weight: float = 0.66  # weight of the Gaussian normalisation term of wide (growth) sigmas
+    growth_norm_weight: float = 0.0  # weight of the Gaussian normalisation term of wide (growth) sigmas
     # group motion: a second pass moves groups of unmatched tracks (leaflets of one compound leaf that
     # drooped, wilted or grew together) by their own robust rigid motion onto unmatched detections
     group_motion: bool = False  # off by default: helps wilting, slightly hurts elsewhere (bench)
@@ -258,7 +260,7 @@ class TrackingParams:
     local_iterations: int = 2
     local_radius_mm: float = 66.0  # Gaussian scale of the neighbour weight over track distance
     local_size_log_sigma: float = 1.21  # ... and over the log length ratio of the two tracks
-    local_prior_weight: float = 0.355  # pseudo-weight of "no extra motion" (shrinks weak consensus)
+    local_prior_weight: float = 0.108  # pseudo-weight of "no extra motion" (shrinks weak consensus)
     local_max_cost: float = 25.0  # only matches at most this costly are evidence
     local_sigma_shrink: float = 0.47  # growth sigmas x (1 - this x support) when neighbours back the shift
     local_base_shrink: float = 0.035  # position sigmas of the cost x (1 - this x support), gates unchanged
@@ -267,15 +269,15 @@ class TrackingParams:
     # angle between the two tracks' relative position and that of their detections (a left/right
     # pair keeps its left/right order while it grows); w_jk = exp(-d^2 / (2 pair_radius^2))
     pair_weight: float = 8.0
-    pair_radius_mm: float = 30.0
+    pair_radius_mm: float = 34.2
     pair_min_mm: float = 4.0  # closer tracks give no direction
     pair_moves: bool = True  # besides swaps, also moves to unmatched tracks / from new tracks
-    pair_unreliable_factor: float = 5.9  # pair term x this where either detection is cut-off/hidden
+    pair_unreliable_factor: float = 6.26  # pair term x this where either detection is cut-off/hidden
     # a track missed in this scan is carried along by this share of its matched neighbours' motion
     # consensus (:func:`local_motion`), so that it is where its compound leaf went when seen again
-    gap_carry_motion: float = 0.32
+    gap_carry_motion: float = 0.835
     gap_sigma_exponent: float = 0.03  # position sigmas grow as (scans since seen) ** this
-    unreliable_sigma_per_length: float = 0.13  # extra position sigma of a cut-off/hidden detection, x L
+    unreliable_sigma_per_length: float = 0.203  # extra position sigma of a cut-off/hidden detection, x L
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)  # world "up" of the scan frame
     plant_axis_xy: tuple[float, float] | None = None  # stem position (frame x, y); None: estimated
     # rigid pose correction
