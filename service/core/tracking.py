@@ -975,9 +975,11 @@ def track_scan(
     carry: dict[str, Vec3] = {}
     if m:
         r, c = _solve(C, p.new_track_cost)
+        terms: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        lengths = np.array([t.length_mm for t in tracks], dtype=float)
         if p.local_motion and n >= 2:
-            lengths = np.array([t.length_mm for t in tracks], dtype=float)
-            C0, res, pos = _cost_terms(tracks, locatable, scan_index=scan_index, transform=T, params=p)
+            terms = _cost_terms(tracks, locatable, scan_index=scan_index, transform=T, params=p)
+            _, res, pos = terms
             for _ in range(p.local_iterations):
                 sh, sup = local_motion(C, res, pos, lengths, r, c, params=p)
                 C = cost_matrix(
@@ -996,9 +998,9 @@ def track_scan(
                 r, c = _solve(C, p.new_track_cost)
         if p.gap_carry_motion > 0 and n >= 2:
             # unmatched tracks follow their matched neighbours' unexplained motion
-            lengths = np.array([t.length_mm for t in tracks], dtype=float)
-            C0, res, pos = _cost_terms(tracks, locatable, scan_index=scan_index, transform=T, params=p)
-            sh, _ = local_motion(C, res, pos, lengths, r, c, params=p)
+            if terms is None:
+                terms = _cost_terms(tracks, locatable, scan_index=scan_index, transform=T, params=p)
+            sh, _ = local_motion(C, terms[1], terms[2], lengths, r, c, params=p)
             got = {
                 int(j) for i, j in zip(r.tolist(), c.tolist(), strict=True) if j < n and np.isfinite(C[i, j])
             }
