@@ -394,9 +394,11 @@ def test_scan_that_kills_its_worker_every_time_is_failed_not_looped(pg_url, tmp_
 
 # 5 -------------------------------------------------------------------------------------------------------------
 def _enqueue_twice_to_two_workers(pg_url: str, tmp_path: Path, procs: list[Any], api_factory: Any) -> str:
-    """Two messages for one scan, taken at the same time by two worker processes; one holds it in
-    'measuring' for 8 s, the other for 12 s, so one finishes while the other is still computing (the
-    margins leave room for a slow, loaded machine to hand both messages out first)."""
+    """Two messages for one scan, taken by two worker processes; one holds it in 'measuring' for 8 s, the
+    other for 12 s, so one finishes while the other is still computing. The duplicate is sent once the
+    first delivery is being measured: a worker busy with an unacknowledged task takes no other (prefetch
+    1), so the idle one gets it. (Sent at once, the Redis transport can let the first worker reserve both,
+    and the duplicate would only ever be a plain 'already done'.)"""
     env = _env(_redis_db_url(), pg_url, tmp_path)
     api = api_factory(env)
     procs.append(
@@ -414,6 +416,7 @@ def _enqueue_twice_to_two_workers(pg_url: str, tmp_path: Path, procs: list[Any],
     sid = api.upload(tmp_path, 0)
     from service.usecases.dispatch import get_dispatcher
 
+    wait_until(lambda: counts(pg_url, sid)["stage"] == "measuring", 60, "the first delivery to be measuring")
     get_dispatcher(api.settings).send("scans.process", sid)  # the duplicate
     done = api.wait(sid)
     assert done["status"] == "done", done

@@ -21,13 +21,15 @@ def _rules_model() -> type[BaseModel]:
     """A request model with AlertRules' fields (all optional: missing ones take the defaults)."""
     import dataclasses
 
+    from pydantic import StrictBool, StrictFloat, StrictInt, StrictStr
+
+    # strict: JSON true/false is not a number here, nor 1 a boolean (lax pydantic would take both)
+    strict: dict[Any, Any] = {"float": StrictFloat | StrictInt, "int": StrictInt, "bool": StrictBool,
+                              "str": StrictStr, float: StrictFloat | StrictInt, int: StrictInt,
+                              bool: StrictBool, str: StrictStr}  # JSON integers are fine for float fields
     fields: dict[str, Any] = {}
     for f in dataclasses.fields(AlertRules):
-        typ = f.type if not isinstance(f.type, str) else {"float": float, "int": int, "bool": bool,
-                                                           "str": str}[f.type]
-        if typ is float:
-            typ = float | int  # JSON integers are fine for float fields
-        fields[f.name] = (typ | None, None)
+        fields[f.name] = (strict[f.type] | None, None)
     return create_model("AlertRulesIn", __config__=ConfigDict(extra="forbid"), **fields)
 
 
