@@ -110,8 +110,9 @@ def season(scans: list[Any], detector: Any, rules: AlertRules) -> dict[str, Any]
             if lid not in present and lid not in pruned_at:
                 pruned_at[lid] = k
         for t in tracks:
-            if t.track_id in seen_now or k - t.last_seen_scan < rules.disappear_after_scans:
-                continue
+            missed = k - t.last_seen_scan
+            if t.track_id in seen_now or not rules.disappear_after_scans <= missed <= rules.disappear_after_scans + 2:
+                continue  # as the service: judged in the first few scans of a track's absence
             succ = any(
                 born.get(o.track_id, -1) > t.last_seen_scan
                 and np.linalg.norm(np.subtract(o.centroid_mm, t.centroid_mm)) <= SUCCESSOR_MM

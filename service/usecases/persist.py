@@ -259,6 +259,12 @@ def open_alert(s: Session, *, farm_id: str, plant_id: str | None, leaf_id: str |
     return alert
 
 
+def _utc(dt: datetime) -> datetime:
+    from datetime import UTC
+
+    return dt.replace(tzinfo=UTC) if dt.tzinfo is None else dt
+
+
 def _jsonable(obj: Any) -> Any:
     import math
 
@@ -306,9 +312,18 @@ def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
         seen = dict(s.execute(select(LeafObservation.leaf_id, func.count()).where(
             LeafObservation.plant_id == plant.id, LeafObservation.leaf_id.is_not(None))
             .group_by(LeafObservation.leaf_id)).tuples().all())
+        # one alert per disappearance: none for a leaf already reported gone since it was last seen (even if
+        # that alert was acknowledged), and the verdict is looked for in the first few scans of its absence
+        reported = {lid: at for lid, at in s.execute(
+            select(Alert.leaf_id, func.max(Alert.created_at)).where(
+                Alert.plant_id == plant.id, Alert.kind == "leaf_disappeared").group_by(Alert.leaf_id)).tuples()}
         gone: list[tuple[Leaf, Any]] = []
         for leaf in s.scalars(select(Leaf).where(Leaf.plant_id == plant.id, Leaf.status != "merged")):
-            if leaf.id in touched:
+            if leaf.id in touched or current - leaf.last_seen_scan_index > rules.disappear_after_scans + 2:
+                continue
+            last_report = reported.get(leaf.id)
+            if last_report is not None and (leaf.last_seen_at is None or
+                                            _utc(last_report) >= _utc(leaf.last_seen_at)):
                 continue
             for cand in alert_rules.evaluate_disappearance(leaf.last_seen_scan_index, current, rules,
                                                            track_id=f"L{leaf.number}", times_seen=seen.get(leaf.id, 0)):

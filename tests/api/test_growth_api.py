@@ -236,6 +236,13 @@ def test_a_leaf_gone_for_two_scans_raises_one_disappeared_alert(client, farm_key
     assert leaves[a["leaf_id"]]["observation_count"] == 2 and leaves[a["leaf_id"]]["name"] in a["message"]
     assert a["evidence"]["missed_scans"] == 2 and a["evidence"]["times_seen"] == 2
     assert a["evidence"]["line_of_sight"] == "clear"  # the camera sees the soil where the leaf was
+    # acknowledged, the same disappearance is not reported again the next week
+    assert client.post(f"/api/v1/alerts/{a['id']}/ack", headers=h).status_code == 200
+    files, data = multipart(write_files(tmp_path / "w5", (1.5, 0)), captured_at="2026-06-06T08:00:00Z")
+    r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
+    assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
+    alerts = client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
+    assert [x["id"] for x in alerts if x["kind"] == "leaf_disappeared"] == [a["id"]]
 
 
 @pytest.mark.parametrize(
