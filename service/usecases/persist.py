@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 
 from service.config import Settings
 from service.core import alerts as alert_rules
+from service.core.growth import as_utc
 from service.core.tracking import LeafDetection, TrackState, track_scan, updated_tracks
 from service.core.types import PIPELINE_VERSION, LeafMeasurement, ScanMeasurement
 from service.core.types import finite_or_none as _f
@@ -259,12 +260,6 @@ def open_alert(s: Session, *, farm_id: str, plant_id: str | None, leaf_id: str |
     return alert
 
 
-def _utc(dt: datetime) -> datetime:
-    from datetime import UTC
-
-    return dt.replace(tzinfo=UTC) if dt.tzinfo is None else dt
-
-
 def _jsonable(obj: Any) -> Any:
     import math
 
@@ -323,7 +318,7 @@ def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
                 continue
             last_report = reported.get(leaf.id)
             if last_report is not None and (leaf.last_seen_at is None or
-                                            _utc(last_report) >= _utc(leaf.last_seen_at)):
+                                            as_utc(last_report) >= as_utc(leaf.last_seen_at)):
                 continue
             for cand in alert_rules.evaluate_disappearance(leaf.last_seen_scan_index, current, rules,
                                                            track_id=f"L{leaf.number}", times_seen=seen.get(leaf.id, 0)):

@@ -17,6 +17,7 @@ from service.api.errors import ApiError, not_found
 from service.api.routers.plants import get_plant
 from service.db.base import utcnow
 from service.db.models import Leaf, LeafObservation, ManualMeasurement, Plant
+from service.core.growth import as_utc
 from service.usecases import reports
 
 router = APIRouter(tags=["growth"])
@@ -107,11 +108,7 @@ def _etags(header: str | None) -> set[str]:
 
 
 def _utc(dt: datetime | None) -> datetime | None:
-    from datetime import UTC
-
-    if dt is None:
-        return None
-    return dt.replace(tzinfo=UTC) if dt.tzinfo is None else dt.astimezone(UTC)
+    return None if dt is None else as_utc(dt)
 
 
 # --- corrections -------------------------------------------------------------------------------------
