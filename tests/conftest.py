@@ -118,24 +118,24 @@ def client(settings: Settings) -> Iterator[object]:
         yield c
 
 
-@pytest.fixture
-def farm_key(settings: Settings) -> str:
+def new_farm_key(database_url: str, name: str) -> str:
+    """Create a farm in that database; its admin API key (the secret, shown once)."""
     from service.db.session import session_scope
     from service.usecases.farms import create_farm
 
-    with session_scope(settings.resolved_database_url) as s:
-        _, key = create_farm(s, "Test farm")
+    with session_scope(database_url) as s:
+        _, key = create_farm(s, name)
     return key.key
+
+
+@pytest.fixture
+def farm_key(settings: Settings) -> str:
+    return new_farm_key(settings.resolved_database_url, "Test farm")
 
 
 @pytest.fixture
 def other_farm_key(settings: Settings) -> str:
-    from service.db.session import session_scope
-    from service.usecases.farms import create_farm
-
-    with session_scope(settings.resolved_database_url) as s:
-        _, key = create_farm(s, "Other farm")
-    return key.key
+    return new_farm_key(settings.resolved_database_url, "Other farm")
 
 
 def auth(key: str) -> dict[str, str]:

@@ -27,7 +27,7 @@ import pytest
 from sqlalchemy import func, select
 
 from service.config import Settings
-from tests.conftest import IN_CI, auth, wait_for_scan
+from tests.conftest import IN_CI, auth, new_farm_key, wait_for_scan
 from tests.scanfiles import multipart, write_files
 
 log = logging.getLogger("tests.faults")
@@ -145,9 +145,7 @@ def test_postgres_restart_recovers_the_scan_and_readiness(
 
     from service.api.app import create_app
     from service.db.migrate import upgrade
-    from service.db.session import session_scope
     from service.usecases import maintenance
-    from service.usecases.farms import create_farm
 
     upgrade(own_pg.url)
     settings = Settings(
@@ -156,9 +154,7 @@ def test_postgres_restart_recovers_the_scan_and_readiness(
         storage_dir=tmp_path / "scans",
         upload_rate_per_minute=1000,
     )
-    with session_scope(settings.resolved_database_url) as s:
-        _, k = create_farm(s, "Restart farm")
-        key = k.key
+    key = new_farm_key(settings.resolved_database_url, "Restart farm")
     files, data = multipart(write_files(tmp_path / "scan"), captured_at="2026-03-02T08:00:00Z")
     with TestClient(create_app(settings), raise_server_exceptions=False) as client:
         r = client.post("/api/v1/plants", json={"code": "PG-1"}, headers=auth(key))

@@ -21,7 +21,7 @@ import pytest
 
 from service.config import Settings
 from tests.api.test_bad_uploads import leftovers, scan_rows
-from tests.conftest import auth, wait_for_scan
+from tests.conftest import auth, new_farm_key, wait_for_scan
 from tests.scanfiles import multipart, write_files
 
 LIMIT = 64 * 1024
@@ -58,13 +58,9 @@ def test_upload_while_storage_is_full_is_503_and_leaves_nothing(pg_settings: Set
     from fastapi.testclient import TestClient
 
     from service.api.app import create_app
-    from service.db.session import session_scope
-    from service.usecases.farms import create_farm
 
     settings = pg_settings
-    with session_scope(settings.resolved_database_url) as s:
-        _, k = create_farm(s, "Full farm")
-        key = k.key
+    key = new_farm_key(settings.resolved_database_url, "Full farm")
     paths = write_files(tmp_path / "scan")
     assert paths["cloud"].stat().st_size > 2 * LIMIT  # the cloud cannot fit; the PNGs can
     files, data = multipart(paths, captured_at="2026-03-02T08:00:00Z")

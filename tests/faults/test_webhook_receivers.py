@@ -30,7 +30,7 @@ import pytest
 
 from service.adapters.ply import write_ply
 from service.config import Settings
-from tests.conftest import auth, wait_for_scan
+from tests.conftest import auth, new_farm_key, wait_for_scan
 from tests.scanfiles import H, W, make_scan, multipart, png_bytes, write_files
 
 
@@ -132,12 +132,7 @@ def hook_client(hook_settings: Settings, monkeypatch: pytest.MonkeyPatch) -> Ite
 
 @pytest.fixture
 def hook_key(hook_settings: Settings) -> str:
-    from service.db.session import session_scope
-    from service.usecases.farms import create_farm
-
-    with session_scope(hook_settings.resolved_database_url) as s:
-        _, key = create_farm(s, "Hook farm")
-    return key.key
+    return new_farm_key(hook_settings.resolved_database_url, "Hook farm")
 
 
 def deliveries(client, key: str, hook_id: str) -> list[dict]:  # type: ignore[no-untyped-def]

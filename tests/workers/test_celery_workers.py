@@ -19,7 +19,15 @@ from typing import Any
 
 import pytest
 
-from tests.conftest import REDIS_URL, auth, drop_pg_database, fresh_pg_database, need_server, wait_for_scan
+from tests.conftest import (
+    REDIS_URL,
+    auth,
+    drop_pg_database,
+    fresh_pg_database,
+    need_server,
+    new_farm_key,
+    wait_for_scan,
+)
 from tests.scanfiles import LEAVES, multipart, write_files
 from tests.workers.harness import (
     Env,
@@ -78,16 +86,12 @@ class Api:
         from fastapi.testclient import TestClient
 
         from service.api.app import create_app
-        from service.db.session import session_scope
-        from service.usecases.farms import create_farm
 
         self.env = env
         self.settings = env.settings()
         self.client = TestClient(create_app(self.settings))
         self.client.__enter__()
-        with session_scope(env.database_url) as s:
-            _, key = create_farm(s, "Worker farm")
-        self.key = key.key
+        self.key = new_farm_key(env.database_url, "Worker farm")
         self._plants: dict[str, str] = {}
 
     def plant(self, code: str = "P1") -> str:
