@@ -15,9 +15,9 @@ from sqlalchemy import func, select
 from service.api.deps import Admin, Reader
 from service.api.errors import ApiError, not_found
 from service.api.routers.plants import get_plant
+from service.core.growth import as_utc
 from service.db.base import utcnow
 from service.db.models import Leaf, LeafObservation, ManualMeasurement, Plant
-from service.core.growth import as_utc
 from service.usecases import reports
 
 router = APIRouter(tags=["growth"])
