@@ -39,7 +39,7 @@ from service.core.detection.base import LEAF_LABEL, Detections, masks_to_boxes
 from service.core.detection.postprocess import postprocess
 from service.core.types import CameraModel, ScanCloud
 
-CLASSICAL_VERSION = "1.1.0"
+CLASSICAL_VERSION = "1.2.0"
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,11 @@ class ClassicalParams:
     isolated_max_contact: float = 0.3  # ... with at most this share of its outer ring on other regions
     small_max_stalks: int = 1  # ... and hanging from at most this many thin attachments
     small_max_elongation: float = 2.5  # ... and not more elongated than this (2D major / minor axis)
+    leaflet_max_area_px: int = 200  # regions smaller than this standing alone (contact as above) ...
+    leaflet_max_elongation: float = 3.3  # ... are young leaflets when compact in 2D ...
+    leaflet_min_width_mm: float = 3.8  # ... wider than a petiole (2D minor extent x pitch) ...
+    leaflet_max_elongation_3d: float = 3.5  # ... not elongated in 3D (a petiole piece is) ...
+    leaflet_min_fill: float = 0.75  # ... and filling their inertia ellipse (whatever their stalk count)
     max_elongation: float = 5.0  # without a cloud: major/minor axis ratio above which a region is a stem
     stem_max_width_mm: float = 12.0  # with a cloud: a region narrower than this in 3D ...
     stem_min_elongation: float = 2.5  # ... and more elongated than this is a stem piece
@@ -471,16 +476,25 @@ def _accept_regions(
         if area < p.min_isolated_area_px:
             continue
         small = area < p.min_area_px
-        if small:
-            # a small region is a young leaflet only when it stands alone (background or petioles
-            # around it); one that touches other regions is a fragment of a leaf
+        contact = 0.0
+        stalks = 0
+        if area < p.leaflet_max_area_px:
             ring = ndi.binary_dilation(m, iterations=2) & ~m
             others = np.count_nonzero((lab[sl] != 0) & (lab[sl] != k) & ring)
-            if others > p.isolated_max_contact * max(int(ring.sum()), 1):
+            contact = others / max(int(ring.sum()), 1)
+            stalks = int(ndi.label(ring & veg[sl], structure=np.ones((3, 3)))[1])
+        # a compact leaflet standing alone is judged by its own shape below, not by the stalk count
+        maybe_leaflet = (
+            area < p.leaflet_max_area_px and contact <= p.isolated_max_contact and np.isfinite(pitch)
+        )
+        if small and not maybe_leaflet:
+            # a small region is a young leaflet only when it stands alone (background or petioles
+            # around it); one that touches other regions is a fragment of a leaf
+            if contact > p.isolated_max_contact:
                 continue
             # ... hanging from at most one stalk: a piece of the stem network (a junction, a stem
             # segment between two gaps) has vegetation leaving it in several places
-            if ndi.label(ring & veg[sl], structure=np.ones((3, 3)))[1] > p.small_max_stalks:
+            if stalks > p.small_max_stalks:
                 continue
         dt = ndi.distance_transform_edt(m)
         thick = float(dt.max())
@@ -503,9 +517,22 @@ def _accept_regions(
         ev = np.sort(np.linalg.eigvalsh(cov))
         elong2d = float(np.sqrt(ev[1] / max(ev[0], 1e-9)))
         width3d, elong3d = (float("nan"), float("nan"))
-        if xyz is not None and not small:
+        if xyz is not None and (not small or maybe_leaflet):
             width3d, elong3d = _shape_3d(xyz[sl][m])
-        if small:
+        ellipse_area = 4.0 * np.pi * np.sqrt(max(ev[0], 1e-9) * ev[1])
+        fill = min(1.0, area / max(ellipse_area, 1.0))
+        leaflet = (
+            maybe_leaflet
+            and elong2d <= p.leaflet_max_elongation
+            and 4.0 * np.sqrt(max(ev[0], 0.0)) * pitch >= p.leaflet_min_width_mm
+            and not elong3d > p.leaflet_max_elongation_3d
+            and fill >= p.leaflet_min_fill
+        )
+        if leaflet:
+            pass  # a young leaflet: compact, wider than a petiole, alone, not a long 3D cylinder
+        elif small and maybe_leaflet and stalks > p.small_max_stalks:
+            continue
+        elif small:
             # a few points across, the 3D shape is depth noise: the 2D shape decides
             if elong2d > p.small_max_elongation:
                 continue
@@ -522,8 +549,6 @@ def _accept_regions(
             if elong2d > p.max_elongation or thick < stem_radius + 0.5:
                 continue
         # confidence: how well the region fills its inertia ellipse (leaves are compact, debris is not)
-        ellipse_area = 4.0 * np.pi * np.sqrt(max(ev[0], 1e-9) * ev[1])
-        fill = min(1.0, area / max(ellipse_area, 1.0))
         if fill < p.min_fill:
             continue  # branched or ragged: stem junctions, debris
         if xyz is not None and not small and p.surface_out_mm > 0:
