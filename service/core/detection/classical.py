@@ -63,6 +63,11 @@ class ClassicalParams:
     edge_min_px: int = 6  # 3D boundary pieces (8-connected) smaller than this are noise, not boundaries
     split_ratio: float = 0.3  # two basins are two leaves if their neck is < (1 - this) x the smaller's peak
     split_min_px: float = 2.0  # ... and >= this many pixels
+    crease_neck_ratio: float = 0.95  # a neck < this x the smaller peak also splits two surfaces ...
+    crease_min_peak_px: float = 5.5  # ... both at least this thick (working pixels) ...
+    crease_angle_deg: float = 20.0  # ... whose best planes differ by this angle ...
+    crease_gray_ratio: float = 0.12  # ... or whose mean brightness differs by this share ...
+    crease_band_px: float = 3.0  # ... in bands this wide along their common boundary
     min_area_px: int = 80  # minimum instance area at the working resolution ...
     min_isolated_area_px: int = 20  # ... down to this for a region standing alone (a young leaflet) ...
     isolated_max_contact: float = 0.3  # ... with at most this share of its outer ring on other regions
@@ -89,6 +94,8 @@ class ClassicalParams:
     )
     min_core_fraction: float = 0.6  # >= this share of a leaf's pixels survive the stem-removing opening
     surface_out_mm: float = 6.0  # with a cloud: region pixels this far off the leaf's surface are cut
+    surface_out_rms: float = 4.0  # ... or this many times the fit's RMS if larger
+    surface_trim_pct: tuple[float, ...] = (80.0, 80.0, 80.0)  # the fit's successive inlier percentiles
     far_chunk_ratio: float = 3.0  # with a cloud: pieces of a mask farther than this x its median ...
     far_chunk_min_mm: float = 40.0  # ... (and this) from its median point ...
     far_chunk_min_px: int = 20  # ... of at least this many full-resolution pixels are cut
@@ -239,13 +246,23 @@ def _lateral_pitch(xyz: np.ndarray, mask: np.ndarray, camera: CameraModel | None
     return float(np.median(d[sel]) / k)
 
 
-def _split_touching(core: np.ndarray, params: ClassicalParams) -> np.ndarray:
+def _split_touching(
+    core: np.ndarray,
+    params: ClassicalParams,
+    xyz: np.ndarray | None = None,
+    gray: np.ndarray | None = None,
+) -> np.ndarray:
     """Label image of ``core``: touching leaves split at the necks of the distance transform.
 
     A watershed of the distance transform from its maxima (dynamic >= 1 px) over-segments; neighbouring
     basins are then joined, highest saddle first, unless the neck between them is narrow for the smaller
     of the two: saddle < (1 - ``split_ratio``) x its peak and peak - saddle >= ``split_min_px``. The test
     is relative to each leaf's own width, so a small leaflet touching a big leaf is split off too.
+    A shallower neck (saddle < ``crease_neck_ratio`` x the smaller peak, both at least
+    ``crease_min_peak_px`` thick) also splits when the two sides are two surfaces: their best planes
+    (smoothed cloud ``xyz`` (h, w, 3) mm, NaN where unknown) differ by ``crease_angle_deg`` or more, or
+    their mean brightness (``gray`` (h, w)) by ``crease_gray_ratio`` of the brighter one: a leaflet lying
+    across another at a different angle, which a single leaf's midrib fold (10-15 degrees) is not.
     """
     dt = ndi.distance_transform_edt(core).astype(np.float64)
     if not core.any():
@@ -291,6 +308,40 @@ def _split_touching(core: np.ndarray, params: ClassicalParams) -> np.ndarray:
 
     gpeak = peak.copy()
     keep_ratio = 1.0 - params.split_ratio
+    use_crease = params.crease_neck_ratio > keep_ratio and (xyz is not None or gray is not None)
+    basin_sl = ndi.find_objects(ws) if use_crease else []
+    cos_crease = np.cos(np.deg2rad(params.crease_angle_deg))
+
+    def two_surfaces(i: int, k: int) -> bool:
+        """The bands (``crease_band_px`` wide) of basins i and k along their common boundary lie on
+        two surfaces: planes at ``crease_angle_deg`` or more, or brightness differing by
+        ``crease_gray_ratio``. Local, so a leaf that bends or shades gradually along its length is not
+        split."""
+        si, sk = basin_sl[i - 1], basin_sl[k - 1]
+        if si is None or sk is None:
+            return False
+        b = params.crease_band_px
+        sl = (
+            slice(max(min(si[0].start, sk[0].start) - 1, 0), max(si[0].stop, sk[0].stop) + 1),
+            slice(max(min(si[1].start, sk[1].start) - 1, 0), max(si[1].stop, sk[1].stop) + 1),
+        )
+        sub = ws[sl]
+        mi, mk = sub == i, sub == k
+        bi = mi & (ndi.distance_transform_edt(~mk) <= b)
+        bk = mk & (ndi.distance_transform_edt(~mi) <= b)
+        if xyz is not None:
+            pi, pk = xyz[sl][bi], xyz[sl][bk]
+            pi, pk = pi[np.isfinite(pi).all(axis=1)], pk[np.isfinite(pk).all(axis=1)]
+            if len(pi) >= 10 and len(pk) >= 10:
+                ni = np.linalg.eigh(np.cov((pi - pi.mean(axis=0)).T))[1][:, 0]
+                nk = np.linalg.eigh(np.cov((pk - pk.mean(axis=0)).T))[1][:, 0]
+                if abs(float(ni @ nk)) <= cos_crease:
+                    return True
+        if gray is not None and bi.any() and bk.any():
+            gi, gk = float(gray[sl][bi].mean()), float(gray[sl][bk].mean())
+            return abs(gi - gk) >= params.crease_gray_ratio * max(gi, gk, 1e-6)
+        return False
+
     for j in np.argsort(-saddle, kind="stable"):
         ra, rb = root(int(key[j] // (nm + 1))), root(int(key[j] % (nm + 1)))
         if ra == rb:
@@ -299,6 +350,13 @@ def _split_touching(core: np.ndarray, params: ClassicalParams) -> np.ndarray:
         sd = float(saddle[j])
         if sd < keep_ratio * small and small - sd >= params.split_min_px:
             continue  # a real neck: two leaves
+        if (
+            use_crease
+            and small >= params.crease_min_peak_px
+            and sd < params.crease_neck_ratio * small
+            and two_surfaces(int(key[j] // (nm + 1)), int(key[j] % (nm + 1)))
+        ):
+            continue  # a shallow neck between two differently oriented or lit surfaces: two leaves
         parent[rb] = ra
         gpeak[ra] = max(gpeak[ra], gpeak[rb])
     roots = np.array([root(i) for i in range(nm + 1)])
@@ -380,7 +438,7 @@ class ClassicalDetector:
             lone[0] = False
             leafy |= lone[thin_lab]
         core = leafy & ~ndi.binary_dilation(edges)
-        lab = _split_touching(core, p)
+        lab = _split_touching(core, p, smooth, small.mean(axis=2))
         # give the boundary/edge pixels to the nearest instance, inside the leafy mask only
         lab = np.where(leafy, expand_labels(lab, distance=p.edge_assign_px), 0).astype(np.int32)
         # reject thin/elongated pieces and tiny ones
@@ -616,13 +674,13 @@ def _off_surface_trimmed(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> 
     if np.count_nonzero(use) < 30:
         return m
     res = h
-    for _ in range(3):
+    for pct in p.surface_trim_pct:
         coef = np.linalg.lstsq(design[use], h[use], rcond=None)[0]
         res = np.abs(h - design @ coef)
-        use = res <= np.percentile(res, 80)
+        use = res <= np.percentile(res, pct)
     rms = float(np.sqrt(np.mean(res[use] ** 2)))
     off = np.zeros(pts.shape[0], bool)
-    off[np.nonzero(ok)[0]] = res > max(p.surface_out_mm, 4.0 * rms)
+    off[np.nonzero(ok)[0]] = res > max(p.surface_out_mm, p.surface_out_rms * rms)
     if not off.any():
         return m
     keep = m.copy()
