@@ -168,3 +168,83 @@ def test_far_chunk_of_another_surface_is_cut_scattered_flying_pixels_stay() -> N
     out = _without_far_chunks(m, xyz, ClassicalParams())
     assert not out[chunk].any()
     assert out[fly].all() and np.array_equal(out, m & ~chunk)
+
+
+def test_compact_leaflet_kept_short_petiole_piece_rejected() -> None:
+    # 0.7 mm per pixel (as on the working image of a 1920 x 1200 scan): a young leaflet of 17 x 6 mm
+    # (elongation ~2.7, a cylinder-like 3D elongation for a petiole test) standing alone is a leaflet;
+    # a petiole piece of about the same area (25 x 7 px, elongation ~3.6) is not
+    for length, width in [(22, 9), (24, 9), (24, 10)]:
+        sc = render(
+            [Leaf(150, 150, 120, 50, 0.0, 350.0), Leaf(330, 120, length, width, 0.4, 350.0)],
+            [Stem(60, 260, 85, 250, 7, 352.0)],
+            h=300,
+            w=480,
+            seed=7,
+        )
+        assert 100 < np.count_nonzero(sc.labels == 2) < 200
+        det = ClassicalDetector().detect(sc.image, sc.cloud)
+        m = match_detections(det, sc.labels)
+        assert len(det) == 2 and sorted(m.pairs[:, 1].tolist()) == [1, 2], (length, width)
+        assert m.ious.min() > 0.8
+        assert not det.masks[:, 235:275, 50:95].any()  # nothing on the petiole piece
+
+
+def test_side_by_side_leaves_at_different_angles_are_split() -> None:
+    # two leaves side by side, same colour, the same depth along the edge they share, the second tilted
+    # 21 degrees across (0.6 mm per 1.6 mm pixel): the neck between them is shallow (the distance
+    # transform alone merges them) but the bands along the boundary lie on two planes
+    for dy, seed in [(40, 2), (42, 2), (40, 5)]:
+        tilt = 0.6
+        leaves = [
+            Leaf(200, 120, 160, 60, 0.0, 800.0),
+            Leaf(200, 120 + dy, 160, 60, 0.0, 800.0 + tilt * dy / 2, tilt=(0.0, tilt)),
+        ]
+        sc = render(leaves, h=300, w=480, seed=seed)
+        det = ClassicalDetector().detect(sc.image, sc.cloud)
+        m = match_detections(det, sc.labels)
+        assert len(det) == 2 and len(m.pairs) == 2, (dy, seed)
+        assert m.ious.min() > 0.8
+    # one wide leaf tilted the same way is not split
+    sc = render([Leaf(200, 140, 170, 100, 0.0, 800.0, tilt=(0.0, 0.6))], h=300, w=480, seed=2)
+    det = ClassicalDetector().detect(sc.image, sc.cloud)
+    assert len(det) == 1 and match_detections(det, sc.labels).ious.min() > 0.95
+
+
+def test_two_surfaces_test_is_local_to_the_boundary() -> None:
+    from service.core.detection.classical import ClassicalParams, _split_touching
+
+    # a peanut: two discs joined by a shallow neck (~0.84 of their radius)
+    h, w = 80, 120
+    rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
+    core = ((rr - 40) ** 2 + (cc - 40) ** 2 < 26**2) | ((rr - 40) ** 2 + (cc - 68) ** 2 < 26**2)
+    neck = 0.5 * np.count_nonzero(core[:, 54])
+    assert 0.7 * 26 < neck < 0.95 * 26
+    p = ClassicalParams()
+    flat = np.stack([cc, rr, np.zeros_like(cc)], axis=-1)
+    # one plane: one region; a fold of 30 degrees at the neck: two; a gentle bend (the same total
+    # angle spread over the whole length): one
+    assert _split_touching(core, p, flat).max() == 1
+    fold = flat.copy()
+    fold[..., 2] = np.where(cc > 54, (cc - 54) * np.tan(np.deg2rad(30)), 0.0)
+    split = _split_touching(core, p, fold)
+    assert len(np.unique(split[core])) == 2
+    assert len(np.unique(split[core & (cc < 50)])) == 1 and len(np.unique(split[core & (cc > 58)])) == 1
+    bend = flat.copy()
+    bend[..., 2] = 0.5 * np.deg2rad(30) / 80 * (cc - 14) ** 2
+    assert _split_touching(core, p, bend).max() == 1
+    # without a cloud or a brightness image the neck alone decides: one region
+    assert _split_touching(core, p).max() == 1
+
+
+def test_two_surfaces_by_brightness() -> None:
+    from service.core.detection.classical import ClassicalParams, _split_touching
+
+    h, w = 80, 120
+    rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
+    core = ((rr - 40) ** 2 + (cc - 40) ** 2 < 26**2) | ((rr - 40) ** 2 + (cc - 68) ** 2 < 26**2)
+    p = ClassicalParams()
+    lit = np.where(cc > 54, 100.0, 130.0)  # a leaf in shade lying against a lit one: 23 % darker
+    assert len(np.unique(_split_touching(core, p, None, lit)[core])) == 2
+    shaded = np.where(cc > 54, 120.0, 130.0)  # 8 %: one leaf
+    assert _split_touching(core, p, None, shaded).max() == 1
