@@ -209,6 +209,11 @@ def _cause(
 
 NAIVE = TrackingParams(estimate_transform=False)
 
+# The TrackingParams defaults this tracker had before its latest change of defaults (the settings that
+# changed, with their previous values): ``--before`` scores them as an extra peer, the "before" column
+# of the README's tracking table. (Earlier: ``--params`` with a JSON object of such settings.)
+PREVIOUS_DEFAULTS: dict[str, Any] = {}
+
 
 # ----------------------------------------------------------------------------------------------------
 # simulator truth -> noisy detections
@@ -423,6 +428,7 @@ SEARCH_SPACE: dict[str, tuple[float, float]] = {
     "pair_weight": (0, 20), "pair_radius_mm": (10, 60), "sigma_young_mm": (0, 40),
     "pair_unreliable_factor": (0.5, 8), "gap_carry_motion": (0, 1), "gap_sigma_exponent": (0, 0.6),
     "unreliable_sigma_per_length": (0, 0.3), "local_base_shrink": (0, 0.3),
+    "up_young_per_mm": (-1, 3), "new_size_weight": (0, 40), "new_size_mm": (10, 50),
 }  # fmt: skip
 
 
@@ -654,6 +660,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--no-axis", action="store_true", help="also score simulated detections without the leaf's long axis"
     )
     ap.add_argument("--params", default="", help="JSON object of TrackingParams overrides for leafgrow")
+    ap.add_argument(
+        "--before", action="store_true", help="also score the previous defaults (PREVIOUS_DEFAULTS)"
+    )
     ap.add_argument("--search", type=int, default=0, help="parameter search steps on the training seeds")
     ap.add_argument("--train-seeds", default="1:8x10,3,4", help="simulated training seasons of --search")
     ap.add_argument("--train-measured", default="1,3", help="measured training seasons of --search")
@@ -671,6 +680,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("leafgrow", params),
         ("naive (no pose correction)", replace(params, estimate_transform=False)),
     ]
+    if args.before:
+        args.peers.append(("before (previous defaults)", replace(TrackingParams(), **PREVIOUS_DEFAULTS)))
     if args.search:
         if args.seed in _seeds(args.train_seeds) + _seeds(args.train_measured):
             ap.error("--seed (the held-out season) must not be a training seed")

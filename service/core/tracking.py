@@ -24,8 +24,12 @@ on a chi-square-like cost, with gates and a private "new track" alternative for 
   around its vertical axis (``up``; axis through ``plant_axis_xy`` or the median leaf centroid):
   radial, tangential, vertical, each with its own sigma. Growing leaflets move outward (and up) in
   proportion to their growth (on the simulator ~1.5 mm out per mm of length growth), so the prediction
-  is ``centroid + dL * (radial_per_mm * outward + up_per_mm * up)`` with ``dL`` the pair's length
-  growth, and the sigmas widen with ``dL`` (optionally plus the Gaussian normalisation,
+  is ``centroid + dL * (radial_per_mm * outward + (up_per_mm + up_young_per_mm * youngness) * up)``
+  with ``dL`` the pair's length growth and youngness (0..1) the track's expected growth next scan
+  against the size prior's maximum (a young leaflet sits just below the apex, where the stem
+  elongates fastest, and rises more per mm of its own growth: on the simulator's training seasons
+  ~1.2 mm per mm below 15 mm long, ~0.5 at 15-30 mm, ~0 beyond), and the sigmas widen with ``dL``
+  (optionally plus the Gaussian normalisation,
   ``growth_norm_weight``, so that explaining a pair by a lot of growth costs something; off by
   default since the search that also fitted the cut-off/gap settings below);
 * size: log length ratio against a size-dependent growth prior (young leaves grow fast, mature ones
@@ -48,6 +52,10 @@ on a chi-square-like cost, with gates and a private "new track" alternative for 
 * a track missed in a scan is carried along by ``gap_carry_motion`` x its matched neighbours' motion
   consensus (:attr:`TrackingResult.carried_mm`, applied by :func:`updated_tracks`), and its
   position sigmas grow only slowly with the scans since it was seen (``gap_sigma_exponent``);
+* birth model (``new_size_weight``, ``new_size_mm``): leaves emerge small, so the cost of starting a
+  new track grows with the detection's length beyond ``new_size_mm`` (:func:`new_track_costs`); a
+  fast-growing young leaflet that moved further than predicted is then linked rather than restarted,
+  while an emerging leaflet's new track stays as cheap as before;
 * optional pass (``group_motion``, off): tracks left unmatched or matched poorly are registered as
   groups (leaflets of one compound leaf that drooped or recovered) with a large-rotation RANSAC.
 
@@ -230,6 +238,13 @@ class TrackingParams:
     min_size_ratio: float = 0.44  # gate: size_new >= ratio * size_old (skipped for unreliable sizes)
     max_size_ratio: float = 10.8  # gate: size_new <= ratio * size_old
     new_track_cost: float = 22.3  # cost of explaining a detection by a new track (~4.7 sigma)
+    # birth model: leaves emerge small (weekly scans of a tomato: a leaflet first seen >= 40 mm long
+    # is ~1 % of those, against ~100 % below 20 mm on the simulator's training seasons), so a
+    # detection of length L pays new_size_weight x max(0, ln(L / new_size_mm)) on top of
+    # new_track_cost to start a new track (for a cut-off/hidden one L is a lower bound, so the
+    # extra is too); 0: a size-independent new-track cost
+    new_size_weight: float = 0.0
+    new_size_mm: float = 25.0
     reactivation_penalty: float = 2.0  # extra cost for matching an inactive track
     inactive_after_scans: int = 2  # unseen for this many scans -> "inactive"
     max_gap_scans: int = 4  # position/size uncertainty grows with sqrt(scans since seen), up to this
@@ -253,6 +268,11 @@ class TrackingParams:
     group_weak_cost: float = 9.0  # first-pass matches costlier than this may join a group
     sigma_young_mm: float = 0.0  # extra position sigma of a young track (x its youngness 0..1)
     up_young_mm: float = 0.0  # extra rise of a young leaf (x its youngness 0..1 from the size prior)
+    # growth-aware rise: a young leaflet sits on a young compound leaf just below the apex, where the
+    # stem elongates fastest, so it rises far more per mm of its own growth than an older one does:
+    # the vertical growth motion per mm is up_per_mm + up_young_per_mm x youngness (0..1, see
+    # expected_log_growth); 0 keeps the size-independent rise
+    up_young_per_mm: float = 0.0
     # local motion consensus: after a first assignment, each track's prediction is shifted by the
     # (leave-one-out) weighted mean residual of its matched neighbours (near in space and in size:
     # leaflets of one compound leaf move together), and the assignment is solved again
@@ -633,7 +653,8 @@ def _cost_terms(
     if p.growth_motion:
         # growing leaflets move outward from the stem (and up) roughly in proportion to their growth;
         # young ones near the apex also rise with the elongating stem (up_young_mm x youngness)
-        gm = grow[:, :, None] * (p.radial_per_mm * u[None, :, :] + p.up_per_mm * up[None, None, :])
+        up_mm = (p.up_per_mm + p.up_young_per_mm * young)[None, :, None]  # (1, n, 1) rise per mm
+        gm = grow[:, :, None] * (p.radial_per_mm * u[None, :, :] + up_mm * up[None, None, :])
         gm = gm + (p.up_young_mm * young)[None, :, None] * up[None, None, :]
         pred = pred + np.where(has_off[None, :, None], 0.0, gm)
     if not p.growth_motion:
@@ -710,14 +731,29 @@ def _cost_terms(
     return cost, res0, tc
 
 
-def _solve(C: np.ndarray, new_track_cost: float) -> tuple[np.ndarray, np.ndarray]:
-    """Hungarian assignment of rows (detections) to columns (tracks) or to a private "new" column."""
+def _solve(C: np.ndarray, new_track_cost: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Hungarian assignment of rows (detections) to columns (tracks) or to a private "new" column;
+    ``new_track_cost``: the cost of a new track, one for all or (M,) per detection."""
     m = C.shape[0]
     big = np.where(np.isfinite(C), C, _BIG)
     dummy = np.full((m, m), _BIG)
-    np.fill_diagonal(dummy, new_track_cost)
+    np.fill_diagonal(dummy, np.broadcast_to(np.asarray(new_track_cost, dtype=float), (m,)))
     r, c = linear_sum_assignment(np.hstack([big, dummy]))
     return r, c
+
+
+def new_track_costs(
+    detections: Sequence[LeafDetection], *, params: TrackingParams | None = None
+) -> np.ndarray:
+    """(M,) cost of explaining each detection by a new track: ``new_track_cost`` plus the birth-model
+    extra ``new_size_weight * max(0, ln(L / new_size_mm))`` (leaves emerge small; L unknown: none)."""
+    p = params or TrackingParams()
+    L = np.array([d.length_mm for d in detections], dtype=float)
+    extra = np.zeros(len(L))
+    if p.new_size_weight > 0 and len(L):
+        ok = np.isfinite(L) & (L > 0)
+        extra[ok] = p.new_size_weight * np.maximum(0.0, np.log(L[ok] / p.new_size_mm))
+    return p.new_track_cost + extra
 
 
 def _local_offsets(
@@ -847,17 +883,18 @@ def _pair_refine(
     cols: np.ndarray,
     p: TrackingParams,
     unreliable: np.ndarray | None = None,
+    new_cost: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pairwise (second-order) consistency by local search on the first-order assignment.
 
-    Objective: sum of the matched costs + ``new_track_cost`` per new track + ``pair_weight`` x sum over
+    Objective: sum of the matched costs + the new-track cost per new track + ``pair_weight`` x sum over
     neighbouring matched tracks j, k of w_jk (1 - cos a_jk) / 2, a_jk the angle between the tracks'
     relative position and that of their detections (see ``TrackingParams.pair_weight``). Moves: two
     matched tracks swap detections; a detection moves to an unmatched track; a new-track detection
     takes a track whose detection then starts a new track. tc : (N, 3) track positions, dc : (M, 3)
     detection positions, both mm in the current frame; unreliable : (M,) bool, cut-off/hidden
-    detections (their pair terms count ``pair_unreliable_factor`` times). Returns the improved
-    (rows, cols)."""
+    detections (their pair terms count ``pair_unreliable_factor`` times); new_cost : (M,) the cost of
+    a new track per detection (default ``new_track_cost`` for all). Returns the improved (rows, cols)."""
     m, n = C.shape
     det_of: dict[int, int] = {}
     for i, j in zip(rows.tolist(), cols.tolist(), strict=True):
@@ -870,6 +907,7 @@ def _pair_refine(
     nbrs = [np.nonzero(W[j])[0].tolist() for j in range(n)]
     fin = np.isfinite(C)
     unrel = np.zeros(m, dtype=bool) if unreliable is None else np.asarray(unreliable, dtype=bool)
+    nc = np.full(m, p.new_track_cost) if new_cost is None else np.asarray(new_cost, dtype=float)
 
     def pen(j: int, k: int, ij: int, ik: int) -> float:
         v = dc[ij] - dc[ik]
@@ -932,7 +970,8 @@ def _pair_refine(
                 if j in det_of:
                     after = dict(det_of)
                     after[j] = i
-                    if try_move({j}, after, 0.0):
+                    # detection i stops being a new track, j's detection starts one
+                    if try_move({j}, after, float(nc[det_of[j]] - nc[i])):
                         taken = set(det_of.values())
                         changed = True
                         break
@@ -974,7 +1013,8 @@ def track_scan(
     matched_tracks: set[int] = set()
     carry: dict[str, Vec3] = {}
     if m:
-        r, c = _solve(C, p.new_track_cost)
+        new_cost = new_track_costs(locatable, params=p)
+        r, c = _solve(C, new_cost)
         terms: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         lengths = np.array([t.length_mm for t in tracks], dtype=float)
         if p.local_motion and n >= 2:
@@ -985,17 +1025,17 @@ def track_scan(
                 C = cost_matrix(
                     tracks, locatable, scan_index=scan_index, transform=T, params=p, shift=sh, support=sup
                 )
-                r, c = _solve(C, p.new_track_cost)
+                r, c = _solve(C, new_cost)
         if p.pair_weight > 0 and n >= 2:
             dc = np.array([d.centroid_mm for d in locatable], dtype=float)
             tc = _apply(T, np.array([t.centroid_mm for t in tracks], dtype=float))
             unrel = np.array([not d.size_reliable for d in locatable])
-            r, c = _pair_refine(C, tc, dc, r, c, p, unrel)
+            r, c = _pair_refine(C, tc, dc, r, c, p, unrel, new_cost)
         if p.group_motion and n >= 2:
             off = _local_offsets(tracks, locatable, C, r, c, T, p)
             if off is not None:
                 C = cost_matrix(tracks, locatable, scan_index=scan_index, transform=T, params=p, offsets=off)
-                r, c = _solve(C, p.new_track_cost)
+                r, c = _solve(C, new_cost)
         if p.gap_carry_motion > 0 and n >= 2:
             # unmatched tracks follow their matched neighbours' unexplained motion
             if terms is None:
@@ -1008,20 +1048,21 @@ def track_scan(
                 if j not in got and np.isfinite(sh[j]).all():
                     carry[tracks[j].track_id] = _vec3(p.gap_carry_motion * sh[j])
         L = np.where(np.isfinite(C), np.exp(-0.5 * np.minimum(C, 700.0)), 0.0)
-        L_new = math.exp(-0.5 * p.new_track_cost)
+        L_new_all = np.exp(-0.5 * new_cost)
         row_sum = L.sum(axis=1)
         col_sum = L.sum(axis=0)
         for i, j in zip(r.tolist(), c.tolist(), strict=True):
             det = locatable[i]
             if j < n and np.isfinite(C[i, j]):
                 lij = float(L[i, j])
-                denom = float(row_sum[i] + col_sum[j] - lij) + L_new
+                denom = float(row_sum[i] + col_sum[j] - lij) + float(L_new_all[i])
                 conf = lij / denom if denom > 0 else 0.0
                 assignments.append(Assignment(det.index, tracks[j].track_id, float(conf), float(C[i, j])))
                 matched_tracks.add(j)
             elif det.valid:
-                conf = L_new / (L_new + float(row_sum[i]))
-                assignments.append(Assignment(det.index, None, float(conf), float(p.new_track_cost)))
+                L_new = float(L_new_all[i])
+                conf = L_new / (L_new + float(row_sum[i])) if L_new > 0 else 0.0
+                assignments.append(Assignment(det.index, None, float(conf), float(new_cost[i])))
             else:
                 skipped.append(det.index)
     unmatched = [t.track_id for j, t in enumerate(tracks) if j not in matched_tracks]

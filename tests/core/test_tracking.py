@@ -530,3 +530,75 @@ def test_missed_track_is_carried_along_with_its_matched_neighbours() -> None:
     res0 = track_scan(tracks, dets, scan_index=1, params=replace(p, gap_carry_motion=0.0))
     moved0 = {t.track_id: t.centroid_mm for t in updated_tracks(tracks, dets, res0, new_id=lambda: "n")}
     assert moved0["t2"] == (20.0, 0.0, 0.0)
+
+
+def test_young_leaflet_rises_more_per_mm_of_growth_than_an_old_one() -> None:
+    from service.core.tracking import cost_matrix, expected_log_growth
+
+    # stem at x = -100: "outward" is +x; one young (10 mm) and one older (40 mm) track, both growing
+    # 20 mm; each detection sits exactly where the growth motion predicts it
+    p = TrackingParams(
+        plant_axis_xy=(-100.0, 0.0), estimate_transform=False, up_per_mm=0.2, up_young_per_mm=1.5
+    )
+    lengths = np.array([10.0, 40.0])
+    young = expected_log_growth(lengths, np.ones(2), params=p)[0] / p.growth_max_log
+    assert young[0] > 0.7 > 0.3 > young[1]
+    for L, y in zip(lengths.tolist(), young.tolist(), strict=True):
+        t = [TrackState("a", (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), L, 0.5 * L, 0)]
+        rise = 20.0 * (p.up_per_mm + p.up_young_per_mm * y)
+        at = LeafDetection(
+            0, (20.0 * p.radial_per_mm, 0.0, rise), (0.0, 0.0, 1.0), L + 20.0, 0.5 * (L + 20.0)
+        )
+        flat = replace(at, centroid_mm=(20.0 * p.radial_per_mm, 0.0, 20.0 * p.up_per_mm))
+        c_at = cost_matrix(t, [at], scan_index=1, params=p)[0, 0]
+        c_flat0 = cost_matrix(t, [flat], scan_index=1, params=replace(p, up_young_per_mm=0.0))[0, 0]
+        assert c_at == pytest.approx(c_flat0)  # no position cost at the prediction, with or without
+        c_flat = cost_matrix(t, [flat], scan_index=1, params=p)[0, 0]
+        s_up = math.hypot(p.sigma_vertical_mm, p.growth_sigma_vertical * 20.0)
+        assert c_flat - c_at == pytest.approx((20.0 * p.up_young_per_mm * y / s_up) ** 2)
+    # end to end: a young leaflet triples (10 -> 30 mm), moving outward and rising with its growth;
+    # another young track sits exactly as high above it as the young rise: the detection is where the
+    # first one's prediction is with the young rise, and where the second one's is without it
+    p2 = replace(p, local_motion=False, pair_weight=0.0, gap_carry_motion=0.0)
+    extra = 20.0 * p.up_young_per_mm * young[0]
+    tracks = [
+        TrackState("grown", (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 10.0, 5.0, 0),
+        TrackState("above", (0.0, 0.0, extra), (0.0, 0.0, 1.0), 10.0, 5.0, 0),
+    ]
+    det = LeafDetection(
+        0, (20.0 * p.radial_per_mm, 0.0, 20.0 * p.up_per_mm + extra), (0.0, 0.0, 1.0), 30.0, 15.0
+    )
+    assert extra > 20.0
+    assert track_scan(tracks, [det], scan_index=1, params=p2).assignments[0].track_id == "grown"
+    p0 = replace(p2, up_young_per_mm=0.0)
+    assert track_scan(tracks, [det], scan_index=1, params=p0).assignments[0].track_id == "above"
+
+
+def test_birth_model_makes_a_large_leaf_an_unlikely_new_one() -> None:
+    from service.core.tracking import cost_matrix, new_track_costs
+
+    p = TrackingParams(new_track_cost=20.0, new_size_weight=10.0, new_size_mm=25.0)
+    dets = [
+        LeafDetection(0, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 50.0, 25.0),
+        LeafDetection(1, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 12.0, 6.0),  # emerging size: no extra
+        LeafDetection(2, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), math.nan, math.nan),  # unknown: no extra
+    ]
+    assert new_track_costs(dets, params=p) == pytest.approx([20.0 + 10.0 * math.log(2.0), 20.0, 20.0])
+    assert new_track_costs(dets, params=replace(p, new_size_weight=0.0)) == pytest.approx([20.0] * 3)
+    # a young leaflet tripled (12 -> 36 mm) and moved 40 mm outward and 30 mm sideways, further than
+    # its growth motion predicts: the match costs a bit more than a size-independent new track ...
+    q = TrackingParams(plant_axis_xy=(-100.0, 0.0), estimate_transform=False, local_motion=False)
+    t = [TrackState("young", (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 12.0, 6.0, 0)]
+    rise = 24.0 * (q.up_per_mm + q.up_young_per_mm * 0.8)
+    d = LeafDetection(0, (40.0, 30.0, rise), (0.0, 0.0, 1.0), 36.0, 18.0)
+    c = float(cost_matrix(t, [d], scan_index=1, params=q)[0, 0])
+    assert math.isfinite(c)
+    q = replace(q, new_track_cost=c - 1.0)
+    assert track_scan(t, [d], scan_index=1, params=q).assignments[0].track_id is None
+    # ... but a 36 mm leaf is unlikely to be new: with the birth model it keeps its identity
+    qb = replace(q, new_size_weight=10.0, new_size_mm=20.0)  # extra 10 ln(36 / 20) = 5.9 > 1
+    res = track_scan(t, [d], scan_index=1, params=qb)
+    assert res.assignments[0].track_id == "young"
+    # a 15 mm detection (an emerging size) pays no extra, so its new track stays as cheap
+    small = replace(d, length_mm=15.0, width_mm=7.5)
+    assert new_track_costs([small], params=qb)[0] == pytest.approx(q.new_track_cost)
