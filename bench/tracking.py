@@ -212,7 +212,12 @@ NAIVE = TrackingParams(estimate_transform=False)
 # The TrackingParams defaults this tracker had before its latest change of defaults (the settings that
 # changed, with their previous values): ``--before`` scores them as an extra peer, the "before" column
 # of the README's tracking table. (Earlier: ``--params`` with a JSON object of such settings.)
-PREVIOUS_DEFAULTS: dict[str, Any] = {}
+PREVIOUS_DEFAULTS: dict[str, Any] = {
+    # before the birth model and the growth-aware young rise (issue #6, 8 x 10 seasons)
+    "new_size_weight": 0.0,
+    "up_per_mm": 0.65,
+    "up_young_per_mm": 0.0,
+}
 
 
 # ----------------------------------------------------------------------------------------------------

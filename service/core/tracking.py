@@ -242,9 +242,10 @@ class TrackingParams:
     # is ~1 % of those, against ~100 % below 20 mm on the simulator's training seasons), so a
     # detection of length L pays new_size_weight x max(0, ln(L / new_size_mm)) on top of
     # new_track_cost to start a new track (for a cut-off/hidden one L is a lower bound, so the
-    # extra is too); 0: a size-independent new-track cost
-    new_size_weight: float = 0.0
-    new_size_mm: float = 25.0
+    # extra is too); 0: a size-independent new-track cost. (16 and 20 mm: chosen on the training
+    # seeds; a weight of 8-16 gains about equally, 30 loses)
+    new_size_weight: float = 16.0
+    new_size_mm: float = 20.0
     reactivation_penalty: float = 2.0  # extra cost for matching an inactive track
     inactive_after_scans: int = 2  # unseen for this many scans -> "inactive"
     max_gap_scans: int = 4  # position/size uncertainty grows with sqrt(scans since seen), up to this
@@ -252,7 +253,7 @@ class TrackingParams:
     # from the plant axis and dL * up_per_mm higher, with growth_sigma_* extra sigma per mm of growth
     growth_motion: bool = True
     radial_per_mm: float = 1.22
-    up_per_mm: float = 0.65
+    up_per_mm: float = 0.45  # was 0.65 before the growth-aware young rise (up_young_per_mm)
     growth_sigma_radial: float = 1.2  # extra sigma per mm of growth
     growth_sigma_tangential: float = 0.64
     growth_sigma_vertical: float = 0.45
@@ -271,8 +272,10 @@ class TrackingParams:
     # growth-aware rise: a young leaflet sits on a young compound leaf just below the apex, where the
     # stem elongates fastest, so it rises far more per mm of its own growth than an older one does:
     # the vertical growth motion per mm is up_per_mm + up_young_per_mm x youngness (0..1, see
-    # expected_log_growth); 0 keeps the size-independent rise
-    up_young_per_mm: float = 0.0
+    # expected_log_growth); 0 keeps the size-independent rise. (On the simulator's training truth a
+    # least-squares fit gives ~-0.56 + 2.27 x youngness; the tracker's setting is milder: with the
+    # neighbours' motion consensus on top, 0.45 + 0.5 x youngness scored best on the training seeds)
+    up_young_per_mm: float = 0.5
     # local motion consensus: after a first assignment, each track's prediction is shifted by the
     # (leave-one-out) weighted mean residual of its matched neighbours (near in space and in size:
     # leaflets of one compound leaf move together), and the assignment is solved again

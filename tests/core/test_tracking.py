@@ -587,7 +587,9 @@ def test_birth_model_makes_a_large_leaf_an_unlikely_new_one() -> None:
     assert new_track_costs(dets, params=replace(p, new_size_weight=0.0)) == pytest.approx([20.0] * 3)
     # a young leaflet tripled (12 -> 36 mm) and moved 40 mm outward and 30 mm sideways, further than
     # its growth motion predicts: the match costs a bit more than a size-independent new track ...
-    q = TrackingParams(plant_axis_xy=(-100.0, 0.0), estimate_transform=False, local_motion=False)
+    q = TrackingParams(
+        plant_axis_xy=(-100.0, 0.0), estimate_transform=False, local_motion=False, new_size_weight=0.0
+    )
     t = [TrackState("young", (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 12.0, 6.0, 0)]
     rise = 24.0 * (q.up_per_mm + q.up_young_per_mm * 0.8)
     d = LeafDetection(0, (40.0, 30.0, rise), (0.0, 0.0, 1.0), 36.0, 18.0)
