@@ -10,11 +10,16 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    jump, or whose smoothed surface normals differ by more than an angle, cut the vegetation mask;
    this separates overlapping leaves at different heights;
 4. touching leaves at the same height: marker watershed on the distance transform, one marker per
-   h-maximum whose dynamic is a fraction of the component's thickness;
+   h-maximum whose dynamic is a fraction of the component's thickness; a shallower neck splits too
+   when the bands along the boundary lie on two surfaces (planes >= ``crease_angle_deg`` apart, or
+   brightness differing by ``crease_gray_ratio``): a leaflet lying across another at another angle;
 5. per instance: an opening scaled to its own half-width strips attached stem stubs; stem pieces are
    rejected by their 3D shape (robust PCA of the smoothed points: narrower than ``stem_max_width_mm``
    and elongated), or without a cloud by 2D width/elongation; branched pieces by compactness; small
-   regions (young leaflets) only when they stand alone on at most one stalk, judged by their 2D shape;
+   regions (young leaflets) only when they stand alone on at most one stalk, judged by their 2D shape,
+   or, whatever their stalk count, when they are compact, wider than a petiole in 2D (minor extent x
+   pitch >= ``leaflet_min_width_mm``: a foreshortened leaflet can look narrower than its true width,
+   never wider) and not elongated in 3D (a petiole piece is a cylinder segment);
    what sticks out of a kept region's leaf surface (a quadratic height field) by more than
    ``surface_out_mm`` (an attached stem or petiole piece) is cut off; at full resolution, connected
    pieces of a mask whose points lie far from the instance (another surface at its boundary) go too;
@@ -90,10 +95,10 @@ class ClassicalParams:
     tip_max_mm: float = 8.0  # thin pieces reaching at most this far beyond the leaf body are tips (kept)
     tip_max_px: float = 8.0  # the same without a cloud, working pixels
     tip_restore_ratio: float = (
-        1.0  # pixels up to (1 + this) x that radius beyond the opened leaf are kept (tips)
+        0.5  # pixels up to (1 + this) x that radius beyond the opened leaf are kept (tips)
     )
     min_core_fraction: float = 0.6  # >= this share of a leaf's pixels survive the stem-removing opening
-    surface_out_mm: float = 6.0  # with a cloud: region pixels this far off the leaf's surface are cut
+    surface_out_mm: float = 4.5  # with a cloud: region pixels this far off the leaf's surface are cut
     surface_out_rms: float = 4.0  # ... or this many times the fit's RMS if larger
     surface_trim_pct: tuple[float, ...] = (80.0, 80.0, 80.0)  # the fit's successive inlier percentiles
     far_chunk_ratio: float = 3.0  # with a cloud: pieces of a mask farther than this x its median ...
@@ -583,7 +588,7 @@ def _accept_regions(
             maybe_leaflet
             and elong2d <= p.leaflet_max_elongation
             and 4.0 * np.sqrt(max(ev[0], 0.0)) * pitch >= p.leaflet_min_width_mm
-            and not elong3d > p.leaflet_max_elongation_3d
+            and elong3d <= p.leaflet_max_elongation_3d  # NaN (too few 3D points): not a leaflet
             and fill >= p.leaflet_min_fill
         )
         if leaflet:
