@@ -211,13 +211,10 @@ NAIVE = TrackingParams(estimate_transform=False)
 
 # The TrackingParams defaults this tracker had before its latest change of defaults (the settings that
 # changed, with their previous values): ``--before`` scores them as an extra peer, the "before" column
-# of the README's tracking table. (Earlier: ``--params`` with a JSON object of such settings.)
-PREVIOUS_DEFAULTS: dict[str, Any] = {
-    # before the birth model and the growth-aware young rise (issue #6, 8 x 10 seasons)
-    "new_size_weight": 0.0,
-    "up_per_mm": 0.65,
-    "up_young_per_mm": 0.0,
-}
+# of the README's tracking table. Empty: the defaults are those of the README's "after" column (the
+# options added for issue #6 since, new_size_weight and up_young_per_mm, are off by default; score
+# them with ``--params``).
+PREVIOUS_DEFAULTS: dict[str, Any] = {}
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -28,7 +28,8 @@ on a chi-square-like cost, with gates and a private "new track" alternative for 
   with ``dL`` the pair's length growth and youngness (0..1) the track's expected growth next scan
   against the size prior's maximum (a young leaflet sits just below the apex, where the stem
   elongates fastest, and rises more per mm of its own growth: on the simulator's training seasons
-  ~1.2 mm per mm below 15 mm long, ~0.5 at 15-30 mm, ~0 beyond), and the sigmas widen with ``dL``
+  ~1.2 mm per mm below 15 mm long, ~0.5 at 15-30 mm, ~0 beyond; ``up_young_per_mm`` is 0 by
+  default, see its comment), and the sigmas widen with ``dL``
   (optionally plus the Gaussian normalisation,
   ``growth_norm_weight``, so that explaining a pair by a lot of growth costs something; off by
   default since the search that also fitted the cut-off/gap settings below);
@@ -52,7 +53,8 @@ on a chi-square-like cost, with gates and a private "new track" alternative for 
 * a track missed in a scan is carried along by ``gap_carry_motion`` x its matched neighbours' motion
   consensus (:attr:`TrackingResult.carried_mm`, applied by :func:`updated_tracks`), and its
   position sigmas grow only slowly with the scans since it was seen (``gap_sigma_exponent``);
-* birth model (``new_size_weight``, ``new_size_mm``): leaves emerge small, so the cost of starting a
+* optional birth model (``new_size_weight``, ``new_size_mm``; off by default: it helps on the
+  training seasons and loses on the held-out ones): leaves emerge small, so the cost of starting a
   new track grows with the detection's length beyond ``new_size_mm`` (:func:`new_track_costs`); a
   fast-growing young leaflet that moved further than predicted is then linked rather than restarted,
   while an emerging leaflet's new track stays as cheap as before;
@@ -242,10 +244,12 @@ class TrackingParams:
     # is ~1 % of those, against ~100 % below 20 mm on the simulator's training seasons), so a
     # detection of length L pays new_size_weight x max(0, ln(L / new_size_mm)) on top of
     # new_track_cost to start a new track (for a cut-off/hidden one L is a lower bound, so the
-    # extra is too); 0: a size-independent new-track cost. (16 and 20 mm: chosen on the training
-    # seeds; a weight of 8-16 gains about equally, 30 loses)
-    new_size_weight: float = 16.0
-    new_size_mm: float = 20.0
+    # extra is too); 0: a size-independent new-track cost. new_size_weight 12 with new_size_mm 25
+    # is -2 x the log odds of "new" against length on the training seasons; it cuts the wrong links
+    # of training seeds 1, 3, 4 (8 x 10) by 7 %, but LOSES 0.3-1.1 points on the held-out seasons
+    # (seeds 0 and 2, bench/tracking.py), so it is off by default
+    new_size_weight: float = 0.0  # off: see below
+    new_size_mm: float = 25.0
     reactivation_penalty: float = 2.0  # extra cost for matching an inactive track
     inactive_after_scans: int = 2  # unseen for this many scans -> "inactive"
     max_gap_scans: int = 4  # position/size uncertainty grows with sqrt(scans since seen), up to this
@@ -253,7 +257,7 @@ class TrackingParams:
     # from the plant axis and dL * up_per_mm higher, with growth_sigma_* extra sigma per mm of growth
     growth_motion: bool = True
     radial_per_mm: float = 1.22
-    up_per_mm: float = 0.45  # was 0.65 before the growth-aware young rise (up_young_per_mm)
+    up_per_mm: float = 0.65
     growth_sigma_radial: float = 1.2  # extra sigma per mm of growth
     growth_sigma_tangential: float = 0.64
     growth_sigma_vertical: float = 0.45
@@ -272,10 +276,11 @@ class TrackingParams:
     # growth-aware rise: a young leaflet sits on a young compound leaf just below the apex, where the
     # stem elongates fastest, so it rises far more per mm of its own growth than an older one does:
     # the vertical growth motion per mm is up_per_mm + up_young_per_mm x youngness (0..1, see
-    # expected_log_growth); 0 keeps the size-independent rise. (On the simulator's training truth a
-    # least-squares fit gives ~-0.56 + 2.27 x youngness; the tracker's setting is milder: with the
-    # neighbours' motion consensus on top, 0.45 + 0.5 x youngness scored best on the training seeds)
-    up_young_per_mm: float = 0.5
+    # expected_log_growth); 0 keeps the size-independent rise. On the simulator's training truth a
+    # least-squares fit gives ~-0.56 + 2.27 x youngness, but in the tracker (with the neighbours'
+    # motion consensus on top) that loses; up_per_mm 0.45 + 0.5 x youngness gains a little on the
+    # training seeds (+0.15 points, 8 x 10 seasons) and nothing on held-out ones, so it is off
+    up_young_per_mm: float = 0.0  # off: see below
     # local motion consensus: after a first assignment, each track's prediction is shifted by the
     # (leave-one-out) weighted mean residual of its matched neighbours (near in space and in size:
     # leaflets of one compound leaf move together), and the assignment is solved again
