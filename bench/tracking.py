@@ -17,7 +17,9 @@ spurious new tracks. Also compares with a naive peer (no pose correction) measur
 For simulated seasons the wrong links are broken down by cause (first that applies): ``wilt`` (the
 leaf's compound leaf is wilting), ``gap`` (the leaf was missed in the previous scan), ``young`` (last
 seen < 30 mm long), ``new`` (a leaf seen for the first time), ``shrink`` (shrink event), ``sibling``
-(confused with a leaflet of the same compound leaf), ``other``.
+(confused with a leaflet of the same compound leaf), ``other``; "gap N (K taken)": K of the N gap
+errors are leaves whose track another leaf had taken while they were missed (the echo of that
+earlier wrong link, counted under its own cause).
 
 The simulated detections carry the leaf's long axis by default (the measurement measures it,
 ``LeafMeasurement.axis``); ``--no-axis`` also reports the tracker without it.
@@ -103,6 +105,9 @@ class Score:
     mature_links: int = 0  # links of leaves last seen >= 30 mm long
     mature_ok: int = 0
     causes: Counter[str] = field(default_factory=Counter)  # wrong links by cause (simulator only)
+    # "gap" links whose leaf's last track had meanwhile been taken by another leaf (the gap error is
+    # then the echo of that earlier wrong link: the leaf's track is gone whatever the tracker does)
+    gap_taken: int = 0
 
     def add(self, o: Score) -> None:
         for k in self.__dataclass_fields__:
@@ -111,7 +116,12 @@ class Score:
     def causes_text(self) -> str:
         if not self.causes:
             return ""
-        return "wrong by cause: " + " ".join(f"{c} {self.causes[c]}" for c in CAUSES if self.causes[c])
+        txt = " ".join(f"{c} {self.causes[c]}" for c in CAUSES if self.causes[c])
+        if self.causes["gap"]:
+            txt = txt.replace(
+                f"gap {self.causes['gap']}", f"gap {self.causes['gap']} ({self.gap_taken} taken)"
+            )
+        return "wrong by cause: " + txt
 
     @property
     def link_accuracy(self) -> float:
@@ -135,6 +145,7 @@ def score_season(scans: Iterable[ScanObs], params: TrackingParams | None = None)
     last_len: dict[Hashable, float] = {}
     track_truth: dict[str, list[Hashable]] = {}
     last_scan: dict[Hashable, int] = {}
+    last_track: dict[Hashable, str] = {}  # true leaf -> the track of its latest observation
     prev_info: dict[Hashable, TruthInfo] = {}
     sc = Score()
     for s_i, (dets, truth, info) in enumerate(scans):
@@ -167,8 +178,12 @@ def score_season(scans: Iterable[ScanObs], params: TrackingParams | None = None)
                     sc.low_conf_wrong += a.confidence < 0.5
                     if info:
                         other = last_truth.get(a.track_id) if a.track_id is not None else None
-                        sc.causes[_cause(leaf, other, s_i, info, prev_info, seen, last_scan)] += 1
+                        cause = _cause(leaf, other, s_i, info, prev_info, seen, last_scan)
+                        sc.causes[cause] += 1
+                        if cause == "gap" and last_truth.get(last_track.get(leaf, "")) != leaf:
+                            sc.gap_taken += 1
             last_truth[tid] = leaf
+            last_track[leaf] = tid
             last_len[leaf] = dets[pos[a.detection_index]].length_mm
             track_truth.setdefault(tid, []).append(leaf)
             seen.add(leaf)
