@@ -58,7 +58,7 @@ def simulate(n_tomato: int, n_maize: int, occluded_share: float, seed: int) -> l
         leaf = render(spec, rng=rng, occlude=rng.uniform(0.1, 0.3) if occ else 0.0,
                       outlier_fraction=0.005)  # fmt: skip
         row = {"kind": kind, "occluded": occ, "truth": leaf.truth, "visible": leaf.visible_fraction, "bend_deg": abs(np.degrees(spec.kb * spec.length)),
-               "sigma_noise": leaf.noise_sigma}  # fmt: skip
+               "sigma_noise": leaf.noise_sigma, "spec": spec, "index": i}  # fmt: skip
         for m in METHODS:
             t0 = time.perf_counter()
             res = measure_scan(leaf.cloud(), leaf.labels, method=m, fitters=fitters, params=params, seed=i)
@@ -118,6 +118,25 @@ def _surface_area(rows: list[dict], title: str) -> None:
               f"{rmse(ms, ts):8.2f} | {error_percent(ma, ta):7.2f} {np.nanpercentile(ea, 95):6.2f} "
               f"{np.nanmax(ea):10.2f} | {error_percent(ml, ts):16.2f}")  # fmt: skip
     del tl
+
+
+def _worst(rows: list[dict], n: int) -> None:
+    """Per-leaf diagnostics of the n bent leaves with the largest leafgrow surface-length error: the error
+    split into the projected length's error (ends) and the arc-to-length ratio's (midrib profile)."""
+    if not rows or n <= 0:
+        return
+    print(f"\nworst {n} bent leaves, leafgrow (surface % = length % + ratio %, about)")
+    print(f"{'leaf':>5} {'kind':>6} {'L mm':>6} {'range':>6} {'noise':>6} {'bend':>5} {'pitch':>6} {'tip b':>6} "
+          f"{'surface %':>10} {'length %':>9} {'ratio %':>8}")  # fmt: skip
+    err = [abs(r["leafgrow"].surface_length_mm / r["truth"].surface_length - 1) for r in rows]
+    for k in np.argsort(err)[::-1][:n]:
+        r = rows[k]
+        lf, tr, sp = r["leafgrow"], r["truth"], r["spec"]
+        e_s = (lf.surface_length_mm / tr.surface_length - 1) * 100
+        e_l = (lf.length_mm / tr.length_natural - 1) * 100
+        e_r = ((lf.surface_length_mm / lf.length_mm) / (tr.surface_length / tr.length_natural) - 1) * 100
+        print(f"{r['index']:5d} {r['kind']:>6} {sp.length:6.1f} {sp.distance:6.0f} {r['sigma_noise']:6.2f} "
+              f"{r['bend_deg']:5.0f} {np.degrees(sp.pitch):6.0f} {sp.b:6.2f} {e_s:+10.2f} {e_l:+9.2f} {e_r:+8.2f}")  # fmt: skip
 
 
 def _coverage(rows: list[dict]) -> None:
@@ -237,6 +256,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="24 leaves instead of 200 (< 30 s)")
     ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--worst", type=int, default=8, help="per-leaf diagnostics of the N worst bent leaves")
     a = ap.parse_args()
     n_t, n_m = (20, 4) if a.quick else (170, 30)
     t0 = time.perf_counter()
@@ -253,6 +273,7 @@ def main() -> None:
     _table(occ, "PARTLY OCCLUDED (10-30% hidden by a nearer disc; truth = whole leaf)")
     bent = [r for r in vis if r["bend_deg"] >= 20]
     _surface_area(bent, "BENT LEAVES (>= 20 deg along the midrib), fully visible")
+    _worst(bent, a.worst)
     _coverage(vis)
     occ_flag = np.mean(["occluded" in r["leafgrow"].flags for r in occ]) * 100 if occ else float("nan")
     print(f"'occluded' flag raised on {occ_flag:.0f}% of the occluded leaves")

@@ -9,7 +9,9 @@
    thread for our code; Open3D may use several; CPU time of all threads reported too) and plane error (degrees from the true normal; for real
    leaves from the least-squares plane) measured in the same run, with ratios.
 2. A 1920 x 1200 organized scan with 30 masked tomato leaflets: measure_scan (method leafgrow), wall
-   and CPU time, peak traced memory.
+   and CPU time, peak traced memory. ``--baseline DIR`` (another checkout, e.g. ``git worktree add
+   /tmp/wt9 0dced1f``) times that checkout's measure_scan on the same scan in the same process,
+   alternating with ours call by call, so both see the same machine load (paired before/after).
 3. Reading a 2.3M-point binary PLY (x y z float + rgb uchar) vs numpy.fromfile of the same bytes.
 Benchmarks print; they assert nothing.
 """
@@ -143,6 +145,51 @@ def bench_scan(reps: int) -> None:
           f"peak traced memory {peak / 2**20:.0f} MiB")  # fmt: skip
 
 
+def _baseline_measure_scan(checkout: Path):
+    """(measure_scan, ScanCloud, CameraModel) of another checkout's ``service`` package, imported under
+    another name (a copy with its ``service`` imports renamed) next to ours."""
+    import importlib
+    import re
+    import shutil
+
+    dst = Path(tempfile.mkdtemp(prefix="leafgrow_baseline_"))
+    pkg = dst / "service_baseline"
+    shutil.copytree(checkout / "service", pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    for f in pkg.rglob("*.py"):
+        src = f.read_text()
+        f.write_text(re.sub(r"\b(from|import) service(\.|\b)", r"\1 service_baseline\2", src))
+    sys.path.insert(0, str(dst))
+    measure = importlib.import_module("service_baseline.core.measure")
+    types = importlib.import_module("service_baseline.core.types")
+    return measure.measure_scan, types.ScanCloud, types.CameraModel
+
+
+def bench_scan_paired(reps: int, baseline: Path) -> None:
+    from service.core.measure import measure_scan
+
+    old_scan, OldCloud, OldCamera = _baseline_measure_scan(baseline)
+    cloud, labels = make_scan(30, rng=np.random.default_rng(11))
+    cam = cloud.camera
+    old_cam = (
+        None if cam is None else OldCamera(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height, cam.pose)
+    )
+    old_cloud = OldCloud(xyz=cloud.xyz, rgb=cloud.rgb, camera=old_cam)
+    measure_scan(cloud, labels)
+    old_scan(old_cloud, labels)
+    new_cpu, old_cpu = [], []
+    for _ in range(reps):
+        c0 = time.process_time()
+        old_scan(old_cloud, labels)
+        old_cpu.append(time.process_time() - c0)
+        c0 = time.process_time()
+        measure_scan(cloud, labels)
+        new_cpu.append(time.process_time() - c0)
+    o, n = np.array(old_cpu) * 1e3, np.array(new_cpu) * 1e3
+    print(f"\nwhole scan, paired with {baseline} ({reps} alternating calls, CPU ms): baseline min {o.min():.0f} "
+          f"median {np.median(o):.0f}, ours min {n.min():.0f} median {np.median(n):.0f}; ours / baseline: "
+          f"{np.median(n / o):.2f} (median of the pairs), {n.min() / o.min():.2f} (minima)")  # fmt: skip
+
+
 def bench_ply(reps: int) -> None:
     from service.adapters.ply import read_header, read_vertices, write_ply
     from service.adapters.scan_io import load_scan
@@ -172,7 +219,14 @@ def bench_ply(reps: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--baseline", type=Path, default=None, help="another checkout to time the scan against")
+    ap.add_argument("--scan-only", action="store_true", help="only the whole-scan timing")
     a = ap.parse_args()
+    if a.scan_only:
+        bench_scan(10 if not a.quick else 3)
+        if a.baseline is not None:
+            bench_scan_paired(20 if not a.quick else 6, a.baseline)
+        return
     reps = 3 if a.quick else 5
     sets = leaf_point_sets(6 if a.quick else 20, seed=7)
     bench_fitters(sets, reps, "synthetic tilted leaves with 3% spikes (true normal known)")
@@ -180,6 +234,8 @@ def main() -> None:
     if real:
         bench_fitters(real, reps, "real single leaves (reference: least-squares plane of the cleaned points)")
     bench_scan(reps)
+    if a.baseline is not None:
+        bench_scan_paired(4 * reps, a.baseline)
     bench_ply(reps)
     ru = resource.getrusage(resource.RUSAGE_SELF)
     print(f"\npeak resident memory of this benchmark process: {ru.ru_maxrss / 1024:.0f} MiB")

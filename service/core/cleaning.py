@@ -135,7 +135,7 @@ def clean_points(
 
 def local_range_fit(
     d: np.ndarray, weights: np.ndarray, *, window: int = 9, where: np.ndarray | None = None,
-    slopes: bool = True,
+    slopes: bool = True, out_leverage: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Per-pixel local linear fit of the range image ``d`` (h, w) mm over pixels with ``weights`` True.
 
@@ -143,32 +143,48 @@ def local_range_fit(
     window holds fewer than 4 weighted pixels or is degenerate), its derivatives per pixel step along
     columns and rows, and the number of supporting pixels. ``where`` (h, w) bool limits the solve.
     ``slopes=False`` leaves the derivatives NaN (not computed; the fit is the same).
+    ``out_leverage`` (h, w) float, if given, receives each solved pixel's leverage e0' (A'A)^-1 e0: the
+    fit's noise variance at the pixel centre over the range noise variance (1 / window^2 for a full
+    window, more for one-sided or wedge-shaped windows at the outline and at tips; 1 / n for the
+    degenerate ones' mean; inf where not solved).
     """
     wgt = weights.astype(np.float64)
-    ref = float(np.median(d[weights])) if weights.any() else 0.0
+    n_w = int(np.count_nonzero(weights))
+    # a reference range subtracted for conditioning (the fit does not depend on it): the mean
+    ref = float(np.sum(d, where=weights)) / n_w if n_w else 0.0
     dd = np.where(weights, d - ref, 0.0)
     h, w = d.shape
     # pixel coordinates as a row (1, w) and a column (h, 1): broadcast, never materialized
     xx = np.arange(w, dtype=np.float64)[None, :]
     yy = np.arange(h, dtype=np.float64)[:, None]
-    # the nine moment images in one (9, h, w) stack, box-filtered by a single call over the two image
-    # axes (size 1 on the stack axis: each image is filtered exactly as on its own, in one C pass)
+    # the nine window moments (means) [w, wx, wy, wx^2, wy^2, wxy, d, xd, yd], separably: x is constant
+    # along columns, so the vertical box pass runs on the five images without x (w, wy, wy^2, d, yd)
+    # and the horizontal pass on those times 1, x or x^2 (14 one-dimensional passes instead of 18)
+    col = np.empty((5, h, w))
+    col[0] = wgt
+    np.multiply(wgt, yy, out=col[1])
+    np.multiply(col[1], yy, out=col[2])
+    col[3] = dd
+    np.multiply(dd, yy, out=col[4])
+    col = ndimage.uniform_filter1d(col, window, axis=1, mode="constant", cval=0.0)
     mom = np.empty((9, h, w))
-    mom[0] = wgt
-    np.multiply(wgt, xx, out=mom[1])
-    np.multiply(wgt, yy, out=mom[2])
+    mom[0] = col[0]
+    np.multiply(col[0], xx, out=mom[1])
+    mom[2] = col[1]
     np.multiply(mom[1], xx, out=mom[3])
-    np.multiply(mom[2], yy, out=mom[4])
-    np.multiply(mom[1], yy, out=mom[5])
-    mom[6] = dd
-    np.multiply(dd, xx, out=mom[7])
-    np.multiply(dd, yy, out=mom[8])
-    sums = ndimage.uniform_filter(mom, size=(1, window, window), mode="constant", cval=0.0)
+    mom[4] = col[2]
+    np.multiply(col[1], xx, out=mom[5])
+    mom[6] = col[3]
+    np.multiply(col[3], xx, out=mom[7])
+    mom[8] = col[4]
+    sums = ndimage.uniform_filter1d(mom, window, axis=2, mode="constant", cval=0.0)
     support = sums[0] * window * window
     sel = (support >= 4.0 - 1e-6) if where is None else (where & (support >= 4.0 - 1e-6))
     fit = np.full((h, w), np.nan)
     gx = np.full((h, w), np.nan)
     gy = np.full((h, w), np.nan)
+    if out_leverage is not None:
+        out_leverage[...] = np.inf
     if not sel.any():
         return fit, gx, gy, support
     idx_sel = np.flatnonzero(sel)
@@ -201,6 +217,8 @@ def local_range_fit(
         ok[near] = adet[near] > 1e-6 * sw_c[near] ** 3
     inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), np.nan)
     fit.flat[idx_sel] = (c00 * sd_ + c01 * b1 + c02 * b2) * inv + ref
+    if out_leverage is not None:  # the sums are window means: (A'A)^-1 = inverse of the means / window^2
+        out_leverage.flat[idx_sel] = c00 * inv / (window * window)
     if slopes:
         c11 = sw_ * a22 - a02 * a02
         c12 = a01 * a02 - sw_ * a12
@@ -212,6 +230,8 @@ def local_range_fit(
     if deg.any():
         idx = idx_sel[deg]
         fit.flat[idx] = sd_[deg] / sw_[deg] + ref
+        if out_leverage is not None:
+            out_leverage.flat[idx] = 1.0 / (sw_[deg] * window * window)
         if slopes:
             gx.flat[idx] = 0.0
             gy.flat[idx] = 0.0

@@ -6,16 +6,23 @@ Definitions (all in mm, computed on the cleaned, along-ray denoised leaf points)
   in-plane basis (e1, e2). ``height`` = signed distance to the plane.
 * Main axis: first principal axis of the projected points (PCA in the plane). For a leaf (leaflet)
   longer than wide and roughly symmetric about its midrib this is the midrib direction.
-* length = extent of the projected points along the main axis (max - min), plus half a pixel
-  footprint at each end (the outermost pixel centre lies on average half a pixel inside the true
-  outline) for organized scans, or half the median point spacing for unorganized ones.
-  No percentile trimming: strays are removed beforehand (``cleaning``), so a thin curled tip is kept.
+* length = extent of the projected points along the main axis. Organized scans: each end from its
+  outermost pixels (``end_position``): the mean of their predictions of the outermost pixel centre
+  (exact image positions, depth noise averaged), plus the expected gap from that centre to the true
+  outline (``lattice_end_gap``: ~0.3 px at a round end, 1-3 px at a pointed tip narrower than a
+  pixel, where the former fixed half pixel lost the tip). Unorganized: max - min plus half the median
+  point spacing per end. No percentile trimming: strays are removed beforehand (``cleaning``), so a
+  thin curled tip is kept.
 * width = the same extent perpendicular to the main axis, in the plane.
 * surface_length = midrib arc length: the height over the plane of a strip along the midrib is binned
-  along the main axis (bin medians), smoothed with a weighted least-squares cubic spline (knots every ~8 bins), extended linearly to the
-  length's ends and integrated, L = integral of sqrt(1 + h'(s)^2) ds. This is what a caliper reads on the
-  leaf flattened along its midrib (assumes the midrib is straight in the plane and the leaf does not fold
-  back over itself along the axis).
+  along the main axis (bin medians), smoothed with a weighted least-squares cubic spline, extended
+  linearly to the length's ends and integrated, L = integral of sqrt(1 + h'(s)^2) ds. The noise of a
+  profile biases its arc length upwards, so on organized scans the bins are weighted by the inverse
+  noise variance of their heights (the denoising fit's leverage: one-sided fits at the outline and at
+  tips count little) and the knots lie at least 3 noise correlation lengths (denoising window
+  footprints) apart (a single cubic on small leaves); otherwise sqrt(count) weights and a knot every
+  ~8 bins. This is what a caliper reads on the leaf flattened along its midrib (assumes the midrib is
+  straight in the plane and the leaf does not fold back over itself along the axis).
 * area (one-sided, curvature-aware) = sum over leaf pixels of the 3D footprint |dP/du x dP/dv| of the
   denoised surface at the pixel (organized scans; pixel counting is unbiased at the outline), or the
   area of a Delaunay triangulation of the projected points lifted back to 3D (heights smoothed by
@@ -88,10 +95,104 @@ def _sort_by_bin(key: np.ndarray, b: np.ndarray) -> np.ndarray:
     return o[np.argsort(b.astype(np.int16)[o], kind="stable")]
 
 
-def surface_length(
-    s: np.ndarray, t: np.ndarray, h: np.ndarray, s_lo: float, s_hi: float, *, spacing: float
+_GAP_GRID = np.linspace(0.0, 8.0, 129)[1:]  # candidate gaps g, pixels
+_GAP_SHAPES = np.array([1.0, 1.5, 2.0, 2.5, 3.0])  # gamma: straight cut, round end, pointed tips
+
+
+def lattice_end_gap(p: np.ndarray) -> float:
+    """Distance (pixels) from the outermost mask pixel centre of a leaf end to the true outline's end.
+
+    p : (K,) distances (pixels, along the measured direction, ascending, p[0] = 0) of the K outermost
+    mask pixel centres behind the outermost one.
+
+    Pixel centres inside an outline sample it with unit density, so near an end the number of
+    centres within x of the true end grows like Lambda(x) = c x^gamma (gamma 1: an end cut straight
+    across, 1.5: a round end, 2: a straight-sided pointed tip, more: a tip with concave sides). The K
+    outermost centres then lie at g + p_j with likelihood prod_j lambda(g + p_j) exp(-Lambda(g + p_K))
+    (a Poisson process; c profiled out). Returns the posterior median of g (uniform priors on
+    g in (0, 8] px and on gamma): about 0.3 px at round ends and 1-3 px at tips narrower than a pixel,
+    where the fixed half pixel lost the tip.
+    """
+    p = np.asarray(p, dtype=np.float64)
+    k = p.size
+    if k < 3:
+        return 0.5
+    x = np.log(_GAP_GRID[:, None] + p[None, :])  # (G, K)
+    sum_l, last_l = x.sum(axis=1), x[:, -1]
+    # log L(g, gamma) = K log(K gamma) - K gamma log(g + p_K) + (gamma - 1) sum_j log(g + p_j) - K
+    gam = _GAP_SHAPES[:, None]
+    ll = k * np.log(k * gam) - k * gam * last_l[None, :] + (gam - 1.0) * sum_l[None, :]
+    c = np.cumsum(np.exp(ll - ll.max()).sum(axis=0))
+    return float(_GAP_GRID[min(int(np.searchsorted(c, 0.5 * c[-1])), _GAP_GRID.size - 1)])
+
+
+def end_position(
+    s: np.ndarray,
+    grad: np.ndarray,
+    pix: np.ndarray,
+    *,
+    hi: bool,
+    k: int = 16,
+    s_raw: np.ndarray | None = None,
 ) -> float:
-    """Midrib arc length (mm) from axis coordinate ``s``, perpendicular ``t`` and height ``h`` (N,)."""
+    """Position (mm) of one end of a leaf along an in-plane coordinate, from its outermost pixels.
+
+    s : (M,) the coordinate (mm, of the denoised points) of M candidate pixels, the outermost by ``s``;
+    grad : (2,) its change (mm) per pixel step along columns and rows near this end; pix : (M, 2)
+    (col, row) pixel positions; ``hi``: the end at large ``s``; s_raw : (M,) the coordinate of the
+    measured (not denoised) points, NaN where none.
+
+    The k outermost pixels in the image (``pix @ grad``: exact pixel positions, free of depth noise)
+    each predict the outermost pixel centre's coordinate (their own coordinate plus their image
+    distance to it); their mean averages the depth noise. Near a strongly bent or steeply viewed end
+    the local plane fits of the denoising are biased; the mean difference to the raw points' prediction
+    (unbiased, noisier) is added with the positive-part shrinkage max(0, 1 - se^2 / diff^2) (se: its
+    standard error), so a difference the noise explains is not. The expected sub-pixel gap beyond
+    the outermost centre (``lattice_end_gap``) is added last.
+    """
+    sign = 1.0 if hi else -1.0
+    kk = min(k, s.size)
+    gs = float(np.hypot(grad[0], grad[1]))
+    if s.size == 0 or not np.isfinite(gs) or gs <= 0:
+        return float("nan")
+    sig = sign * (pix @ grad)  # increases outwards
+    o = np.argpartition(-sig, kk - 1)[:kk] if s.size > kk else np.arange(s.size)
+    o = o[np.argsort(-sig[o], kind="stable")]
+    d_mm = sig[o[0]] - sig[o]  # >= 0, ascending
+    pred = sign * s[o] + d_mm
+    base = float(pred.mean())
+    if s_raw is not None:
+        sr = s_raw[o]
+        ok = np.isfinite(sr)
+        if int(ok.sum()) >= 3:
+            diff = sign * (sr[ok] - s[o][ok])  # raw minus denoised prediction (the same image distance)
+            dbar = float(diff.mean())
+            se2 = float(diff.var(ddof=1)) / diff.size
+            if dbar != 0.0:
+                base += dbar * max(0.0, 1.0 - se2 / (dbar * dbar))
+    return sign * (base + lattice_end_gap(d_mm / gs) * gs)
+
+
+def surface_length(
+    s: np.ndarray,
+    t: np.ndarray,
+    h: np.ndarray,
+    s_lo: float,
+    s_hi: float,
+    *,
+    spacing: float,
+    var: np.ndarray | None = None,
+    noise_scale_mm: float | None = None,
+) -> float:
+    """Midrib arc length (mm) from axis coordinate ``s``, perpendicular ``t`` and height ``h`` (N,).
+
+    var : (N,) relative noise variance of each height (e.g. the denoising fit's leverage), or None:
+        the bin medians are weighted by 1 / sqrt(mean variance) instead of sqrt(count) (a bin of
+        one-sided or wedge-shaped fits at an outline or tip counts for little).
+    noise_scale_mm : the correlation length of the heights' noise (the denoising window's footprint),
+        or None: the spline's knots are then at least 3 noise scales apart (none on small leaves: one
+        cubic), so correlated noise cannot bend the profile; None: a knot every ~8 bins.
+    """
     span = s_hi - s_lo
     if not np.isfinite(span) or span <= 0 or s.size < 5:
         return float("nan")
@@ -99,19 +200,25 @@ def surface_length(
     edges = np.linspace(float(s.min()), float(s.max()), n_bins + 1)
     b = np.clip(np.searchsorted(edges, s, side="right") - 1, 0, n_bins - 1)
     bins = np.arange(n_bins)
-    # per-bin median of t (vectorized: sort by (bin, t), take the middle element)
-    o = _sort_by_bin(t, b)  # n_bins <= 150 fits int16
-    bs, ts = b[o], t[o]
-    starts = np.searchsorted(bs, bins)
-    counts = np.searchsorted(bs, bins, side="right") - starts
-    have = counts >= 2
-    mid = starts + counts // 2
-    t_med = np.where(have, ts[np.minimum(mid, ts.size - 1)], np.nan)
-    t_lo = np.where(have, ts[np.minimum(starts, ts.size - 1)], np.nan)
-    t_hi = np.where(have, ts[np.minimum(starts + counts - 1, ts.size - 1)], np.nan)
+    # per-bin extent of t: the strip is centred between the bin's outline points (a radix sort by bin,
+    # then min / max per bin)
+    o = np.argsort(b.astype(np.int16), kind="stable")  # n_bins <= 150 fits int16
+    ts = t[o]
+    counts = np.bincount(b, minlength=n_bins)
+    starts = np.cumsum(counts) - counts
+    full = counts >= 1
+    t_lo = np.full(n_bins, np.nan)
+    t_hi = np.full(n_bins, np.nan)
+    t_lo[full] = np.minimum.reduceat(ts, starts[full])
+    t_hi[full] = np.maximum.reduceat(ts, starts[full])
+    lone = counts == 1  # a bin needs two points
+    t_lo[lone] = t_hi[lone] = np.nan
+    t_mid = 0.5 * (t_lo + t_hi)
     half = np.maximum(0.15 * (t_hi - t_lo), 1.5 * spacing)
-    strip = np.abs(t - t_med[b]) <= half[b]
-    bb, ss_, hh = b[strip], s[strip], h[strip]
+    strip = np.abs(t - t_mid[b]) <= half[b]
+    i_strip = np.flatnonzero(strip)
+    bb, ss_, hh = b[i_strip], s[i_strip], h[i_strip]
+    vv = var[i_strip] if var is not None else None
     o2 = _sort_by_bin(hh, bb)
     bb, hh = bb[o2], hh[o2]
     ss_ = ss_[o2]
@@ -122,20 +229,28 @@ def surface_length(
     s_mean = np.bincount(bb, weights=ss_, minlength=n_bins) / np.maximum(cn2, 1)
     sb, hb, wb = s_mean[use], h_med[use], cn2[use].astype(float)
     sb_a, hb_a, wb_a = np.array(sb), np.array(hb), np.sqrt(np.array(wb))
+    if vv is not None:
+        v_mean = np.bincount(bb, weights=vv, minlength=n_bins)[use] / cn2[use]
+        wb_a = 1.0 / np.sqrt(np.maximum(v_mean, 1e-12))
     grid = np.linspace(s_lo, s_hi, 1001)
     inner = (grid >= sb_a[0]) & (grid <= sb_a[-1])
     hg = np.empty_like(grid)
     try:
         from scipy.interpolate import LSQUnivariateSpline
 
-        # a knot every ~8 bins (at most 12): stiff enough that depth noise on small leaves does not
-        # turn into wiggles that lengthen the arc, free enough for S-shaped and strongly bent midribs
+        # a knot every ~8 bins (at most 12), or every >= 3 noise correlation lengths: stiff enough that
+        # depth noise on small leaves does not turn into wiggles that lengthen the arc, free enough for
+        # S-shaped and strongly bent midribs
         n_knots = int(np.clip(len(sb_a) // 8, 1, 12))
+        if noise_scale_mm is not None and noise_scale_mm > 0:
+            n_knots = int(np.clip((sb_a[-1] - sb_a[0]) / (3.0 * noise_scale_mm), 1, 13)) - 1
+        if n_knots < 1:
+            raise ValueError("a single cubic")  # the polynomial below
         knots = np.linspace(sb_a[0], sb_a[-1], n_knots + 2)[1:-1]
         spl = LSQUnivariateSpline(sb_a, hb_a, knots, w=wb_a, k=3)
         hg[inner] = spl(grid[inner])
-        d0, d1 = float(spl.derivative()(sb_a[0])), float(spl.derivative()(sb_a[-1]))
-        h0, h1 = float(spl(sb_a[0])), float(spl(sb_a[-1]))
+        ends = sb_a[[0, -1]]
+        (d0, d1), (h0, h1) = spl(ends, nu=1), spl(ends)
     except ValueError:
         coef = np.polyfit(sb_a, hb_a, min(3, len(sb_a) - 1), w=wb_a)
         hg[inner] = np.polyval(coef, grid[inner])
@@ -184,7 +299,8 @@ def grid_tangents(
         bad = ~np.isfinite(out[..., 0]) & mask
         if bad.any():
             good = np.isfinite(out[..., 0]) & mask
-            fill = np.median(out[good], axis=0) if good.any() else np.zeros(3)
+            n_good = int(good.sum())  # the rays vary smoothly: the mean derivative (as _deriv_at)
+            fill = np.ones(n_good) @ out[good] / n_good if n_good else np.zeros(3)
             out[bad] = fill
         return out
 
@@ -235,9 +351,9 @@ def _deriv_at(rays: np.ndarray, ii: np.ndarray, jj: np.ndarray, axis: int) -> np
     bad = ~np.isfinite(out[:, 0])
     if bad.any():
         good = ~bad
-        # per-component medians (one contiguous row each: the same values as a median over axis 0,
-        # several times faster than it on a (K, 3) array)
-        out[bad] = np.median(np.ascontiguousarray(out[good].T), axis=1) if good.any() else np.zeros(3)
+        # the rays vary smoothly over a leaf: the mean derivative of the others
+        n_good = int(good.sum())
+        out[bad] = np.ones(n_good) @ out[good] / n_good if n_good else np.zeros(3)  # BLAS sums
     return out
 
 

@@ -62,7 +62,7 @@ def _hull_count(own: np.ndarray, front: np.ndarray) -> int:
     return int(np.count_nonzero(inside[fr - r0, fc - c0]))
 
 
-def _dilate_square(m: np.ndarray, r: int) -> np.ndarray:
+def dilate_square(m: np.ndarray, r: int) -> np.ndarray:
     """Dilation of (h, w) bool ``m`` by the (2r + 1)^2 square (= ``r`` iterations of the 3 x 3 one,
     outside the array empty), as running ORs along rows then columns."""
     if r <= 0:
@@ -174,17 +174,20 @@ def extract_leaf(
     flags: list[str] = []
     if box[0].start == 0 or box[1].start == 0 or box[0].stop == h_img or box[1].stop == w_img:
         flags.append("border")
-    ring = _dilate_square(own, ring_px) & ~own
+    ring = dilate_square(own, ring_px) & ~own
     occluded = False
     if ring.any():
         # Hidden means something borders the mask *in front of* it: another leaf or any surface nearer to
         # the camera than the leaf's own nearest pixel by margin_mm. A neighbour behind it hides nothing.
         c = np.zeros(3) if camera_center is None else np.asarray(camera_center, dtype=np.float64)
-        rng_crop = _norm3(pts_crop - c)  # float32 - float64 upcasts exactly
+        # ranges of the leaf's and the ring's pixels only (nothing else is read)
+        near_px = own | ring
+        rng_crop = np.full(own.shape, np.nan)
+        rng_crop[near_px] = _norm3(pts_crop[near_px] - c)  # float32 - float64 upcasts exactly
         own_valid = own & np.isfinite(rng_crop)
         cand = ring & np.isfinite(rng_crop)
         if own_valid.any() and cand.any():
-            _, (ir, ic) = ndimage.distance_transform_edt(~own_valid, return_indices=True)
+            ir, ic = ndimage.distance_transform_edt(~own_valid, return_distances=False, return_indices=True)
             near = rng_crop[ir[cand], ic[cand]]
             closer = near - rng_crop[cand] > margin_mm
             other = (lab[cand] != 0) & (lab[cand] != label)
@@ -193,8 +196,11 @@ def extract_leaf(
             front = np.zeros_like(ring)
             front[cand] = closer
             # isolated pixels are sensor artefacts (flying pixels at depth edges), not an occluder
-            comp, n_comp = ndimage.label(front, structure=np.ones((3, 3), bool))
-            if n_comp:
+            n_f = int(np.count_nonzero(front))
+            if n_f < min_run_px:
+                front[...] = False  # no run can be long enough
+            elif n_f:
+                comp, n_comp = ndimage.label(front, structure=np.ones((3, 3), bool))
                 sizes = np.bincount(comp.ravel())
                 front &= (sizes >= min_run_px)[comp]
             # Occluded when the things in front cut into the leaf's outline (they lie inside its convex

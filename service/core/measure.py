@@ -22,12 +22,19 @@ Pipeline for one leaf (``measure_leaf``), after Xing et al. ("Look how they have
    local fit's range on its ray, where that fit rests on at least ``fill_min_support`` x window^2 kept
    pixels; mask pixels beyond its reach take the range of a quadratic in pixel coordinates fitted to
    the kept pixels when they have no depth (a projector shadow or grazing dropout over a tip) or their
-   own depth agrees with it within the put-back tolerance (a thin tip) (``fill_missing_depth``). With ``fill_mask=False`` only the eroded interior's pixels are filled,
-   for the areas only.
+   own depth agrees with it within the put-back tolerance (a thin tip) (``fill_missing_depth``). With
+   ``fill_mask=False`` only the eroded interior's pixels are filled, for the areas only. The put-back
+   test runs on every other row and column (the wide fit needs no more) and repeats
+   ``ring_grow_iterations`` times where pixels were just put back, so thin tips beyond the first
+   window's reach grow back (refitting only around the new pixels).
 3b. (Method "leafgrow", organized) the natural plane does not depend on the fitted plane, so the
    fitter only runs as its fallback (mean normal undefined); degenerate points still fail.
 5. Sizes (``leaf_size``): length/width = extents along/perpendicular to the main axis of the projection
-   (+ half a pixel per end), surface length along the midrib (never below the length), areas from
+   (organized: each end from its ``end_pixels`` outermost pixels, ``leaf_size.end_position``: their
+   mean prediction of the outermost pixel centre, corrected towards the measured depths where the
+   denoising's plane fits are significantly biased at a bent or steeply seen end, plus the expected
+   sub-pixel gap to the true outline; unorganized: + half a spacing per end), surface length along
+   the midrib (never below the length; bins weighted by the denoising fit's leverage), areas from
    pixel footprints with slopes averaged over ``gradient_window`` pixels.
 
 Quality values:
@@ -61,7 +68,7 @@ from scipy.spatial import cKDTree
 
 from service.core import cleaning, leaf_size
 from service.core.camera_estimate import scan_camera_center
-from service.core.masks import erode, extract_leaf, leaf_regions
+from service.core.masks import dilate_square, erode, extract_leaf, leaf_regions
 from service.core.plane import PlaneFit, PlaneFitter, degenerate_points, fit_leaf_plane, fit_plane_pca
 from service.core.types import PIPELINE_VERSION, LeafMeasurement, ScanCloud, ScanMeasurement
 
@@ -84,6 +91,9 @@ def _norm3(a: np.ndarray) -> np.ndarray:
 
 
 NAN = float("nan")
+# relative range variance of mask pixels filled from the leaf-wide quadratic (no own depth): they count
+# in the midrib profile like a one-sided window's fit
+_FILL_LEVERAGE = 0.05
 
 
 @dataclass(frozen=True)
@@ -100,7 +110,7 @@ class MeasureParams:
     denoise: bool = True  # along-ray local linear range fit (organized only)
     denoise_window: int = 13
     gradient_window: int = 21  # window of the slope fit used for pixel footprints (areas, pads)
-    ring_grow_iterations: int = 1  # passes putting consistent eroded border pixels back
+    ring_grow_iterations: int = 3  # passes putting consistent eroded border pixels back (thin tips grow)
     ring_accept_sigma: float = 4.0  # eroded border pixels put back when within this many sigma
     max_fit_points: int = 5000
     mask_sigma_px: float = 1.5  # outline uncertainty per end, pixels (mask placement, sub-pixel tips)
@@ -123,6 +133,10 @@ class MeasureParams:
     # geometry comes from the fitted surface, not from the camera)
     depth_filled_share: float = 0.5
     natural_plane: bool = True  # method leafgrow: project on the mean-surface-normal plane (organized)
+    # organized: each end of the length and width from its end_pixels outermost pixels (noise-averaged,
+    # plus the expected sub-pixel gap to the true outline, leaf_size.end_position); 0: the outermost
+    # point plus half a pixel
+    end_pixels: int = 12
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -163,6 +177,37 @@ class _Extent:
     axis3: np.ndarray  # (3,) unit vector along the length, in the cloud's frame
 
 
+@dataclass(frozen=True)
+class _Pixels:
+    """Pixel positions of the extent's points, looked up on demand: ``at(idx)`` (K, 2) (col, row)."""
+
+    col: np.ndarray  # (N,) int
+    row: np.ndarray  # (N,) int
+
+    def at(self, idx: np.ndarray) -> np.ndarray:
+        return np.stack([self.col[idx], self.row[idx]], axis=1).astype(np.float64)
+
+
+@dataclass(frozen=True)
+class _RawPoints:
+    """The measured (not denoised) points of the extent's points, looked up on demand: ``at(idx)`` (K, 3),
+    NaN where a point's own depth was not kept."""
+
+    grid: np.ndarray  # (h * w, 3) the measured points of the crop
+    flat: np.ndarray  # (N,) each extent point's flat pixel index
+    kept: np.ndarray  # (N,) bool: its own depth was kept
+
+    def at(self, idx: np.ndarray) -> np.ndarray:
+        return np.where(self.kept[idx][:, None], self.grid[self.flat[idx]], np.nan)
+
+
+def _median_small(v: np.ndarray) -> float:
+    """np.median of a short 1D array (its value, without the generic overhead)."""
+    v = np.sort(v)
+    m = v.size // 2
+    return float(v[m]) if v.size % 2 else float(0.5 * (v[m - 1] + v[m]))
+
+
 def _end_steps(
     axis3: np.ndarray, perp3: np.ndarray, pu: np.ndarray, pv: np.ndarray, idx: np.ndarray, direction: int
 ) -> float:
@@ -191,38 +236,113 @@ def _end_steps(
 
 
 def _extent(
-    pts: np.ndarray, plane: PlaneFit, *, spacing: float, pu: np.ndarray | None, pv: np.ndarray | None
+    pts: np.ndarray,
+    plane: PlaneFit,
+    *,
+    spacing: float,
+    pu: np.ndarray | None,
+    pv: np.ndarray | None,
+    pix: _Pixels | None = None,
+    pts_raw: _RawPoints | None = None,
+    end_pixels: int = 0,
 ) -> _Extent:
-    uv, h, basis = leaf_size.project_on_plane(pts, plane.normal, plane.offset_mm)
-    centre, axes = leaf_size.main_axes(uv)
-    q = uv - centre
-    s = q @ axes[0]
-    t = q @ axes[1]
+    """Length/width extents of ``pts`` (N, 3) on ``plane``. Organized scans (``pu``, ``pv`` (N, 3) tangents
+    per column / row step): the pixel steps at the ends; with ``pix`` (the points' pixels) and
+    ``end_pixels`` > 0 each end comes from ``leaf_size.end_position`` over its outermost pixels
+    (``pts_raw``: the measured points), else outermost point + half a step."""
+    # projection on the plane and its main axes (leaf_size.project_on_plane / main_axes, computed on
+    # the two in-plane coordinates as separate contiguous arrays)
+    e1, e2 = leaf_size.plane_basis(plane.normal)
+    basis = np.stack([e1, e2])
+    u, v = pts @ e1, pts @ e2
+    h = pts @ np.asarray(plane.normal, dtype=np.float64) + plane.offset_mm
+    n = u.size
+    du, dv = u - u.mean(), v - v.mean()
+    c = max(1, n - 1)
+    cov = np.array([[du @ du, du @ dv], [du @ dv, dv @ dv]]) / c
+    _, vec = np.linalg.eigh(cov)
+    main = vec[:, 1]
+    if main[np.argmax(np.abs(main))] < 0:
+        main = -main
+    perp = np.array([-main[1], main[0]])
+    s = du * main[0] + dv * main[1]
+    t = du * perp[0] + dv * perp[1]
+    centre = np.array([u.mean(), v.mean()])
+    axis3, perp3 = main @ basis, perp @ basis
     k = min(5, s.size)
+    m = max(3 * end_pixels, k)
+    use_ends = pix is not None and pu is not None and pv is not None and end_pixels > 0 and s.size > 2 * m
+    # the m outermost points at each end (sorted outwards), as candidates of both rules
+    if s.size > 2 * m:
+        cands = [
+            np.argpartition(s, m - 1)[:m], np.argpartition(s, s.size - m)[-m:],
+            np.argpartition(t, m - 1)[:m], np.argpartition(t, t.size - m)[-m:],
+        ]  # fmt: skip
+    else:
+        o_s, o_t = np.argsort(s), np.argsort(t)
+        cands = [o_s[:m], o_s[-m:], o_t[:m], o_t[-m:]]
     if pu is not None and pv is not None:
-        axis3, perp3 = axes[0] @ basis, axes[1] @ basis
-        # the k outermost points at each end (their median step is order-free: a partition suffices)
-        if s.size > 2 * k:
-            lo_s, hi_s = np.argpartition(s, k - 1)[:k], np.argpartition(s, s.size - k)[-k:]
-            lo_t, hi_t = np.argpartition(t, k - 1)[:k], np.argpartition(t, t.size - k)[-k:]
-        else:
-            o_s, o_t = np.argsort(s), np.argsort(t)
-            lo_s, hi_s, lo_t, hi_t = o_s[:k], o_s[-k:], o_t[:k], o_t[-k:]
-        pads = [
-            0.5 * _end_steps(axis3, perp3, pu, pv, lo_s, 0),
-            0.5 * _end_steps(axis3, perp3, pu, pv, hi_s, 0),
-            0.5 * _end_steps(axis3, perp3, pu, pv, lo_t, 1),
-            0.5 * _end_steps(axis3, perp3, pu, pv, hi_t, 1),
-        ]
-        pads = [p if np.isfinite(p) else 0.5 * spacing for p in pads]
+        # the k outermost at each end (their median step is order-free)
+        outer = []
+        for cand, coord, hi in zip(cands, (s, s, t, t), (False, True, False, True), strict=True):
+            o = (
+                np.argpartition(coord[cand], k - 1)[:k]
+                if not hi
+                else np.argpartition(coord[cand], cand.size - k)[-k:]
+            )
+            outer.append(cand[o])
+        steps = _end_steps4(axis3, perp3, pu, pv, outer)
+        pads = [0.5 * x if np.isfinite(x) else 0.5 * spacing for x in steps]
     else:
         pads = [0.5 * spacing] * 4
     s_lo, s_hi = float(s.min()) - pads[0], float(s.max()) + pads[1]
     t_lo, t_hi = float(t.min()) - pads[2], float(t.max()) + pads[3]
+    if use_ends:
+        assert pix is not None and pu is not None and pv is not None
+        ends = []
+        for cand, coord, dir3, dirp, hi in zip(
+            cands, (s, s, t, t), (axis3, axis3, perp3, perp3), (main, main, perp, perp), (False, True, False, True),
+            strict=True,
+        ):  # fmt: skip
+            # in-plane change per column / row step near this end (median over the candidates)
+            grad = np.array([_median_small(pu[cand] @ dir3), _median_small(pv[cand] @ dir3)])
+            raw = None
+            if pts_raw is not None:
+                pr = pts_raw.at(cand)
+                raw = (pr @ e1 - centre[0]) * dirp[0] + (pr @ e2 - centre[1]) * dirp[1]
+            ends.append(
+                leaf_size.end_position(coord[cand], grad, pix.at(cand), hi=hi, k=end_pixels, s_raw=raw)
+            )
+        if np.isfinite(ends[0]) and np.isfinite(ends[1]):
+            s_lo, s_hi = ends[0], ends[1]
+        if np.isfinite(ends[2]) and np.isfinite(ends[3]):
+            t_lo, t_hi = ends[2], ends[3]
     return _Extent(
         length=s_hi - s_lo, width=t_hi - t_lo, s=s, t=t, h=h, s_lo=s_lo, s_hi=s_hi,
-        step_len=pads[0] + pads[1], step_wid=pads[2] + pads[3], axis3=axes[0] @ basis,
+        step_len=pads[0] + pads[1], step_wid=pads[2] + pads[3], axis3=axis3,
     )  # fmt: skip
+
+
+def _end_steps4(
+    axis3: np.ndarray, perp3: np.ndarray, pu: np.ndarray, pv: np.ndarray, idx: list[np.ndarray]
+) -> list[float]:
+    """``_end_steps`` of the four ends at once: the median in-plane pixel step along the axis at the pixels
+    idx[0], idx[1] (the length's ends) and perpendicular at idx[2], idx[3] (the width's), with the 2 x 2
+    inverses in closed form: the image direction g = J^-1 e has length |column of adj(J)| / |det J|."""
+    sizes = [i.size for i in idx]
+    ii = np.concatenate(idx)
+    a, b = pu[ii] @ axis3, pv[ii] @ axis3  # J = [[a, b], [c, d]]: rows along / across, columns per col / row
+    c, d = pu[ii] @ perp3, pv[ii] @ perp3
+    det = np.abs(a * d - b * c)
+    along = np.repeat([True, True, False, False], sizes)
+    ng = np.where(along, np.hypot(d, c), np.hypot(b, a))  # |adj(J) e|
+    with np.errstate(divide="ignore", invalid="ignore"):
+        step = np.where((det > 0) & (ng > 0), det / ng, NAN)
+    out = []
+    for part in np.split(step, np.cumsum(sizes)[:-1]):
+        fin = part[np.isfinite(part)]
+        out.append(_median_small(fin) if fin.size else NAN)
+    return out
 
 
 def _quadratic_range(
@@ -318,7 +438,8 @@ def measure_leaf(
     if n_valid < min_pts:
         return _nan_leaf(label, n_valid, [*flags, "too_few_points"])
     organized = pixels is not None and len(pixels) == len(pts)
-    pu = pv = None
+    pu = pv = pix_ext = var_ext = pts_raw = None
+    noise_scale: float | None = None
     if organized:
         assert pixels is not None
         pix = np.asarray(pixels, dtype=np.int64)
@@ -331,7 +452,7 @@ def measure_leaf(
         valid = np.zeros((hh, ww), dtype=bool)
         valid[rr[finite], cc[finite]] = True
         grid = np.full((hh, ww, 3), np.nan)
-        grid[rr[finite], cc[finite]] = pts[finite]
+        grid.reshape(-1, 3)[(rr * ww + cc)[finite]] = pts[finite]
         eroded = erode(mask, params.erosion_px)
         core = eroded & valid
         if core.sum() < min_pts:
@@ -351,20 +472,27 @@ def measure_leaf(
     n_core = int(core_pts.shape[0])
     if n_core < min_pts:
         return _nan_leaf(label, n_core, [*flags, "too_few_points"])
-    if n_core > params.max_fit_points:
-        fit_pts = core_pts[rng.choice(n_core, size=params.max_fit_points, replace=False)]
-    else:
-        fit_pts = core_pts
-    centre = core_pts.mean(axis=0)
+    subset: list[np.ndarray] = []
+
+    def fit_points() -> np.ndarray:
+        # at most max_fit_points of the cleaned points, drawn on first use (the natural plane needs none)
+        if not subset:
+            big = n_core > params.max_fit_points
+            subset.append(
+                core_pts[rng.choice(n_core, size=params.max_fit_points, replace=False)] if big else core_pts
+            )
+        return subset[0]
+
+    centre = np.ones(n_core) @ core_pts / n_core  # BLAS sums (faster than mean(axis=0))
     # Natural reference plane (organized, refine_plane, one plane): the main plane is the mean-surface-
     # normal plane, which does not depend on the fitted one, so the fitter runs only as its fallback
     # (when the mean normal is undefined). The points must still span a plane, as the fitter requires.
     lazy_main = organized and refine_plane and length_fitter is None and width_fitter is None
-    if lazy_main and degenerate_points(fit_pts):
+    if lazy_main and degenerate_points(core_pts):
         return _nan_leaf(label, n_core, [*flags, "fit_failed"], centroid=centre)
 
     def fitted(f: PlaneFitter) -> PlaneFit | None:
-        res = f(fit_pts, threshold_mm=params.threshold_mm, rng=rng)
+        res = f(fit_points(), threshold_mm=params.threshold_mm, rng=rng)
         if not res or not isinstance(res, PlaneFit) or not np.isfinite(res.normal).all():
             return None
         return _oriented(res, centre, cam)
@@ -387,14 +515,22 @@ def measure_leaf(
         # put eroded border pixels back where their range agrees with the local surface of the kept
         # ones; the window reaches 4 x erosion px (a tip loses erosion / sin(half tip angle) pixels)
         reach = max(win, int(2 * np.ceil(4 * params.erosion_px) + 1))
-        # the noise estimate needs the wide fit on a regular quarter of the kept pixels (every other
-        # row and column: plenty for a robust MAD), the put-back test on the candidates
-        noise_px = np.zeros_like(keep)
-        noise_px[::2, ::2] = keep[::2, ::2]
-        wide, _, _, _ = cleaning.local_range_fit(
-            rng_img, keep, window=reach, where=(mask & valid & ~keep) | noise_px, slopes=False
-        )
-        res_r = (rng_img - wide)[noise_px]
+        # the noise estimate and the put-back test need the wide fit only, and not at full resolution:
+        # it runs on every other row and column (a quarter of the pixels; the window of reach // 2
+        # coarse pixels spans the same area), its plane evaluated at each candidate's own position;
+        # the noise from its residuals at the coarse kept pixels (plenty for a robust MAD)
+        keep_c, rng_c = keep[::2, ::2], rng_img[::2, ::2]
+        cand0 = mask & valid & ~keep
+        rc, cc0 = np.nonzero(cand0)
+        at_c = keep_c.copy()
+        at_c[rc // 2, cc0 // 2] = True
+        fit_c, gx_c, gy_c, _ = cleaning.local_range_fit(rng_c, keep_c, window=(reach // 2) | 1, where=at_c)
+        wide = np.full(rng_img.shape, np.nan)
+        i_c, j_c = rc // 2, cc0 // 2
+        wide[rc, cc0] = (
+            fit_c[i_c, j_c] + 0.5 * gx_c[i_c, j_c] * (cc0 - 2 * j_c) + 0.5 * gy_c[i_c, j_c] * (rc - 2 * i_c)
+        )  # fmt: skip
+        res_r = (rng_c - fit_c)[keep_c]
         res_r = res_r[np.isfinite(res_r)]
         sigma_r = 1.4826 * float(np.median(np.abs(res_r - np.median(res_r)))) if res_r.size else 0.0
         tol = max(params.ring_accept_sigma * sigma_r, 0.5 * params.threshold_mm)
@@ -406,17 +542,31 @@ def measure_leaf(
                 break
             ext |= accept
             if it + 1 < params.ring_grow_iterations:
-                wide, _, _, _ = cleaning.local_range_fit(
-                    rng_img, ext, window=reach, where=mask & valid & ~ext, slopes=False
+                # the next pass grows thin tips a window further; a candidate's fit changes only where
+                # pixels were just accepted within its window: refit those, on their bounding box
+                # (candidates far off the surface, e.g. flying pixels, cannot come within tol: skipped)
+                near = dilate_square(accept, reach // 2) & mask & valid & ~ext
+                near &= ~(np.abs(rng_img - wide) > 3.0 * tol)  # NaN (no support yet) stays
+                if not near.any():
+                    break
+                rows_n, cols_n = np.flatnonzero(near.any(axis=1)), np.flatnonzero(near.any(axis=0))
+                r_a, r_b = max(int(rows_n[0]) - reach // 2, 0), int(rows_n[-1]) + reach // 2 + 1
+                c_a, c_b = max(int(cols_n[0]) - reach // 2, 0), int(cols_n[-1]) + reach // 2 + 1
+                box_n = (slice(r_a, r_b), slice(c_a, c_b))
+                wide = np.full(rng_img.shape, np.nan)
+                wide[box_n], _, _, _ = cleaning.local_range_fit(
+                    rng_img[box_n], ext[box_n], window=reach, where=near[box_n], slopes=False
                 )
-        fit, gx, gy, support = cleaning.local_range_fit(rng_img, ext, window=win, where=mask)
+        lev_img = np.empty(rng_img.shape)
+        fit, gx, gy, support = cleaning.local_range_fit(
+            rng_img, ext, window=win, where=mask, out_leverage=lev_img
+        )
         if params.fill_mask:
             # a mask pixel not kept takes the local fit's range only with enough kept pixels around it
             # (a handful of pixels at a window's corner extrapolate wildly)
             weak = mask & ~ext & (support < params.fill_min_support * win * win)
             if weak.any():
-                nan_w = np.where(weak, np.nan, 0.0)
-                fit, gx, gy = fit + nan_w, gx + nan_w, gy + nan_w
+                fit[weak] = gx[weak] = gy[weak] = np.nan
         if params.fill_mask and params.fill_missing_depth:
             # mask pixels beyond the local fit's reach (depth missing over a wide patch: projector
             # shadow, grazing dropout): the leaf's range there from a quadratic in pixel coordinates
@@ -431,8 +581,14 @@ def measure_leaf(
                     ok_q = ~valid[far] | (np.abs(rng_img[far] - q[0]) <= tol)
                     idx = np.flatnonzero(far)[ok_q]
                     fit.flat[idx], gx.flat[idx], gy.flat[idx] = q[0][ok_q], q[1][ok_q], q[2][ok_q]
+                    lev_img.flat[idx] = _FILL_LEVERAGE
         good = ext & np.isfinite(fit)
         d_hat = np.where(good, fit, rng_img) if params.denoise else rng_img
+        # relative noise variance of each point's range: the fit's leverage (1 for a raw range)
+        if not params.denoise:
+            lev_img = np.ones_like(lev_img)
+        elif not good.all():
+            lev_img = np.where(ext & ~good, 1.0, lev_img)
         # area pixels: the kept ones plus mask pixels whose depth was missing or rejected (flying
         # pixels, spikes, holes; without fill_mask only those of the eroded interior): the mask says
         # leaf there, the surface fit gives the geometry. With fill_mask they count for the extents too.
@@ -452,7 +608,10 @@ def measure_leaf(
         okg = area_px & np.isfinite(gx) & np.isfinite(gy)
         # one box-filter call over the (3, h, w) stack (size 1 on the stack axis: each image filtered
         # exactly as on its own)
-        stack = np.stack([okg.astype(np.float64), np.where(okg, gx, 0.0), np.where(okg, gy, 0.0)])
+        stack = np.zeros((3, *okg.shape))
+        stack[0][okg] = 1.0
+        stack[1][okg] = gx[okg]
+        stack[2][okg] = gy[okg]
         wgt, sgx, sgy = ndimage.uniform_filter(stack, size=(1, gwin, gwin), mode="constant")
         with np.errstate(invalid="ignore", divide="ignore"):
             gx = sgx / wgt
@@ -461,19 +620,30 @@ def measure_leaf(
         gy = np.where(area_px & np.isfinite(gy), gy, 0.0)
         # denoised points, at the area pixels only (NaN elsewhere; nothing reads them there)
         pd_grid = np.full(rays.shape, np.nan)
-        pd_area = cam + d_hat[area_px][:, None] * rays[area_px]
+        r_area = rays[area_px]
+        pd_area = cam + d_hat[area_px][:, None] * r_area
         pd_grid[area_px] = pd_area
-        ext_pts = pd_grid[ext]
-        c_ext = ext_pts.mean(axis=0)
+        same = ext is area_px  # fill_mask: the extents use every area pixel
+        ext_pts = pd_area if same else pd_grid[ext]
+        c_ext = np.ones(ext_pts.shape[0]) @ ext_pts / ext_pts.shape[0]  # BLAS sums (faster than mean(axis=0))
         spacing = cleaning.neighbour_spacing(pd_grid, ext)
         pu_a, pv_a = leaf_size.grid_tangents(rays, d_hat, gx, gy, area_px, at=area_px)
-        ext_a = ext[area_px]  # ext is a subset of area_px: its pixels among the area pixels
-        pu, pv = pu_a[ext_a], pv_a[ext_a]
+        if same:
+            pu, pv = pu_a, pv_a
+        else:
+            ext_a = ext[area_px]  # ext is a subset of area_px: its pixels among the area pixels
+            pu, pv = pu_a[ext_a], pv_a[ext_a]
+        er, ec = np.nonzero(ext)
+        pix_ext = _Pixels(ec, er)
+        var_ext = lev_img[ext]
+        # the measured points where their own depth was kept (NaN elsewhere): unbiased end positions
+        pts_raw = _RawPoints(grid.reshape(-1, 3), er * ww + ec, (good & valid)[ext])
+        noise_scale = win * spacing if params.denoise else None
         cr = _cross3(pu_a, pv_a)
         if refine_plane:
             # natural reference plane: perpendicular to the area-weighted mean surface normal
             towards = np.einsum("ij,ij->i", cr, cam - pd_area)
-            nsum = (cr * np.sign(towards)[:, None]).sum(axis=0)
+            nsum = np.sign(towards) @ cr
             if np.isfinite(nsum).all() and np.linalg.norm(nsum) > 0:
                 nm = nsum / np.linalg.norm(nsum)
                 off = -float(nm @ c_ext)
@@ -486,9 +656,9 @@ def measure_leaf(
             main = fitted(fitter)
             if main is None:
                 return _nan_leaf(label, n_core, [*flags, "fit_failed"], centroid=centre)
-        area = float(np.linalg.norm(cr, axis=1).sum())
+        area = float(_norm3(cr).sum())
         proj_area = float(np.abs(cr @ main.normal).sum())
-        r_ext = rays[ext]
+        r_ext = r_area if same else rays[ext]
         lev = float(np.sqrt(8.0 / (win * (win + 1)))) if params.denoise else 1.0
         noise_end = sigma_r * lev
         mask_sigma = params.mask_sigma_px
@@ -509,19 +679,19 @@ def measure_leaf(
     rms = float(np.sqrt(np.mean(dist**2)))
     if inlier_ratio < params.low_inlier_ratio:
         flags.append("low_inliers")
-    ex_main = _extent(ext_pts, main, spacing=spacing, pu=pu, pv=pv)
-    ex_len = (
-        _extent(ext_pts, planes["length"], spacing=spacing, pu=pu, pv=pv) if "length" in planes else ex_main
-    )
-    ex_wid = (
-        _extent(ext_pts, planes["width"], spacing=spacing, pu=pu, pv=pv) if "width" in planes else ex_main
-    )
+    ext_kw = dict(spacing=spacing, pu=pu, pv=pv, pix=pix_ext, pts_raw=pts_raw, end_pixels=params.end_pixels)
+    ex_main = _extent(ext_pts, main, **ext_kw)  # type: ignore[arg-type]
+    ex_len = _extent(ext_pts, planes["length"], **ext_kw) if "length" in planes else ex_main  # type: ignore[arg-type]
+    ex_wid = _extent(ext_pts, planes["width"], **ext_kw) if "width" in planes else ex_main  # type: ignore[arg-type]
     if not organized:
         uv, h_pl, _ = leaf_size.project_on_plane(ext_pts, main.normal, main.offset_mm)
         hs = leaf_size.smooth_heights(uv, h_pl)
         lifted = ext_pts + (hs - h_pl)[:, None] * main.normal  # noise normal to the plane removed
         area, proj_area = leaf_size.delaunay_area(uv, lifted, spacing=spacing)
-    surf = leaf_size.surface_length(ex_len.s, ex_len.t, ex_len.h, ex_len.s_lo, ex_len.s_hi, spacing=spacing)
+    surf = leaf_size.surface_length(
+        ex_len.s, ex_len.t, ex_len.h, ex_len.s_lo, ex_len.s_hi, spacing=spacing, var=var_ext,
+        noise_scale_mm=noise_scale,
+    )  # fmt: skip
     cos_v = np.clip(np.abs(r_ext @ main.normal), 0.0, 1.0)
     sin_v = float(np.median(np.sqrt(1.0 - cos_v**2)))
     noise_in_plane = noise_end * sin_v

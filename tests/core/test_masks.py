@@ -73,7 +73,7 @@ def test_erode_equals_the_euclidean_distance_transform():
 def test_square_dilation_equals_iterated_3x3_dilation():
     from scipy import ndimage
 
-    from service.core.masks import _dilate_square
+    from service.core.masks import dilate_square
 
     rng = np.random.default_rng(7)
     for r in (0, 1, 2, 3):
@@ -81,7 +81,7 @@ def test_square_dilation_equals_iterated_3x3_dilation():
             h, w = rng.integers(1, 30, 2)
             m = rng.random((h, w)) < 0.1
             ref = ndimage.binary_dilation(m, structure=np.ones((3, 3), bool), iterations=r) if r else m
-            assert np.array_equal(_dilate_square(m, r), ref), r
+            assert np.array_equal(dilate_square(m, r), ref), r
     one = np.zeros((7, 7), bool)
     one[0, 0] = True
-    assert _dilate_square(one, 2).sum() == 9  # clipped at the array's corner
+    assert dilate_square(one, 2).sum() == 9  # clipped at the array's corner

@@ -22,7 +22,9 @@ def flat_clean():
 def test_flat_noise_free_leaf_is_exact(flat_clean):
     lf = _measure(flat_clean)
     tr = flat_clean.truth
-    assert abs(lf.length_mm - 50) < 0.3 and abs(lf.width_mm - 25) < 0.3
+    # each end: outermost pixels + the expected sub-pixel gap to the outline (a pixel-lattice estimate,
+    # about +-1 px at a tip; this axis-aligned tip is over-estimated by ~1 px)
+    assert abs(lf.length_mm - 50) < 0.4 and abs(lf.width_mm - 25) < 0.3
     assert abs(lf.area_mm2 - tr.area) / tr.area < 0.01
     assert abs(lf.projected_area_mm2 - tr.area) / tr.area < 0.01
     assert abs(lf.surface_length_mm - 50) < 0.5
@@ -198,3 +200,44 @@ def test_quadratic_range_fill_reproduces_smooth_ranges():
     one_row = np.zeros((h, w), bool)
     one_row[10, :] = True
     assert _quadratic_range(d, one_row, at) is None  # degenerate support
+
+
+def test_bent_small_far_leaflets_have_their_surface_length_within_3_percent():
+    # 22 mm leaflets 530 mm away (Zivid-like noise ~1.8 mm along the ray), bent 32 degrees along the
+    # midrib, tilted: the short far leaflets whose range noise used to bend the arc or shorten a tip
+    errs = []
+    for b in (1.25, 1.4):
+        for yaw in (0.4, 2.0):
+            spec = LeafSpec(22, 11, a=0.6, b=b, kb=np.deg2rad(32) / 22, kc=0.004, roll=0.1, pitch=0.35, yaw=yaw,
+                            distance=530)  # fmt: skip
+            for seed in range(4):
+                leaf = render(spec, rng=np.random.default_rng(seed), outlier_fraction=0.005)
+                lf = _measure(leaf)
+                errs.append(lf.surface_length_mm / leaf.truth.surface_length - 1)
+                assert lf.surface_length_mm >= lf.length_mm
+    e = np.abs(errs)
+    assert e.max() < 0.03 and e.mean() < 0.01  # pipeline 0.2.0: up to 2.5 %, 1.4 % on average
+
+
+def test_thin_tip_of_a_long_bent_leaf_grows_back():
+    # a maize-like leaf 743 mm long, bent 66 degrees, its pointed tip seen obliquely: the eroded
+    # interior ends far before the tip; the put-back passes grow it back a window at a time
+    from dataclasses import replace
+
+    spec = LeafSpec(743.33, 55.41, a=0.2147, b=0.9246, kb=-0.0015474, kc=0.0068372, roll=0.24035, pitch=-0.34672,
+                    yaw=0.22402, distance=595.8, kind="maize")  # fmt: skip
+    leaf = render(spec, rng=np.random.default_rng(1))
+    tr = leaf.truth
+    one = _measure(leaf, params=replace(P, ring_grow_iterations=1))
+    lf = _measure(leaf)
+    assert abs(lf.length_mm - tr.length_natural) < 6.0  # 0.8 %
+    assert one.length_mm < tr.length_natural - 12.0  # one pass: the tip is lost
+    assert abs(lf.surface_length_mm - tr.surface_length) / tr.surface_length < 0.01
+
+
+def test_end_pixels_zero_keeps_the_half_pixel_rule(flat_clean):
+    from dataclasses import replace
+
+    lf = _measure(flat_clean, params=replace(P, end_pixels=0))
+    assert abs(lf.length_mm - 50) < 0.3 and abs(lf.width_mm - 25) < 0.3
+    assert PIPELINE_VERSION == "0.3.0"
