@@ -92,13 +92,12 @@ def season(scans: list[Any], detector: Any, rules: AlertRules) -> dict[str, Any]
         cam = E[:3, :3] @ np.asarray(s.cloud.camera.pose, dtype=float)[:3, 3] + E[:3, 3]
         dets, truth = _detections(s, cloud, detector)
         res = track_scan(tracks, dets, scan_index=k)
-        n_old = len(tracks)
-        tracks = updated_tracks(tracks, dets, res, new_id=lambda: f"t{next(counter)}")
-        new_ids = iter(t.track_id for t in tracks[n_old:])
+        new_of: dict[int, str] = {}  # detection index -> its new track
+        tracks = updated_tracks(tracks, dets, res, new_id=lambda i, b=new_of: b.setdefault(i, f"t{next(counter)}"))
         pos = {d.index: j for j, d in enumerate(dets)}
         seen_now = set()
         for a in res.assignments:
-            tid = a.track_id if a.track_id is not None else next(new_ids)
+            tid = a.track_id if a.track_id is not None else new_of[a.detection_index]
             seen_now.add(tid)
             born.setdefault(tid, k)
             obs_truth.setdefault(tid, []).append(truth[pos[a.detection_index]])

@@ -150,13 +150,14 @@ def score_season(scans: Iterable[ScanObs], params: TrackingParams | None = None)
     sc = Score()
     for s_i, (dets, truth, info) in enumerate(scans):
         res = track_scan(tracks, dets, scan_index=s_i, params=params)
-        n_old = len(tracks)
-        tracks = updated_tracks(tracks, dets, res, new_id=lambda: f"t{next(counter)}")
-        new_ids = iter(t.track_id for t in tracks[n_old:])
+        new_of: dict[int, str] = {}  # detection index -> its new track
+        tracks = updated_tracks(
+            tracks, dets, res, new_id=lambda i, b=new_of: b.setdefault(i, f"t{next(counter)}")
+        )
         pos = {d.index: k for k, d in enumerate(dets)}
         for a in res.assignments:
             leaf = truth[pos[a.detection_index]]
-            tid = a.track_id if a.track_id is not None else next(new_ids)
+            tid = a.track_id if a.track_id is not None else new_of[a.detection_index]
             if s_i > 0:
                 sc.links += 1
                 if a.track_id is None:
@@ -643,7 +644,7 @@ def run_real(root: Path, peers: Sequence[tuple[str, TrackingParams]]) -> None:
         s1, s2 = _organs(f1, classes), _organs(f2, classes)
         for pname, params in (("default params", peers[0][1]),):
             res0 = track_scan([], s1[0], scan_index=0, params=params)
-            tracks = updated_tracks([], s1[0], res0, new_id=iter(f"t{k}" for k in range(1000)).__next__)
+            tracks = updated_tracks([], s1[0], res0, new_id=lambda i: f"t{i}")
             tid_truth = {tr.track_id: s1[1][k] for k, tr in enumerate(tracks)}
             res = track_scan(tracks, s2[0], scan_index=1, params=params)
             ok = 0

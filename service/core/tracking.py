@@ -3,7 +3,7 @@
 One call per processed scan of one plant::
 
     result = track_scan(tracks, detections, scan_index=k)
-    tracks = updated_tracks(tracks, detections, result, new_id=allocate_id)
+    tracks = updated_tracks(tracks, detections, result, new_id=allocate_id)  # allocate_id(detection_index)
 
 Mask labels and detection order carry no identity; a detection is matched on its 3D centroid, its leaf
 plane's normal and its size. Because the robot's pose jitters between scans (a small rigid motion, up
@@ -1091,12 +1091,13 @@ def updated_tracks(
     tracks: Sequence[TrackState],
     detections: Sequence[LeafDetection],
     result: TrackingResult,
-    new_id: Callable[[], str],
+    new_id: Callable[[int], str],
 ) -> list[TrackState]:
     """Apply ``result`` to ``tracks``: matched tracks take the detection's centroid and normal (and its
     size when reliable) and become active; unmatched tracks are moved into the current frame by the
     estimated transform and become inactive once unseen for ``inactive_after_scans`` scans; detections
-    assigned ``None`` start new tracks with ids from ``new_id()``. Order: existing tracks, then new ones.
+    assigned ``None`` start new tracks with ids from ``new_id(detection_index)``, so the caller knows
+    which detection each new track belongs to. Order: existing tracks, then new ones.
     """
     by_index = {d.index: d for d in detections}
     by_track = {a.track_id: a for a in result.assignments if a.track_id is not None}
@@ -1144,7 +1145,7 @@ def updated_tracks(
             d = by_index[a.detection_index]
             out.append(
                 TrackState(
-                    track_id=new_id(),
+                    track_id=new_id(a.detection_index),
                     centroid_mm=d.centroid_mm,
                     normal=d.normal,
                     length_mm=d.length_mm,

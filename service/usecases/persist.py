@@ -167,25 +167,23 @@ def _track(s: Session, plant: Plant, scan: Scan, result: ScanMeasurement) -> dic
     detections = [LeafDetection.from_measurement(i, m) for i, m in enumerate(result.leaves)]
     outcome = track_scan(tracks, detections, scan_index=scan_index)
     by_id = {lf.id: lf for lf in leaves}
-    created: list[Leaf] = []
+    born: dict[int, str] = {}  # detection index -> the new leaf's id
 
-    def new_id() -> str:
+    def new_id(detection_index: int) -> str:
         leaf = Leaf(farm_id=plant.farm_id, plant_id=plant.id, number=plant.next_leaf_number, status="active",
                     first_seen_at=scan.captured_at)
         plant.next_leaf_number += 1
         s.add(leaf)
         s.flush()
         by_id[leaf.id] = leaf
-        created.append(leaf)
+        born[detection_index] = leaf.id
         return leaf.id
 
     new_states = updated_tracks(tracks, detections, outcome, new_id)
     out: dict[int, tuple[str, float]] = {}
     state_by_id = {t.track_id: t for t in new_states}
-    # updated_tracks allocated ids for new tracks in assignment order; map detections to them
-    new_iter = iter(created)
     for a in outcome.assignments:
-        tid = a.track_id if a.track_id is not None else next(new_iter).id
+        tid = a.track_id if a.track_id is not None else born[a.detection_index]
         out[a.detection_index] = (tid, float(a.confidence))
     for tid, st in state_by_id.items():
         lf = by_id.get(tid)

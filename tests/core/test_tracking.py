@@ -139,14 +139,13 @@ def run_season(scans: Iterator[ToyScan], params: TrackingParams | None = None) -
     for s_i, scan in enumerate(scans):
         res = track_scan(tracks, scan.detections, scan_index=s_i, params=params)
         results.append(res)
-        tracks = updated_tracks(tracks, scan.detections, res, new_id=lambda: f"t{next(counter)}")
-        # new tracks are appended in assignment order
-        new_ids = iter(
-            t.track_id for t in tracks[len(tracks) - sum(a.track_id is None for a in res.assignments) :]
+        new_of: dict[int, str] = {}  # detection index -> its new track
+        tracks = updated_tracks(
+            tracks, scan.detections, res, new_id=lambda i, b=new_of: b.setdefault(i, f"t{next(counter)}")
         )
         for a in res.assignments:
             true_leaf = scan.truth[a.detection_index]
-            tid = a.track_id if a.track_id is not None else next(new_ids)
+            tid = a.track_id if a.track_id is not None else new_of[a.detection_index]
             if s_i > 0:
                 total += 1
                 if a.track_id is None:
@@ -221,7 +220,7 @@ def test_single_missed_detection_stays_active_and_relinks() -> None:
     tid_of_3 = None
     for i, scan in enumerate(scans):
         res = track_scan(tracks, scan.detections, scan_index=i)
-        tracks = updated_tracks(tracks, scan.detections, res, new_id=lambda: f"t{next(counter)}")
+        tracks = updated_tracks(tracks, scan.detections, res, new_id=lambda _i: f"t{next(counter)}")
         if i == 3:
             tid_of_3 = res.track_of(scan.truth.index(3))
         if i == 4:
@@ -240,7 +239,7 @@ def test_reactivation_after_long_absence() -> None:
     tid = None
     for i, scan in enumerate(scans):
         res = track_scan(tracks, scan.detections, scan_index=i)
-        tracks = updated_tracks(tracks, scan.detections, res, new_id=lambda: f"t{next(counter)}")
+        tracks = updated_tracks(tracks, scan.detections, res, new_id=lambda _i: f"t{next(counter)}")
         st = {t.track_id: t for t in tracks}
         if i == 2:
             tid = res.track_of(scan.truth.index(4))
@@ -258,7 +257,7 @@ def test_detection_order_carries_no_identity() -> None:
     tracks: list[TrackState] = []
     for i, scan in enumerate(scans[:4]):
         res = track_scan(tracks, scan.detections, scan_index=i)
-        tracks = updated_tracks(tracks, scan.detections, res, new_id=lambda: f"t{next(counter)}")
+        tracks = updated_tracks(tracks, scan.detections, res, new_id=lambda _i: f"t{next(counter)}")
     last = scans[4]
     res1 = track_scan(tracks, last.detections, scan_index=4)
     rev = [
@@ -286,12 +285,34 @@ def test_confidence_drops_for_ambiguous_leaves() -> None:
     assert res.unmatched_tracks == ["b"]
 
 
+def test_new_tracks_are_named_by_their_detection() -> None:
+    """``new_id`` gets the detection index, so callers map new tracks without relying on order."""
+    dets = [
+        LeafDetection(7, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 50.0, 30.0),
+        LeafDetection(3, (200.0, 0.0, 0.0), (0.0, 0.0, 1.0), 20.0, 12.0),
+        LeafDetection(5, (0.0, 200.0, 0.0), (0.0, 0.0, 1.0), 35.0, 20.0),
+    ]
+    res = track_scan([], dets, scan_index=0)
+    asked: list[int] = []
+
+    def new_id(i: int) -> str:
+        asked.append(i)
+        return f"leaf-{i}"
+
+    tracks = updated_tracks([], dets, res, new_id=new_id)
+    assert sorted(asked) == [3, 5, 7]
+    by_id = {t.track_id: t for t in tracks}
+    for d in dets:
+        assert by_id[f"leaf-{d.index}"].centroid_mm == d.centroid_mm
+        assert by_id[f"leaf-{d.index}"].length_mm == d.length_mm
+
+
 def test_edge_cases_empty_and_invalid() -> None:
     d = [LeafDetection(0, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 50.0, 30.0)]
     res = track_scan([], d, scan_index=0)
     assert [a.track_id for a in res.assignments] == [None]
     assert np.allclose(res.transform, np.eye(4))
-    tracks = updated_tracks([], d, res, new_id=lambda: "x")
+    tracks = updated_tracks([], d, res, new_id=lambda _i: "x")
     assert tracks[0].track_id == "x" and tracks[0].status == "active"
     res = track_scan(tracks, [], scan_index=1)
     assert res.unmatched_tracks == ["x"] and res.assignments == []
@@ -305,7 +326,7 @@ def test_edge_cases_empty_and_invalid() -> None:
     res = track_scan(tracks, dets, scan_index=1)
     assert res.skipped_detections == [0, 1]
     assert [(a.detection_index, a.track_id) for a in res.assignments] == [(2, "x")]
-    t2 = updated_tracks(tracks, dets, res, new_id=lambda: "y")
+    t2 = updated_tracks(tracks, dets, res, new_id=lambda _i: "y")
     assert len(t2) == 1 and t2[0].length_mm == 50.0 and t2[0].centroid_mm == (2.0, 1.0, 0.0)
 
 
@@ -314,7 +335,7 @@ def test_occluded_smaller_leaf_still_matches_and_keeps_size() -> None:
     d = [LeafDetection(0, (3.0, 0.0, 0.0), (0.0, 0.0, 1.0), 35.0, 30.0, valid=True, flags=("occluded",))]
     res = track_scan(t, d, scan_index=1)
     assert res.assignments[0].track_id == "a"
-    assert updated_tracks(t, d, res, new_id=lambda: "n")[0].length_mm == 100.0
+    assert updated_tracks(t, d, res, new_id=lambda _i: "n")[0].length_mm == 100.0
     # the same small size unflagged is a different (new) leaf
     d2 = [LeafDetection(0, (3.0, 0.0, 0.0), (0.0, 0.0, 1.0), 35.0, 30.0)]
     assert track_scan(t, d2, scan_index=1).assignments[0].track_id is None
@@ -471,14 +492,14 @@ def test_hidden_leaf_axis_neither_gates_nor_replaces_the_track_axis() -> None:
     )
     res = track_scan(t, [d], scan_index=1)
     assert res.assignments[0].track_id == "a"
-    assert updated_tracks(t, [d], res, new_id=lambda: "n")[0].axis == (1.0, 0.0, 0.0)
+    assert updated_tracks(t, [d], res, new_id=lambda _i: "n")[0].axis == (1.0, 0.0, 0.0)
     # the same 90 degree axis on a fully seen leaf of the same size is gated: a different leaf
     d2 = replace(d, length_mm=60.0, width_mm=35.0, flags=())
     assert track_scan(t, [d2], scan_index=1).assignments[0].track_id is None
     d3 = replace(d2, axis=(0.995, 0.0998, 0.0))  # ~6 degrees off: the same leaf, its axis is taken
     res3 = track_scan(t, [d3], scan_index=1)
     assert res3.assignments[0].track_id == "a"
-    assert updated_tracks(t, [d3], res3, new_id=lambda: "n")[0].axis == (0.995, 0.0998, 0.0)
+    assert updated_tracks(t, [d3], res3, new_id=lambda _i: "n")[0].axis == (0.995, 0.0998, 0.0)
 
 
 def test_pair_term_counts_more_for_cut_off_or_hidden_detections() -> None:
@@ -522,13 +543,13 @@ def test_missed_track_is_carried_along_with_its_matched_neighbours() -> None:
     p = TrackingParams(estimate_transform=False, plant_axis_xy=(0.0, -200.0))
     res = track_scan(tracks, dets, scan_index=1, params=p)
     assert [a.track_id for a in res.assignments] == ["t0", "t1"]
-    moved = {t.track_id: t.centroid_mm for t in updated_tracks(tracks, dets, res, new_id=lambda: "n")}
+    moved = {t.track_id: t.centroid_mm for t in updated_tracks(tracks, dets, res, new_id=lambda _i: "n")}
     # carried by gap_carry_motion (0.32) x the neighbours' shrunk mean shift (< 8 mm)
     assert 0.5 < moved["t2"][1] < p.gap_carry_motion * 8.0 + 1e-9
     assert moved["t2"][0] == pytest.approx(20.0, abs=1e-6) and moved["t2"][2] == pytest.approx(0.0, abs=1e-6)
     assert moved["t3"] == pytest.approx((500.0, 0.0, 0.0), abs=1e-3)  # no neighbours: not carried
     res0 = track_scan(tracks, dets, scan_index=1, params=replace(p, gap_carry_motion=0.0))
-    moved0 = {t.track_id: t.centroid_mm for t in updated_tracks(tracks, dets, res0, new_id=lambda: "n")}
+    moved0 = {t.track_id: t.centroid_mm for t in updated_tracks(tracks, dets, res0, new_id=lambda _i: "n")}
     assert moved0["t2"] == (20.0, 0.0, 0.0)
 
 
