@@ -208,33 +208,6 @@ def _median_small(v: np.ndarray) -> float:
     return float(v[m]) if v.size % 2 else float(0.5 * (v[m - 1] + v[m]))
 
 
-def _end_steps(
-    axis3: np.ndarray, perp3: np.ndarray, pu: np.ndarray, pv: np.ndarray, idx: np.ndarray, direction: int
-) -> float:
-    """Median in-plane pixel step along axis (direction 0) or perpendicular (1) at pixels ``idx``."""
-    jac = np.stack(
-        [
-            np.stack([pu[idx] @ axis3, pv[idx] @ axis3], -1),
-            np.stack([pu[idx] @ perp3, pv[idx] @ perp3], -1),
-        ],
-        -2,
-    )  # (k, 2, 2)
-    e = np.zeros(2)
-    e[direction] = 1.0
-    try:  # one batched 2x2 solve (the same LAPACK solve per matrix), loop only if one is singular
-        g = np.linalg.solve(jac, np.broadcast_to(e, (jac.shape[0], 2))[..., None])[..., 0]
-        ng = np.array([float(np.linalg.norm(x)) for x in g])
-        with np.errstate(divide="ignore"):
-            steps = list(np.where(ng > 0, 1.0 / ng, NAN))
-    except np.linalg.LinAlgError:
-        steps = [leaf_size.step_along(j, e) for j in jac]
-    fin = sorted(float(x) for x in steps if np.isfinite(x))
-    if not fin:
-        return NAN
-    m = len(fin) // 2  # median of a handful of values (np.median's value, without its overhead)
-    return fin[m] if len(fin) % 2 else (fin[m - 1] + fin[m]) / 2.0
-
-
 def _extent(
     pts: np.ndarray,
     plane: PlaneFit,
@@ -250,24 +223,11 @@ def _extent(
     per column / row step): the pixel steps at the ends; with ``pix`` (the points' pixels) and
     ``end_pixels`` > 0 each end comes from ``leaf_size.end_position`` over its outermost pixels
     (``pts_raw``: the measured points), else outermost point + half a step."""
-    # projection on the plane and its main axes (leaf_size.project_on_plane / main_axes, computed on
-    # the two in-plane coordinates as separate contiguous arrays)
-    e1, e2 = leaf_size.plane_basis(plane.normal)
-    basis = np.stack([e1, e2])
-    u, v = pts @ e1, pts @ e2
-    h = pts @ np.asarray(plane.normal, dtype=np.float64) + plane.offset_mm
-    n = u.size
-    du, dv = u - u.mean(), v - v.mean()
-    c = max(1, n - 1)
-    cov = np.array([[du @ du, du @ dv], [du @ dv, dv @ dv]]) / c
-    _, vec = np.linalg.eigh(cov)
-    main = vec[:, 1]
-    if main[np.argmax(np.abs(main))] < 0:
-        main = -main
-    perp = np.array([-main[1], main[0]])
-    s = du * main[0] + dv * main[1]
-    t = du * perp[0] + dv * perp[1]
-    centre = np.array([u.mean(), v.mean()])
+    uv, h, basis = leaf_size.project_on_plane(pts, plane.normal, plane.offset_mm)
+    centre, (main, perp) = leaf_size.main_axes(uv)
+    q = uv - centre
+    s = q @ main
+    t = q @ perp
     axis3, perp3 = main @ basis, perp @ basis
     k = min(5, s.size)
     m = max(3 * end_pixels, k)
@@ -306,10 +266,7 @@ def _extent(
         ):  # fmt: skip
             # in-plane change per column / row step near this end (median over the candidates)
             grad = np.array([_median_small(pu[cand] @ dir3), _median_small(pv[cand] @ dir3)])
-            raw = None
-            if pts_raw is not None:
-                pr = pts_raw.at(cand)
-                raw = (pr @ e1 - centre[0]) * dirp[0] + (pr @ e2 - centre[1]) * dirp[1]
+            raw = None if pts_raw is None else (pts_raw.at(cand) @ basis.T - centre) @ dirp
             ends.append(
                 leaf_size.end_position(coord[cand], grad, pix.at(cand), hi=hi, k=end_pixels, s_raw=raw)
             )
@@ -679,10 +636,12 @@ def measure_leaf(
     rms = float(np.sqrt(np.mean(dist**2)))
     if inlier_ratio < params.low_inlier_ratio:
         flags.append("low_inliers")
-    ext_kw = dict(spacing=spacing, pu=pu, pv=pv, pix=pix_ext, pts_raw=pts_raw, end_pixels=params.end_pixels)
-    ex_main = _extent(ext_pts, main, **ext_kw)  # type: ignore[arg-type]
-    ex_len = _extent(ext_pts, planes["length"], **ext_kw) if "length" in planes else ex_main  # type: ignore[arg-type]
-    ex_wid = _extent(ext_pts, planes["width"], **ext_kw) if "width" in planes else ex_main  # type: ignore[arg-type]
+    extent = partial(
+        _extent, ext_pts, spacing=spacing, pu=pu, pv=pv, pix=pix_ext, pts_raw=pts_raw, end_pixels=params.end_pixels
+    )
+    ex_main = extent(main)
+    ex_len = extent(planes["length"]) if "length" in planes else ex_main
+    ex_wid = extent(planes["width"]) if "width" in planes else ex_main
     if not organized:
         uv, h_pl, _ = leaf_size.project_on_plane(ext_pts, main.normal, main.offset_mm)
         hs = leaf_size.smooth_heights(uv, h_pl)
