@@ -29,12 +29,18 @@ def test_point_cleaning_drops_far_outliers():
     assert not keep[-3:].any() and keep[:-3].mean() > 0.98
 
 
-def test_local_range_fit_is_exact_on_linear_ranges_and_reduces_noise():
+def _linear_ranges() -> tuple[np.ndarray, np.ndarray]:
+    """A (30, 40) range image linear in the pixel coordinates (0.5 mm per column, -0.25 per row) and a
+    rectangular mask inside it."""
     h, w = 30, 40
     rr, cc = np.mgrid[0:h, 0:w].astype(float)
-    d = 400 + 0.5 * cc - 0.25 * rr
     m = np.zeros((h, w), bool)
     m[5:25, 5:35] = True
+    return 400 + 0.5 * cc - 0.25 * rr, m
+
+
+def test_local_range_fit_is_exact_on_linear_ranges_and_reduces_noise():
+    d, m = _linear_ranges()
     fit, gx, gy, _ = local_range_fit(d, m, window=9, where=m)
     assert np.allclose(fit[m], d[m], atol=1e-6)  # edges too: one-sided windows stay unbiased
     assert np.allclose(gx[m], 0.5) and np.allclose(gy[m], -0.25)
@@ -56,12 +62,8 @@ def test_local_range_fit_without_slopes_gives_the_same_fit():
 
 
 def test_local_range_fit_leverage_is_the_fits_noise_variance_factor():
-    h, w = 30, 40
-    rr, cc = np.mgrid[0:h, 0:w].astype(float)
-    d = 400 + 0.5 * cc - 0.25 * rr
-    m = np.zeros((h, w), bool)
-    m[5:25, 5:35] = True
-    lev = np.empty((h, w))
+    d, m = _linear_ranges()
+    lev = np.empty(d.shape)
     local_range_fit(d, m, window=9, where=m, out_leverage=lev)
     assert np.isclose(lev[15, 20], 1 / 81)  # a full window: the mean of 81 pixels
     assert lev[5, 20] > 2 / 81 and lev[5, 5] > lev[5, 20]  # one-sided at the edge, more at a corner
@@ -74,7 +76,7 @@ def test_local_range_fit_leverage_is_the_fits_noise_variance_factor():
     for r, c in ((15, 20), (5, 20), (5, 5)):
         assert abs(np.var(fits[:, r, c]) / lev[r, c] - 1) < 0.25
     # a one-pixel-wide strip is degenerate: its mean, variance 1 / n
-    strip = np.zeros((h, w), bool)
+    strip = np.zeros(d.shape, bool)
     strip[10, 5:30] = True
     local_range_fit(d, strip, window=9, where=strip, out_leverage=lev)
     assert np.isclose(lev[10, 15], 1 / 9)
