@@ -248,7 +248,7 @@ class TrackingParams:
     # is -2 x the log odds of "new" against length on the training seasons; it cuts the wrong links
     # of training seeds 1, 3, 4 (8 x 10) by 7 %, but LOSES 0.3-1.1 points on the held-out seasons
     # (seeds 0 and 2, bench/tracking.py), so it is off by default
-    new_size_weight: float = 0.0  # off: see below
+    new_size_weight: float = 0.0  # off: see the comment above
     new_size_mm: float = 25.0
     reactivation_penalty: float = 2.0  # extra cost for matching an inactive track
     inactive_after_scans: int = 2  # unseen for this many scans -> "inactive"
@@ -280,7 +280,7 @@ class TrackingParams:
     # least-squares fit gives ~-0.56 + 2.27 x youngness, but in the tracker (with the neighbours'
     # motion consensus on top) that loses; up_per_mm 0.45 + 0.5 x youngness gains a little on the
     # training seeds (+0.15 points, 8 x 10 seasons) and nothing on held-out ones, so it is off
-    up_young_per_mm: float = 0.0  # off: see below
+    up_young_per_mm: float = 0.0  # off: see the comment above
     # local motion consensus: after a first assignment, each track's prediction is shifted by the
     # (leave-one-out) weighted mean residual of its matched neighbours (near in space and in size:
     # leaflets of one compound leaf move together), and the assignment is solved again
