@@ -148,11 +148,13 @@ def bench_scan(reps: int) -> None:
 def _baseline_measure_scan(checkout: Path):
     """(measure_scan, ScanCloud, CameraModel) of another checkout's ``service`` package, imported under
     another name (a copy with its ``service`` imports renamed) next to ours."""
+    import atexit
     import importlib
     import re
     import shutil
 
     dst = Path(tempfile.mkdtemp(prefix="leafgrow_baseline_"))
+    atexit.register(shutil.rmtree, dst, True)  # the copy is gone when the benchmark exits
     pkg = dst / "service_baseline"
     shutil.copytree(checkout / "service", pkg, ignore=shutil.ignore_patterns("__pycache__"))
     for f in pkg.rglob("*.py"):
