@@ -112,8 +112,12 @@ def measure(
     method: str = "leafgrow",
     seed: int = 0,
     params: MeasureParams | None = None,
+    camera_center_mm: np.ndarray | None = None,
 ) -> ScanMeasurement:
     """``measure_scan`` with every fitter available (methods: leafgrow, open3d, pyransac3d, paper, pca)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    return measure_scan(cloud, labels, method=method, fitters=get_fitters(params), params=params, seed=seed)
+    return measure_scan(
+        cloud, labels, method=method, fitters=get_fitters(params), params=params, seed=seed,
+        camera_center_mm=camera_center_mm,
+    )

@@ -702,10 +702,13 @@ def measure_scan(
     fitters: Mapping[str, PlaneFitter] | None = None,
     params: MeasureParams | None = None,
     seed: int = 0,
+    camera_center_mm: np.ndarray | None = None,
 ) -> ScanMeasurement:
     """Measure every labelled leaf of an organized scan.
 
     labels : (H, W) int, 0 = background, one value per leaf (same size as ``cloud``).
+    camera_center_mm : (3,) float, mm, the camera centre in the cloud's frame; None =
+        :func:`scan_camera_center` (callers that need it too compute it once and pass it).
     fitters : name -> PlaneFitter; None = the core's ('leafgrow', 'pca'). Each leaf gets its own
         generator ``default_rng([seed, label])``, so results do not depend on leaf order.
     """
@@ -717,7 +720,8 @@ def measure_scan(
         raise ValueError(
             f"labels are {labels.shape[1]}x{labels.shape[0]} but the cloud is {cloud.width}x{cloud.height}"
         )
-    cam = scan_camera_center(cloud)  # the pose, else the origin, else the pixel grid's pinhole centre
+    # the pose, else the origin, else the pixel grid's pinhole centre
+    cam = scan_camera_center(cloud) if camera_center_mm is None else np.asarray(camera_center_mm, np.float64)
     leaves = []
     for lab, box in leaf_regions(labels):
         lp = extract_leaf(

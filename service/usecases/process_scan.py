@@ -173,15 +173,16 @@ def _compute(
     timer.start("measuring")
     _set_stage(url, scan_id, "measuring")
     from service.adapters.fitters import measure
+    from service.core.camera_estimate import scan_camera_center
 
-    result = measure(cloud, labels, method=settings.method, seed=settings.seed)
+    camera_center_mm = scan_camera_center(cloud)  # once: the measurement and the sight lines both use it
+    result = measure(cloud, labels, method=settings.method, seed=settings.seed, camera_center_mm=camera_center_mm)
 
     def sightline(places_mm: np.ndarray) -> list[str]:
         """What the camera sees where unseen leaf tracks were (hidden / surface / clear / unknown)."""
-        from service.core.camera_estimate import scan_camera_center
         from service.core.visibility import line_of_sight
 
-        return list(line_of_sight(places_mm, cloud.xyz, scan_camera_center(cloud)))
+        return list(line_of_sight(places_mm, cloud.xyz, camera_center_mm))
 
     return result, labels, detector_info, sightline
 
