@@ -83,11 +83,18 @@ def _r2(pred: np.ndarray, true: np.ndarray) -> float:
     return 1.0 - float(np.sum((pred - true) ** 2)) / ss if ss > 0 else float("nan")
 
 
-def _pipeline(scan: Any, det: Detections | None, measure: Any) -> list[tuple[float, float, float, float]]:
-    """(measured length, true length, measured width, true width) of matched leaves >= 80 % visible."""
+def _pipeline(
+    scan: Any, det: Detections | None, measure: Any, details: list[dict[str, Any]] | None = None
+) -> list[tuple[float, float, float, float]]:
+    """(measured length, true length, measured width, true width) of matched leaves >= 80 % visible.
+
+    details : when a list, one dict per returned row is appended (truth label, visible fraction,
+    detected / truth mask area in pixels, mask IoU) for :func:`_print_worst`.
+    """
     truth_lab = scan.labels.astype(np.int64)
     by_label = {lf["label"]: lf for lf in scan.truth["leaves"] if lf.get("label")}
     ev = set(int(v) for v in _evaluated_labels(scan))
+    iou_of: dict[int, float] = {}
     if det is None:  # truth masks
         labels = truth_lab
         to_truth = {int(t): int(t) for t in ev}
@@ -95,6 +102,7 @@ def _pipeline(scan: Any, det: Detections | None, measure: Any) -> list[tuple[flo
         labels = det.to_label_image()
         m = match_detections(det, truth_lab, iou_threshold=0.5)
         to_truth = {int(d) + 1: int(t) for d, t in m.pairs if int(t) in ev}
+        iou_of = {int(d) + 1: float(v) for (d, _t), v in zip(m.pairs, m.ious, strict=True)}
     sm = measure(scan.cloud, labels, method="leafgrow")
     rows = []
     for leaf in sm.leaves:
@@ -103,7 +111,40 @@ def _pipeline(scan: Any, det: Detections | None, measure: Any) -> list[tuple[flo
             continue
         tr = by_label[t]
         rows.append((leaf.length_mm, tr["projected_length_mm"], leaf.width_mm, tr["projected_width_mm"]))
+        if details is not None:
+            details.append(
+                {
+                    "scan": f"{scan.plant_id}_w{scan.week:02d}",
+                    "truth": t,
+                    "visible": float(tr["visible_fraction"]),
+                    "det_px": int(np.count_nonzero(labels == int(leaf.label))),
+                    "truth_px": int(np.count_nonzero(truth_lab == t)),
+                    "iou": iou_of.get(int(leaf.label), 1.0),
+                    "length": float(leaf.length_mm),
+                    "true_length": float(tr["projected_length_mm"]),
+                }
+            )
     return rows
+
+
+def _print_worst(
+    name: str, details: list[dict[str, Any]], truth_len: dict[tuple[str, int], float], n: int
+) -> None:
+    """The ``n`` matched leaves with the largest length error, with the truth mask's own length."""
+    if not details:
+        return
+    err = np.array([d["length"] - d["true_length"] for d in details])
+    order = np.argsort(-np.abs(err))[:n]
+    sq = float(np.sum(err**2))
+    print(f"{name}: {n} largest length errors of {len(details)} matched leaves "
+          f"(their share of the squared error: {float(np.sum(err[order] ** 2)) / max(sq, 1e-12):.0%})")  # fmt: skip
+    print(f"  {'scan':12s} {'truth':>5s} {'vis':>5s} {'det px':>7s} {'true px':>7s} {'IoU':>5s} "
+          f"{'len det':>8s} {'len tmask':>9s} {'len true':>8s} {'err':>6s}")  # fmt: skip
+    for i in order:
+        d = details[int(i)]
+        tm = truth_len.get((d["scan"], d["truth"]), float("nan"))
+        print(f"  {d['scan']:12s} {d['truth']:5d} {d['visible']:5.2f} {d['det_px']:7d} {d['truth_px']:7d} "
+              f"{d['iou']:5.2f} {d['length']:8.1f} {tm:9.1f} {d['true_length']:8.1f} {err[i]:+6.1f}")  # fmt: skip
 
 
 # -- failure breakdown ------------------------------------------------------------------------------
@@ -280,6 +321,14 @@ def main(argv: list[str] | None = None) -> int:
         "same scans, same measurement",
     )
     ap.add_argument("--no-breakdown", action="store_true", help="skip the failure breakdown")
+    ap.add_argument(
+        "--worst",
+        type=int,
+        default=0,
+        metavar="N",
+        help="print the N matched leaves with the largest length error per detector (truth id, visible "
+        "fraction, detected vs truth area, IoU, length detected / with the truth mask / true)",
+    )
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--device", default=None)
     args = ap.parse_args(argv)
@@ -347,6 +396,13 @@ def main(argv: list[str] | None = None) -> int:
         except ImportError as e:
             print(f"pipeline part skipped: {e}")
     organs = _organ_maps(test, args) if not args.no_breakdown else None
+    truth_len: dict[tuple[str, int], float] = {}  # (scan, truth label) -> length measured on the truth mask
+    truth_sizes: list[tuple[float, float, float, float]] = []
+    if measure is not None:
+        for s in test:
+            det_t: list[dict[str, Any]] = []
+            truth_sizes += _pipeline(s, None, measure, det_t)
+            truth_len.update({(d["scan"], d["truth"]): d["length"] for d in det_t})
     rows_out = []
     for name, det in detectors:
         res = evaluate_coco(
@@ -358,6 +414,7 @@ def main(argv: list[str] | None = None) -> int:
         miss_total = dict.fromkeys(MISS_KINDS, 0)
         fp_total = dict.fromkeys(FP_KINDS, 0)
         cpu = 0.0
+        details: list[dict[str, Any]] = []
         for k, s in enumerate(test):
             c0 = time.process_time()
             d = det.detect(s.image, s.cloud if name in ("classical", "baseline") else None)
@@ -381,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
                 fp + rp.false_positives,
             )
             if measure is not None:
-                sizes += _pipeline(s, d, measure)
+                sizes += _pipeline(s, d, measure, details)
         rows_out.append((name, res, tp / max(nt, 1), 1 - fp / max(nd, 1), nt, sizes, cpu / max(len(test), 1)))
         bins = [f"{lo}-{hi}" for lo, hi in zip(SIZE_BINS_PX[:-1], SIZE_BINS_PX[1:], strict=True)]
         bins.append(f">={SIZE_BINS_PX[-1]}")
@@ -392,11 +449,10 @@ def main(argv: list[str] | None = None) -> int:
                   + ", ".join(f"{v} {k}" for k, v in miss_total.items()))  # fmt: skip
             print(f"{name}: {fp} of {nd} detections false: "
                   + ", ".join(f"{v} {k}" for k, v in fp_total.items()))  # fmt: skip
+        if args.worst > 0 and measure is not None:
+            _print_worst(name, details, truth_len, args.worst)
     if measure is not None:
-        sizes = []
-        for s in test:
-            sizes += _pipeline(s, None, measure)
-        rows_out.append(("truth masks", None, float("nan"), float("nan"), 0, sizes, float("nan")))
+        rows_out.append(("truth masks", None, float("nan"), float("nan"), 0, truth_sizes, float("nan")))
 
     print()
     print(f"{'detector':12s} {'AP':>6s} {'AP50':>6s} {'AP75':>6s} {'rec@.5':>7s} {'prec@.5':>7s} {'s/scan':>7s} "
