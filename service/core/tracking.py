@@ -58,6 +58,17 @@ on a chi-square-like cost, with gates and a private "new track" alternative for 
   new track grows with the detection's length beyond ``new_size_mm`` (:func:`new_track_costs`); a
   fast-growing young leaflet that moved further than predicted is then linked rather than restarted,
   while an emerging leaflet's new track stays as cheap as before;
+* droop pass (``droop_motion``, on): a wilting compound leaf swings its leaflets down (and back up
+  when it recovers) together, 40-130 mm and 35-60 degrees in a week, about a horizontal axis near its
+  attachment at the stem; its leaflets also pitch and bend on their own, so their normals and long
+  axes change by 40-90 degrees and the first pass leaves them all unmatched (new tracks). Tracks left
+  unmatched or matched poorly (cost > ``droop_weak_cost``) and the detections left over are registered
+  in groups: seed motions from two tentative pairs of mature, size-compatible leaflets (a rotation
+  about the horizontal axis across the pair's outward direction, plus a translation,
+  :func:`fit_axis_rotation`), scored by their one-to-one inliers within ``droop_inlier_mm``, refit on
+  them and kept only if the motion is a plausible droop (its axis passes near the stem, at about the
+  group's height, with little sideways motion); the group's tracks then compete, with the moved
+  prediction and no orientation terms (plus ``droop_penalty``), for the left-over detections only;
 * optional pass (``group_motion``, off): tracks left unmatched or matched poorly are registered as
   groups (leaflets of one compound leaf that drooped or recovered) with a large-rotation RANSAC.
 
@@ -109,6 +120,9 @@ from service.core.types import LeafMeasurement
 Vec3 = tuple[float, float, float]
 TrackStatus = Literal["active", "inactive"]
 
+# recorded with stored tracking results so that they say which tracker made them; bumped on every
+# change of behaviour (2: the droop pass for wilting compound leaves, on by default)
+TRACKER_VERSION = "2"
 _BIG = 1e9
 _NAN3: tuple[float, float, float] = (math.nan, math.nan, math.nan)
 # Flags under which a detection's size is not trusted (cut off at the border or partly hidden).
@@ -271,6 +285,37 @@ class TrackingParams:
     max_group_shift_mm: float = 120.0
     max_groups: int = 3
     group_weak_cost: float = 9.0  # first-pass matches costlier than this may join a group
+    # droop pass: a wilting (or recovering) compound leaf swings its leaflets down (up) TOGETHER about
+    # a horizontal axis near its attachment, 40-130 mm and 35-60 degrees in a week on the simulator,
+    # turning their normals and long axes with it, so the first pass leaves them all unmatched. Tracks
+    # left unmatched or matched poorly are grouped (within droop_group_radius_mm) and registered onto
+    # the remaining detections with a rotation about the horizontal axis across the group's outward
+    # direction plus a translation, from two tentative pairs; a motion is kept when at least
+    # droop_min_inliers tracks land within droop_inlier_mm of a size-compatible detection whose normal
+    # and axis agree with the ROTATED track's (the orientation check is what rejects chance groups);
+    # those tracks are then predicted with the motion (position, normal and axis) and re-assigned
+    droop_motion: bool = True
+    droop_weak_cost: float = 12.0  # first-pass matches costlier than this are open to the droop pass
+    droop_group_radius_mm: float = 120.0  # tracks of one group lie this close to the seed pair
+    droop_max_shift_mm: float = 160.0  # largest displacement of a tentative pair
+    droop_max_deg: float = 80.0  # largest rotation
+    droop_inlier_mm: float = 20.0  # rigid residual of an inlier (the rachis also curls)
+    # normal and axis agreement of an inlier after the rotation: 90 = none (a wilting leaflet also
+    # pitches and bends on its own: after the group rotation its normal is still off by 30-80 degrees
+    # and its axis by 40-90 on the training seasons, so orientation tells nothing here)
+    droop_angle_gate_deg: float = 90.0
+    droop_min_inliers: int = 2
+    droop_check_seeds: bool = False  # also check the plausibility of each 2-pair seed motion
+    droop_tries: int = 20  # best-scoring seed motions tried per group
+    droop_max_sideways_mm: float = 30.0  # largest translation along the rotation axis
+    droop_pivot_radius_mm: float = 45.0  # the rotation axis passes this close to the plant axis
+    droop_pivot_height_mm: float = 60.0  # ... within this height of the group's (before the motion)
+    droop_keep_orientation: bool = False  # moved tracks keep their (rotated) normal and axis terms
+    droop_seed_size_z: float = 2.0  # ... and sizes within this many sigmas of the size prior
+    droop_min_length_mm: float = 25.0  # the two seed tracks of a group are at least this long
+    droop_min_move_mm: float = 25.0  # ... and each moves at least this far
+    droop_max_groups: int = 4
+    droop_penalty: float = 2.0  # extra cost of a match explained by a droop motion
     sigma_young_mm: float = 0.0  # extra position sigma of a young track (x its youngness 0..1)
     up_young_mm: float = 0.0  # extra rise of a young leaf (x its youngness 0..1 from the size prior)
     # growth-aware rise: a young leaflet sits on a young compound leaf just below the apex, where the
@@ -837,6 +882,260 @@ def _local_offsets(
     return out if found else None
 
 
+def _axis_rotation(a: np.ndarray, theta: float) -> np.ndarray:
+    """(3, 3) rotation by ``theta`` radians about the unit axis ``a`` (3,) (Rodrigues)."""
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return np.eye(3) + math.sin(theta) * K + (1.0 - math.cos(theta)) * (K @ K)
+
+
+def fit_axis_rotation(src: np.ndarray, dst: np.ndarray, a: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares motion dst ~ R(theta) src + t, R a rotation about the fixed unit axis ``a`` (3,),
+    for paired points src, dst (K, 3) mm (K >= 2). Returns ((4, 4) transform, theta in degrees)."""
+    cs, cd = src.mean(axis=0), dst.mean(axis=0)
+    x, y = src - cs, dst - cd
+    xp = x - (x @ a)[:, None] * a[None, :]
+    theta = math.atan2(float((y * np.cross(a[None, :], xp)).sum()), float((y * xp).sum()))
+    R = _axis_rotation(a, theta)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = cd - R @ cs
+    return T, math.degrees(theta)
+
+
+def _sign_less_deg(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Sign-less angle (degrees) between rows of unit vectors u (K, 3) and v (K, 3); NaN if unknown."""
+    with np.errstate(invalid="ignore"):
+        return np.degrees(np.arccos(np.clip(np.abs((u * v).sum(axis=1)), 0.0, 1.0)))
+
+
+def _droop_moves(
+    tracks: Sequence[TrackState],
+    dets: Sequence[LeafDetection],
+    C: np.ndarray,
+    r: np.ndarray,
+    c: np.ndarray,
+    T: np.ndarray,
+    scan_index: int,
+    p: TrackingParams,
+) -> tuple[dict[int, np.ndarray], list[int]]:
+    """(track index -> (4, 4) extra motion (current frame) of the groups found by the droop pass, see
+    ``TrackingParams.droop_motion``; the detections open to them: those left unmatched or matched
+    poorly by the first pass); ({}, []) when none is found."""
+    m, n = C.shape
+    weak = p.droop_weak_cost
+    pairs = [
+        (int(i), int(j))
+        for i, j in zip(r.tolist(), c.tolist(), strict=True)
+        if j < n and np.isfinite(C[i, j])
+    ]
+    strong = [(i, j) for i, j in pairs if C[i, j] <= weak]
+    st_t = {j for _, j in strong}
+    st_d = {i for i, _ in strong}
+    pool_t = [
+        j for j in range(n)
+        if j not in st_t and scan_index - tracks[j].last_seen_scan <= p.inactive_after_scans
+    ]  # fmt: skip
+    pool_d = [i for i in range(m) if i not in st_d]
+    if len(pool_t) < p.droop_min_inliers or len(pool_d) < p.droop_min_inliers:
+        return {}, []
+    R0 = T[:3, :3]
+    tc = _apply(T, np.array([tracks[j].centroid_mm for j in pool_t], dtype=float))
+    tn = _unit_rows(np.array([tracks[j].normal for j in pool_t], dtype=float) @ R0.T)
+    ta = _unit_rows(np.array([tracks[j].axis for j in pool_t], dtype=float) @ R0.T)
+    tl = np.array([tracks[j].length_mm for j in pool_t], dtype=float)
+    dc = np.array([dets[i].centroid_mm for i in pool_d], dtype=float)
+    dn = _unit_rows(np.array([dets[i].normal for i in pool_d], dtype=float))
+    rel = np.array([dets[i].size_reliable for i in pool_d])
+    da = _unit_rows(np.array([dets[i].axis for i in pool_d], dtype=float))
+    da[~rel] = np.nan  # a cut-off / hidden leaf's axis is its visible part's: no check
+    dl = np.array([dets[i].length_mm for i in pool_d], dtype=float)
+    e_lr, sd_lr = expected_log_growth(tl, np.ones(len(pool_t)), params=p)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = (np.log(dl[None, :] / tl[:, None]) - e_lr[:, None]) / sd_lr[:, None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = dl[None, :] / tl[:, None]
+    # a cut-off / hidden detection may look smaller, but not much (a missed leaf's track otherwise
+    # lands on any small new leaf); the seed pairs of a motion need reliable sizes
+    size_ok = ~np.isfinite(z) | (((z >= -3.0) | (~rel[None, :] & (ratio >= p.min_size_ratio))) & (z <= 3.0))
+    seed_ok = size_ok & np.isfinite(z) & rel[None, :] & (np.abs(np.nan_to_num(z)) <= p.droop_seed_size_z)
+    dist = np.linalg.norm(tc[:, None, :] - dc[None, :, :], axis=2)
+    cand = seed_ok & (dist <= p.droop_max_shift_mm)
+    up = np.asarray(p.up, dtype=float)
+    up = up / np.linalg.norm(up)
+    axis_pt = plant_axis_point(dc, params=p)
+    dtt = np.linalg.norm(tc[:, None, :] - tc[None, :, :], axis=2)
+    tau = p.droop_inlier_mm
+    cos_gate = math.cos(math.radians(p.droop_angle_gate_deg))
+    free_t = np.ones(len(pool_t), dtype=bool)
+    free_d = np.ones(len(pool_d), dtype=bool)
+    out: dict[int, np.ndarray] = {}
+
+    def inliers(Tg: np.ndarray, members: np.ndarray) -> tuple[list[tuple[int, int]], float]:
+        """One-to-one inliers (pool track, pool detection) of the motion Tg among ``members``."""
+        mt = _apply(Tg, tc[members])
+        d = np.linalg.norm(mt[:, None, :] - dc[None, :, :], axis=2)
+        rn = _unit_rows(tn[members] @ Tg[:3, :3].T)
+        ra = _unit_rows(ta[members] @ Tg[:3, :3].T)
+        with np.errstate(invalid="ignore"):
+            cn = np.abs(rn @ dn.T)
+            ca = np.abs(ra @ da.T)
+        ok = (d <= tau) & size_ok[members] & free_d[None, :]
+        ok &= ~np.isfinite(cn) | (cn >= cos_gate)
+        ok &= ~np.isfinite(ca) | (ca >= cos_gate)
+        got: list[tuple[int, int]] = []
+        score = 0.0
+        if ok.any():
+            rr, cc = linear_sum_assignment(np.where(ok, d, _BIG))
+            for a_, b_ in zip(rr.tolist(), cc.tolist(), strict=True):
+                if ok[a_, b_]:
+                    got.append((int(members[a_]), int(b_)))
+                    score += 1.0 - (d[a_, b_] / tau) ** 2
+        return got, score
+
+    for _ in range(p.droop_max_groups):
+        ct = [(a_, b_) for a_, b_ in zip(*np.nonzero(cand & free_t[:, None] & free_d[None, :]), strict=True)]
+        hyps: list[tuple[float, int, np.ndarray, list[tuple[int, int]], np.ndarray]] = []
+        for x in range(len(ct)):
+            j1, i1 = ct[x]
+            for y in range(x + 1, len(ct)):
+                j2, i2 = ct[y]
+                if j1 == j2 or i1 == i2 or dtt[j1, j2] > p.droop_group_radius_mm:
+                    continue
+                if abs(dtt[j1, j2] - float(np.linalg.norm(dc[i1] - dc[i2]))) > 1.5 * tau:
+                    continue
+                if (
+                    min(tl[j1], tl[j2]) < p.droop_min_length_mm
+                    or min(dist[j1, i1], dist[j2, i2]) < p.droop_min_move_mm
+                ):
+                    continue
+                Tg = _group_motion_fit(tc[[j1, j2]], dc[[i1, i2]], axis_pt, up, p, check=p.droop_check_seeds)
+                if Tg is None:
+                    continue
+                near = np.minimum(dtt[j1], dtt[j2]) <= p.droop_group_radius_mm
+                members = np.nonzero(near & free_t)[0]
+                got, score = inliers(Tg, members)
+                if len(got) >= p.droop_min_inliers:
+                    hyps.append((score, len(hyps), members, got, Tg))
+        found = False
+        for _, _, members, got, Tg in sorted(hyps, key=lambda h: (-h[0], h[1]))[: p.droop_tries]:
+            # refit on all the inliers (kept when it keeps at least as many), then the plausibility
+            # checks of a droop on the final motion
+            T2 = _group_motion_fit(tc[[a_ for a_, _ in got]], dc[[b_ for _, b_ in got]], axis_pt, up, p)
+            if T2 is not None:
+                got2, _ = inliers(T2, members)
+                if len(got2) >= len(got):
+                    got, Tg = got2, T2
+                    T2 = None
+            src = tc[[a_ for a_, _ in got]]
+            if not _droop_plausible(Tg, src, axis_pt, up, p):
+                continue
+            for a_, b_ in got:
+                out[pool_t[a_]] = Tg
+                free_t[a_] = False
+                free_d[b_] = False
+            found = True
+            break
+        if not found:
+            break
+    return out, pool_d
+
+
+def _with_droop(
+    C: np.ndarray,
+    tracks: Sequence[TrackState],
+    dets: Sequence[LeafDetection],
+    moves: dict[int, np.ndarray],
+    open_d: Sequence[int],
+    scan_index: int,
+    T: np.ndarray,
+    p: TrackingParams,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Costs with the droop pass's groups: each moved track's column is the cheaper of its own and that
+    of its prediction moved by its group's motion (position, normal, axis; no growth motion) plus
+    ``droop_penalty``, for the detections ``open_d`` only (a moved track takes no detection that the
+    first pass matched well). Returns (costs (M, N), track positions (N, 3) mm in the current frame, the
+    moved ones where moved)."""
+    Ti = np.linalg.inv(T)
+    js = sorted(moves)
+    moved: list[TrackState] = []
+    for j in js:
+        t = tracks[j]
+        Tm = Ti @ moves[j] @ T  # previous frame -> previous frame, so that cost_matrix's T applies
+        moved.append(
+            replace(
+                t,
+                centroid_mm=_vec3(_apply(Tm, np.array(t.centroid_mm, dtype=float))),
+                normal=_vec3(Tm[:3, :3] @ np.array(t.normal, dtype=float))
+                if p.droop_keep_orientation
+                else _NAN3,
+                axis=_vec3(Tm[:3, :3] @ np.array(t.axis, dtype=float)) if p.droop_keep_orientation else _NAN3,
+            )
+        )
+    Cm = cost_matrix(
+        moved, dets, scan_index=scan_index, transform=T, params=p, offsets=np.zeros((len(js), 3))
+    )
+    out = C.copy()
+    rows, cols = np.asarray(open_d, dtype=int), np.asarray(js, dtype=int)
+    out[np.ix_(rows, cols)] = np.fmin(C[np.ix_(rows, cols)], Cm[rows] + p.droop_penalty)
+    tc = _apply(T, np.array([t.centroid_mm for t in tracks], dtype=float))
+    tc[js] = _apply(T, np.array([t.centroid_mm for t in moved], dtype=float))
+    return out, tc
+
+
+def _droop_axis(src: np.ndarray, axis_pt: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """(rotation axis, outward direction) of a droop of the tracks at ``src`` (K, 3) mm: the horizontal
+    axis across their mean outward direction from the plant axis through ``axis_pt``; None if that is
+    undefined."""
+    rad = src.mean(axis=0) - axis_pt
+    rad = rad - (rad @ up) * up
+    nr = float(np.linalg.norm(rad))
+    if nr < 1e-6:
+        return None
+    u = rad / nr
+    return np.cross(up, u), u
+
+
+def _group_motion_fit(
+    src: np.ndarray,
+    dst: np.ndarray,
+    axis_pt: np.ndarray,
+    up: np.ndarray,
+    p: TrackingParams,
+    *,
+    check: bool = False,
+) -> np.ndarray | None:
+    """Droop motion (4, 4) of paired track/detection positions (K, 3) mm: a rotation about the
+    horizontal axis across the tracks' mean outward direction plus a translation; None when the
+    rotation exceeds ``droop_max_deg``, the outward direction is undefined or (``check``) the motion
+    is not a plausible droop (:func:`_droop_plausible`)."""
+    ax = _droop_axis(src, axis_pt, up)
+    if ax is None:
+        return None
+    Tg, deg = fit_axis_rotation(src, dst, ax[0])
+    if abs(deg) > p.droop_max_deg or (check and not _droop_plausible(Tg, src, axis_pt, up, p)):
+        return None
+    return Tg
+
+
+def _droop_plausible(
+    Tg: np.ndarray, src: np.ndarray, axis_pt: np.ndarray, up: np.ndarray, p: TrackingParams
+) -> bool:
+    """A droop turns a compound leaf about its attachment: the rotation axis of ``Tg`` passes near the
+    plant axis (``droop_pivot_radius_mm``) at about the height of the tracks ``src`` (K, 3) mm
+    (``droop_pivot_height_mm``), and the leaf hardly moves along it (``droop_max_sideways_mm``)."""
+    ax = _droop_axis(src, axis_pt, up)
+    if ax is None:
+        return False
+    a, u = ax
+    t = Tg[:3, 3]
+    if abs(float(t @ a)) > p.droop_max_sideways_mm:
+        return False
+    q = np.linalg.lstsq(np.eye(3) - Tg[:3, :3], t - float(t @ a) * a, rcond=None)[0]  # a point on the axis
+    if abs(float((q - axis_pt) @ u)) > p.droop_pivot_radius_mm:
+        return False
+    return abs(float((q - src.mean(axis=0)) @ up)) <= p.droop_pivot_height_mm
+
+
 def local_motion(
     C: np.ndarray,
     res: np.ndarray,
@@ -1039,6 +1338,15 @@ def track_scan(
             tc = _apply(T, np.array([t.centroid_mm for t in tracks], dtype=float))
             unrel = np.array([not d.size_reliable for d in locatable])
             r, c = _pair_refine(C, tc, dc, r, c, p, unrel, new_cost)
+        if p.droop_motion and n >= 2:
+            moves, open_d = _droop_moves(tracks, locatable, C, r, c, T, scan_index, p)
+            if moves:
+                C, moved_tc = _with_droop(C, tracks, locatable, moves, open_d, scan_index, T, p)
+                r, c = _solve(C, new_cost)
+                if p.pair_weight > 0:
+                    dc = np.array([d.centroid_mm for d in locatable], dtype=float)
+                    unrel = np.array([not d.size_reliable for d in locatable])
+                    r, c = _pair_refine(C, moved_tc, dc, r, c, p, unrel, new_cost)
         if p.group_motion and n >= 2:
             off = _local_offsets(tracks, locatable, C, r, c, T, p)
             if off is not None:

@@ -33,6 +33,10 @@ def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
     return np.eye(3) + math.sin(th) * K + (1 - math.cos(th)) * K @ K
 
 
+def _unit(v: np.ndarray) -> np.ndarray:
+    return np.asarray(v, dtype=float) / float(np.linalg.norm(v))
+
+
 @dataclass
 class ToyScan:
     week: int
@@ -391,12 +395,70 @@ def _droop_scene() -> tuple[list[TrackState], list[LeafDetection], dict[int, str
 
 def test_group_motion_follows_a_drooping_compound_leaf() -> None:
     tracks, dets, truth = _droop_scene()
-    on = track_scan(tracks, dets, scan_index=1, params=TrackingParams(group_motion=True))
+    on = track_scan(tracks, dets, scan_index=1, params=TrackingParams(group_motion=True, droop_motion=False))
     assert {a.detection_index: a.track_id for a in on.assignments} == truth
-    off = track_scan(tracks, dets, scan_index=1, params=TrackingParams(group_motion=False))
+    off = track_scan(
+        tracks, dets, scan_index=1, params=TrackingParams(group_motion=False, droop_motion=False)
+    )
     got = {a.detection_index: a.track_id for a in off.assignments}
     assert sum(got[i] == truth[i] for i in truth) < len(truth)  # without it the drooped leaflets are lost
     assert all(got[i] == truth[i] for i in range(6))
+
+
+def test_droop_pass_follows_a_drooping_compound_leaf() -> None:
+    # the droop pass (on by default) turns the group about a horizontal axis across its outward
+    # direction from the stem; with the stem known it links all four drooped leaflets
+    tracks, dets, truth = _droop_scene()
+    p = TrackingParams(plant_axis_xy=(0.0, 0.0))
+    res = track_scan(tracks, dets, scan_index=1, params=p)
+    assert {a.detection_index: a.track_id for a in res.assignments} == truth
+    off = track_scan(tracks, dets, scan_index=1, params=replace(p, droop_motion=False))
+    assert [a.track_id for a in off.assignments][6:] == [None] * 4
+    # the normals play no part: the same with the drooped leaflets' normals turned anyhow
+    rng = np.random.default_rng(0)
+    d2 = [
+        x if i < 6 else replace(x, normal=tuple(_unit(rng.normal(size=3)).tolist()))
+        for i, x in enumerate(dets)
+    ]
+    res2 = track_scan(tracks, d2, scan_index=1, params=p)
+    assert {a.detection_index: a.track_id for a in res2.assignments} == truth
+    # with the stem estimated from this lopsided scene (the median leaf, 60 mm off towards the drooped
+    # leaf) the turn is not a plausible droop: the leaflets start new tracks rather than wrong ones
+    est = track_scan(tracks, dets, scan_index=1)
+    assert all(a.track_id in (None, truth[a.detection_index]) for a in est.assignments)
+
+
+def test_droop_pass_rejects_a_sideways_shift() -> None:
+    # the same four leaflets slid 110 mm sideways (round the stem) with no turn: not a droop
+    tracks, dets, _ = _droop_scene()
+    moved = [
+        x if i < 6 else replace(x, centroid_mm=(tracks[i].centroid_mm[0], tracks[i].centroid_mm[1] + 110.0,
+                                               tracks[i].centroid_mm[2]))
+        for i, x in enumerate(dets)
+    ]  # fmt: skip
+    p = TrackingParams(plant_axis_xy=(0.0, 0.0))
+    res = track_scan(tracks, moved, scan_index=1, params=p)
+    off = track_scan(tracks, moved, scan_index=1, params=replace(p, droop_motion=False))
+    assert [a.track_id for a in res.assignments] == [a.track_id for a in off.assignments]
+    # (two leaflets slid onto a neighbour's place are linked by the first pass, the other two start
+    # new tracks); without the droop's plausibility checks the slide would pass for a turn
+    assert [a.track_id for a in res.assignments][6:] == ["w1", None, "w3", None]
+    loose = replace(p, droop_pivot_radius_mm=1e9, droop_pivot_height_mm=1e9, droop_max_sideways_mm=1e9)
+    res2 = track_scan(tracks, moved, scan_index=1, params=loose)
+    assert [a.track_id for a in res2.assignments][6:] == ["w0", "w1", "w2", "w3"]
+
+
+def test_fit_axis_rotation_known_motion() -> None:
+    from service.core.tracking import fit_axis_rotation
+
+    a = _unit(np.array([1.0, 2.0, 0.0]))
+    R = _rot(a, 40.0)
+    rng = np.random.default_rng(1)
+    src = rng.normal(0, 50, (5, 3))
+    dst = src @ R.T + np.array([3.0, -7.0, 11.0])
+    T, deg = fit_axis_rotation(src, dst, a)
+    assert deg == pytest.approx(40.0, abs=1e-6)
+    assert np.allclose(T[:3, :3], R, atol=1e-9) and np.allclose(T[:3, 3], [3.0, -7.0, 11.0], atol=1e-9)
 
 
 def test_axis_cue_separates_mirrored_leaflets() -> None:
