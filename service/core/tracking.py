@@ -299,7 +299,8 @@ class TrackingParams:
     droop_group_radius_mm: float = 120.0  # tracks of one group lie this close to the seed pair
     droop_max_shift_mm: float = 160.0  # largest displacement of a tentative pair
     droop_max_deg: float = 80.0  # largest rotation
-    droop_inlier_mm: float = 20.0  # rigid residual of an inlier (the rachis also curls)
+    droop_inlier_mm: float = 20.0  # rigid residual of an inlier (the rachis also curls) ...
+    droop_inlier_per_mm: float = 0.0  # ... plus this x the inlier's displacement by the motion
     # normal and axis agreement of an inlier after the rotation: 90 = none (a wilting leaflet also
     # pitches and bends on its own: after the group rotation its normal is still off by 30-80 degrees
     # and its axis by 40-90 on the training seasons, so orientation tells nothing here)
@@ -308,10 +309,11 @@ class TrackingParams:
     droop_check_seeds: bool = False  # also check the plausibility of each 2-pair seed motion
     droop_tries: int = 20  # best-scoring seed motions tried per group
     droop_max_sideways_mm: float = 30.0  # largest translation along the rotation axis
-    droop_pivot_radius_mm: float = 45.0  # the rotation axis passes this close to the plant axis
-    droop_pivot_height_mm: float = 60.0  # ... within this height of the group's (before the motion)
+    droop_pivot_radius_mm: float = 60.0  # the rotation axis passes this close to the plant axis
+    droop_pivot_height_mm: float = 40.0  # ... within this height of the group's mean (before and after)
     droop_keep_orientation: bool = False  # moved tracks keep their (rotated) normal and axis terms
     droop_seed_size_z: float = 2.0  # ... and sizes within this many sigmas of the size prior
+    droop_seed_min_ratio: float = 0.5  # a cut-off/hidden seed (one of two) measures >= this x the track
     droop_min_length_mm: float = 25.0  # the two seed tracks of a group are at least this long
     droop_min_move_mm: float = 25.0  # ... and each moves at least this far
     droop_max_groups: int = 4
@@ -957,7 +959,13 @@ def _droop_moves(
     # a cut-off / hidden detection may look smaller, but not much (a missed leaf's track otherwise
     # lands on any small new leaf); the seed pairs of a motion need reliable sizes
     size_ok = ~np.isfinite(z) | (((z >= -3.0) | (~rel[None, :] & (ratio >= p.min_size_ratio))) & (z <= 3.0))
-    seed_ok = size_ok & np.isfinite(z) & rel[None, :] & (np.abs(np.nan_to_num(z)) <= p.droop_seed_size_z)
+    zz = np.nan_to_num(z)
+    seed_rel = size_ok & np.isfinite(z) & rel[None, :] & (np.abs(zz) <= p.droop_seed_size_z)
+    # a cut-off / hidden seed (one of the two at most) with a size not far below the track's
+    seed_unrel = (
+        np.isfinite(z) & ~rel[None, :] & (zz <= p.droop_seed_size_z) & (ratio >= p.droop_seed_min_ratio)
+    )
+    seed_ok = seed_rel | seed_unrel
     dist = np.linalg.norm(tc[:, None, :] - dc[None, :, :], axis=2)
     cand = seed_ok & (dist <= p.droop_max_shift_mm)
     up = np.asarray(p.up, dtype=float)
@@ -979,7 +987,9 @@ def _droop_moves(
         with np.errstate(invalid="ignore"):
             cn = np.abs(rn @ dn.T)
             ca = np.abs(ra @ da.T)
-        ok = (d <= tau) & size_ok[members] & free_d[None, :]
+        # the rachis also curls: the further a leaflet swings, the further it may land off the rigid turn
+        tol = tau + p.droop_inlier_per_mm * np.linalg.norm(mt - tc[members], axis=1)
+        ok = (d <= tol[:, None]) & size_ok[members] & free_d[None, :]
         ok &= ~np.isfinite(cn) | (cn >= cos_gate)
         ok &= ~np.isfinite(ca) | (ca >= cos_gate)
         got: list[tuple[int, int]] = []
@@ -989,7 +999,7 @@ def _droop_moves(
             for a_, b_ in zip(rr.tolist(), cc.tolist(), strict=True):
                 if ok[a_, b_]:
                     got.append((int(members[a_]), int(b_)))
-                    score += 1.0 - (d[a_, b_] / tau) ** 2
+                    score += 1.0 - (d[a_, b_] / tol[a_]) ** 2
         return got, score
 
     for _ in range(p.droop_max_groups):
@@ -1006,6 +1016,7 @@ def _droop_moves(
                 if (
                     min(tl[j1], tl[j2]) < p.droop_min_length_mm
                     or min(dist[j1, i1], dist[j2, i2]) < p.droop_min_move_mm
+                    or not (seed_rel[j1, i1] or seed_rel[j2, i2])
                 ):
                     continue
                 Tg = _group_motion_fit(tc[[j1, j2]], dc[[i1, i2]], axis_pt, up, p, check=p.droop_check_seeds)
@@ -1021,13 +1032,18 @@ def _droop_moves(
             # refit on all the inliers (kept when it keeps at least as many), then the plausibility
             # checks of a droop on the final motion
             T2 = _group_motion_fit(tc[[a_ for a_, _ in got]], dc[[b_ for _, b_ in got]], axis_pt, up, p)
+            options = [(got, Tg)]
             if T2 is not None:
                 got2, _ = inliers(T2, members)
                 if len(got2) >= len(got):
-                    got, Tg = got2, T2
-                    T2 = None
-            src = tc[[a_ for a_, _ in got]]
-            if not _droop_plausible(Tg, src, axis_pt, up, p):
+                    options.insert(0, (got2, T2))
+            for got_, Tg_ in options:
+                a_idx = [a_ for a_, _ in got_]
+                b_idx = [b_ for _, b_ in got_]
+                if _droop_plausible(Tg_, tc[a_idx], dc[b_idx], axis_pt, up, p):
+                    got, Tg = got_, Tg_
+                    break
+            else:
                 continue
             for a_, b_ in got:
                 out[pool_t[a_]] = Tg
@@ -1112,28 +1128,50 @@ def _group_motion_fit(
     if ax is None:
         return None
     Tg, deg = fit_axis_rotation(src, dst, ax[0])
-    if abs(deg) > p.droop_max_deg or (check and not _droop_plausible(Tg, src, axis_pt, up, p)):
+    if abs(deg) > p.droop_max_deg or (check and not _droop_plausible(Tg, src, dst, axis_pt, up, p)):
         return None
     return Tg
 
 
+def droop_geometry(
+    Tg: np.ndarray, src: np.ndarray, dst: np.ndarray, axis_pt: np.ndarray, up: np.ndarray
+) -> tuple[float, float, float] | None:
+    """How a group motion ``Tg`` (4, 4) of the tracks at ``src`` onto the detections ``dst`` ((K, 3)
+    mm) looks as a droop: (mean motion along its rotation axis, mm; horizontal distance of that axis
+    from the plant axis through ``axis_pt``, mm; height of the rotation axis above the group's mean
+    height before and after, mm); None without a rotation."""
+    R, t = Tg[:3, :3], Tg[:3, 3]
+    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])  # 2 sin(angle) x axis
+    if float(np.linalg.norm(w)) < 1e-9:
+        return None
+    a = w / float(np.linalg.norm(w))
+    u = np.cross(a, up)
+    u = u / max(float(np.linalg.norm(u)), 1e-12)
+    q = np.linalg.lstsq(np.eye(3) - R, t - float(t @ a) * a, rcond=None)[0]  # a point on the axis
+    side = float((dst.mean(axis=0) - src.mean(axis=0)) @ a)
+    piv_r = abs(float((q - axis_pt) @ u))
+    piv_dz = float((q - 0.5 * (src.mean(axis=0) + dst.mean(axis=0))) @ up)
+    return side, piv_r, piv_dz
+
+
 def _droop_plausible(
-    Tg: np.ndarray, src: np.ndarray, axis_pt: np.ndarray, up: np.ndarray, p: TrackingParams
+    Tg: np.ndarray, src: np.ndarray, dst: np.ndarray, axis_pt: np.ndarray, up: np.ndarray, p: TrackingParams
 ) -> bool:
     """A droop turns a compound leaf about its attachment: the rotation axis of ``Tg`` passes near the
-    plant axis (``droop_pivot_radius_mm``) at about the height of the tracks ``src`` (K, 3) mm
-    (``droop_pivot_height_mm``), and the leaf hardly moves along it (``droop_max_sideways_mm``)."""
-    ax = _droop_axis(src, axis_pt, up)
-    if ax is None:
+    plant axis (``droop_pivot_radius_mm``) at about the height of the group (``droop_pivot_height_mm``
+    from the mean height of the tracks ``src`` and their detections ``dst``, (K, 3) mm), and the leaf
+    hardly moves along it (``droop_max_sideways_mm``); see :func:`droop_geometry`. (On the training
+    seasons' true wilting groups: sideways within 23 mm, axis 1-66 mm from the plant axis, mostly
+    within 50, and 9 mm below to 26 mm above the group.)"""
+    g = droop_geometry(Tg, src, dst, axis_pt, up)
+    if g is None:
         return False
-    a, u = ax
-    t = Tg[:3, 3]
-    if abs(float(t @ a)) > p.droop_max_sideways_mm:
-        return False
-    q = np.linalg.lstsq(np.eye(3) - Tg[:3, :3], t - float(t @ a) * a, rcond=None)[0]  # a point on the axis
-    if abs(float((q - axis_pt) @ u)) > p.droop_pivot_radius_mm:
-        return False
-    return abs(float((q - src.mean(axis=0)) @ up)) <= p.droop_pivot_height_mm
+    side, piv_r, piv_dz = g
+    return (
+        abs(side) <= p.droop_max_sideways_mm
+        and piv_r <= p.droop_pivot_radius_mm
+        and abs(piv_dz) <= p.droop_pivot_height_mm
+    )
 
 
 def local_motion(
