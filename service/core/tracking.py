@@ -299,7 +299,7 @@ class TrackingParams:
     droop_group_radius_mm: float = 120.0  # tracks of one group lie this close to the seed pair
     droop_max_shift_mm: float = 160.0  # largest displacement of a tentative pair
     droop_max_deg: float = 80.0  # largest rotation
-    droop_inlier_mm: float = 20.0  # rigid residual of an inlier (the rachis also curls) ...
+    droop_inlier_mm: float = 30.0  # rigid residual of an inlier (the rachis also curls) ...
     droop_inlier_per_mm: float = 0.0  # ... plus this x the inlier's displacement by the motion
     # normal and axis agreement of an inlier after the rotation: 90 = none (a wilting leaflet also
     # pitches and bends on its own: after the group rotation its normal is still off by 30-80 degrees
