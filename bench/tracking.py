@@ -227,10 +227,11 @@ NAIVE = TrackingParams(estimate_transform=False)
 
 # The TrackingParams defaults this tracker had before its latest change of defaults (the settings that
 # changed, with their previous values): ``--before`` scores them as an extra peer, the "before" column
-# of the README's tracking table. Empty: the defaults are those of the README's "after" column (the
-# options added for issue #6 since, new_size_weight and up_young_per_mm, are off by default; score
-# them with ``--params``).
-PREVIOUS_DEFAULTS: dict[str, Any] = {}
+# of the README's tracking table. The droop pass for wilting compound leaves (``droop_motion``, issue
+# #6) is the latest change; with it off the tracker makes exactly the links of commit dab5dc1 (checked
+# on simulated seeds 1, 3, 4, 8 x 10). The other options added for issue #6, new_size_weight and
+# up_young_per_mm, are off by default; score them with ``--params``.
+PREVIOUS_DEFAULTS: dict[str, Any] = {"droop_motion": False}
 
 
 # ----------------------------------------------------------------------------------------------------
