@@ -687,3 +687,45 @@ def test_birth_model_makes_a_large_leaf_an_unlikely_new_one() -> None:
     # a 15 mm detection (an emerging size) pays no extra, so its new track stays as cheap
     small = replace(d, length_mm=15.0, width_mm=7.5)
     assert new_track_costs([small], params=qb)[0] == pytest.approx(q.new_track_cost)
+
+
+def test_droop_pass_on_odd_inputs_keeps_a_one_to_one_assignment() -> None:
+    # unknown sizes, axes and normals, unmeasured and cut-off detections, inactive tracks: the droop
+    # pass never links two detections to one track and never fails
+    rng = np.random.default_rng(4)
+    nan3 = (math.nan, math.nan, math.nan)
+    for trial in range(60):
+        n, m = int(rng.integers(1, 12)), int(rng.integers(1, 12))
+        tracks = [
+            TrackState(
+                f"t{k}",
+                tuple(rng.normal(0, 60, 3).tolist()),  # type: ignore[arg-type]
+                tuple(_unit(rng.normal(size=3)).tolist()) if rng.random() < 0.8 else nan3,  # type: ignore[arg-type]
+                float(rng.uniform(5, 90)) if rng.random() < 0.9 else math.nan,
+                float(rng.uniform(3, 40)),
+                int(rng.integers(0, 3)),
+                status="inactive" if rng.random() < 0.2 else "active",
+                axis=tuple(_unit(rng.normal(size=3)).tolist()) if rng.random() < 0.5 else nan3,  # type: ignore[arg-type]
+            )
+            for k in range(n)
+        ]
+        dets = [
+            LeafDetection(
+                i,
+                tuple(rng.normal(0, 60, 3).tolist()),  # type: ignore[arg-type]
+                tuple(_unit(rng.normal(size=3)).tolist()),  # type: ignore[arg-type]
+                float(rng.uniform(5, 90)) if rng.random() < 0.9 else math.nan,
+                float(rng.uniform(3, 40)),
+                valid=bool(rng.random() < 0.9),
+                flags=("occluded",) if rng.random() < 0.3 else (),
+            )
+            for i in range(m)
+        ]
+        loose = TrackingParams(
+            droop_pivot_radius_mm=1e9, droop_pivot_height_mm=1e9, droop_max_sideways_mm=1e9
+        )
+        for p in (TrackingParams(), loose):
+            res = track_scan(tracks, dets, scan_index=3, params=p)
+            ids = [a.track_id for a in res.assignments if a.track_id is not None]
+            assert len(ids) == len(set(ids)), trial
+            assert len(res.assignments) + len(res.skipped_detections) == m
