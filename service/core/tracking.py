@@ -85,7 +85,11 @@ leaves are close together.
 Measured on the simulator (bench/tracking.py): the pose correction itself works (naive matching without
 it loses 10-25 points of accuracy under the default jitter), but week-to-week motion of young, fast
 growing leaflets (40-75 mm a week, 2-5x longer) and of wilting compound leaves (50-90 mm down and
-back) remains the main error source: see the bench's breakdown by cause for the current figures.
+back) remains the main error source: see the bench's breakdown by cause for the current figures. The
+droop pass cuts the wrong links of wilting leaves from 282 to 163 (all wrong links 1173 -> 1080 of
+21458) on the training seasons (simulated seeds 1, 3, 4, 20-25, 8 plants x 10 weeks), on which alone
+its settings were chosen (the plausibility limits from the geometry of their true wilting groups);
+README "Results" has the held-out figures.
 
 Tracks unseen for ``inactive_after_scans`` scans become ``"inactive"``; they are still candidates (with
 a wider position gate and a small cost penalty) and come back to ``"active"`` when seen again.
