@@ -321,6 +321,7 @@ class TrackingParams:
     droop_min_length_mm: float = 25.0  # the two seed tracks of a group are at least this long
     droop_min_move_mm: float = 25.0  # ... and each moves at least this far
     droop_max_groups: int = 4
+    droop_pairs_per_track: int = 6  # tentative pairs per track that seed motions
     droop_penalty: float = 2.0  # extra cost of a match explained by a droop motion
     sigma_young_mm: float = 0.0  # extra position sigma of a young track (x its youngness 0..1)
     up_young_mm: float = 0.0  # extra rise of a young leaf (x its youngness 0..1 from the size prior)
@@ -972,6 +973,11 @@ def _droop_moves(
     seed_ok = seed_rel | seed_unrel
     dist = np.linalg.norm(tc[:, None, :] - dc[None, :, :], axis=2)
     cand = seed_ok & (dist <= p.droop_max_shift_mm)
+    # each track seeds motions with its droop_pairs_per_track nearest candidate detections only (the
+    # seed search is quadratic in the tentative pairs)
+    if cand.shape[1] > p.droop_pairs_per_track:
+        rank = np.argsort(np.argsort(np.where(cand, dist, np.inf), axis=1, kind="stable"), axis=1)
+        cand &= rank < p.droop_pairs_per_track
     up = np.asarray(p.up, dtype=float)
     up = up / np.linalg.norm(up)
     axis_pt = plant_axis_point(dc, params=p)
