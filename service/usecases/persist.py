@@ -19,7 +19,7 @@ from sqlalchemy.orm import Session
 from service.config import Settings
 from service.core import alerts as alert_rules
 from service.core.growth import as_utc
-from service.core.tracking import LeafDetection, TrackState, track_scan, updated_tracks
+from service.core.tracking import TRACKER_VERSION, LeafDetection, TrackState, track_scan, updated_tracks
 from service.core.types import PIPELINE_VERSION, LeafMeasurement, ScanMeasurement
 from service.core.types import finite_or_none as _f
 from service.db.base import utcnow
@@ -122,7 +122,7 @@ def persist_results(
         scan.plant_height_mm = _f(result.plant_height_mm)
         scan.pipeline_version = result.version
         scan.method = result.method
-        scan.params = result.params
+        scan.params = {**result.params, "tracker_version": TRACKER_VERSION}  # which tracker linked it
         scan.detector = detector_info
         scan.stage_seconds = dict(timer.seconds)
         scan.finished_at = utcnow()

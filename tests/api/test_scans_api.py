@@ -4,6 +4,7 @@ from pathlib import Path
 
 import pytest
 
+from service.core.tracking import TRACKER_VERSION
 from tests.conftest import auth, wait_for_scan
 from tests.scanfiles import LEAVES, multipart, write_files
 
@@ -26,6 +27,7 @@ def test_upload_with_masks_measures_known_leaves(client, farm_key, tmp_path: Pat
     assert done["progress"] == 100.0 and done["leaf_count"] == 2
     assert done["pipeline_version"] and done["method"] == "leafgrow"
     assert done["detector"]["name"] == "uploaded-masks"
+    assert done["params"]["tracker_version"] == TRACKER_VERSION  # versions are data
     leaves = client.get(f"/api/v1/scans/{body['id']}/leaves", headers=auth(farm_key)).json()["items"]
     assert [lf["label"] for lf in leaves] == [1, 2]
     for lf, (_, _, a, b, _, _) in zip(leaves, LEAVES, strict=True):
