@@ -6,6 +6,8 @@ simulated seasons, plus the whole pipeline's leaf-size accuracy with each detect
     # against an earlier classical detector, same scans and measurement
     git show edc2376:service/core/detection/classical.py > /tmp/classical_before.py
     .venv/bin/python bench/detection.py --no-maskrcnn --baseline /tmp/classical_before.py
+    # what causes the length RMSE: the 20 matched leaves with the largest length error
+    .venv/bin/python bench/detection.py --no-maskrcnn --worst 20
     # the paper's recipe (GPU): 1920x1200 scans, 6000 iterations, batch 2, 800-1333 px inputs
     .venv/bin/python bench/detection.py --width 1920 --height 1200 --train-plants 6 --train-weeks 6 \\
         --iterations 6000 --batch-size 2 --lr 0.01 --min-size 800 --max-size 1333

@@ -8,7 +8,9 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    conditional dilation;
 3. 3D boundaries (when the organized cloud is given): neighbouring points farther apart than a depth
    jump, or whose smoothed surface normals differ by more than an angle, cut the vegetation mask;
-   this separates overlapping leaves at different heights;
+   this separates overlapping leaves at different heights; a pixel without a point is a boundary too
+   when the valid points around it lie on two surfaces (the seam of missing points a depth camera
+   leaves between a stem and the leaf behind it, which the jump test cannot see);
 4. touching leaves at the same height: marker watershed on the distance transform, one marker per
    h-maximum whose dynamic is a fraction of the component's thickness; a shallower neck splits too
    when the bands along the boundary lie on two surfaces (planes >= ``crease_angle_deg`` apart, or
@@ -20,7 +22,8 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    or, whatever their stalk count, when they are compact, wider than a petiole in 2D (minor extent x
    pitch >= ``leaflet_min_width_mm``: a foreshortened leaflet can look narrower than its true width,
    never wider) and not elongated in 3D (a petiole piece is a cylinder segment);
-   what sticks out of a kept region's leaf surface (a quadratic height field) by more than
+   small rejected pieces (a leaf cut at a false boundary) go back to the kept region they touch when
+   they lie on its surface; what sticks out of a kept region's leaf surface (a quadratic height field) by more than
    ``surface_out_mm`` (an attached stem or petiole piece) is cut off; at full resolution, connected
    pieces of a mask whose points lie far from the instance (another surface at its boundary) go too;
    boundary/edge pixels and short thin tips go back to the nearest instance; everything goes through
@@ -44,7 +47,7 @@ from service.core.detection.base import LEAF_LABEL, Detections, masks_to_boxes
 from service.core.detection.postprocess import postprocess
 from service.core.types import CameraModel, ScanCloud
 
-CLASSICAL_VERSION = "1.2.0"
+CLASSICAL_VERSION = "1.3.0"
 
 
 @dataclass(frozen=True)
@@ -65,6 +68,9 @@ class ClassicalParams:
     normal_jump_deg: float = 35.0  # smoothed normals differing more than this between neighbours: a fold/edge
     normal_smooth_px: float = 1.5  # Gaussian sigma for the cloud before normals
     use_normals: bool = True
+    nan_edge_px: int = 1  # a pixel without a point is a 3D boundary when the valid points this many
+    nan_edge_ratio: float = 2.0  # pixels around it differ by more than this x that x the jump threshold
+    nan_edge_min_depth_px: float = 2.0  # ... and it lies this deep inside the vegetation mask
     edge_min_px: int = 6  # 3D boundary pieces (8-connected) smaller than this are noise, not boundaries
     split_ratio: float = 0.3  # two basins are two leaves if their neck is < (1 - this) x the smaller's peak
     split_min_px: float = 2.0  # ... and >= this many pixels
@@ -104,6 +110,11 @@ class ClassicalParams:
     far_chunk_ratio: float = 3.0  # with a cloud: pieces of a mask farther than this x its median ...
     far_chunk_min_mm: float = 40.0  # ... (and this) from its median point ...
     far_chunk_min_px: int = 20  # ... of at least this many full-resolution pixels are cut
+    rejoin_max_area_px: int = 80  # with a cloud: a rejected piece smaller than this (working px) ...
+    rejoin_min_area_px: int = 3  # ... and at least this large ...
+    rejoin_max_elongation: float = 3.5  # ... not a stem segment (2D major / minor axis) ...
+    rejoin_plane_mm: float = 1.5  # ... whose points lie this close (median) to the plane of the kept
+    rejoin_band_px: float = 4.0  # ... region's band this wide along their common boundary joins it
     nms_iou: float = 0.5
     max_detections: int = 200
 
@@ -198,6 +209,27 @@ def _surface_edges(
     edges[:, :-1] |= jx
     edges[1:] |= jy
     edges[:-1] |= jy
+    if params.nan_edge_px > 0:
+        # pixels without a point between two surfaces (a stem in front of a leaf, seen through a seam
+        # of missing points) join them without a jump: they are a boundary when the valid points
+        # around them lie farther apart than the jump threshold scaled to the window
+        inval = mask & ~valid
+        if inval.any():
+            size = 2 * params.nan_edge_px + 1
+            has_pt = valid & mask
+            spread = np.zeros(mask.shape, np.float32)
+            for c in range(3):
+                v = xyz[..., c]
+                hi = ndi.maximum_filter(np.where(has_pt, v, -np.inf), size=size)
+                lo = ndi.minimum_filter(np.where(has_pt, v, np.inf), size=size)
+                spread = np.maximum(spread, np.where(np.isfinite(hi) & np.isfinite(lo), hi - lo, 0.0))
+            seam = inval & (spread > params.nan_edge_ratio * params.nan_edge_px * thr)
+            if params.nan_edge_min_depth_px > 0:
+                # only inside vegetation wide at this resolution (a leaf behind a stem), not where
+                # stems and petioles a few pixels wide meet: a junction cut off its stalks by such
+                # seams would pass for a young leaflet
+                seam &= ndi.distance_transform_edt(mask) >= params.nan_edge_min_depth_px
+            edges |= seam
     sm = _smooth_cloud(xyz, valid & mask & ~edges, params.normal_smooth_px)
     if params.use_normals:
         gx = np.full_like(sm, np.nan)
@@ -447,9 +479,12 @@ class ClassicalDetector:
         # give the boundary/edge pixels to the nearest instance, inside the leafy mask only
         lab = np.where(leafy, expand_labels(lab, distance=p.edge_assign_px), 0).astype(np.int32)
         # reject thin/elongated pieces and tiny ones
+        lab_all = lab
         lab, keep_ids, scores = _accept_regions(lab, opened, veg, radius, pitch, p, smooth)
         if not keep_ids:
             return empty
+        if smooth is not None and p.rejoin_max_area_px > 0:
+            lab = _rejoin_fragments(lab_all, lab, keep_ids, smooth, p)
         # upsample to full resolution and refine with the full-resolution vegetation mask
         veg_full = vegetation_mask(image, p)
         masks = _upsample_instances(lab, keep_ids, f, H, W, veg_full)
@@ -620,6 +655,65 @@ def _accept_regions(
         ids.append(k)
         out[sl][m] = k
     return out, ids, scores
+
+
+def _rejoin_fragments(
+    lab_all: np.ndarray, lab: np.ndarray, ids: list[int], xyz: np.ndarray, p: ClassicalParams
+) -> np.ndarray:
+    """Give small rejected pieces of a leaf back to the kept region they continue.
+
+    The split into regions cuts a leaf at false boundaries too (a shadow, a fold, noise next to a stem
+    lying on it); the small pieces cut off that way are rejected as fragments and the leaf comes out
+    short. A rejected region of ``lab_all`` (all regions before acceptance) with ``rejoin_min_area_px``
+    to ``rejoin_max_area_px`` pixels, not elongated (2D axis ratio <= ``rejoin_max_elongation``: not a
+    stem segment), joins the kept region of ``lab`` it touches most when its points (smoothed cloud
+    ``xyz``) lie within ``rejoin_plane_mm`` (median) of the plane of that region's band (``rejoin_band_px``
+    wide) along their common boundary: the same surface, no step to another leaf.
+    lab_all, lab : (h, w) int32 labels (the same ids); xyz : (h, w, 3) mm, NaN off the surfaces.
+    """
+    kept = np.zeros(int(lab_all.max()) + 1, bool)
+    kept[np.asarray(ids, dtype=np.int64)] = True
+    rejected = np.where(kept[lab_all], 0, lab_all)
+    if not rejected.any():
+        return lab
+    out = lab.copy()
+    objs = ndi.find_objects(rejected)
+    pad = int(np.ceil(p.rejoin_band_px)) + 2
+    for k, sl0 in enumerate(objs, start=1):
+        if sl0 is None:
+            continue
+        sl = (
+            slice(max(sl0[0].start - pad, 0), sl0[0].stop + pad),
+            slice(max(sl0[1].start - pad, 0), sl0[1].stop + pad),
+        )
+        m = rejected[sl] == k
+        area = int(m.sum())
+        if area < p.rejoin_min_area_px or area >= p.rejoin_max_area_px:
+            continue
+        if area > 2:
+            rr, cc = np.nonzero(m)
+            ev = np.sort(np.linalg.eigvalsh(np.cov(np.stack([rr, cc]).astype(np.float64))))
+            if np.sqrt(ev[1] / max(ev[0], 1e-9)) > p.rejoin_max_elongation:
+                continue
+        ring = ndi.binary_dilation(m, structure=np.ones((3, 3))) & ~m
+        nb = lab[sl][ring]
+        nb = nb[nb > 0]
+        if nb.size == 0:
+            continue
+        j = int(np.bincount(nb).argmax())
+        band = (lab[sl] == j) & (ndi.distance_transform_edt(~m) <= p.rejoin_band_px)
+        q = xyz[sl][band]
+        q = q[np.isfinite(q).all(axis=1)].astype(np.float64)
+        r = xyz[sl][m]
+        r = r[np.isfinite(r).all(axis=1)].astype(np.float64)
+        if len(q) < 10 or len(r) < 3:
+            continue
+        c = q.mean(axis=0)
+        nrm = np.linalg.eigh(np.cov((q - c).T))[1][:, 0]
+        if float(np.median(np.abs((r - c) @ nrm))) > p.rejoin_plane_mm:
+            continue
+        out[sl][m] = j
+    return out
 
 
 def _without_far_chunks(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> np.ndarray:

@@ -248,3 +248,67 @@ def test_two_surfaces_by_brightness() -> None:
     assert len(np.unique(_split_touching(core, p, None, lit)[core])) == 2
     shaded = np.where(cc > 54, 120.0, 130.0)  # 8 %: one leaf
     assert _split_touching(core, p, None, shaded).max() == 1
+
+
+def test_seam_of_missing_points_between_two_surfaces_is_a_boundary() -> None:
+    from service.core.detection.classical import ClassicalParams, _surface_edges
+
+    # a leaf at 800 mm and a stem lying 60 mm in front of it, 1 mm per pixel, with a seam of missing
+    # points between them (as a depth camera leaves along an occluding edge)
+    h, w = 40, 60
+    rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
+    z = np.full((h, w), 800.0) + 0.2 * cc  # a slightly tilted leaf
+    z[(rr >= 10) & (rr < 16)] = 740.0
+    mask = np.ones((h, w), bool)
+    for seam_px, params in [(1, ClassicalParams()), (2, ClassicalParams(nan_edge_px=2))]:
+        xyz = np.stack([cc, rr, z], axis=-1).astype(np.float32)
+        seam = (rr >= 16) & (rr < 16 + seam_px)
+        xyz[seam] = np.nan
+        holes = (rr >= 28) & (rr < 28 + seam_px) & (cc >= 20) & (cc < 40)  # inside the leaf itself
+        xyz[holes] = np.nan
+        edges, _ = _surface_edges(xyz, mask, params)
+        assert edges[seam].mean() > 0.9, seam_px  # the seam separates the stem from the leaf
+        assert not edges[holes].any(), seam_px  # holes on one surface cut nothing
+        edges_off, _ = _surface_edges(xyz, mask, ClassicalParams(nan_edge_px=0))
+        assert not edges_off[seam].any()  # (what the jump test alone sees: nothing)
+    # where thin stems meet (vegetation a few pixels wide) a seam is no boundary: a junction cut off
+    # its stalks would pass for a young leaflet
+    xyz = np.stack([cc, rr, z], axis=-1).astype(np.float32)
+    seam = rr == 16
+    xyz[seam] = np.nan
+    band = (rr >= 15) & (rr < 18)  # stem row, seam, leaf row: the seam is 2 pixels deep inside
+    assert _surface_edges(xyz, band, ClassicalParams())[0][seam].mean() > 0.9
+    deep3 = ClassicalParams(nan_edge_min_depth_px=3.0)
+    assert not _surface_edges(xyz, band, deep3)[0][seam].any()
+    assert _surface_edges(xyz, (rr >= 13) & (rr < 20), deep3)[0][seam].mean() > 0.9
+
+
+def test_small_rejected_piece_on_the_leaf_surface_rejoins_it() -> None:
+    from service.core.detection.classical import ClassicalParams, _rejoin_fragments
+
+    rng = np.random.default_rng(2)
+    h, w = 60, 90
+    rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
+    leaf = (rr - 30) ** 2 / 18**2 + (cc - 40) ** 2 / 30**2 < 1.0
+    tip = leaf & (cc >= 65)  # the leaf's tip, cut off at a false boundary (a shadow, a fold)
+    other = ((rr - 9) ** 2 + (cc - 40) ** 2 < 5**2) & ~leaf  # a piece of another leaf 10 mm below
+    stem = (rr >= 46) & (rr < 50) & (cc >= 20) & (cc < 42) & ~leaf  # a stem piece at leaf height
+    lab_all = np.zeros((h, w), np.int32)
+    lab_all[leaf & ~tip] = 1
+    lab_all[tip] = 2
+    lab_all[other] = 3
+    lab_all[stem] = 4
+    lab = np.where(lab_all == 1, 1, 0).astype(np.int32)  # only the leaf body was kept
+    z = 800.0 + 0.1 * cc + rng.normal(0, 0.3, (h, w))
+    z[other] += 10.0
+    xyz = np.stack([cc, rr, z], axis=-1)
+    out = _rejoin_fragments(lab_all, lab, [1], xyz, ClassicalParams())
+    assert (out[tip] == 1).all()  # the tip is the leaf's again
+    assert (out[other] == 0).all()  # another surface is not
+    assert (out[stem] == 0).all()  # nor an elongated stem piece (touching or not)
+    assert (out[leaf & ~tip] == 1).all()
+    assert other.sum() >= 20 and 20 <= stem.sum() < ClassicalParams().rejoin_max_area_px
+    # the same piece on the leaf's own surface would have rejoined it
+    z[other] -= 10.0
+    out2 = _rejoin_fragments(lab_all, lab, [1], np.stack([cc, rr, z], axis=-1), ClassicalParams())
+    assert (out2[other] == 1).all() and (out2[stem] == 0).all()

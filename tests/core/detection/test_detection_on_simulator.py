@@ -46,7 +46,8 @@ def test_recall_and_precision_on_simulated_season(scans) -> None:  # type: ignor
         fp += rp.false_positives
     assert n_truth > 60
     recall, precision = tp / n_truth, 1 - fp / n_det
-    # measured 0.940 / 0.934 on this season with classical 1.2.0 (full-size scans: see the bench)
+    # measured 0.940 / 0.929 on this season with classical 1.3.0 (1.2.0: 0.940 / 0.934; full-size
+    # scans: see the bench)
     assert recall >= 0.9, f"recall {recall:.3f}"
     assert precision >= 0.92, f"precision {precision:.3f}"
 
