@@ -43,6 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from service.adapters.coco_dataset import CocoImage, evaluate_coco, write_coco  # noqa: E402
+from service.core.alerts import INVALID_FLAGS  # noqa: E402
 from service.core.detection import Detections, match_detections, recall_precision  # noqa: E402
 
 MIN_VISIBLE = 0.8
@@ -80,15 +81,23 @@ def _evaluated_labels(scan: Any) -> np.ndarray:
     )
 
 
+def _rmse(pred: np.ndarray, true: np.ndarray) -> float:
+    return float(np.sqrt(np.mean((pred - true) ** 2))) if len(pred) else float("nan")
+
+
 def _r2(pred: np.ndarray, true: np.ndarray) -> float:
+    if not len(true):
+        return float("nan")
     ss = float(np.sum((true - true.mean()) ** 2))
     return 1.0 - float(np.sum((pred - true) ** 2)) / ss if ss > 0 else float("nan")
 
 
 def _pipeline(
     scan: Any, det: Detections | None, measure: Any, details: list[dict[str, Any]] | None = None
-) -> list[tuple[float, float, float, float]]:
-    """(measured length, true length, measured width, true width) of matched leaves >= 80 % visible.
+) -> list[tuple[float, float, float, float, float]]:
+    """(measured length, true length, measured width, true width, trusted) of matched leaves >= 80 %
+    visible; trusted is 1.0 when the measurement carries none of the flags under which the service
+    keeps a size out of growth models and alerts (``service.core.alerts.INVALID_FLAGS``), else 0.0.
 
     details : when a list, one dict per returned row is appended (truth label, visible fraction,
     detected / truth mask area in pixels, mask IoU) for :func:`_print_worst`.
@@ -112,7 +121,8 @@ def _pipeline(
         if t is None or not leaf.valid or not np.isfinite(leaf.width_mm):
             continue
         tr = by_label[t]
-        rows.append((leaf.length_mm, tr["projected_length_mm"], leaf.width_mm, tr["projected_width_mm"]))
+        trusted = float(INVALID_FLAGS.isdisjoint(leaf.flags))
+        rows.append((leaf.length_mm, tr["projected_length_mm"], leaf.width_mm, tr["projected_width_mm"], trusted))
         if details is not None:
             details.append(
                 {
@@ -399,7 +409,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"pipeline part skipped: {e}")
     organs = _organ_maps(test, args) if not args.no_breakdown else None
     truth_len: dict[tuple[str, int], float] = {}  # (scan, truth label) -> length measured on the truth mask
-    truth_sizes: list[tuple[float, float, float, float]] = []
+    truth_sizes: list[tuple[float, float, float, float, float]] = []
     if measure is not None:
         for s in test:
             det_t: list[dict[str, Any]] = []
@@ -411,7 +421,7 @@ def main(argv: list[str] | None = None) -> int:
             test_ann, test_ann.parent, det, cloud_for=cloud_for if name in ("classical", "baseline") else None
         )
         tp = nt = nd = fp = 0
-        sizes: list[tuple[float, float, float, float]] = []
+        sizes: list[tuple[float, float, float, float, float]] = []
         by_size = np.zeros((len(SIZE_BINS_PX), 2), np.int64)  # (found, evaluated) per visible-size bin
         miss_total = dict.fromkeys(MISS_KINDS, 0)
         fp_total = dict.fromkeys(FP_KINDS, 0)
@@ -458,21 +468,21 @@ def main(argv: list[str] | None = None) -> int:
 
     print()
     print(f"{'detector':12s} {'AP':>6s} {'AP50':>6s} {'AP75':>6s} {'rec@.5':>7s} {'prec@.5':>7s} {'s/scan':>7s} "
-          f"{'cpu s':>6s} {'n':>4s} {'lenRMSE':>8s} {'lenR2':>6s} {'widRMSE':>8s} {'widR2':>6s}")  # fmt: skip
+          f"{'cpu s':>6s} {'n':>4s} {'lenRMSE':>8s} {'lenR2':>6s} {'widRMSE':>8s} {'widR2':>6s} "
+          f"{'trusted':>7s} {'lenRMSE':>8s} {'lenR2':>6s}")  # fmt: skip
     for name, res, rec, prec, _nt, sizes, cpu in rows_out:
-        a = np.asarray(sizes, dtype=float).reshape(-1, 4)
-        if len(a):
-            lr = float(np.sqrt(np.mean((a[:, 0] - a[:, 1]) ** 2)))
-            wr = float(np.sqrt(np.mean((a[:, 2] - a[:, 3]) ** 2)))
-            l2, w2 = _r2(a[:, 0], a[:, 1]), _r2(a[:, 2], a[:, 3])
-        else:
-            lr = wr = l2 = w2 = float("nan")
+        a = np.asarray(sizes, dtype=float).reshape(-1, 5)
+        at = a[a[:, 4] > 0]  # the sizes the service trusts (enter growth models and alerts)
+        lr, wr = _rmse(a[:, 0], a[:, 1]), _rmse(a[:, 2], a[:, 3])
+        l2, w2 = _r2(a[:, 0], a[:, 1]), _r2(a[:, 2], a[:, 3])
+        tail = f" {len(at):7d} {_rmse(at[:, 0], at[:, 1]):8.2f} {_r2(at[:, 0], at[:, 1]):6.3f}"
         if res is not None:
             print(f"{name:12s} {res['AP']:6.1f} {res['AP50']:6.1f} {res['AP75']:6.1f} {rec:7.3f} {prec:7.3f} "
-                  f"{res['seconds_per_image']:7.3f} {cpu:6.3f} {len(a):4d} {lr:8.2f} {l2:6.3f} {wr:8.2f} {w2:6.3f}")  # fmt: skip
+                  f"{res['seconds_per_image']:7.3f} {cpu:6.3f} {len(a):4d} {lr:8.2f} {l2:6.3f} {wr:8.2f} {w2:6.3f}"
+                  + tail)  # fmt: skip
         else:
             print(f"{name:12s} {'':6s} {'':6s} {'':6s} {'':7s} {'':7s} {'':7s} {'':6s} {len(a):4d} {lr:8.2f} {l2:6.3f} "
-                  f"{wr:8.2f} {w2:6.3f}")  # fmt: skip
+                  f"{wr:8.2f} {w2:6.3f}" + tail)  # fmt: skip
     print(f"\nleaves >= {MIN_VISIBLE:.0%} visible, not truncated, in the test season: {rows_out[0][4]}")
     print(
         "paper (Xing et al., Mask R-CNN R50-FPN, real tomato): AP 45.2 AP50 53.6 AP75 48.7; "

@@ -4,7 +4,8 @@ Rules (thresholds in :class:`AlertRules`, stored per farm as ``to_dict()`` JSON)
 
 ``leaf_shrink``
     Between the two newest VALID observations of a leaf (valid: finite value and none of the flags
-    ``border``, ``occluded``, ``too_few_points``, ``fit_failed``; invalid ones in between are skipped),
+    ``border``, ``occluded``, ``too_few_points``, ``fit_failed``, ``end_filled``; invalid ones in between
+    are skipped),
     the size dropped by more than ``max(min_drop_fraction * previous, sigma_factor * sqrt(s1^2 + s2^2))``
     (rule ``"drop"``; with ``lookback_scans`` = N > 1 the newest value is also compared with the mean
     -- or the largest, ``lookback_mode`` -- of the last N valid values, which catches a shrink spread
@@ -45,7 +46,8 @@ import numpy as np
 from service.core.growth import LogisticModel, as_utc, days_since, fit_logistic
 
 AlertKind = Literal["leaf_shrink", "height_drop", "leaf_disappeared", "overdue_scan"]
-INVALID_FLAGS = frozenset({"border", "occluded", "too_few_points", "fit_failed"})
+# sizes not to trust: cut off, partly hidden, not measured, or an end placed by the fill (usually short)
+INVALID_FLAGS = frozenset({"border", "occluded", "too_few_points", "fit_failed", "end_filled"})
 
 
 @dataclass(frozen=True)

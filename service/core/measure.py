@@ -132,6 +132,13 @@ class MeasureParams:
     # flag "depth_filled" when more than this share of the leaf's area pixels had no measured depth (their
     # geometry comes from the fitted surface, not from the camera)
     depth_filled_share: float = 0.5
+    # flag "end_filled" when, at either end of the length, fewer than end_measured_min of the points in
+    # the outer end_window share of the length have their own measured depth: that end is placed by the
+    # fill (a leaf seen nearly edge-on, a tip in a dropout), and its length is then usually short (on the
+    # simulator's tuning seasons 303/404/505, 33 of the 34 leaves >= 80 % visible whose length was off by
+    # more than 4 mm with the TRUE mask carry it, 73 of 669 in all)
+    end_window: float = 0.15
+    end_measured_min: float = 0.2
     natural_plane: bool = True  # method leafgrow: project on the mean-surface-normal plane (organized)
     # organized: each end of the length and width from its end_pixels outermost pixels (noise-averaged,
     # plus the expected sub-pixel gap to the true outline, leaf_size.end_position); 0: the outermost
@@ -278,6 +285,18 @@ def _extent(
         length=s_hi - s_lo, width=t_hi - t_lo, s=s, t=t, h=h, s_lo=s_lo, s_hi=s_hi,
         step_len=pads[0] + pads[1], step_wid=pads[2] + pads[3], axis3=axis3,
     )  # fmt: skip
+
+
+def _end_filled(ex: _Extent, measured: np.ndarray, params: MeasureParams) -> bool:
+    """Whether an end of the length ``ex`` lies where the camera measured almost no depth: fewer than
+    ``params.end_measured_min`` of the points within the outer ``params.end_window`` of the length at
+    that end have their own depth (``measured`` (N,) bool, per point of ``ex``)."""
+    reach = params.end_window * (ex.s_hi - ex.s_lo)
+    for at_end in (ex.s <= ex.s_lo + reach, ex.s >= ex.s_hi - reach):
+        n = int(at_end.sum())
+        if n and int(measured[at_end].sum()) < params.end_measured_min * n:
+            return True
+    return False
 
 
 def _end_steps4(
@@ -642,6 +661,8 @@ def measure_leaf(
     ex_main = extent(main)
     ex_len = extent(planes["length"]) if "length" in planes else ex_main
     ex_wid = extent(planes["width"]) if "width" in planes else ex_main
+    if pts_raw is not None and _end_filled(ex_len, pts_raw.kept, params):
+        flags.append("end_filled")
     if not organized:
         uv, h_pl, _ = leaf_size.project_on_plane(ext_pts, main.normal, main.offset_mm)
         hs = leaf_size.smooth_heights(uv, h_pl)

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-PIPELINE_VERSION = "0.3.0"
+PIPELINE_VERSION = "0.3.1"
 """Version of the whole measurement pipeline; stored on every observation. Bump when results change."""
 
 
@@ -89,6 +89,7 @@ LEAF_FLAGS = (
     "fit_failed",  # the plane fit failed (degenerate points)
     "low_inliers",  # less than half the points are plane inliers: curled or noisy leaf
     "depth_filled",  # most of the leaf had no measured depth (shadow, dropout): its shape comes from the fit
+    "end_filled",  # an end of the length had almost no measured depth (seen edge-on, dropout): usually short
 )
 
 

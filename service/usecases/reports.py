@@ -14,6 +14,7 @@ import numpy as np
 from sqlalchemy import Select, Text, bindparam, cast, select
 from sqlalchemy.orm import Session
 
+from service.core import alerts as alert_rules
 from service.core import growth as growth_core
 from service.core import metrics
 from service.core.types import finite_or_none as _f
@@ -21,7 +22,7 @@ from service.db.models import Alert, Leaf, LeafObservation, ManualMeasurement, P
 
 METRICS = ("length_mm", "width_mm", "area_mm2", "surface_length_mm")
 SIGMA = {"length_mm": "length_sigma_mm", "width_mm": "width_sigma_mm", "surface_length_mm": "length_sigma_mm"}
-UNRELIABLE = {"border", "occluded", "too_few_points", "fit_failed"}
+UNRELIABLE = alert_rules.INVALID_FLAGS  # the sizes the alert rules do not trust stay out of the models
 
 
 def obs_dict(o: LeafObservation) -> dict[str, Any]:

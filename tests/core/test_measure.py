@@ -161,8 +161,10 @@ def test_tip_without_depth_is_measured_from_the_mask():
     # without the quadratic fill the shadowed part is lost
     off = measure_scan(shadow, lab, params=replace(P, fill_missing_depth=False)).leaves[0]
     assert off.length_mm < tr.length_natural - 8
-    # a fifth without depth is measured as usual; most of the leaf without depth is said so
-    assert "depth_filled" not in lf.flags
+    # a fifth without depth is measured as usual; most of the leaf without depth is said so; an end
+    # placed by the fill is said so (its length is an extrapolation, here a good one)
+    assert "depth_filled" not in lf.flags and "end_filled" in lf.flags
+    assert "end_filled" not in measure_scan(leaf.cloud(), lab, params=P).leaves[0].flags
     xyz2 = leaf.xyz.copy()
     xyz2[m & (np.arange(m.shape[1])[None, :] >= cc.min() + 0.4 * np.ptp(cc))] = np.nan
     dark = measure_scan(ScanCloud(xyz=xyz2, rgb=None, camera=leaf.camera), lab, params=P).leaves[0]
@@ -240,4 +242,4 @@ def test_end_pixels_zero_keeps_the_half_pixel_rule(flat_clean):
 
     lf = _measure(flat_clean, params=replace(P, end_pixels=0))
     assert abs(lf.length_mm - 50) < 0.3 and abs(lf.width_mm - 25) < 0.3
-    assert PIPELINE_VERSION == "0.3.0"
+    assert PIPELINE_VERSION == "0.3.1"
