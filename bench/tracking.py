@@ -227,11 +227,15 @@ NAIVE = TrackingParams(estimate_transform=False)
 
 # The TrackingParams defaults this tracker had before its latest change of defaults (the settings that
 # changed, with their previous values): ``--before`` scores them as an extra peer, the "before" column
-# of the README's tracking table. The droop pass for wilting compound leaves (``droop_motion``, issue
-# #6) is the latest change; with it off the tracker makes exactly the links of commit dab5dc1 (checked
-# on simulated seeds 1, 3, 4, 8 x 10). The other options added for issue #6, new_size_weight and
-# up_young_per_mm, are off by default; score them with ``--params``.
-PREVIOUS_DEFAULTS: dict[str, Any] = {"droop_motion": False}
+# of the README's tracking table. The latest change (TRACKER_VERSION 3, issue #6 round 2) re-tuned seven
+# settings with the droop pass on, by a seeded hill climb on 8 x 10 training seeds 1, 3, 4, 20-25 (and
+# checked on fresh training seeds 26-31); these are the version-2 values (commit c76c26b; these plus
+# ``droop_motion`` False give version 1, commit dab5dc1). The other options added for issue #6, new_size_weight and up_young_per_mm, are off by
+# default; score them with ``--params``.
+PREVIOUS_DEFAULTS: dict[str, Any] = {
+    "droop_weak_cost": 12.0, "droop_inlier_mm": 30.0, "droop_tries": 20, "droop_max_groups": 4,
+    "droop_penalty": 2.0, "pair_weight": 8.0, "gap_sigma_exponent": 0.03,
+}  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -125,8 +125,9 @@ Vec3 = tuple[float, float, float]
 TrackStatus = Literal["active", "inactive"]
 
 # recorded with stored tracking results so that they say which tracker made them; bumped on every
-# change of behaviour (2: the droop pass for wilting compound leaves, on by default)
-TRACKER_VERSION = "2"
+# change of behaviour (2: the droop pass for wilting compound leaves, on by default; 3: settings re-tuned
+# on long training seasons with the droop pass on)
+TRACKER_VERSION = "3"
 _BIG = 1e9
 _NAN3: tuple[float, float, float] = (math.nan, math.nan, math.nan)
 # Flags under which a detection's size is not trusted (cut off at the border or partly hidden).
@@ -299,11 +300,11 @@ class TrackingParams:
     # and axis agree with the ROTATED track's (the orientation check is what rejects chance groups);
     # those tracks are then predicted with the motion (position, normal and axis) and re-assigned
     droop_motion: bool = True
-    droop_weak_cost: float = 12.0  # first-pass matches costlier than this are open to the droop pass
+    droop_weak_cost: float = 9.0  # first-pass matches costlier than this are open to the droop pass
     droop_group_radius_mm: float = 120.0  # tracks of one group lie this close to the seed pair
     droop_max_shift_mm: float = 160.0  # largest displacement of a tentative pair
     droop_max_deg: float = 80.0  # largest rotation
-    droop_inlier_mm: float = 30.0  # rigid residual of an inlier (the rachis also curls) ...
+    droop_inlier_mm: float = 38.0  # rigid residual of an inlier (the rachis also curls) ...
     droop_inlier_per_mm: float = 0.0  # ... plus this x the inlier's displacement by the motion
     # normal and axis agreement of an inlier after the rotation: 90 = none (a wilting leaflet also
     # pitches and bends on its own: after the group rotation its normal is still off by 30-80 degrees
@@ -311,7 +312,7 @@ class TrackingParams:
     droop_angle_gate_deg: float = 90.0
     droop_min_inliers: int = 2
     droop_check_seeds: bool = False  # also check the plausibility of each 2-pair seed motion
-    droop_tries: int = 20  # best-scoring seed motions tried per group
+    droop_tries: int = 60  # best-scoring seed motions tried per group
     droop_max_sideways_mm: float = 30.0  # largest translation along the rotation axis
     droop_pivot_radius_mm: float = 60.0  # the rotation axis passes this close to the plant axis
     droop_pivot_height_mm: float = 40.0  # ... within this height of the group's mean (before and after)
@@ -320,9 +321,9 @@ class TrackingParams:
     droop_seed_min_ratio: float = 0.5  # a cut-off/hidden seed (one of two) measures >= this x the track
     droop_min_length_mm: float = 25.0  # the two seed tracks of a group are at least this long
     droop_min_move_mm: float = 25.0  # ... and each moves at least this far
-    droop_max_groups: int = 4
+    droop_max_groups: int = 6
     droop_pairs_per_track: int = 6  # tentative pairs per track that seed motions
-    droop_penalty: float = 2.0  # extra cost of a match explained by a droop motion
+    droop_penalty: float = 0.5  # extra cost of a match explained by a droop motion
     sigma_young_mm: float = 0.0  # extra position sigma of a young track (x its youngness 0..1)
     up_young_mm: float = 0.0  # extra rise of a young leaf (x its youngness 0..1 from the size prior)
     # growth-aware rise: a young leaflet sits on a young compound leaf just below the apex, where the
@@ -348,7 +349,7 @@ class TrackingParams:
     # lower cost + pair_weight x sum over neighbouring matched pairs of w_jk (1 - cos angle) / 2, the
     # angle between the two tracks' relative position and that of their detections (a left/right
     # pair keeps its left/right order while it grows); w_jk = exp(-d^2 / (2 pair_radius^2))
-    pair_weight: float = 8.0
+    pair_weight: float = 11.0
     pair_radius_mm: float = 34.2
     pair_min_mm: float = 4.0  # closer tracks give no direction
     pair_moves: bool = True  # besides swaps, also moves to unmatched tracks / from new tracks
@@ -356,7 +357,7 @@ class TrackingParams:
     # a track missed in this scan is carried along by this share of its matched neighbours' motion
     # consensus (:func:`local_motion`), so that it is where its compound leaf went when seen again
     gap_carry_motion: float = 0.835
-    gap_sigma_exponent: float = 0.03  # position sigmas grow as (scans since seen) ** this
+    gap_sigma_exponent: float = 0.0  # position sigmas grow as (scans since seen) ** this
     unreliable_sigma_per_length: float = 0.203  # extra position sigma of a cut-off/hidden detection, x L
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)  # world "up" of the scan frame
     plant_axis_xy: tuple[float, float] | None = None  # stem position (frame x, y); None: estimated

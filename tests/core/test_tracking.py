@@ -729,3 +729,22 @@ def test_droop_pass_on_odd_inputs_keeps_a_one_to_one_assignment() -> None:
             ids = [a.track_id for a in res.assignments if a.track_id is not None]
             assert len(ids) == len(set(ids)), trial
             assert len(res.assignments) + len(res.skipped_detections) == m
+
+
+def test_droop_pass_links_a_leaflet_that_curls_off_the_rigid_turn() -> None:
+    # the rachis of a wilting leaf also curls: the outermost leaflet lands 40 mm below the group's rigid
+    # turn; an inlier residual of 38 mm (version 3's default) still links it, version 2's 30 mm did not
+    for dz, linked in ((40.0, True), (90.0, False)):
+        tracks, dets, truth = _droop_scene()
+        c = np.array(dets[9].centroid_mm) - np.array([0.0, 0.0, dz])
+        dets[9] = replace(dets[9], centroid_mm=tuple(c.tolist()))  # type: ignore[arg-type]
+        p = TrackingParams(plant_axis_xy=(0.0, 0.0))
+        got = {
+            a.detection_index: a.track_id
+            for a in track_scan(tracks, dets, scan_index=1, params=p).assignments
+        }
+        assert [got[i] for i in range(6, 9)] == ["w0", "w1", "w2"]
+        assert got[9] == ("w3" if linked else None)
+        if linked:
+            old = track_scan(tracks, dets, scan_index=1, params=replace(p, droop_inlier_mm=30.0))
+            assert {a.detection_index: a.track_id for a in old.assignments}[9] is None
