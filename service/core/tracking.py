@@ -52,7 +52,8 @@ on a chi-square-like cost, with gates and a private "new track" alternative for 
   hidden sibling while its own track goes unmatched);
 * a track missed in a scan is carried along by ``gap_carry_motion`` x its matched neighbours' motion
   consensus (:attr:`TrackingResult.carried_mm`, applied by :func:`updated_tracks`), and its
-  position sigmas grow only slowly with the scans since it was seen (``gap_sigma_exponent``);
+  position sigmas grow only slowly with the scans since it was seen (``gap_sigma_exponent``; 0, not
+  at all, since version 3: the carried motion already says where it went);
 * optional birth model (``new_size_weight``, ``new_size_mm``; off by default: it helps on the
   training seasons and loses on the held-out ones): leaves emerge small, so the cost of starting a
   new track grows with the detection's length beyond ``new_size_mm`` (:func:`new_track_costs`); a
@@ -88,8 +89,14 @@ growing leaflets (40-75 mm a week, 2-5x longer) and of wilting compound leaves (
 back) remains the main error source: see the bench's breakdown by cause for the current figures. The
 droop pass cuts the wrong links of wilting leaves from 282 to 163 (all wrong links 1173 -> 1080 of
 21458) on the training seasons (simulated seeds 1, 3, 4, 20-25, 8 plants x 10 weeks), on which alone
-its settings were chosen (the plausibility limits from the geometry of their true wilting groups);
-README "Results" has the held-out figures.
+its settings were chosen (the plausibility limits from the geometry of their true wilting groups).
+Version 3 re-tuned seven settings with the droop pass on (a seeded hill climb on the same training
+seasons; ``bench/tracking.py`` PREVIOUS_DEFAULTS lists the old values): more first-pass matches open
+to the droop pass (``droop_weak_cost`` 12 -> 9), a looser inlier residual for curling rachises (30 ->
+38 mm), more groups and seed motions tried, a smaller droop penalty (2 -> 0.5), a stronger pairwise
+order term (``pair_weight`` 8 -> 11) and no position-sigma growth over a gap: wrong links 1080 -> 989
+(wilting 163 -> 116), and 720 -> 690 on fresh training seeds 26-31. README "Results" has the held-out
+figures.
 
 Tracks unseen for ``inactive_after_scans`` scans become ``"inactive"``; they are still candidates (with
 a wider position gate and a small cost penalty) and come back to ``"active"`` when seen again.
