@@ -44,10 +44,10 @@ from typing import Any, Literal
 import numpy as np
 
 from service.core.growth import LogisticModel, as_utc, days_since, fit_logistic
+from service.core.types import UNTRUSTED_SIZE_FLAGS
 
 AlertKind = Literal["leaf_shrink", "height_drop", "leaf_disappeared", "overdue_scan"]
-# sizes not to trust: cut off, partly hidden, not measured, or an end placed by the fill (usually short)
-INVALID_FLAGS = frozenset({"border", "occluded", "too_few_points", "fit_failed", "end_filled"})
+INVALID_FLAGS = UNTRUSTED_SIZE_FLAGS  # sizes not to trust (cut off, hidden, unmeasured, an end filled)
 
 
 @dataclass(frozen=True)

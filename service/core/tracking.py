@@ -126,7 +126,7 @@ from typing import Any, Literal
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from service.core.types import LeafMeasurement
+from service.core.types import UNTRUSTED_SIZE_FLAGS, LeafMeasurement
 
 Vec3 = tuple[float, float, float]
 TrackStatus = Literal["active", "inactive"]
@@ -137,8 +137,10 @@ TrackStatus = Literal["active", "inactive"]
 TRACKER_VERSION = "3"
 _BIG = 1e9
 _NAN3: tuple[float, float, float] = (math.nan, math.nan, math.nan)
-# Flags under which a detection's size is not trusted (cut off at the border or partly hidden).
-_UNRELIABLE_SIZE_FLAGS = frozenset({"border", "occluded", "too_few_points", "fit_failed"})
+# Flags under which a detection's size is not trusted (cut off at the border or partly hidden). An
+# ``end_filled`` size (usually short) still counts here: treating it as untrusted too moved the measured
+# benches by 0 / +3 / -6 links (3 x 6 seeds 0 / 2, 8 x 10 seed 0), no gain.
+_UNRELIABLE_SIZE_FLAGS = UNTRUSTED_SIZE_FLAGS - {"end_filled"}
 
 
 def _vec3(v: Sequence[float] | np.ndarray) -> Vec3:

@@ -91,6 +91,9 @@ LEAF_FLAGS = (
     "depth_filled",  # most of the leaf had no measured depth (shadow, dropout): its shape comes from the fit
     "end_filled",  # an end of the length had almost no measured depth (seen edge-on, dropout): usually short
 )
+# flags under which a leaf's size is not to be trusted (cut off, partly hidden, not measured, or an end
+# placed by the fill): such sizes raise no alert, stay out of growth models and count less in tracking
+UNTRUSTED_SIZE_FLAGS = frozenset({"border", "occluded", "too_few_points", "fit_failed", "end_filled"})
 
 
 @dataclass(frozen=True)
