@@ -19,7 +19,10 @@ leaf's compound leaf is wilting), ``gap`` (the leaf was missed in the previous s
 seen < 30 mm long), ``new`` (a leaf seen for the first time), ``shrink`` (shrink event), ``sibling``
 (confused with a leaflet of the same compound leaf), ``other``; "gap N (K taken)": K of the N gap
 errors are leaves whose track another leaf had taken while they were missed (the echo of that
-earlier wrong link, counted under its own cause).
+earlier wrong link, counted under its own cause); "young N (own track: took a sibling S, unmatched U)":
+of the N young errors, S are leaves whose own track (still holding the leaf) took a sibling leaflet's
+detection instead (near-ties between young siblings) and U are leaves whose own track was left
+unmatched (the true pair gated out or dearer than the alternatives).
 
 The simulated detections carry the leaf's long axis by default (the measurement measures it,
 ``LeafMeasurement.axis``); ``--no-axis`` also reports the tracker without it.
@@ -108,6 +111,10 @@ class Score:
     # "gap" links whose leaf's last track had meanwhile been taken by another leaf (the gap error is
     # then the echo of that earlier wrong link: the leaf's track is gone whatever the tracker does)
     gap_taken: int = 0
+    # "young" links whose leaf's own track (still holding it as its latest leaf) took a sibling's
+    # detection instead (a near-tie between young siblings), or was left unmatched in this scan
+    young_sibling: int = 0
+    young_unmatched: int = 0
 
     def add(self, o: Score) -> None:
         for k in self.__dataclass_fields__:
@@ -120,6 +127,12 @@ class Score:
         if self.causes["gap"]:
             txt = txt.replace(
                 f"gap {self.causes['gap']}", f"gap {self.causes['gap']} ({self.gap_taken} taken)"
+            )
+        if self.causes["young"]:
+            txt = txt.replace(
+                f"young {self.causes['young']}",
+                f"young {self.causes['young']} (own track: took a sibling {self.young_sibling}, "
+                f"unmatched {self.young_unmatched})",
             )
         return "wrong by cause: " + txt
 
@@ -155,6 +168,9 @@ def score_season(scans: Iterable[ScanObs], params: TrackingParams | None = None)
             tracks, dets, res, new_id=lambda i, b=new_of: b.setdefault(i, f"t{next(counter)}")
         )
         pos = {d.index: k for k, d in enumerate(dets)}
+        got_leaf = {
+            a.track_id: truth[pos[a.detection_index]] for a in res.assignments if a.track_id is not None
+        }
         for a in res.assignments:
             leaf = truth[pos[a.detection_index]]
             tid = a.track_id if a.track_id is not None else new_of[a.detection_index]
@@ -183,6 +199,13 @@ def score_season(scans: Iterable[ScanObs], params: TrackingParams | None = None)
                         sc.causes[cause] += 1
                         if cause == "gap" and last_truth.get(last_track.get(leaf, "")) != leaf:
                             sc.gap_taken += 1
+                        own = last_track.get(leaf, "")
+                        if cause == "young" and last_truth.get(own) == leaf:
+                            taker = got_leaf.get(own)
+                            if taker is None:
+                                sc.young_unmatched += 1
+                            elif getattr(info.get(taker), "compound_id", None) == info[leaf].compound_id:
+                                sc.young_sibling += 1
             last_truth[tid] = leaf
             last_track[leaf] = tid
             last_len[leaf] = dets[pos[a.detection_index]].length_mm
