@@ -919,12 +919,6 @@ def fit_axis_rotation(src: np.ndarray, dst: np.ndarray, a: np.ndarray) -> tuple[
     return T, math.degrees(theta)
 
 
-def _sign_less_deg(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Sign-less angle (degrees) between rows of unit vectors u (K, 3) and v (K, 3); NaN if unknown."""
-    with np.errstate(invalid="ignore"):
-        return np.degrees(np.arccos(np.clip(np.abs((u * v).sum(axis=1)), 0.0, 1.0)))
-
-
 def _droop_moves(
     tracks: Sequence[TrackState],
     dets: Sequence[LeafDetection],
