@@ -49,7 +49,8 @@ Quality values:
   tomato-leaflet length errors fall within 2 sigma), and (c) residual
   depth noise after denoising moved into the plane, sigma_range x sqrt(8 / (w (w + 1))) x sin(view angle);
   sigma_L = sqrt(2 x per-end variance). For unorganized points step = the median point spacing and (c)
-  uses the plane rms. It does not cover occlusion or truncation (see flags).
+  uses the plane rms. It does not cover occlusion, truncation, or an end placed by the fill where the
+  camera measured no depth ('end_filled': such lengths are usually short; see flags).
 
 Degenerate input (no, too few, collinear or NaN points) gives a LeafMeasurement of NaNs with
 'too_few_points' or 'fit_failed', never an exception.

@@ -92,7 +92,8 @@ LEAF_FLAGS = (
     "end_filled",  # an end of the length had almost no measured depth (seen edge-on, dropout): usually short
 )
 # flags under which a leaf's size is not to be trusted (cut off, partly hidden, not measured, or an end
-# placed by the fill): such sizes raise no alert, stay out of growth models and count less in tracking
+# placed by the fill): such sizes raise no alert and stay out of growth models; the tracker counts all
+# but end_filled ones less (service.core.tracking._UNRELIABLE_SIZE_FLAGS)
 UNTRUSTED_SIZE_FLAGS = frozenset({"border", "occluded", "too_few_points", "fit_failed", "end_filled"})
 
 
