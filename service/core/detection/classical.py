@@ -370,8 +370,7 @@ def _split_touching(
             pi, pk = xyz[sl][bi], xyz[sl][bk]
             pi, pk = pi[np.isfinite(pi).all(axis=1)], pk[np.isfinite(pk).all(axis=1)]
             if len(pi) >= 10 and len(pk) >= 10:
-                ni = np.linalg.eigh(np.cov((pi - pi.mean(axis=0)).T))[1][:, 0]
-                nk = np.linalg.eigh(np.cov((pk - pk.mean(axis=0)).T))[1][:, 0]
+                ni, nk = _pca_normal(pi)[1], _pca_normal(pk)[1]
                 if abs(float(ni @ nk)) <= cos_crease:
                     return True
         if gray is not None and bi.any() and bk.any():
@@ -523,6 +522,21 @@ def _big_holes(mask: np.ndarray, max_hole: int) -> np.ndarray:
     return big[hl]
 
 
+def _axes_2d(m: np.ndarray) -> tuple[np.ndarray, float]:
+    """(ascending eigenvalues (2,) of the pixel covariance, px^2; major / minor axis ratio) of the mask
+    ``m`` (2D PCA); the identity (ratio 1) for 2 pixels or fewer."""
+    rr, cc = np.nonzero(m)
+    cov = np.cov(np.stack([rr, cc]).astype(np.float64)) if rr.size > 2 else np.eye(2)
+    ev = np.sort(np.linalg.eigvalsh(cov))
+    return ev, float(np.sqrt(ev[1] / max(ev[0], 1e-9)))
+
+
+def _pca_normal(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(centroid (3,), unit normal (3,)) of the least-squares plane of ``points`` (K, 3), K >= 3."""
+    c = points.mean(axis=0)
+    return c, np.linalg.eigh(np.cov((points - c).T))[1][:, 0]
+
+
 def _shape_3d(points: np.ndarray) -> tuple[float, float]:
     """(width_mm, elongation) of a 3D point set from a robust PCA: width = 4 sqrt(lambda2) (the extent of
     an elliptic patch), elongation = sqrt(lambda1 / lambda2). NaN, NaN for fewer than 10 points."""
@@ -610,10 +624,7 @@ def _accept_regions(
                 continue
         if not small and np.count_nonzero(m & opened[sl]) < p.min_core_fraction * area:
             continue  # mostly stem stubs around a small junction blob
-        rr, cc = np.nonzero(m)
-        cov = np.cov(np.stack([rr, cc]).astype(np.float64)) if area > 2 else np.eye(2)
-        ev = np.sort(np.linalg.eigvalsh(cov))
-        elong2d = float(np.sqrt(ev[1] / max(ev[0], 1e-9)))
+        ev, elong2d = _axes_2d(m)
         width3d, elong3d = (float("nan"), float("nan"))
         if xyz is not None and (not small or maybe_leaflet):
             width3d, elong3d = _shape_3d(xyz[sl][m])
@@ -690,11 +701,8 @@ def _rejoin_fragments(
         area = int(m.sum())
         if area < p.rejoin_min_area_px or area >= p.rejoin_max_area_px:
             continue
-        if area > 2:
-            rr, cc = np.nonzero(m)
-            ev = np.sort(np.linalg.eigvalsh(np.cov(np.stack([rr, cc]).astype(np.float64))))
-            if np.sqrt(ev[1] / max(ev[0], 1e-9)) > p.rejoin_max_elongation:
-                continue
+        if _axes_2d(m)[1] > p.rejoin_max_elongation:
+            continue
         ring = ndi.binary_dilation(m, structure=np.ones((3, 3))) & ~m
         nb = lab[sl][ring]
         nb = nb[nb > 0]
@@ -708,8 +716,7 @@ def _rejoin_fragments(
         r = r[np.isfinite(r).all(axis=1)].astype(np.float64)
         if len(q) < 10 or len(r) < 3:
             continue
-        c = q.mean(axis=0)
-        nrm = np.linalg.eigh(np.cov((q - c).T))[1][:, 0]
+        c, nrm = _pca_normal(q)
         if float(np.median(np.abs((r - c) @ nrm))) > p.rejoin_plane_mm:
             continue
         out[sl][m] = j
