@@ -81,8 +81,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"leafgrow is serving on {base} (API docs: {base}/docs)")
     headers = {"Authorization": f"Bearer {key.key}"}
     sim_dir = data_dir / "simulated"
-    config = SimConfig(width=args.width, height=args.height)
+    config = SimConfig().at_resolution(args.width, args.height)  # the same field of view at any size
     scan_ids: list[str] = []
+    events: dict[tuple[str, str, str, int], dict] = {}  # the simulator's truth, for the summary
+    dates: dict[int, str] = {}
     with httpx.Client(base_url=base, headers=headers, timeout=120) as http:
         plants: dict[str, str] = {}
         total = args.plants * args.weeks
@@ -93,6 +95,12 @@ def run(args: argparse.Namespace) -> int:
                 r = http.post("/api/v1/plants", json={"code": code, "cultivar": "simulated tomato"})
                 r.raise_for_status()
                 plants[code] = r.json()["id"]
+            dates.setdefault(int(scan.week), scan.captured_at.date().isoformat())
+            for lf in scan.truth["leaves"]:
+                for ev in lf.get("events") or []:
+                    what = str(ev.get("leaf_id") or ev.get("compound_id"))
+                    start = int(ev.get("start_week", ev.get("week", 0)))
+                    events.setdefault((code, str(ev["type"]), what, start), ev)
             files = write_scan(scan, sim_dir)  # paths relative to sim_dir
             out = sim_dir
             kinds = ["cloud", "image"] + (["masks"] if args.with_masks else [])
@@ -112,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
         bar.close()
         _wait(http, scan_ids)
         _summary(http, plants)
+        _events(events, dates)
     if args.no_serve:
         server.should_exit = True
         thread.join(timeout=60)
@@ -158,8 +167,8 @@ def _summary(http: object, plants: dict[str, str]) -> None:
         rate = body.get("height_weekly_growth_rate_mm")
         rate_txt = f" ({rate:+.0f} mm/week)" if rate is not None else ""
         print(f"  plant {code}: {len(leaves)} leaf tracks, {h_txt}{rate_txt}")
-        # the leaves followed longest, with their first and last length
-        followed = sorted(leaves, key=lambda lf: -len(lf["observations"]))[:5]
+        # the leaves with an alert, then those followed longest, with their first and last length
+        followed = sorted(leaves, key=lambda lf: (not lf["alerts"], -len(lf["observations"])))[:5]
         for leaf in followed:
             vals = [(o["captured_at"][:10], o["length_mm"]) for o in leaf["observations"] if o.get("length_mm")]
             if len(vals) >= 2:
@@ -172,5 +181,25 @@ def _summary(http: object, plants: dict[str, str]) -> None:
         kinds[al["kind"]] = kinds.get(al["kind"], 0) + 1
     print(f"\n  open alerts: {len(items)}" + (f" ({', '.join(f'{k}: {n}' for k, n in sorted(kinds.items()))})"
                                             if items else ""))
+    names = {pid: code for code, pid in plants.items()}
     for al in [a for a in items if a["kind"] == "leaf_shrink"][:5]:
-        print(f"    [leaf_shrink] {al['message']}")
+        print(f"    [leaf_shrink] plant {names.get(al['plant_id'], '?')}: {al['message']}")
+
+
+def _events(events: dict[tuple[str, str, str, int], dict], dates: dict[int, str]) -> None:
+    """The season's simulated events (shrinks, wilting, pruning): the truth the alerts can be checked
+    against (the simulator's leaf ids are not the service's leaf names; the dates match)."""
+    if not events:
+        return
+    print("\n  simulated events (the truth, to compare with the alerts):")
+    for (code, kind, what, start), ev in sorted(events.items(), key=lambda kv: (kv[0][3], kv[0][0])):
+        on = dates.get(start, f"week {start}")
+        if kind == "shrink":
+            weeks = int(ev.get("duration_weeks", 1))
+            span = f"in the week to {on}" if weeks == 1 else f"over {weeks} weeks from the week to {on}"
+            print(f"    {code}: leaflet {what} shrinks {100 * float(ev['fraction']):.0f} % {span}")
+        elif kind == "wilt":
+            end = dates.get(int(ev.get("end_week", start)), "")
+            print(f"    {code}: compound leaf {what} wilts {on}" + (f" to {end}" if end and end != on else ""))
+        elif kind == "prune":
+            print(f"    {code}: compound leaf {what} pruned before {on}")

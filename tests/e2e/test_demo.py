@@ -26,6 +26,8 @@ def test_demo_runs_the_main_job_end_to_end(tmp_path: Path):
     out = r.stdout
     assert "admin API key (shown once)" in out and "Summary" in out and "plant P01:" in out
     assert "open alerts:" in out
+    # the season's truth is printed to check the alerts against: its guaranteed shrink of a P01 leaflet
+    assert "simulated events" in out and "P01: leaflet P01-L" in out and "shrinks 30 %" in out
     db = sqlite3.connect(data / "leafgrow.db")
     statuses = [s for (s,) in db.execute("select status from scans")]
     assert statuses == ["done"] * 3

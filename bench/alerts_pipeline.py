@@ -1,0 +1,393 @@
+"""Whole-pipeline shrink-alert benchmark: simulated seasons through detection, measurement, tracking and
+the alert rules, scored against the simulator's shrink events.
+
+``bench/alerts.py`` scores the alert RULES on simulated measurement series (truth + noise + flags). This
+one runs what the service runs on every scan, in the same order, on every plant of simulated seasons:
+
+    labels   <- the classical detector (``--detector classical``) or the simulator's true masks (``truth``)
+    measure  <- service.adapters.fitters.measure (the scan's camera centre estimated once, as the worker)
+    tracks   <- service.core.tracking.track_scan / updated_tracks (the track state a database would keep)
+    alerts   <- service.core.alerts.evaluate_leaf on each track's length series (every point, as if
+                the scans had arrived one by one)
+
+Clouds are moved into the frame of a robot that trusts its nominal pose (the simulator's default pose
+jitter, as in ``bench/tracking.py --source measured``); ``--exact-frame`` keeps the exact world frame
+(like ``leafgrow demo``, which uploads the simulator's files as they are).
+
+Truth: a measured leaf is the true leaf whose mask it overlaps with IoU >= 0.5 (else it is "no leaf":
+a partial, merged or non-leaf detection). Scoring as in ``bench/alerts.py``: an alert at week w is a true
+positive when its observation's true leaf has a shrink event with start_week <= w <= end_week + 1 (or
+the first week the pipeline saw that leaf valid after the start); repeats up to two weeks after the
+window are counted apart ("late repeats", they merge into the still open alert); the rest are false
+alerts, split by cause: ``no leaf`` (the observation matched no true leaf), ``switch`` (the track's
+previous valid observation was another true leaf: an identity error), ``wilting`` (the leaf's compound
+leaf wilts that week: it droops and bends, so less of it is seen, though its true length holds),
+``measured`` (the same healthy leaf measured smaller).
+
+Recall is reported over the events of leaves the camera saw well: at least ``--min-visible`` visible
+(truth) and not cut by the border in the week before the event and in a week of its window. Each missed
+one is put down to the first cause that applies: ``undetected`` (no observation of the leaf in one of
+those weeks), ``flagged`` (observed, but every observation before or inside flagged: its size is not
+trusted), ``split`` (valid observations before and inside, but in different tracks), ``small`` (one
+track, but the measured drop did not pass the rule; the measured drop is printed).
+
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/alerts_pipeline.py --seeds 0,5 --plants 8 --weeks 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import pickle
+import sys
+import time
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from service.core.alerts import AlertRules, SeriesPoint, evaluate_leaf  # noqa: E402
+from service.core.tracking import LeafDetection, TrackingParams, TrackState, track_scan, updated_tracks  # noqa: E402
+
+
+@dataclass
+class ScanRecord:
+    """One measured scan of a plant: the tracker's inputs and each detection's truth."""
+
+    week: int
+    captured_at: Any
+    detections: list[LeafDetection]
+    sigmas: list[float]  # length_sigma_mm per detection
+    truth_ids: list[str | None]  # true leaf of each detection (None: no leaf at IoU >= 0.5)
+    visible: dict[str, float]  # true leaf -> visible fraction (0 when cut by the border)
+    wilting: set[str] = field(default_factory=set)  # true leaves whose compound leaf wilts this week
+
+
+@dataclass
+class Season:
+    seed: int
+    plants: dict[str, list[ScanRecord]]
+    events: dict[str, list[tuple[int, int, float]]]  # true leaf -> (start_week, end_week, fraction)
+
+
+def _truth_ids(pred: np.ndarray, true: np.ndarray, label_to_leaf: dict[int, str], labels: Sequence[int]) -> list[str | None]:
+    """The true leaf (IoU >= 0.5) of each predicted label in ``labels``."""
+    out: list[str | None] = []
+    for lab in labels:
+        m = pred == lab
+        n = int(m.sum())
+        if n == 0:
+            out.append(None)
+            continue
+        vals, counts = np.unique(true[m], return_counts=True)
+        best, best_iou = None, 0.0
+        for v, c in zip(vals, counts, strict=True):
+            if v == 0 or int(v) not in label_to_leaf:
+                continue
+            iou = c / (n + int((true == v).sum()) - c)
+            if iou > best_iou:
+                best, best_iou = label_to_leaf[int(v)], iou
+        out.append(best if best_iou >= 0.5 else None)
+    return out
+
+
+def measure_season(seed: int, args: argparse.Namespace) -> Season:
+    """Simulate, detect and measure one season (the expensive part; cached with ``--cache``)."""
+    from service.adapters.detectors import get_detector  # noqa: PLC0415
+    from service.adapters.fitters import measure  # noqa: PLC0415
+    from service.core.camera_estimate import scan_camera_center  # noqa: PLC0415
+    from service.core.types import ScanCloud  # noqa: PLC0415
+    from service.synthetic import SimConfig, simulate_season  # noqa: PLC0415
+    from service.synthetic.camera import nominal_pose  # noqa: PLC0415
+
+    cfg = SimConfig(event_rate=args.event_rate)
+    cfg = cfg.at_resolution(args.width, round(args.width * cfg.height / cfg.width))
+    detector = get_detector("classical") if args.detector == "classical" else None
+    season = Season(seed, {}, {})
+    n = args.plants * args.weeks
+    t0 = time.perf_counter()
+    for k, scan in enumerate(simulate_season(args.plants, args.weeks, seed=seed, config=cfg)):
+        xyz = np.asarray(scan.cloud.xyz, dtype=np.float64)
+        if not args.exact_frame:
+            E = nominal_pose(cfg) @ np.linalg.inv(np.asarray(scan.camera.pose, dtype=float))
+            xyz = xyz @ E[:3, :3].T + E[:3, 3]
+        cloud = ScanCloud(xyz=xyz.astype(np.float32), rgb=scan.cloud.rgb, camera=scan.cloud.camera)
+        if detector is None:
+            labels = np.asarray(scan.labels)
+        else:
+            labels = detector.detect(cloud.rgb, cloud).to_label_image()
+        m = measure(cloud, labels, method="leafgrow", camera_center_mm=scan_camera_center(cloud))
+        l2l = {int(lf["label"]): str(lf["leaf_id"]) for lf in scan.truth["leaves"]}
+        tids = _truth_ids(labels, np.asarray(scan.labels), l2l, [int(lf.label) for lf in m.leaves])
+        vis = {
+            str(lf["leaf_id"]): 0.0 if lf.get("truncated") else float(lf.get("visible_fraction", 1.0))
+            for lf in scan.truth["leaves"]
+        }
+        for lf in scan.truth["leaves"]:
+            for ev in lf.get("events") or []:
+                if ev.get("type") != "shrink":
+                    continue
+                s = int(ev["start_week"])
+                item = (s, int(ev.get("end_week", s + int(ev.get("duration_weeks", 1)) - 1)), float(ev["fraction"]))
+                lst = season.events.setdefault(str(lf["leaf_id"]), [])
+                if item not in lst:
+                    lst.append(item)
+        season.plants.setdefault(scan.plant_id, []).append(
+            ScanRecord(
+                week=int(scan.week),
+                captured_at=scan.captured_at,
+                detections=[LeafDetection.from_measurement(i, lf) for i, lf in enumerate(m.leaves)],
+                sigmas=[float(lf.length_sigma_mm) for lf in m.leaves],
+                truth_ids=tids,
+                visible=vis,
+                wilting={
+                    str(lf["leaf_id"])
+                    for lf in scan.truth["leaves"]
+                    if any(ev.get("type") == "wilt" and ev.get("active") for ev in lf.get("events") or [])
+                },
+            )
+        )
+        if args.progress:
+            el = time.perf_counter() - t0
+            print(f"\r  seed {seed}: {k + 1}/{n} scans, {el:.0f} s", end="", file=sys.stderr, flush=True)
+    if args.progress:
+        print(file=sys.stderr)
+    for recs in season.plants.values():
+        recs.sort(key=lambda r: r.week)
+    return season
+
+
+@dataclass
+class Point:
+    sp: SeriesPoint
+    week: int
+    truth: str | None
+
+
+def track_season(season: Season, params: TrackingParams) -> dict[str, list[Point]]:
+    """Run the tracker over every plant as the worker does; returns track id -> its observations."""
+    series: dict[str, list[Point]] = {}
+    for pid, recs in season.plants.items():
+        tracks: list[TrackState] = []
+        counter = [0]
+
+        def new_id(_i: int, pid: str = pid, counter: list[int] = counter) -> str:
+            counter[0] += 1
+            return f"{pid}-T{counter[0]:03d}"
+
+        for idx, r in enumerate(recs):
+            res = track_scan(tracks, r.detections, scan_index=idx, params=params)
+            born: dict[int, str] = {}
+
+            def nid(i: int, born: dict[int, str] = born) -> str:
+                born[i] = new_id(i)
+                return born[i]
+
+            tracks = updated_tracks(tracks, r.detections, res, nid)
+            for a in res.assignments:
+                tid = a.track_id if a.track_id is not None else born[a.detection_index]
+                d = r.detections[a.detection_index]
+                sp = SeriesPoint(
+                    scan_id=f"{pid}-w{r.week}",
+                    captured_at=r.captured_at,
+                    value_mm=float(d.length_mm) if d.valid else math.nan,
+                    sigma_mm=r.sigmas[a.detection_index],
+                    flags=tuple(d.flags),
+                )
+                series.setdefault(tid, []).append(Point(sp, r.week, r.truth_ids[a.detection_index]))
+    return series
+
+
+@dataclass
+class Result:
+    tp: int = 0
+    fp: Counter[str] = field(default_factory=Counter)
+    late: int = 0
+    events: int = 0
+    found: int = 0
+    events_all: int = 0
+    found_all: int = 0
+    missed: Counter[str] = field(default_factory=Counter)
+    missed_drops: list[str] = field(default_factory=list)
+    healthy_leaf_weeks: int = 0
+
+    def add(self, o: Result) -> None:
+        self.tp += o.tp
+        self.fp.update(o.fp)
+        self.late += o.late
+        self.events += o.events
+        self.found += o.found
+        self.events_all += o.events_all
+        self.found_all += o.found_all
+        self.missed.update(o.missed)
+        self.missed_drops += o.missed_drops
+        self.healthy_leaf_weeks += o.healthy_leaf_weeks
+
+    @property
+    def precision(self) -> float:
+        n = self.tp + sum(self.fp.values())
+        return self.tp / n if n else math.nan
+
+    @property
+    def recall(self) -> float:
+        return self.found / self.events if self.events else math.nan
+
+
+def score(season: Season, series: dict[str, list[Point]], rules: AlertRules, min_visible: float) -> Result:
+    res = Result()
+    # every observation of each true leaf: (week, track, valid)
+    seen: dict[str, list[tuple[int, str, bool]]] = {}
+    for tid, pts in series.items():
+        for p in pts:
+            if p.truth is not None:
+                seen.setdefault(p.truth, []).append((p.week, tid, p.sp.valid))
+    visible: dict[str, dict[int, float]] = {}
+    wilting: set[tuple[str, int]] = set()
+    for recs in season.plants.values():
+        for r in recs:
+            for lid, v in r.visible.items():
+                visible.setdefault(lid, {})[r.week] = v
+            wilting.update((lid, r.week) for lid in r.wilting)
+
+    def windows(lid: str) -> list[tuple[int, int]]:
+        valid_w = sorted(w for w, _t, ok in seen.get(lid, []) if ok)
+        return [(s, max(e + 1, min((x for x in valid_w if x >= s), default=e + 1))) for s, e, _f in season.events.get(lid, [])]
+
+    hits: set[tuple[str, int]] = set()
+    for pts in series.values():
+        pts = sorted(pts, key=lambda p: p.sp.captured_at)
+        by_scan = {p.sp.scan_id: k for k, p in enumerate(pts)}
+        for a in evaluate_leaf([p.sp for p in pts], rules, newest_only=False):
+            k = by_scan[a.scan_id or ""]
+            p = pts[k]
+            wins = windows(p.truth) if p.truth is not None else []
+            inside = [j for j, (s, e) in enumerate(wins) if s <= p.week <= e]
+            if inside:
+                res.tp += 1
+                hits.update((str(p.truth), j) for j in inside)
+                continue
+            if any(e < p.week <= e + 2 for _s, e in wins):
+                res.late += 1
+                continue
+            prev = [q for q in pts[:k] if q.sp.valid]
+            if p.truth is None:
+                res.fp["no leaf"] += 1
+            elif prev and prev[-1].truth != p.truth:
+                res.fp["switch"] += 1
+            elif (p.truth, p.week) in wilting:
+                res.fp["wilting"] += 1
+            else:
+                res.fp["measured"] += 1
+        for j, p in enumerate(pts):
+            truth = p.truth
+            if j > 0 and p.sp.valid and truth is not None and not any(s <= p.week <= e for s, e in windows(truth)):
+                res.healthy_leaf_weeks += 1
+    for lid, evs in season.events.items():
+        vis = visible.get(lid, {})
+        obs = seen.get(lid, [])
+        for j, ((s, e), (_s, _e, frac)) in enumerate(zip(windows(lid), evs, strict=True)):
+            res.events_all += 1
+            res.found_all += (lid, j) in hits
+            inside_w = [w for w in range(s, e + 1) if vis.get(w, 0.0) >= min_visible]
+            if vis.get(s - 1, 0.0) < min_visible or not inside_w:
+                continue
+            res.events += 1
+            if (lid, j) in hits:
+                res.found += 1
+                continue
+            before = [o for o in obs if o[0] == s - 1]
+            during = [o for o in obs if s <= o[0] <= e]
+            if not before or not during:
+                cause = "undetected"
+            elif not any(o[2] for o in before) or not any(o[2] for o in during):
+                cause = "flagged"
+            elif not ({o[1] for o in before if o[2]} & {o[1] for o in during if o[2]}):
+                cause = "split"
+            else:
+                cause = "small"
+                tid = next(iter({o[1] for o in before if o[2]} & {o[1] for o in during if o[2]}))
+                pts = {p.week: p.sp for p in series[tid]}
+                v0 = pts[s - 1].value_mm
+                v1 = min(pts[w].value_mm for w in range(s, e + 1) if w in pts and pts[w].valid)
+                res.missed_drops.append(f"{lid} {frac:.0%} true, {1 - v1 / v0:.0%} measured")
+            res.missed[cause] += 1
+    return res
+
+
+def _cached_season(seed: int, args: argparse.Namespace) -> Season:
+    if args.cache is None:
+        return measure_season(seed, args)
+    from service.core.detection.classical import CLASSICAL_VERSION  # noqa: PLC0415
+    from service.core.types import PIPELINE_VERSION  # noqa: PLC0415
+
+    key = (
+        f"alerts_pipeline_s{seed}_p{args.plants}_w{args.weeks}_{args.width}_{args.detector}_r{args.event_rate:g}"
+        f"_{'exact' if args.exact_frame else 'robot'}_{PIPELINE_VERSION}_{CLASSICAL_VERSION}.pkl"
+    )
+    f = args.cache / key
+    if f.exists():  # plain containers (a pickled class of a script would be __main__'s)
+        with f.open("rb") as fh:
+            blob = pickle.load(fh)  # noqa: S301 - our own cache files
+        plants = {pid: [ScanRecord(**r) for r in recs] for pid, recs in blob["plants"].items()}
+        return Season(blob["seed"], plants, blob["events"])
+    out = measure_season(seed, args)
+    args.cache.mkdir(parents=True, exist_ok=True)
+    with f.open("wb") as fh:
+        plain = {pid: [vars(r) for r in recs] for pid, recs in out.plants.items()}
+        pickle.dump({"seed": out.seed, "plants": plain, "events": out.events}, fh)
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", default="0", help="simulated seasons, comma-separated")
+    ap.add_argument("--plants", type=int, default=8)
+    ap.add_argument("--weeks", type=int, default=10)
+    ap.add_argument("--width", type=int, default=960, help="render width (the demo's; 1920 = full Zivid)")
+    ap.add_argument("--detector", choices=["classical", "truth"], default="classical")
+    ap.add_argument("--event-rate", type=float, default=3.0, help="simulator shrink/wilt/prune rate multiplier")
+    ap.add_argument("--exact-frame", action="store_true", help="no robot pose error (as the demo uploads)")
+    ap.add_argument("--min-visible", type=float, default=0.8, help="recall counts events of leaves this visible")
+    ap.add_argument("--params", default="", help="JSON object of TrackingParams overrides")
+    ap.add_argument("--rules", default="", help="JSON object of AlertRules overrides")
+    ap.add_argument("--cache", type=Path, default=None, help="cache the measured seasons here")
+    ap.add_argument("--verbose", action="store_true", help="list the missed events")
+    ap.add_argument("--no-progress", dest="progress", action="store_false")
+    args = ap.parse_args(argv)
+    import json  # noqa: PLC0415
+
+    params = TrackingParams(**json.loads(args.params)) if args.params else TrackingParams()
+    rules = AlertRules.from_dict(json.loads(args.rules)) if args.rules else AlertRules()
+    total = Result()
+    t0 = time.perf_counter()
+    for seed in [int(s) for s in args.seeds.split(",") if s.strip()]:
+        season = _cached_season(seed, args)
+        r = score(season, track_season(season, params), rules, args.min_visible)
+        total.add(r)
+        print(
+            f"[seed {seed}] precision {r.precision:.3f} ({r.tp}/{r.tp + sum(r.fp.values())}, false: "
+            f"{dict(r.fp)})  recall {r.recall:.3f} ({r.found}/{r.events} events of well-visible leaves; "
+            f"missed: {dict(r.missed)})  all events {r.found_all}/{r.events_all}  late repeats {r.late}"
+        )
+        if args.verbose and r.missed_drops:
+            print("   small drops:", "; ".join(r.missed_drops))
+    fp = sum(total.fp.values())
+    print(
+        f"[{args.detector}, {args.plants}x{args.weeks}, seeds {args.seeds}] precision {total.precision:.3f} "
+        f"({total.tp}/{total.tp + fp})  recall {total.recall:.3f} ({total.found}/{total.events})  false alerts "
+        f"{1000.0 * fp / max(total.healthy_leaf_weeks, 1):.2f} per 1000 healthy leaf-weeks "
+        f"({fp}/{total.healthy_leaf_weeks}: {dict(total.fp)})  missed {dict(total.missed)}  all events "
+        f"{total.found_all}/{total.events_all}  {time.perf_counter() - t0:.0f} s"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    raise SystemExit(main())
