@@ -76,7 +76,9 @@ class Season:
     events: dict[str, list[tuple[int, int, float]]]  # true leaf -> (start_week, end_week, fraction)
 
 
-def _truth_ids(pred: np.ndarray, true: np.ndarray, label_to_leaf: dict[int, str], labels: Sequence[int]) -> list[str | None]:
+def _truth_ids(
+    pred: np.ndarray, true: np.ndarray, label_to_leaf: dict[int, str], labels: Sequence[int]
+) -> list[str | None]:
     """The true leaf (IoU >= 0.5) of each predicted label in ``labels``."""
     out: list[str | None] = []
     for lab in labels:
@@ -134,7 +136,11 @@ def measure_season(seed: int, args: argparse.Namespace) -> Season:
                 if ev.get("type") != "shrink":
                     continue
                 s = int(ev["start_week"])
-                item = (s, int(ev.get("end_week", s + int(ev.get("duration_weeks", 1)) - 1)), float(ev["fraction"]))
+                item = (
+                    s,
+                    int(ev.get("end_week", s + int(ev.get("duration_weeks", 1)) - 1)),
+                    float(ev["fraction"]),
+                )
                 lst = season.events.setdefault(str(lf["leaf_id"]), [])
                 if item not in lst:
                     lst.append(item)
@@ -257,7 +263,10 @@ def score(season: Season, series: dict[str, list[Point]], rules: AlertRules, min
 
     def windows(lid: str) -> list[tuple[int, int]]:
         valid_w = sorted(w for w, _t, ok in seen.get(lid, []) if ok)
-        return [(s, max(e + 1, min((x for x in valid_w if x >= s), default=e + 1))) for s, e, _f in season.events.get(lid, [])]
+        return [
+            (s, max(e + 1, min((x for x in valid_w if x >= s), default=e + 1)))
+            for s, e, _f in season.events.get(lid, [])
+        ]
 
     hits: set[tuple[str, int]] = set()
     for pts in series.values():
@@ -286,7 +295,12 @@ def score(season: Season, series: dict[str, list[Point]], rules: AlertRules, min
                 res.fp["measured"] += 1
         for j, p in enumerate(pts):
             truth = p.truth
-            if j > 0 and p.sp.valid and truth is not None and not any(s <= p.week <= e for s, e in windows(truth)):
+            if (
+                j > 0
+                and p.sp.valid
+                and truth is not None
+                and not any(s <= p.week <= e for s, e in windows(truth))
+            ):
                 res.healthy_leaf_weeks += 1
     for lid, evs in season.events.items():
         vis = visible.get(lid, {})
@@ -351,9 +365,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--weeks", type=int, default=10)
     ap.add_argument("--width", type=int, default=960, help="render width (the demo's; 1920 = full Zivid)")
     ap.add_argument("--detector", choices=["classical", "truth"], default="classical")
-    ap.add_argument("--event-rate", type=float, default=3.0, help="simulator shrink/wilt/prune rate multiplier")
+    ap.add_argument(
+        "--event-rate", type=float, default=3.0, help="simulator shrink/wilt/prune rate multiplier"
+    )
     ap.add_argument("--exact-frame", action="store_true", help="no robot pose error (as the demo uploads)")
-    ap.add_argument("--min-visible", type=float, default=0.8, help="recall counts events of leaves this visible")
+    ap.add_argument(
+        "--min-visible", type=float, default=0.8, help="recall counts events of leaves this visible"
+    )
     ap.add_argument("--params", default="", help="JSON object of TrackingParams overrides")
     ap.add_argument("--rules", default="", help="JSON object of AlertRules overrides")
     ap.add_argument("--cache", type=Path, default=None, help="cache the measured seasons here")
