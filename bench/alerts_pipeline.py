@@ -263,10 +263,13 @@ def score(season: Season, series: dict[str, list[Point]], rules: AlertRules, min
 
     def windows(lid: str) -> list[tuple[int, int]]:
         valid_w = sorted(w for w, _t, ok in seen.get(lid, []) if ok)
-        return [
-            (s, max(e + 1, min((x for x in valid_w if x >= s), default=e + 1)))
-            for s, e, _f in season.events.get(lid, [])
-        ]
+        # a confirmed alert (rules.confirm_scans) comes that many valid scans later
+        out = []
+        for s, e, _f in season.events.get(lid, []):
+            end = max(e + 1, min((x for x in valid_w if x >= s), default=e + 1))
+            later = [x for x in valid_w if x > end][: rules.confirm_scans]
+            out.append((s, later[-1] if later else end + rules.confirm_scans))
+        return out
 
     hits: set[tuple[str, int]] = set()
     for pts in series.values():

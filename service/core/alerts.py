@@ -18,6 +18,11 @@ Rules (thresholds in :class:`AlertRules`, stored per farm as ``to_dict()`` JSON)
     that merely grows slower than predicted, or stays at an already-alerted low size, from raising).
     An occluded or truncated (border) observation never raises an alert: a drop whose newer point is
     flagged is ignored, and a flagged point is never the "previous" value either.
+    With ``confirm_scans`` = N > 0 (off by default) a drop is raised only at the N-th valid scan after
+    it, when those scans stay below the previous value by the rule's margin too: a one-scan dip (a mask
+    error, a wilting leaf that recovers) then raises nothing, at the cost of a week's delay and of the
+    shrinks whose next scans are flagged (``bench/alerts_pipeline.py``: false alerts 41.7 -> 5.6 per
+    1000 healthy leaf-weeks with the classical detector, recall 0.29 -> 0.16).
 ``height_drop``
     The plant height dropped between the two newest valid points by more than
     ``max(height_drop_fraction * previous, sigma_factor * sqrt(s1^2 + s2^2))``.
@@ -37,7 +42,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from datetime import datetime
 from typing import Any, Literal
 
@@ -69,6 +74,9 @@ class AlertRules:
     min_sigma_mm: float = 0.5  # floor for missing/zero per-observation sigmas
     lookback_scans: int = 2  # also compare with a reference over the last N valid values (1: off)
     lookback_mode: str = "mean"  # that reference: "mean" (with the mean's sigma) or "max"
+    # raise a shrink only once the next N valid observations stay below the previous size too (a week
+    # later per scan; mask errors and wilting pass, a shrink stays); 0: raise on the drop itself
+    confirm_scans: int = 0
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.min_drop_fraction < 1.0 and 0.0 <= self.height_drop_fraction < 1.0):
@@ -79,6 +87,8 @@ class AlertRules:
             raise ValueError("disappear_min_observations >= 1 required")
         if self.disappear_after_scans < 1 or self.band_min_points < 4 or self.lookback_scans < 1:
             raise ValueError("disappear_after_scans >= 1, lookback_scans >= 1, band_min_points >= 4 required")
+        if self.confirm_scans < 0:
+            raise ValueError("confirm_scans >= 0 required")
         if self.lookback_mode not in ("mean", "max"):
             raise ValueError("lookback_mode must be 'mean' or 'max'")
         if self.overdue_days <= 0:
@@ -220,69 +230,100 @@ def evaluate_leaf(
 
     newest_only : only judge the newest point (the alert is about the latest scan); False judges every
     point against the points before it (benchmarks). At most one candidate per judged point.
+    With ``rules.confirm_scans`` = N > 0 a drop found at a point is proposed at the N-th valid point
+    after it, and only when those N points all stay below the drop's previous value by the rule's margin
+    (evidence ``confirmed_by``).
     """
     r = rules or AlertRules()
     pts = _sorted(points)
+    if r.confirm_scans == 0:
+        return [c for i, cur, earlier in _judged(pts, newest_only) if (c := _judge(pts, i, cur, earlier, r))]
+    valid = [i for i, p in enumerate(pts) if p.valid]
+    rank = {i: k for k, i in enumerate(valid)}
     out: list[AlertCandidate] = []
-    for i, cur, earlier in _judged(pts, newest_only):
-        prev = earlier[-1]
-        raised, drop, thr, s = _drop_check(prev, cur, r.min_drop_fraction, r)
-        if not raised and r.lookback_scans > 1 and len(earlier) > 1:
-            ref = _lookback_ref(earlier[-r.lookback_scans :], r)
-            raised2, drop2, thr2, s2 = _drop_check(ref, cur, r.min_drop_fraction, r)
-            if raised2:
-                prev, raised, drop, thr, s = ref, raised2, drop2, thr2, s2
-        skipped = [
-            p.scan_id for p in pts[:i] if not p.valid and as_utc(p.captured_at) > as_utc(prev.captured_at)
-        ]
-        base: dict[str, Any] = {
-            "previous": _point_ev(prev, r),
-            "current": _point_ev(cur, r),
-            "drop_mm": round(drop, 3),
-            "drop_fraction": round(drop / prev.value_mm, 4) if prev.value_mm > 0 else None,
-            "threshold_mm": round(thr, 3),
-            "combined_sigma_mm": round(s, 3),
-            "min_drop_fraction": r.min_drop_fraction,
-            "sigma_factor": r.sigma_factor,
-            "skipped_invalid_scans": skipped,
-        }
-        if raised:
-            msg = (
-                f"Leaf shrank from {prev.value_mm:.1f} mm ({_fmt_date(prev)}) to {cur.value_mm:.1f} mm "
-                f"({_fmt_date(cur)}): -{drop:.1f} mm ({100 * drop / max(prev.value_mm, 1e-9):.0f} %), "
-                f"threshold {thr:.1f} mm"
-            )
-            out.append(AlertCandidate("leaf_shrink", msg, {"rule": "drop", **base}, cur.scan_id))
+    for i in _iter_targets(pts, newest_only):
+        k = rank.get(i)
+        if k is None or k < r.confirm_scans + 1:
             continue
-        if not r.use_model_band or len(earlier) < r.band_min_points:
+        d = valid[k - r.confirm_scans]
+        c = _judge(pts, d, pts[d], [pts[j] for j in valid[: k - r.confirm_scans]], r)
+        if c is None:
             continue
-        if drop <= r.band_min_drop_sigmas * s:
-            continue
-        t = days_since([p.captured_at for p in earlier] + [cur.captured_at])
-        model = fit_logistic(t[:-1], [p.value_mm for p in earlier], sigma=[_sigma(p, r) for p in earlier])
-        if not isinstance(model, LogisticModel):
-            continue
-        lo, hi = model.prediction_band(t[-1], k=r.sigma_factor, sigma=_sigma(cur, r))
-        if cur.value_mm < float(lo[0]):
-            pred = float(model.predict(t[-1])[0])
-            msg = (
-                f"Leaf measured {cur.value_mm:.1f} mm on {_fmt_date(cur)}, below the growth model's band "
-                f"({float(lo[0]):.1f}-{float(hi[0]):.1f} mm, expected {pred:.1f} mm) and "
-                f"{drop:.1f} mm below the previous scan"
-            )
-            ev = {
-                "rule": "below_band",
-                **base,
-                "band": {
-                    "lo_mm": round(float(lo[0]), 3),
-                    "hi_mm": round(float(hi[0]), 3),
-                    "predicted_mm": round(pred, 3),
-                    "k": r.sigma_factor,
-                },
-                "model": model.to_dict(),
-            }
-            out.append(AlertCandidate("leaf_shrink", msg, ev, cur.scan_id))
+        later = [pts[j] for j in valid[k - r.confirm_scans + 1 : k + 1]]
+        ref = float(c.evidence["previous"]["value_mm"])
+        margin = float(c.evidence["confirm_margin_mm"])
+        if all(ref - q.value_mm > margin for q in later):
+            last = later[-1]
+            msg = f"{c.message}; still {last.value_mm:.1f} mm on {_fmt_date(last)}"
+            ev = {**c.evidence, "confirmed_by": [_point_ev(q, r) for q in later]}
+            out.append(replace(c, message=msg, evidence=ev, scan_id=last.scan_id))
     return out
+
+
+def _judge(
+    pts: list[SeriesPoint], i: int, cur: SeriesPoint, earlier: list[SeriesPoint], r: AlertRules
+) -> AlertCandidate | None:
+    """The shrink candidate (or None) of the valid point ``cur`` = ``pts[i]`` against ``earlier`` (the
+    valid points before it, at least one)."""
+    prev = earlier[-1]
+    raised, drop, thr, s = _drop_check(prev, cur, r.min_drop_fraction, r)
+    if not raised and r.lookback_scans > 1 and len(earlier) > 1:
+        ref = _lookback_ref(earlier[-r.lookback_scans :], r)
+        raised2, drop2, thr2, s2 = _drop_check(ref, cur, r.min_drop_fraction, r)
+        if raised2:
+            prev, raised, drop, thr, s = ref, raised2, drop2, thr2, s2
+    skipped = [p.scan_id for p in pts[:i] if not p.valid and as_utc(p.captured_at) > as_utc(prev.captured_at)]
+    base: dict[str, Any] = {
+        "previous": _point_ev(prev, r),
+        "current": _point_ev(cur, r),
+        "drop_mm": round(drop, 3),
+        "drop_fraction": round(drop / prev.value_mm, 4) if prev.value_mm > 0 else None,
+        "threshold_mm": round(thr, 3),
+        "combined_sigma_mm": round(s, 3),
+        "min_drop_fraction": r.min_drop_fraction,
+        "sigma_factor": r.sigma_factor,
+        "skipped_invalid_scans": skipped,
+    }
+    if raised:
+        msg = (
+            f"Leaf shrank from {prev.value_mm:.1f} mm ({_fmt_date(prev)}) to {cur.value_mm:.1f} mm "
+            f"({_fmt_date(cur)}): -{drop:.1f} mm ({100 * drop / max(prev.value_mm, 1e-9):.0f} %), "
+            f"threshold {thr:.1f} mm"
+        )
+        if r.confirm_scans:
+            base["confirm_margin_mm"] = round(thr, 3)
+        return AlertCandidate("leaf_shrink", msg, {"rule": "drop", **base}, cur.scan_id)
+    if not r.use_model_band or len(earlier) < r.band_min_points:
+        return None
+    if drop <= r.band_min_drop_sigmas * s:
+        return None
+    t = days_since([p.captured_at for p in earlier] + [cur.captured_at])
+    model = fit_logistic(t[:-1], [p.value_mm for p in earlier], sigma=[_sigma(p, r) for p in earlier])
+    if not isinstance(model, LogisticModel):
+        return None
+    lo, hi = model.prediction_band(t[-1], k=r.sigma_factor, sigma=_sigma(cur, r))
+    if cur.value_mm >= float(lo[0]):
+        return None
+    pred = float(model.predict(t[-1])[0])
+    msg = (
+        f"Leaf measured {cur.value_mm:.1f} mm on {_fmt_date(cur)}, below the growth model's band "
+        f"({float(lo[0]):.1f}-{float(hi[0]):.1f} mm, expected {pred:.1f} mm) and "
+        f"{drop:.1f} mm below the previous scan"
+    )
+    if r.confirm_scans:
+        base["confirm_margin_mm"] = round(r.band_min_drop_sigmas * s, 3)
+    ev = {
+        "rule": "below_band",
+        **base,
+        "band": {
+            "lo_mm": round(float(lo[0]), 3),
+            "hi_mm": round(float(hi[0]), 3),
+            "predicted_mm": round(pred, 3),
+            "k": r.sigma_factor,
+        },
+        "model": model.to_dict(),
+    }
+    return AlertCandidate("leaf_shrink", msg, ev, cur.scan_id)
 
 
 def evaluate_height(

@@ -276,3 +276,33 @@ def test_what_the_camera_sees_where_a_missing_leaf_was(
         assert a["evidence"]["line_of_sight"] == "hidden" and "hidden behind other leaves" in a["message"]
     else:
         assert gone == []
+
+
+def test_a_farm_that_asks_for_confirmation_gets_the_shrink_alert_one_scan_later(
+    client, farm_key, tmp_path: Path
+):
+    h = auth(farm_key)
+    r = client.put("/api/v1/farm/alert-rules", json={"confirm_scans": 1}, headers=h)
+    assert r.status_code == 200 and r.json()["confirm_scans"] == 1
+    assert client.get("/api/v1/farm/alert-rules", headers=h).json()["confirm_scans"] == 1
+    plant_id = client.post("/api/v1/plants", json={"code": "G4"}, headers=h).json()["id"]
+    scans = []
+    for week, scales in enumerate([*SCALES, (0.96, 1.35)]):  # leaf 1 stays small after its drop
+        files, data = multipart(
+            write_files(tmp_path / f"w{week}", scales), captured_at=f"2026-03-{2 + 7 * week:02d}T08:00:00Z"
+        )
+        r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
+        assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
+        scans.append(r.json()["id"])
+        shrinks = [
+            a
+            for a in client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
+            if a["kind"] == "leaf_shrink"
+        ]
+        assert len(shrinks) == (1 if week == 4 else 0), (week, shrinks)  # not at the drop (week 3) itself
+    (a,) = shrinks
+    assert a["scan_id"] == scans[4] and a["evidence"]["current"]["scan_id"] == scans[3]
+    assert [p["scan_id"] for p in a["evidence"]["confirmed_by"]] == [scans[4]]
+    assert a["evidence"]["current"]["value_mm"] == pytest.approx(2 * LEAVES[0][2] * 0.95, abs=1.5)
+    r = client.put("/api/v1/farm/alert-rules", json={"confirm_scans": -1}, headers=h)
+    assert r.status_code == 422 and "confirm_scans" in r.text

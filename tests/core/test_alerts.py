@@ -154,3 +154,27 @@ def test_lookback_catches_a_shrink_spread_over_two_scans() -> None:
     assert b.evidence["previous"]["scan_id"] == "s3" and b.evidence["drop_mm"] == pytest.approx(14.0)
     with pytest.raises(ValueError):
         AlertRules(lookback_mode="median")
+
+
+def test_confirm_scans_waits_for_the_next_valid_scan() -> None:
+    rules = AlertRules(confirm_scans=1, use_model_band=False)
+    # the drop alone raises nothing yet; the next scan that stays low raises it, about that scan
+    assert evaluate_leaf(series([40, 60, 80, 95, 100, 80]), rules) == []
+    (a,) = evaluate_leaf(series([40, 60, 80, 95, 100, 80, 81]), rules)
+    assert a.scan_id == "s6" and a.evidence["current"]["scan_id"] == "s5"
+    assert a.evidence["previous"]["scan_id"] == "s4"
+    assert [p["scan_id"] for p in a.evidence["confirmed_by"]] == ["s6"]
+    assert "still 81.0 mm" in a.message
+    json.dumps(a.to_dict())
+    # a one-scan dip (a mask error, a wilting leaf that recovers) is never raised
+    assert evaluate_leaf(series([40, 60, 80, 95, 100, 80, 99]), rules, newest_only=False) == []
+    # a flagged scan in between is skipped: the next valid one confirms
+    pts = series([40, 60, 80, 95, 100, 80, 50, 82], flags={6: ("occluded",)})
+    (b,) = evaluate_leaf(pts, rules)
+    assert b.scan_id == "s7" and b.evidence["current"]["scan_id"] == "s5"
+    # the default (0) raises on the drop itself, as before
+    (c,) = evaluate_leaf(series([40, 60, 80, 95, 100, 80]), AlertRules(use_model_band=False))
+    assert c.scan_id == "s5" and "confirmed_by" not in c.evidence
+    with pytest.raises(ValueError, match="confirm_scans"):
+        AlertRules(confirm_scans=-1)
+    assert AlertRules.from_dict({"confirm_scans": 2}).confirm_scans == 2
