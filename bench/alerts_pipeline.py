@@ -204,7 +204,7 @@ def track_season(season: Season, params: TrackingParams) -> dict[str, list[Point
                     captured_at=r.captured_at,
                     value_mm=float(d.length_mm) if d.valid else math.nan,
                     sigma_mm=r.sigmas[a.detection_index],
-                    flags=tuple(d.flags),
+                    flags=(*d.flags, "drooped") if a.drooped else tuple(d.flags),
                 )
                 series.setdefault(tid, []).append(Point(sp, r.week, r.truth_ids[a.detection_index]))
     return series

@@ -133,14 +133,16 @@ TrackStatus = Literal["active", "inactive"]
 
 # recorded with stored tracking results so that they say which tracker made them; bumped on every
 # change of behaviour (2: the droop pass for wilting compound leaves, on by default; 3: settings re-tuned
-# on long training seasons with the droop pass on)
-TRACKER_VERSION = "3"
+# on long training seasons with the droop pass on; 3.1: the same links, and each match says whether the
+# droop pass made it, ``Assignment.drooped``, which the service stores as the observation flag "drooped")
+TRACKER_VERSION = "3.1"
 _BIG = 1e9
 _NAN3: tuple[float, float, float] = (math.nan, math.nan, math.nan)
 # Flags under which a detection's size is not trusted (cut off at the border or partly hidden). An
 # ``end_filled`` size (usually short) still counts here: treating it as untrusted too moved the measured
 # benches by 0 / +3 / -6 links (3 x 6 seeds 0 / 2, 8 x 10 seed 0), no gain.
-_UNRELIABLE_SIZE_FLAGS = UNTRUSTED_SIZE_FLAGS - {"end_filled"}
+# ``drooped`` is the tracker's own verdict on a match (Assignment.drooped), not a measurement flag.
+TRACKER_UNRELIABLE_FLAGS = UNTRUSTED_SIZE_FLAGS - {"end_filled", "drooped"}
 
 
 def _vec3(v: Sequence[float] | np.ndarray) -> Vec3:
@@ -229,7 +231,7 @@ class LeafDetection:
 
     @property
     def size_reliable(self) -> bool:
-        return self.valid and not (_UNRELIABLE_SIZE_FLAGS & set(self.flags)) and math.isfinite(self.length_mm)
+        return self.valid and not (TRACKER_UNRELIABLE_FLAGS & set(self.flags)) and math.isfinite(self.length_mm)
 
     @property
     def locatable(self) -> bool:
@@ -401,6 +403,7 @@ class Assignment:
     track_id: str | None
     confidence: float
     cost: float
+    drooped: bool = False  # matched through the droop pass (its compound leaf swung with its neighbours)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -1079,12 +1082,12 @@ def _with_droop(
     scan_index: int,
     T: np.ndarray,
     p: TrackingParams,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Costs with the droop pass's groups: each moved track's column is the cheaper of its own and that
     of its prediction moved by its group's motion (position, normal, axis; no growth motion) plus
     ``droop_penalty``, for the detections ``open_d`` only (a moved track takes no detection that the
     first pass matched well). Returns (costs (M, N), track positions (N, 3) mm in the current frame, the
-    moved ones where moved)."""
+    moved ones where moved, (M, N) bool: the pairs whose cost is the moved one)."""
     Ti = np.linalg.inv(T)
     js = sorted(moves)
     moved: list[TrackState] = []
@@ -1107,9 +1110,11 @@ def _with_droop(
     out = C.copy()
     rows, cols = np.asarray(open_d, dtype=int), np.asarray(js, dtype=int)
     out[np.ix_(rows, cols)] = np.fmin(C[np.ix_(rows, cols)], Cm[rows] + p.droop_penalty)
+    via = np.zeros(C.shape, dtype=bool)
+    via[np.ix_(rows, cols)] = (Cm[rows] + p.droop_penalty) < C[np.ix_(rows, cols)]
     tc = _apply(T, np.array([t.centroid_mm for t in tracks], dtype=float))
     tc[js] = _apply(T, np.array([t.centroid_mm for t in moved], dtype=float))
-    return out, tc
+    return out, tc, via
 
 
 def _droop_axis(src: np.ndarray, axis_pt: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -1390,10 +1395,11 @@ def track_scan(
             tc = _apply(T, np.array([t.centroid_mm for t in tracks], dtype=float))
             unrel = np.array([not d.size_reliable for d in locatable])
             r, c = _pair_refine(C, tc, dc, r, c, p, unrel, new_cost)
+        via_droop: np.ndarray | None = None  # (M, N) the pairs whose cost came from the droop pass
         if p.droop_motion and n >= 2:
             moves, open_d = _droop_moves(tracks, locatable, C, r, c, T, scan_index, p)
             if moves:
-                C, moved_tc = _with_droop(C, tracks, locatable, moves, open_d, scan_index, T, p)
+                C, moved_tc, via_droop = _with_droop(C, tracks, locatable, moves, open_d, scan_index, T, p)
                 r, c = _solve(C, new_cost)
                 if p.pair_weight > 0:
                     dc = np.array([d.centroid_mm for d in locatable], dtype=float)
@@ -1404,6 +1410,7 @@ def track_scan(
             if off is not None:
                 C = cost_matrix(tracks, locatable, scan_index=scan_index, transform=T, params=p, offsets=off)
                 r, c = _solve(C, new_cost)
+                via_droop = None
         if p.gap_carry_motion > 0 and n >= 2:
             # unmatched tracks follow their matched neighbours' unexplained motion
             if terms is None:
@@ -1425,7 +1432,10 @@ def track_scan(
                 lij = float(L[i, j])
                 denom = float(row_sum[i] + col_sum[j] - lij) + float(L_new_all[i])
                 conf = lij / denom if denom > 0 else 0.0
-                assignments.append(Assignment(det.index, tracks[j].track_id, float(conf), float(C[i, j])))
+                drooped = via_droop is not None and bool(via_droop[i, j])
+                assignments.append(
+                    Assignment(det.index, tracks[j].track_id, float(conf), float(C[i, j]), drooped=drooped)
+                )
                 matched_tracks.add(j)
             elif det.valid:
                 L_new = float(L_new_all[i])

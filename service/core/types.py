@@ -90,11 +90,14 @@ LEAF_FLAGS = (
     "low_inliers",  # less than half the points are plane inliers: curled or noisy leaf
     "depth_filled",  # most of the leaf had no measured depth (shadow, dropout): its shape comes from the fit
     "end_filled",  # an end of the length had almost no measured depth (seen edge-on, dropout): usually short
+    "drooped",  # (set by the tracker) its compound leaf swung down or up with its neighbours since the last
+    # scan -- wilting or recovering -- so the leaf is seen bent or folded: its size is not its own
 )
-# flags under which a leaf's size is not to be trusted (cut off, partly hidden, not measured, or an end
-# placed by the fill): such sizes raise no alert and stay out of growth models; the tracker counts all
-# but end_filled ones less (service.core.tracking._UNRELIABLE_SIZE_FLAGS)
-UNTRUSTED_SIZE_FLAGS = frozenset({"border", "occluded", "too_few_points", "fit_failed", "end_filled"})
+# flags under which a leaf's size is not to be trusted (cut off, partly hidden, not measured, an end
+# placed by the fill, or a drooping compound leaf): such sizes raise no alert and stay out of growth
+# models; the tracker counts all but end_filled and drooped ones less
+# (service.core.tracking.TRACKER_UNRELIABLE_FLAGS; drooped is its own verdict, set after matching)
+UNTRUSTED_SIZE_FLAGS = frozenset({"border", "occluded", "too_few_points", "fit_failed", "end_filled", "drooped"})
 
 
 @dataclass(frozen=True)

@@ -84,10 +84,10 @@ def persist_results(
         s.execute(delete(PlantObservation).where(PlantObservation.scan_id == scan.id))
         s.flush()
 
-        assignments = _track(s, plant, scan, result)
+        assignments, drooped = _track(s, plant, scan, result)
         for idx, leaf in enumerate(result.leaves):
             track_id, conf = assignments.get(idx, (None, None))
-            s.add(_observation(scan, leaf, track_id, conf, result))
+            s.add(_observation(scan, leaf, track_id, conf, result, drooped=idx in drooped))
         s.add(
             PlantObservation(
                 farm_id=scan.farm_id, plant_id=plant.id, scan_id=scan.id, captured_at=scan.captured_at,
@@ -131,7 +131,10 @@ def persist_results(
 
 
 def _observation(scan: Scan, m: LeafMeasurement, leaf_id: str | None, conf: float | None,
-                 result: ScanMeasurement) -> LeafObservation:
+                 result: ScanMeasurement, *, drooped: bool = False) -> LeafObservation:
+    """The observation row of measured leaf ``m``; ``drooped``: the tracker matched it through its droop
+    pass (its compound leaf swung with its neighbours), which adds the flag ``drooped``."""
+    flags = [*m.flags, "drooped"] if drooped else list(m.flags)
     return LeafObservation(
         farm_id=scan.farm_id, plant_id=scan.plant_id, scan_id=scan.id, leaf_id=leaf_id,
         captured_at=scan.captured_at, label=int(m.label), length_mm=_f(m.length_mm), width_mm=_f(m.width_mm),
@@ -139,13 +142,15 @@ def _observation(scan: Scan, m: LeafMeasurement, leaf_id: str | None, conf: floa
         projected_area_mm2=_f(m.projected_area_mm2), length_sigma_mm=_f(m.length_sigma_mm),
         width_sigma_mm=_f(m.width_sigma_mm), centroid_mm=[_f(c) for c in m.centroid_mm],
         normal=[_f(c) for c in m.normal], axis=[_f(c) for c in m.axis], n_points=int(m.n_points), inlier_ratio=_f(m.inlier_ratio),
-        rms_mm=_f(m.rms_mm), flags=list(m.flags), match_confidence=conf, method=result.method,
+        rms_mm=_f(m.rms_mm), flags=flags, match_confidence=conf, method=result.method,
         pipeline_version=result.version,
     )
 
 
-def _track(s: Session, plant: Plant, scan: Scan, result: ScanMeasurement) -> dict[int, tuple[str, float]]:
-    """Assign each valid detection to a leaf track; create new tracks. Returns index -> (leaf id, confidence)."""
+def _track(s: Session, plant: Plant, scan: Scan,
+           result: ScanMeasurement) -> tuple[dict[int, tuple[str, float]], set[int]]:
+    """Assign each valid detection to a leaf track; create new tracks. Returns index -> (leaf id, confidence),
+    and the indices matched through the tracker's droop pass."""
     from service.usecases.process_scan import plant_scan_index
 
     scan_index = plant_scan_index(s, plant.id, scan.captured_at)
@@ -202,7 +207,7 @@ def _track(s: Session, plant: Plant, scan: Scan, result: ScanMeasurement) -> dic
             lf.first_seen_at = scan.captured_at
         if lf.last_seen_at is None or lf.last_seen_at < scan.captured_at:
             lf.last_seen_at = scan.captured_at
-    return out
+    return out, {a.detection_index for a in outcome.assignments if a.drooped}
 
 
 def _refresh_models(s: Session, leaf_ids: set[str]) -> None:

@@ -306,3 +306,27 @@ def test_a_farm_that_asks_for_confirmation_gets_the_shrink_alert_one_scan_later(
     assert a["evidence"]["current"]["value_mm"] == pytest.approx(2 * LEAVES[0][2] * 0.95, abs=1.5)
     r = client.put("/api/v1/farm/alert-rules", json={"confirm_scans": -1}, headers=h)
     assert r.status_code == 422 and "confirm_scans" in r.text
+
+
+def test_an_observation_linked_by_the_droop_pass_is_flagged_drooped():
+    """The tracker's verdict is stored with the observation: its size raises no shrink alert and stays out of
+    the growth models (a wilting compound leaf is seen bent or folded), like an occluded one."""
+    from datetime import UTC, datetime
+    from types import SimpleNamespace
+
+    from service.core.alerts import SeriesPoint
+    from service.core.types import UNTRUSTED_SIZE_FLAGS, LeafMeasurement, ScanMeasurement
+    from service.usecases.persist import _observation
+    from service.usecases.reports import UNRELIABLE
+
+    leaf = LeafMeasurement(label=3, length_mm=40.0, width_mm=20.0, surface_length_mm=41.0, area_mm2=600.0,
+                           projected_area_mm2=590.0, centroid_mm=(0.0, 0.0, 400.0), normal=(0.0, 0.0, 1.0),
+                           n_points=500, inlier_ratio=0.9, rms_mm=0.5, length_sigma_mm=0.6, width_sigma_mm=0.4,
+                           flags=("low_inliers",))
+    result = ScanMeasurement(leaves=(leaf,), plant_height_mm=300.0, method="leafgrow", version="x", params={})
+    scan = SimpleNamespace(farm_id="f", plant_id="p", id="s", captured_at=datetime(2026, 3, 2, tzinfo=UTC))
+    assert _observation(scan, leaf, "l", 0.9, result).flags == ["low_inliers"]
+    obs = _observation(scan, leaf, "l", 0.9, result, drooped=True)
+    assert obs.flags == ["low_inliers", "drooped"]
+    assert "drooped" in UNTRUSTED_SIZE_FLAGS and "drooped" in UNRELIABLE
+    assert not SeriesPoint("s", scan.captured_at, 40.0, 0.6, tuple(obs.flags)).valid

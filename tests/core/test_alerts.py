@@ -56,7 +56,7 @@ def test_noise_sized_drop_does_not_raise() -> None:
 
 
 def test_occluded_or_border_drop_does_not_raise() -> None:
-    for flag in ("occluded", "border", "too_few_points", "fit_failed", "end_filled"):
+    for flag in ("occluded", "border", "too_few_points", "fit_failed", "end_filled", "drooped"):
         pts = series([60, 80, 100, 55], flags={3: (flag,)})
         assert evaluate_leaf(pts) == []
     # the flagged point is also never the "previous": 100 -> (occluded 55) -> 101: nothing

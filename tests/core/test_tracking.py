@@ -412,8 +412,12 @@ def test_droop_pass_follows_a_drooping_compound_leaf() -> None:
     p = TrackingParams(plant_axis_xy=(0.0, 0.0))
     res = track_scan(tracks, dets, scan_index=1, params=p)
     assert {a.detection_index: a.track_id for a in res.assignments} == truth
+    # the four drooped leaflets are marked as linked by the droop pass (their sizes then raise no shrink
+    # alert: a wilting leaf is seen folded), the six steady leaves are not
+    assert [a.drooped for a in res.assignments] == [False] * 6 + [True] * 4
     off = track_scan(tracks, dets, scan_index=1, params=replace(p, droop_motion=False))
     assert [a.track_id for a in off.assignments][6:] == [None] * 4
+    assert not any(a.drooped for a in off.assignments)
     # the normals play no part: the same with the drooped leaflets' normals turned anyhow
     rng = np.random.default_rng(0)
     d2 = [

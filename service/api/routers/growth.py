@@ -131,7 +131,10 @@ class RelinkIn(BaseModel):
 def _refresh_track(p: Admin, leaf: Leaf) -> None:
     """Rebuild a track's state from its observations after a correction, as the tracker would have left it
     (the rule in :mod:`service.core.tracking`): place and normal from the latest observation; size and
-    axis from the latest one that was measured and neither cut off by the border nor occluded."""
+    axis from the latest one that was measured and has none of ``TRACKER_UNRELIABLE_FLAGS`` (cut off by
+    the border, occluded, unmeasured)."""
+    from service.core.tracking import TRACKER_UNRELIABLE_FLAGS
+
     obs = list(p.session.scalars(select(LeafObservation).where(LeafObservation.leaf_id == leaf.id)
                                  .order_by(LeafObservation.captured_at)))
     if not obs:
@@ -141,7 +144,7 @@ def _refresh_track(p: Admin, leaf: Leaf) -> None:
     leaf.first_seen_at, leaf.last_seen_at = obs[0].captured_at, last.captured_at
     leaf.centroid_mm = [c if c is not None else 0.0 for c in last.centroid_mm]
     leaf.normal = cast("list[float]", list(last.normal)) if last.normal else None
-    reliable = [o for o in obs if o.length_mm is not None and not (set(o.flags or ()) & reports.UNRELIABLE)]
+    reliable = [o for o in obs if o.length_mm is not None and not (set(o.flags or ()) & TRACKER_UNRELIABLE_FLAGS)]
     sized = reliable[-1] if reliable else last
     leaf.length_mm, leaf.width_mm = sized.length_mm, sized.width_mm
     with_axis = [o for o in reliable if o.axis and all(a is not None for a in o.axis)]

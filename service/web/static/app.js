@@ -27,7 +27,7 @@ const FLAG_TEXT = {
   fit_failed: "could not be measured", curled: "curled", low_inliers: "uneven surface",
   depth_filled: "mostly without depth (shape from the fit)",
 };
-const UNRELIABLE = new Set(["border", "occluded", "too_few_points", "fit_failed"]);
+const UNRELIABLE = new Set(["border", "occluded", "too_few_points", "fit_failed", "end_filled", "drooped"]);
 
 /* ---------- small helpers ---------- */
 
