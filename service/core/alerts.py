@@ -21,8 +21,8 @@ Rules (thresholds in :class:`AlertRules`, stored per farm as ``to_dict()`` JSON)
     With ``confirm_scans`` = N > 0 (off by default) a drop is raised only at the N-th valid scan after
     it, when those scans stay below the previous value by the rule's margin too: a one-scan dip (a mask
     error, a wilting leaf that recovers) then raises nothing, at the cost of a week's delay and of the
-    shrinks whose next scans are flagged (``bench/alerts_pipeline.py``: false alerts 41.7 -> 5.6 per
-    1000 healthy leaf-weeks with the classical detector, recall 0.29 -> 0.16).
+    shrinks whose next scans are flagged (``bench/alerts_pipeline.py``, held-out seasons: false alerts
+    29.9 -> 4.9 per 1000 healthy leaf-weeks with the classical detector, recall 0.28 -> 0.14).
 ``height_drop``
     The plant height dropped between the two newest valid points by more than
     ``max(height_drop_fraction * previous, sigma_factor * sqrt(s1^2 + s2^2))``.
