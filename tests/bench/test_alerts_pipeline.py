@@ -1,0 +1,60 @@
+"""The whole-pipeline alert benchmark's scoring on a hand-made season with known answers (the tracker runs
+for real; detection and measurement are replaced by the detections they would give)."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime, timedelta
+
+from bench.alerts_pipeline import ScanRecord, Season, score, track_season
+from service.core.alerts import AlertRules
+from service.core.tracking import LeafDetection, TrackingParams
+
+T0 = datetime(2026, 3, 2, 9, 0, tzinfo=UTC)
+PLACES = {"A": (60.0, 0.0, 200.0), "B": (-60.0, 0.0, 260.0), "C": (0.0, 60.0, 320.0)}
+
+
+def _season(lengths: dict[str, list[float]], flags: dict[tuple[str, int], tuple[str, ...]], events) -> Season:
+    recs = []
+    for w in range(len(next(iter(lengths.values())))):
+        dets, ids = [], []
+        for k, (leaf, ls) in enumerate(lengths.items()):
+            dets.append(
+                LeafDetection(
+                    index=k,
+                    centroid_mm=PLACES[leaf],
+                    normal=(0.0, 0.0, 1.0),
+                    length_mm=ls[w],
+                    width_mm=0.5 * ls[w],
+                    flags=flags.get((leaf, w), ()),
+                    axis=(1.0, 0.0, 0.0),
+                )
+            )
+            ids.append(leaf)
+        recs.append(
+            ScanRecord(
+                week=w,
+                captured_at=T0 + timedelta(weeks=w),
+                detections=dets,
+                sigmas=[1.0] * len(dets),
+                truth_ids=ids,
+                visible=dict.fromkeys(lengths, 1.0),
+            )
+        )
+    return Season(seed=0, plants={"P01": recs}, events=events)
+
+
+def test_a_true_shrink_a_false_dip_and_a_flagged_shrink_are_scored_as_such():
+    season = _season(
+        {"A": [50, 52, 53, 36, 37], "B": [60, 61, 62, 50, 62], "C": [40, 41, 42, 30, 30]},
+        flags={("C", 3): ("occluded",), ("C", 4): ("border",)},
+        events={"A": [(3, 3, 0.3)], "C": [(3, 3, 0.3)]},
+    )
+    series = track_season(season, TrackingParams())
+    assert sorted(len(v) for v in series.values()) == [5, 5, 5]  # three tracks, one per leaf
+    r = score(season, series, AlertRules(), min_visible=0.8)
+    # A's shrink (at the drop, and again the scan after against the mean of the two before); B's dip
+    assert r.tp == 2 and dict(r.fp) == {"measured": 1}
+    assert (r.events, r.found) == (2, 1) and dict(r.missed) == {"flagged": 1}  # C: hidden, then cut off
+    # with confirm_scans the dip raises nothing and A's shrink comes a scan later, still a hit
+    r1 = score(season, series, AlertRules(confirm_scans=1), min_visible=0.8)
+    assert r1.tp == 1 and sum(r1.fp.values()) == 0 and r1.found == 1
