@@ -31,6 +31,11 @@ those weeks), ``flagged`` (observed, but every observation before or inside flag
 trusted), ``split`` (valid observations before and inside, but in different tracks), ``small`` (one
 track, but the measured drop did not pass the rule; the measured drop is printed).
 
+Also scored: ``leaf_wilting`` alerts (``evaluate_wilting`` on the leaflets the tracker's droop pass linked
+in a scan), per plant and scan: right when the plant has a wilting compound leaf that week or the week
+before (the leaflets swing back up when it recovers); onsets found = weeks where a compound leaf starts
+to wilt that have one.
+
     OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/alerts_pipeline.py --seeds 0,5 --plants 8 --weeks 10
 """
 
@@ -52,7 +57,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service.core.alerts import AlertRules, SeriesPoint, evaluate_leaf  # noqa: E402
+from service.core.alerts import AlertRules, SeriesPoint, evaluate_leaf, evaluate_wilting  # noqa: E402
 from service.core.tracking import LeafDetection, TrackingParams, TrackState, track_scan, updated_tracks  # noqa: E402
 
 
@@ -222,6 +227,10 @@ class Result:
     missed: Counter[str] = field(default_factory=Counter)
     missed_drops: list[str] = field(default_factory=list)
     healthy_leaf_weeks: int = 0
+    wilt_alerts: int = 0  # leaf_wilting alerts (plant-scans) ...
+    wilt_right: int = 0  # ... in a week the plant has a wilting compound leaf, or the week after
+    wilt_onsets: int = 0  # plant-weeks where a compound leaf starts to wilt ...
+    wilt_found: int = 0  # ... with a leaf_wilting alert
 
     def add(self, o: Result) -> None:
         self.tp += o.tp
@@ -234,6 +243,10 @@ class Result:
         self.missed.update(o.missed)
         self.missed_drops += o.missed_drops
         self.healthy_leaf_weeks += o.healthy_leaf_weeks
+        self.wilt_alerts += o.wilt_alerts
+        self.wilt_right += o.wilt_right
+        self.wilt_onsets += o.wilt_onsets
+        self.wilt_found += o.wilt_found
 
     @property
     def precision(self) -> float:
@@ -334,7 +347,29 @@ def score(season: Season, series: dict[str, list[Point]], rules: AlertRules, min
                 v1 = min(pts[w].value_mm for w in range(s, e + 1) if w in pts and pts[w].valid)
                 res.missed_drops.append(f"{lid} {frac:.0%} true, {1 - v1 / v0:.0%} measured")
             res.missed[cause] += 1
+    _score_wilting(season, series, rules, res)
     return res
+
+
+def _score_wilting(season: Season, series: dict[str, list[Point]], rules: AlertRules, res: Result) -> None:
+    """leaf_wilting alerts per plant-scan (evaluate_wilting on the tracks linked by the droop pass) against
+    the truth: right when the plant has a wilting compound leaf that week or the week before (recovery)."""
+    drooped: dict[tuple[str, int], list[str]] = {}
+    for tid, pts in series.items():
+        for p in pts:
+            if "drooped" in p.sp.flags:
+                drooped.setdefault((p.sp.scan_id.rsplit("-w", 1)[0], p.week), []).append(tid)
+    for pid, recs in season.plants.items():
+        wilting = {r.week for r in recs if r.wilting}
+        prev: set[str] = set()
+        for r in recs:
+            alert = bool(evaluate_wilting(drooped.get((pid, r.week), []), rules))
+            res.wilt_alerts += alert
+            res.wilt_right += alert and (r.week in wilting or r.week - 1 in wilting)
+            if r.wilting - prev:
+                res.wilt_onsets += 1
+                res.wilt_found += alert
+            prev = r.wilting
 
 
 def _cached_season(seed: int, args: argparse.Namespace) -> Season:
@@ -394,7 +429,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(
             f"[seed {seed}] precision {r.precision:.3f} ({r.tp}/{r.tp + sum(r.fp.values())}, false: "
             f"{dict(r.fp)})  recall {r.recall:.3f} ({r.found}/{r.events} events of well-visible leaves; "
-            f"missed: {dict(r.missed)})  all events {r.found_all}/{r.events_all}  late repeats {r.late}"
+            f"missed: {dict(r.missed)})  all events {r.found_all}/{r.events_all}  late repeats {r.late}  "
+            f"wilting alerts right {r.wilt_right}/{r.wilt_alerts}, onsets found {r.wilt_found}/{r.wilt_onsets}"
         )
         if args.verbose and r.missed_drops:
             print("   small drops:", "; ".join(r.missed_drops))
@@ -404,7 +440,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"({total.tp}/{total.tp + fp})  recall {total.recall:.3f} ({total.found}/{total.events})  false alerts "
         f"{1000.0 * fp / max(total.healthy_leaf_weeks, 1):.2f} per 1000 healthy leaf-weeks "
         f"({fp}/{total.healthy_leaf_weeks}: {dict(total.fp)})  missed {dict(total.missed)}  all events "
-        f"{total.found_all}/{total.events_all}  {time.perf_counter() - t0:.0f} s"
+        f"{total.found_all}/{total.events_all}  leaf_wilting alerts: right {total.wilt_right}/{total.wilt_alerts}, "
+        f"onsets found {total.wilt_found}/{total.wilt_onsets}  {time.perf_counter() - t0:.0f} s"
     )
     return 0
 

@@ -182,8 +182,8 @@ def _summary(http: object, plants: dict[str, str]) -> None:
     print(f"\n  open alerts: {len(items)}" + (f" ({', '.join(f'{k}: {n}' for k, n in sorted(kinds.items()))})"
                                             if items else ""))
     names = {pid: code for code, pid in plants.items()}
-    for al in [a for a in items if a["kind"] == "leaf_shrink"][:5]:
-        print(f"    [leaf_shrink] plant {names.get(al['plant_id'], '?')}: {al['message']}")
+    for al in [a for a in items if a["kind"] in ("leaf_shrink", "leaf_wilting")][:8]:
+        print(f"    [{al['kind']}] plant {names.get(al['plant_id'], '?')}: {al['message']}")
 
 
 def _events(events: dict[tuple[str, str, str, int], dict], dates: dict[int, str]) -> None:

@@ -31,6 +31,10 @@ Rules (thresholds in :class:`AlertRules`, stored per farm as ``to_dict()`` JSON)
     ``inactive_after_scans``).
 ``overdue_scan``
     No scan of the plant for more than ``overdue_days`` days.
+``leaf_wilting``
+    At least ``wilt_min_leaflets`` leaflets of the plant were linked in the newest scan by the tracker's
+    droop pass (their compound leaf swung down, or back up, about the stem with them): wilting or
+    recovering. Those observations carry the flag ``drooped`` and raise no ``leaf_shrink``.
 
 The functions only *propose* candidates about the newest point (``newest_only=True``, the worker's
 use), or about every point of a series (``newest_only=False``, for benchmarks and back-fills). They keep
@@ -51,7 +55,7 @@ import numpy as np
 from service.core.growth import LogisticModel, as_utc, days_since, fit_logistic
 from service.core.types import UNTRUSTED_SIZE_FLAGS
 
-AlertKind = Literal["leaf_shrink", "height_drop", "leaf_disappeared", "overdue_scan"]
+AlertKind = Literal["leaf_shrink", "height_drop", "leaf_disappeared", "overdue_scan", "leaf_wilting"]
 INVALID_FLAGS = UNTRUSTED_SIZE_FLAGS  # sizes not to trust (cut off, hidden, unmeasured, an end filled)
 
 
@@ -77,6 +81,9 @@ class AlertRules:
     # raise a shrink only once the next N valid observations stay below the previous size too (a week
     # later per scan; mask errors and wilting pass, a shrink stays); 0: raise on the drop itself
     confirm_scans: int = 0
+    # leaf_wilting: at least this many leaflets of a plant linked by the tracker's droop pass in one scan
+    # (they swung down, or back up, together); 0: off
+    wilt_min_leaflets: int = 3  # (2: more wilting onsets found, more false ones; chosen on training seeds)
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.min_drop_fraction < 1.0 and 0.0 <= self.height_drop_fraction < 1.0):
@@ -87,8 +94,8 @@ class AlertRules:
             raise ValueError("disappear_min_observations >= 1 required")
         if self.disappear_after_scans < 1 or self.band_min_points < 4 or self.lookback_scans < 1:
             raise ValueError("disappear_after_scans >= 1, lookback_scans >= 1, band_min_points >= 4 required")
-        if self.confirm_scans < 0:
-            raise ValueError("confirm_scans >= 0 required")
+        if self.confirm_scans < 0 or self.wilt_min_leaflets < 0:
+            raise ValueError("confirm_scans >= 0 and wilt_min_leaflets >= 0 required")
         if self.lookback_mode not in ("mean", "max"):
             raise ValueError("lookback_mode must be 'mean' or 'max'")
         if self.overdue_days <= 0:
@@ -354,6 +361,35 @@ def evaluate_height(
             }
             out.append(AlertCandidate("height_drop", msg, ev, cur.scan_id))
     return out
+
+
+def evaluate_wilting(
+    drooped: Sequence[str],
+    rules: AlertRules | None = None,
+    *,
+    scan_id: str | None = None,
+    captured_at: datetime | None = None,
+) -> list[AlertCandidate]:
+    """``leaf_wilting`` when at least ``wilt_min_leaflets`` leaflets of one plant (``drooped``: their names
+    or ids) were linked in this scan by the tracker's droop pass: they swung down (or back up) together
+    about the stem since the last scan, as the leaflets of a wilting (or recovering) compound leaf do.
+    A sign to check the plant's water, not a diagnosis."""
+    r = rules or AlertRules()
+    names = sorted(dict.fromkeys(str(x) for x in drooped))
+    if r.wilt_min_leaflets == 0 or len(names) < r.wilt_min_leaflets:
+        return []
+    on = f" on {as_utc(captured_at).date().isoformat()}" if captured_at is not None else ""
+    msg = (
+        f"{len(names)} leaflets ({', '.join(names[:6])}{', ...' if len(names) > 6 else ''}) swung down or up "
+        f"together since the last scan{on}: a compound leaf wilting, or recovering"
+    )
+    ev = {
+        "rule": "droop",
+        "leaves": names,
+        "n_leaflets": len(names),
+        "wilt_min_leaflets": r.wilt_min_leaflets,
+    }
+    return [AlertCandidate("leaf_wilting", msg, ev, scan_id)]
 
 
 def evaluate_disappearance(

@@ -22,7 +22,7 @@ from service.db.base import Base, JSONType, UTCDateTime, new_id, utcnow
 
 SCAN_STATUSES = ("queued", "processing", "done", "failed")
 ALERT_STATUSES = ("open", "acknowledged", "resolved")
-ALERT_KINDS = ("leaf_shrink", "height_drop", "leaf_disappeared", "overdue_scan")
+ALERT_KINDS = ("leaf_shrink", "height_drop", "leaf_disappeared", "overdue_scan", "leaf_wilting")
 KEY_SCOPES = ("admin", "upload", "read")
 
 

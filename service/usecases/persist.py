@@ -99,7 +99,8 @@ def persist_results(
         _refresh_models(s, {tid for tid, _ in assignments.values()})
 
         timer.start("alerts")
-        new_alerts = _alerts(s, farm, plant, scan, rules, assignments, sightline)
+        drooped_leaves = {assignments[i][0] for i in drooped if i in assignments}
+        new_alerts = _alerts(s, farm, plant, scan, rules, assignments, sightline, drooped_leaves)
         for alert in new_alerts:
             for hook in s.scalars(select(Webhook).where(Webhook.farm_id == farm.id, Webhook.active.is_(True))):
                 d = WebhookDelivery(farm_id=farm.id, webhook_id=hook.id, alert_id=alert.id)
@@ -281,7 +282,8 @@ def _jsonable(obj: Any) -> Any:
 
 def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
             assignments: dict[int, tuple[str, float]],
-            sightline: Callable[[np.ndarray], list[str]] | None = None) -> list[Alert]:
+            sightline: Callable[[np.ndarray], list[str]] | None = None,
+            drooped_leaves: set[str] | None = None) -> list[Alert]:
     from service.usecases.process_scan import plant_scan_index
 
     created: list[Alert] = []
@@ -298,6 +300,15 @@ def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
         for o in s.scalars(select(PlantObservation).where(PlantObservation.plant_id == plant.id)
                            .order_by(PlantObservation.captured_at))
     ]
+    if drooped_leaves:
+        # one plant-level alert; the evidence names the leaves (L<number>) and keeps their ids
+        named = {lf.id: f"L{lf.number}" for lf in s.scalars(select(Leaf).where(Leaf.id.in_(drooped_leaves)))}
+        for cand in alert_rules.evaluate_wilting(sorted(named.values()), rules, scan_id=scan.id,
+                                                 captured_at=scan.captured_at):
+            cand.evidence["leaf_ids"] = sorted(named)
+            a = open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=None, scan_id=scan.id, cand=cand)
+            if a:
+                created.append(a)
     for cand in alert_rules.evaluate_height(heights, rules):
         if cand.scan_id == scan.id:
             a = open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=None, scan_id=scan.id, cand=cand)

@@ -319,10 +319,22 @@ def test_an_observation_linked_by_the_droop_pass_is_flagged_drooped():
     from service.usecases.persist import _observation
     from service.usecases.reports import UNRELIABLE
 
-    leaf = LeafMeasurement(label=3, length_mm=40.0, width_mm=20.0, surface_length_mm=41.0, area_mm2=600.0,
-                           projected_area_mm2=590.0, centroid_mm=(0.0, 0.0, 400.0), normal=(0.0, 0.0, 1.0),
-                           n_points=500, inlier_ratio=0.9, rms_mm=0.5, length_sigma_mm=0.6, width_sigma_mm=0.4,
-                           flags=("low_inliers",))
+    leaf = LeafMeasurement(
+        label=3,
+        length_mm=40.0,
+        width_mm=20.0,
+        surface_length_mm=41.0,
+        area_mm2=600.0,
+        projected_area_mm2=590.0,
+        centroid_mm=(0.0, 0.0, 400.0),
+        normal=(0.0, 0.0, 1.0),
+        n_points=500,
+        inlier_ratio=0.9,
+        rms_mm=0.5,
+        length_sigma_mm=0.6,
+        width_sigma_mm=0.4,
+        flags=("low_inliers",),
+    )
     result = ScanMeasurement(leaves=(leaf,), plant_height_mm=300.0, method="leafgrow", version="x", params={})
     scan = SimpleNamespace(farm_id="f", plant_id="p", id="s", captured_at=datetime(2026, 3, 2, tzinfo=UTC))
     assert _observation(scan, leaf, "l", 0.9, result).flags == ["low_inliers"]
@@ -330,3 +342,45 @@ def test_an_observation_linked_by_the_droop_pass_is_flagged_drooped():
     assert obs.flags == ["low_inliers", "drooped"]
     assert "drooped" in UNTRUSTED_SIZE_FLAGS and "drooped" in UNRELIABLE
     assert not SeriesPoint("s", scan.captured_at, 40.0, 0.6, tuple(obs.flags)).valid
+
+
+def test_leaflets_the_droop_pass_linked_raise_one_wilting_alert_and_no_shrink(
+    client, farm_key, tmp_path: Path, monkeypatch
+):
+    """The service side of the droop verdict (the tracker's droop pass itself is tested in tests/core): when
+    the tracker says both leaves drooped in the fourth scan, their observations are flagged ``drooped``, the
+    farm (wilt_min_leaflets 2) gets one plant-level ``leaf_wilting`` alert naming them, and leaf 1's drop in
+    that scan raises no ``leaf_shrink``."""
+    from dataclasses import replace
+
+    import service.usecases.persist as persist
+
+    real = persist.track_scan
+
+    def tracker(tracks, detections, *, scan_index, params=None):
+        res = real(tracks, detections, scan_index=scan_index, params=params)
+        if scan_index == 3:
+            res = replace(res, assignments=[replace(a, drooped=True) for a in res.assignments])
+        return res
+
+    monkeypatch.setattr(persist, "track_scan", tracker)
+    h = auth(farm_key)
+    assert client.put("/api/v1/farm/alert-rules", json={"wilt_min_leaflets": 2}, headers=h).status_code == 200
+    plant_id = client.post("/api/v1/plants", json={"code": "G5"}, headers=h).json()["id"]
+    scans = []
+    for week, (at, scales) in enumerate(zip(WEEKS, SCALES, strict=True)):
+        files, data = multipart(write_files(tmp_path / f"w{week}", scales), captured_at=at)
+        r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
+        assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
+        scans.append(r.json()["id"])
+    alerts = client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
+    assert [a["kind"] for a in alerts] == ["leaf_wilting"], alerts
+    (a,) = alerts
+    assert a["leaf_id"] is None and a["scan_id"] == scans[3]
+    leaves = client.get(f"/api/v1/plants/{plant_id}/leaves", headers=h).json()["items"]
+    assert sorted(a["evidence"]["leaf_ids"]) == sorted(lf["leaf_id"] for lf in leaves)
+    assert a["evidence"]["n_leaflets"] == 2 and "wilting" in a["message"]
+    obs = client.get(f"/api/v1/scans/{scans[3]}/leaves", headers=h).json()["items"]
+    assert all("drooped" in o["flags"] for o in obs) and len(obs) == 2
+    only = client.get("/api/v1/alerts", params={"plant_id": plant_id, "kind": "leaf_wilting"}, headers=h)
+    assert only.status_code == 200 and len(only.json()["items"]) == 1

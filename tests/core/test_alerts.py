@@ -178,3 +178,20 @@ def test_confirm_scans_waits_for_the_next_valid_scan() -> None:
     with pytest.raises(ValueError, match="confirm_scans"):
         AlertRules(confirm_scans=-1)
     assert AlertRules.from_dict({"confirm_scans": 2}).confirm_scans == 2
+
+
+def test_wilting_needs_enough_leaflets_linked_by_the_droop_pass() -> None:
+    from service.core.alerts import evaluate_wilting
+
+    assert evaluate_wilting(["L3", "L4"]) == []  # default: 3 leaflets
+    (a,) = evaluate_wilting(["L4", "L3", "L5", "L3"], scan_id="s9")
+    assert a.kind == "leaf_wilting" and a.scan_id == "s9"
+    assert a.evidence["leaves"] == ["L3", "L4", "L5"] and a.evidence["n_leaflets"] == 3
+    assert "L3, L4, L5" in a.message and "wilting" in a.message
+    (b,) = evaluate_wilting(["L1", "L2", "L3"], captured_at=T0)
+    assert "since the last scan on 2026-03-02" in b.message
+    json.dumps(a.to_dict())
+    assert len(evaluate_wilting(["L1", "L2"], AlertRules(wilt_min_leaflets=2))) == 1
+    assert evaluate_wilting(["L1", "L2", "L3", "L4"], AlertRules(wilt_min_leaflets=0)) == []  # off
+    with pytest.raises(ValueError, match="wilt_min_leaflets"):
+        AlertRules(wilt_min_leaflets=-1)

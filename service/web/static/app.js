@@ -21,11 +21,13 @@ const ALERT_KINDS = {
   height_drop: { title: "Plant height dropped", icon: "↓" },
   leaf_disappeared: { title: "Leaf no longer seen", icon: "?" },
   overdue_scan: { title: "Scan overdue", icon: "⏱" },
+  leaf_wilting: { title: "Leaves drooping (wilting?)", icon: "↘" },
 };
 const FLAG_TEXT = {
   border: "touches the image edge", occluded: "partly hidden", too_few_points: "too few points",
   fit_failed: "could not be measured", curled: "curled", low_inliers: "uneven surface",
   depth_filled: "mostly without depth (shape from the fit)",
+  end_filled: "an end without depth (usually short)", drooped: "drooping with its compound leaf",
 };
 const UNRELIABLE = new Set(["border", "occluded", "too_few_points", "fit_failed", "end_filled", "drooped"]);
 
