@@ -49,7 +49,7 @@ import sys
 import time
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -233,20 +233,15 @@ class Result:
     wilt_found: int = 0  # ... with a leaf_wilting alert
 
     def add(self, o: Result) -> None:
-        self.tp += o.tp
-        self.fp.update(o.fp)
-        self.late += o.late
-        self.events += o.events
-        self.found += o.found
-        self.events_all += o.events_all
-        self.found_all += o.found_all
-        self.missed.update(o.missed)
-        self.missed_drops += o.missed_drops
-        self.healthy_leaf_weeks += o.healthy_leaf_weeks
-        self.wilt_alerts += o.wilt_alerts
-        self.wilt_right += o.wilt_right
-        self.wilt_onsets += o.wilt_onsets
-        self.wilt_found += o.wilt_found
+        """Add another season's counts (counters, lists and numbers field by field)."""
+        for f in fields(self):
+            mine = getattr(self, f.name)
+            if isinstance(mine, Counter):
+                mine.update(getattr(o, f.name))
+            elif isinstance(mine, list):
+                mine.extend(getattr(o, f.name))
+            else:
+                setattr(self, f.name, mine + getattr(o, f.name))
 
     @property
     def precision(self) -> float:
