@@ -684,6 +684,7 @@ def run_real(root: Path, peers: Sequence[tuple[str, TrackingParams]]) -> None:
                 ok += good
                 lines.append(
                     f"{tru}->{got if a.track_id else 'new'}({a.confidence:.2f}){'' if good else '!'}"
+                    f"{' drooped' if a.drooped else ''}"
                 )
             shift = np.linalg.norm(res.transform[:3, 3])
             print(
