@@ -58,3 +58,14 @@ def test_a_true_shrink_a_false_dip_and_a_flagged_shrink_are_scored_as_such():
     # with confirm_scans the dip raises nothing and A's shrink comes a scan later, still a hit
     r1 = score(season, series, AlertRules(confirm_scans=1), min_visible=0.8)
     assert r1.tp == 1 and sum(r1.fp.values()) == 0 and r1.found == 1
+
+
+def test_the_bench_runs_the_real_pipeline_and_catches_the_guaranteed_shrink(capsys):
+    """One small simulated season through the simulator's masks, `measure`, the tracker and the rules: the
+    season's guaranteed 30 % shrink is alerted, and nothing else."""
+    from bench.alerts_pipeline import main
+
+    argv = ["--seeds", "1", "--plants", "1", "--weeks", "3", "--width", "480", "--detector", "truth"]
+    assert main([*argv, "--exact-frame", "--no-progress"]) == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "precision 1.000 (1/1)" in last and "recall 1.000 (1/1)" in last, last
