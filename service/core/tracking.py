@@ -408,6 +408,11 @@ class Assignment:
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
+    def observation_flags(self, flags: Sequence[str]) -> tuple[str, ...]:
+        """The flags to store with the matched observation: its measurement's ``flags``, plus ``drooped``
+        when the droop pass made this match."""
+        return (*flags, "drooped") if self.drooped else tuple(flags)
+
 
 @dataclass
 class TrackingResult:
@@ -1109,9 +1114,10 @@ def _with_droop(
     )
     out = C.copy()
     rows, cols = np.asarray(open_d, dtype=int), np.asarray(js, dtype=int)
-    out[np.ix_(rows, cols)] = np.fmin(C[np.ix_(rows, cols)], Cm[rows] + p.droop_penalty)
+    own, by_droop = C[np.ix_(rows, cols)], Cm[rows] + p.droop_penalty
+    out[np.ix_(rows, cols)] = np.fmin(own, by_droop)
     via = np.zeros(C.shape, dtype=bool)
-    via[np.ix_(rows, cols)] = (Cm[rows] + p.droop_penalty) < C[np.ix_(rows, cols)]
+    via[np.ix_(rows, cols)] = by_droop < own
     tc = _apply(T, np.array([t.centroid_mm for t in tracks], dtype=float))
     tc[js] = _apply(T, np.array([t.centroid_mm for t in moved], dtype=float))
     return out, tc, via

@@ -7,7 +7,7 @@ serialises writers), so two workers finishing the same scan, or two scans of one
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from datetime import datetime
 from typing import Any
@@ -19,7 +19,14 @@ from sqlalchemy.orm import Session
 from service.config import Settings
 from service.core import alerts as alert_rules
 from service.core.growth import as_utc
-from service.core.tracking import TRACKER_VERSION, LeafDetection, TrackState, track_scan, updated_tracks
+from service.core.tracking import (
+    TRACKER_VERSION,
+    Assignment,
+    LeafDetection,
+    TrackState,
+    track_scan,
+    updated_tracks,
+)
 from service.core.types import PIPELINE_VERSION, LeafMeasurement, ScanMeasurement
 from service.core.types import finite_or_none as _f
 from service.db.base import utcnow
@@ -84,10 +91,11 @@ def persist_results(
         s.execute(delete(PlantObservation).where(PlantObservation.scan_id == scan.id))
         s.flush()
 
-        assignments, drooped = _track(s, plant, scan, result)
+        assignments, matched = _track(s, plant, scan, result)
         for idx, leaf in enumerate(result.leaves):
             track_id, conf = assignments.get(idx, (None, None))
-            s.add(_observation(scan, leaf, track_id, conf, result, drooped=idx in drooped))
+            flags = matched[idx].observation_flags(leaf.flags) if idx in matched else leaf.flags
+            s.add(_observation(scan, leaf, track_id, conf, result, flags=flags))
         s.add(
             PlantObservation(
                 farm_id=scan.farm_id, plant_id=plant.id, scan_id=scan.id, captured_at=scan.captured_at,
@@ -99,7 +107,7 @@ def persist_results(
         _refresh_models(s, {tid for tid, _ in assignments.values()})
 
         timer.start("alerts")
-        drooped_leaves = {assignments[i][0] for i in drooped if i in assignments}
+        drooped_leaves = {assignments[i][0] for i, a in matched.items() if a.drooped}
         new_alerts = _alerts(s, farm, plant, scan, rules, assignments, sightline, drooped_leaves)
         for alert in new_alerts:
             for hook in s.scalars(select(Webhook).where(Webhook.farm_id == farm.id, Webhook.active.is_(True))):
@@ -132,10 +140,9 @@ def persist_results(
 
 
 def _observation(scan: Scan, m: LeafMeasurement, leaf_id: str | None, conf: float | None,
-                 result: ScanMeasurement, *, drooped: bool = False) -> LeafObservation:
-    """The observation row of measured leaf ``m``; ``drooped``: the tracker matched it through its droop
-    pass (its compound leaf swung with its neighbours), which adds the flag ``drooped``."""
-    flags = [*m.flags, "drooped"] if drooped else list(m.flags)
+                 result: ScanMeasurement, *, flags: Sequence[str] | None = None) -> LeafObservation:
+    """The observation row of measured leaf ``m``; ``flags``: those to store (default: the measurement's;
+    the tracker may add ``drooped``, :meth:`service.core.tracking.Assignment.observation_flags`)."""
     return LeafObservation(
         farm_id=scan.farm_id, plant_id=scan.plant_id, scan_id=scan.id, leaf_id=leaf_id,
         captured_at=scan.captured_at, label=int(m.label), length_mm=_f(m.length_mm), width_mm=_f(m.width_mm),
@@ -143,15 +150,16 @@ def _observation(scan: Scan, m: LeafMeasurement, leaf_id: str | None, conf: floa
         projected_area_mm2=_f(m.projected_area_mm2), length_sigma_mm=_f(m.length_sigma_mm),
         width_sigma_mm=_f(m.width_sigma_mm), centroid_mm=[_f(c) for c in m.centroid_mm],
         normal=[_f(c) for c in m.normal], axis=[_f(c) for c in m.axis], n_points=int(m.n_points), inlier_ratio=_f(m.inlier_ratio),
-        rms_mm=_f(m.rms_mm), flags=flags, match_confidence=conf, method=result.method,
+        rms_mm=_f(m.rms_mm), flags=list(m.flags if flags is None else flags), match_confidence=conf,
+        method=result.method,
         pipeline_version=result.version,
     )
 
 
 def _track(s: Session, plant: Plant, scan: Scan,
-           result: ScanMeasurement) -> tuple[dict[int, tuple[str, float]], set[int]]:
+           result: ScanMeasurement) -> tuple[dict[int, tuple[str, float]], dict[int, Assignment]]:
     """Assign each valid detection to a leaf track; create new tracks. Returns index -> (leaf id, confidence),
-    and the indices matched through the tracker's droop pass."""
+    and index -> the tracker's assignment."""
     from service.usecases.process_scan import plant_scan_index
 
     scan_index = plant_scan_index(s, plant.id, scan.captured_at)
@@ -208,7 +216,7 @@ def _track(s: Session, plant: Plant, scan: Scan,
             lf.first_seen_at = scan.captured_at
         if lf.last_seen_at is None or lf.last_seen_at < scan.captured_at:
             lf.last_seen_at = scan.captured_at
-    return out, {a.detection_index for a in outcome.assignments if a.drooped}
+    return out, {a.detection_index: a for a in outcome.assignments}
 
 
 def _refresh_models(s: Session, leaf_ids: set[str]) -> None:

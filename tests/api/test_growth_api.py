@@ -315,9 +315,10 @@ def test_an_observation_linked_by_the_droop_pass_is_flagged_drooped():
     from types import SimpleNamespace
 
     from service.core.alerts import SeriesPoint
+    from service.core.tracking import Assignment
     from service.core.types import UNTRUSTED_SIZE_FLAGS, LeafMeasurement, ScanMeasurement
     from service.usecases.persist import _observation
-    from service.usecases.reports import UNRELIABLE
+    from service.usecases.reports import _good
 
     leaf = LeafMeasurement(
         label=3,
@@ -338,9 +339,12 @@ def test_an_observation_linked_by_the_droop_pass_is_flagged_drooped():
     result = ScanMeasurement(leaves=(leaf,), plant_height_mm=300.0, method="leafgrow", version="x", params={})
     scan = SimpleNamespace(farm_id="f", plant_id="p", id="s", captured_at=datetime(2026, 3, 2, tzinfo=UTC))
     assert _observation(scan, leaf, "l", 0.9, result).flags == ["low_inliers"]
-    obs = _observation(scan, leaf, "l", 0.9, result, drooped=True)
+    match = Assignment(detection_index=0, track_id="l", confidence=0.9, cost=1.0, drooped=True)
+    obs = _observation(scan, leaf, "l", 0.9, result, flags=match.observation_flags(leaf.flags))
     assert obs.flags == ["low_inliers", "drooped"]
-    assert "drooped" in UNTRUSTED_SIZE_FLAGS and "drooped" in UNRELIABLE
+    assert list(Assignment(0, "l", 0.9, 1.0).observation_flags(leaf.flags)) == ["low_inliers"]
+    assert "drooped" in UNTRUSTED_SIZE_FLAGS
+    assert _good([{"length_mm": 40.0, "flags": obs.flags}], "length_mm") == []  # out of the growth models
     assert not SeriesPoint("s", scan.captured_at, 40.0, 0.6, tuple(obs.flags)).valid
 
 
