@@ -43,8 +43,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from service.adapters.coco_dataset import CocoImage, evaluate_coco, write_coco  # noqa: E402
-from service.core.alerts import INVALID_FLAGS  # noqa: E402
 from service.core.detection import Detections, match_detections, recall_precision  # noqa: E402
+from service.core.types import UNTRUSTED_SIZE_FLAGS  # noqa: E402
 
 MIN_VISIBLE = 0.8
 SIZE_BINS_PX = (0, 500, 1600, 6000)  # recall is also printed per visible-size bin (pixels at 1920 x 1200)
@@ -97,7 +97,7 @@ def _pipeline(
 ) -> list[tuple[float, float, float, float, float]]:
     """(measured length, true length, measured width, true width, trusted) of matched leaves >= 80 %
     visible; trusted is 1.0 when the measurement carries none of the flags under which the service
-    keeps a size out of growth models and alerts (``service.core.alerts.INVALID_FLAGS``), else 0.0.
+    keeps a size out of growth models and alerts (``service.core.types.UNTRUSTED_SIZE_FLAGS``), else 0.0.
 
     details : when a list, one dict per returned row is appended (truth label, visible fraction,
     detected / truth mask area in pixels, mask IoU) for :func:`_print_worst`.
@@ -121,7 +121,7 @@ def _pipeline(
         if t is None or not leaf.valid or not np.isfinite(leaf.width_mm):
             continue
         tr = by_label[t]
-        trusted = float(INVALID_FLAGS.isdisjoint(leaf.flags))
+        trusted = float(UNTRUSTED_SIZE_FLAGS.isdisjoint(leaf.flags))
         rows.append((leaf.length_mm, tr["projected_length_mm"], leaf.width_mm, tr["projected_width_mm"], trusted))
         if details is not None:
             details.append(

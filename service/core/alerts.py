@@ -56,7 +56,6 @@ from service.core.growth import LogisticModel, as_utc, days_since, fit_logistic
 from service.core.types import UNTRUSTED_SIZE_FLAGS
 
 AlertKind = Literal["leaf_shrink", "height_drop", "leaf_disappeared", "overdue_scan", "leaf_wilting"]
-INVALID_FLAGS = UNTRUSTED_SIZE_FLAGS  # sizes not to trust (cut off, hidden, unmeasured, an end filled)
 
 
 @dataclass(frozen=True)
@@ -136,7 +135,7 @@ class SeriesPoint:
 
     @property
     def valid(self) -> bool:
-        return math.isfinite(self.value_mm) and not (INVALID_FLAGS & set(self.flags))
+        return math.isfinite(self.value_mm) and not (UNTRUSTED_SIZE_FLAGS & set(self.flags))
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -14,15 +14,14 @@ import numpy as np
 from sqlalchemy import Select, Text, bindparam, cast, select
 from sqlalchemy.orm import Session
 
-from service.core import alerts as alert_rules
 from service.core import growth as growth_core
 from service.core import metrics
+from service.core.types import UNTRUSTED_SIZE_FLAGS
 from service.core.types import finite_or_none as _f
 from service.db.models import Alert, Leaf, LeafObservation, ManualMeasurement, Plant, PlantObservation
 
 METRICS = ("length_mm", "width_mm", "area_mm2", "surface_length_mm")
 SIGMA = {"length_mm": "length_sigma_mm", "width_mm": "width_sigma_mm", "surface_length_mm": "length_sigma_mm"}
-UNRELIABLE = alert_rules.INVALID_FLAGS  # the sizes the alert rules do not trust stay out of the models
 
 
 def obs_dict(o: LeafObservation) -> dict[str, Any]:
@@ -66,7 +65,7 @@ def _model_key(good: Sequence[dict[str, Any]], metric: str) -> str:
 
 def _good(obs: Sequence[dict[str, Any]], metric: str) -> list[dict[str, Any]]:
     """The observations (obs_dict form) a model is fitted to: a value and no unreliable flag."""
-    return [o for o in obs if o[metric] is not None and not (o["flags"] and not UNRELIABLE.isdisjoint(o["flags"]))]
+    return [o for o in obs if o[metric] is not None and not (o["flags"] and not UNTRUSTED_SIZE_FLAGS.isdisjoint(o["flags"]))]
 
 
 def cached_leaf_model(leaf: Leaf | None, obs: Sequence[LeafObservation], metric: str) -> dict[str, Any]:
