@@ -42,6 +42,7 @@ to wilt that have one.
 from __future__ import annotations
 
 import argparse
+import itertools
 import math
 import os
 import pickle
@@ -85,22 +86,16 @@ def _truth_ids(
     pred: np.ndarray, true: np.ndarray, label_to_leaf: dict[int, str], labels: Sequence[int]
 ) -> list[str | None]:
     """The true leaf (IoU >= 0.5) of each predicted label in ``labels``."""
+    from service.core.detection.matching import iou_with_label_image  # noqa: PLC0415
+
+    true = true.astype(np.int64)
+    n_labels = int(true.max()) + 1
+    areas = np.bincount(true.ravel(), minlength=n_labels).astype(np.float64)
     out: list[str | None] = []
     for lab in labels:
-        m = pred == lab
-        n = int(m.sum())
-        if n == 0:
-            out.append(None)
-            continue
-        vals, counts = np.unique(true[m], return_counts=True)
-        best, best_iou = None, 0.0
-        for v, c in zip(vals, counts, strict=True):
-            if v == 0 or int(v) not in label_to_leaf:
-                continue
-            iou = c / (n + int((true == v).sum()) - c)
-            if iou > best_iou:
-                best, best_iou = label_to_leaf[int(v)], iou
-        out.append(best if best_iou >= 0.5 else None)
+        iou = iou_with_label_image(pred == lab, true, n_labels, areas)
+        j = int(np.argmax(iou))
+        out.append(label_to_leaf.get(j) if iou[j] >= 0.5 else None)
     return out
 
 
@@ -186,21 +181,16 @@ def track_season(season: Season, params: TrackingParams) -> dict[str, list[Point
     series: dict[str, list[Point]] = {}
     for pid, recs in season.plants.items():
         tracks: list[TrackState] = []
-        counter = [0]
-
-        def new_id(_i: int, pid: str = pid, counter: list[int] = counter) -> str:
-            counter[0] += 1
-            return f"{pid}-T{counter[0]:03d}"
-
+        counter = itertools.count(1)
         for idx, r in enumerate(recs):
             res = track_scan(tracks, r.detections, scan_index=idx, params=params)
-            born: dict[int, str] = {}
-
-            def nid(i: int, born: dict[int, str] = born) -> str:
-                born[i] = new_id(i)
-                return born[i]
-
-            tracks = updated_tracks(tracks, r.detections, res, nid)
+            born: dict[int, str] = {}  # detection index -> its new track
+            tracks = updated_tracks(
+                tracks,
+                r.detections,
+                res,
+                lambda i, b=born, p=pid, n=counter: b.setdefault(i, f"{p}-T{next(n):03d}"),
+            )
             for a in res.assignments:
                 tid = a.track_id if a.track_id is not None else born[a.detection_index]
                 d = r.detections[a.detection_index]
@@ -209,7 +199,7 @@ def track_season(season: Season, params: TrackingParams) -> dict[str, list[Point
                     captured_at=r.captured_at,
                     value_mm=float(d.length_mm) if d.valid else math.nan,
                     sigma_mm=r.sigmas[a.detection_index],
-                    flags=(*d.flags, "drooped") if a.drooped else tuple(d.flags),
+                    flags=a.observation_flags(d.flags),  # as the service stores them
                 )
                 series.setdefault(tid, []).append(Point(sp, r.week, r.truth_ids[a.detection_index]))
     return series
