@@ -10,7 +10,9 @@
     surface nearer by more than ``margin_mm`` (something in front hides part of the leaf), when those
     pixels (in runs of at least ``min_run_px``; lone pixels are flying-pixel artefacts) cut into the
     leaf's convex hull or line at least ``border_fraction`` of its border ring. A
-    touching leaf behind this one, or a petiole meeting its base, does not make it occluded.
+    touching leaf behind this one, or a petiole meeting its base, does not make it occluded. The leaf's
+    own range is taken from its solid pixels: a mask pixel more than ``flying_mm`` farther than the
+    nearest of its 3 x 3 own neighbours is a flying pixel (mixed with the background) and no reference.
 * ``erode(mask, px)``: pixels whose Euclidean distance to the outside exceeds ``px``.
 """
 
@@ -160,6 +162,7 @@ def extract_leaf(
     margin_mm: float = 10.0,
     border_fraction: float = 0.07,
     min_run_px: int = 4,
+    flying_mm: float = 6.0,
 ) -> LeafPixels:
     """Points, pixels and context flags of one label (see module). xyz : (H, W, 3) mm."""
     h_img, w_img = labels.shape
@@ -185,6 +188,15 @@ def extract_leaf(
         rng_crop = np.full(own.shape, np.nan)
         rng_crop[near_px] = _norm3(pts_crop[near_px] - c)  # float32 - float64 upcasts exactly
         own_valid = own & np.isfinite(rng_crop)
+        if flying_mm > 0 and own_valid.any():
+            # a flying pixel at the outline (its range mixed with what lies behind the leaf) is no
+            # reference for the leaf's own range: against it, the leaf's real neighbours would look
+            # in front of it. Own pixels farther than the nearest own pixel of their 3 x 3 window by
+            # more than flying_mm are left out of the reference (unless that would leave none).
+            lo = ndimage.minimum_filter(np.where(own_valid, rng_crop, np.inf), size=3, mode="nearest")
+            solid = own_valid & ~(rng_crop - lo > flying_mm)
+            if solid.any():
+                own_valid = solid
         cand = ring & np.isfinite(rng_crop)
         if own_valid.any() and cand.any():
             ir, ic = ndimage.distance_transform_edt(~own_valid, return_distances=False, return_indices=True)

@@ -118,6 +118,7 @@ class MeasureParams:
     low_inlier_ratio: float = 0.5
     occlusion_ring_px: int = 2
     occlusion_margin_mm: float = 10.0
+    occlusion_flying_mm: float = 6.0  # own pixels this much farther than a 3x3 neighbour: no range reference
     max_iterations: int = 1000
     confidence: float = 0.999
     plant_height: bool = True
@@ -748,7 +749,7 @@ def measure_scan(
     for lab, box in leaf_regions(labels):
         lp = extract_leaf(
             cloud.xyz, labels, lab, box, camera_center=cam, ring_px=params.occlusion_ring_px,
-            margin_mm=params.occlusion_margin_mm,
+            margin_mm=params.occlusion_margin_mm, flying_mm=params.occlusion_flying_mm,
         )  # fmt: skip
         leaves.append(
             measure_leaf(
