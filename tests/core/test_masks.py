@@ -47,10 +47,9 @@ def test_occluded_by_neighbour_in_front_and_by_closer_surface():
     assert "occluded" not in extract_leaf(xyz3, labels2, 1, r2[1]).flags
 
 
-
 def test_flying_outline_pixels_are_no_range_reference():
-    # A leaf whose outline column is flying pixels (ranges mixed with the background 300 mm behind), next
-    # to an unlabelled surface at the leaf's own depth: that surface hides nothing, but against the
+    # A leaf whose outline column is flying pixels (ranges mixed with what lies behind: 40 mm too far),
+    # next to an unlabelled surface at the leaf's own depth: that surface hides nothing, but against the
     # flying pixels it looks 40 mm in front. Only the leaf's solid pixels are its range reference.
     xyz = _flat_scene()
     labels = np.zeros((40, 60), np.int32)
@@ -63,12 +62,13 @@ def test_flying_outline_pixels_are_no_range_reference():
     # a surface really in front still makes the leaf occluded, flying outline or not
     xyz[10:20, 30:33, 2] = 450.0
     assert "occluded" in extract_leaf(xyz, labels, 1, regions[1]).flags
-    # a tilted leaf (2 mm per pixel, 63 degrees) has no flying pixels of its own: same flags either way
+    # a steep leaf (2 mm deeper per 0.5 mm pixel: 76 degrees) has no flying pixels: same flags either way
     tilted = _flat_scene()
     tilted[..., 2] += 2.0 * np.arange(60)[None, :]
     tilted[10:20, 30:33, 2] = tilted[10:20, 29:30, 2] - 30.0  # a surface 30 mm in front beside it
     a = extract_leaf(tilted, labels, 1, regions[1]).flags
     assert a == extract_leaf(tilted, labels, 1, regions[1], flying_mm=0.0).flags and "occluded" in a
+
 
 def test_erode_removes_two_rings():
     m = np.zeros((20, 20), bool)
