@@ -243,7 +243,7 @@ def evaluate_leaf(
     r = rules or AlertRules()
     pts = _sorted(points)
     if r.confirm_scans == 0:
-        return [c for i, cur, earlier in _judged(pts, newest_only) if (c := _judge(pts, i, cur, earlier, r))]
+        return [c for i, _cur, earlier in _judged(pts, newest_only) if (c := _judge(pts, i, earlier, r))]
     valid = [i for i, p in enumerate(pts) if p.valid]
     rank = {i: k for k, i in enumerate(valid)}
     out: list[AlertCandidate] = []
@@ -252,7 +252,7 @@ def evaluate_leaf(
         if k is None or k < r.confirm_scans + 1:
             continue
         d = valid[k - r.confirm_scans]
-        c = _judge(pts, d, pts[d], [pts[j] for j in valid[: k - r.confirm_scans]], r)
+        c = _judge(pts, d, [pts[j] for j in valid[: k - r.confirm_scans]], r)
         if c is None:
             continue
         later = [pts[j] for j in valid[k - r.confirm_scans + 1 : k + 1]]
@@ -267,10 +267,11 @@ def evaluate_leaf(
 
 
 def _judge(
-    pts: list[SeriesPoint], i: int, cur: SeriesPoint, earlier: list[SeriesPoint], r: AlertRules
+    pts: list[SeriesPoint], i: int, earlier: list[SeriesPoint], r: AlertRules
 ) -> AlertCandidate | None:
-    """The shrink candidate (or None) of the valid point ``cur`` = ``pts[i]`` against ``earlier`` (the
-    valid points before it, at least one)."""
+    """The shrink candidate (or None) of the valid point ``pts[i]`` against ``earlier`` (the valid points
+    before it, at least one)."""
+    cur = pts[i]
     prev = earlier[-1]
     raised, drop, thr, s = _drop_check(prev, cur, r.min_drop_fraction, r)
     if not raised and r.lookback_scans > 1 and len(earlier) > 1:

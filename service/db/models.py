@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Any, get_args
 
 from sqlalchemy import (
     Boolean,
@@ -18,11 +18,12 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
+from service.core.alerts import AlertKind
 from service.db.base import Base, JSONType, UTCDateTime, new_id, utcnow
 
 SCAN_STATUSES = ("queued", "processing", "done", "failed")
 ALERT_STATUSES = ("open", "acknowledged", "resolved")
-ALERT_KINDS = ("leaf_shrink", "height_drop", "leaf_disappeared", "overdue_scan", "leaf_wilting")
+ALERT_KINDS = get_args(AlertKind)  # the core rules' kinds: one list
 KEY_SCOPES = ("admin", "upload", "read")
 
 

@@ -10,7 +10,7 @@ from sqlalchemy import select
 
 from service.api.deps import Admin, Reader
 from service.api.errors import ApiError, not_found
-from service.core.alerts import AlertRules
+from service.core.alerts import AlertKind, AlertRules
 from service.db.base import utcnow
 from service.db.models import Alert
 
@@ -49,7 +49,7 @@ def list_alerts(
     p: Reader,
     status: Literal["open", "acknowledged", "resolved"] | None = None,
     plant_id: str | None = None,
-    kind: Literal["leaf_shrink", "height_drop", "leaf_disappeared", "overdue_scan", "leaf_wilting"] | None = None,
+    kind: AlertKind | None = None,
     limit: int = Query(200, ge=1, le=1000),
 ) -> dict[str, Any]:
     q = select(Alert).where(Alert.farm_id == p.farm.id).order_by(Alert.created_at.desc()).limit(limit)
