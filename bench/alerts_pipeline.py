@@ -200,6 +200,7 @@ def track_season(season: Season, params: TrackingParams) -> dict[str, list[Point
                     value_mm=float(d.length_mm) if d.valid else math.nan,
                     sigma_mm=r.sigmas[a.detection_index],
                     flags=a.observation_flags(d.flags),  # as the service stores them
+                    width_mm=float(d.width_mm) if d.valid else math.nan,
                 )
                 series.setdefault(tid, []).append(Point(sp, r.week, r.truth_ids[a.detection_index]))
     return series

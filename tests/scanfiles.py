@@ -24,16 +24,19 @@ LEAVES = [  # (cx_px, cy_px, a_mm, b_mm, z_mm, angle_rad)
 
 
 def make_scan(
-    length_scale: float | tuple[float, ...] = 1.0, hidden: tuple[int, ...] = (), unlabelled: tuple[int, ...] = ()
+    length_scale: float | tuple[float, ...] = 1.0, hidden: tuple[int, ...] = (), unlabelled: tuple[int, ...] = (),
+    width_scale: float | tuple[float, ...] = 1.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """xyz (H, W, 3) float32 mm, rgb (H, W, 3) uint8, labels (H, W) uint16.
 
     ``length_scale`` scales every leaf's length (semi-axis a), or each leaf's own with one value per leaf
-    (0: the leaf is absent). Leaves numbered in ``hidden`` (1-based) are covered by a brown, non-leaf
+    (0: the leaf is absent); ``width_scale`` likewise its width (semi-axis b; a shrinking, curling leaf
+    gets narrower too). Leaves numbered in ``hidden`` (1-based) are covered by a brown, non-leaf
     surface 100 mm nearer to the camera (at the origin, looking along +z); leaves in ``unlabelled`` are in
     the cloud and the image but not in the masks (a leaf the detector missed)."""
     scales = (length_scale,) * len(LEAVES) if isinstance(length_scale, (int, float)) else tuple(length_scale)
-    assert len(scales) == len(LEAVES), "one length scale per leaf"
+    wscales = (width_scale,) * len(LEAVES) if isinstance(width_scale, (int, float)) else tuple(width_scale)
+    assert len(scales) == len(LEAVES) == len(wscales), "one length and one width scale per leaf"
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
     x_mm = (xx - W / 2) * PITCH_MM
     y_mm = (yy - H / 2) * PITCH_MM
@@ -44,7 +47,7 @@ def make_scan(
     for k, (cx, cy, a, b, zk, ang) in enumerate(LEAVES, start=1):
         if scales[k - 1] == 0:  # this leaf is absent from the scan
             continue
-        a = a * scales[k - 1]
+        a, b = a * scales[k - 1], b * wscales[k - 1]
         dx = (xx - cx) * PITCH_MM
         dy = (yy - cy) * PITCH_MM
         u = dx * np.cos(ang) + dy * np.sin(ang)
@@ -70,10 +73,10 @@ def png_bytes(arr: np.ndarray) -> bytes:
 
 def write_files(
     out: Path, length_scale: float | tuple[float, ...] = 1.0, hidden: tuple[int, ...] = (),
-    unlabelled: tuple[int, ...] = (),
+    unlabelled: tuple[int, ...] = (), width_scale: float | tuple[float, ...] = 1.0,
 ) -> dict[str, Path]:
     out.mkdir(parents=True, exist_ok=True)
-    xyz, rgb, labels = make_scan(length_scale, hidden, unlabelled)
+    xyz, rgb, labels = make_scan(length_scale, hidden, unlabelled, width_scale)
     cloud = write_ply(out / "cloud.ply", xyz.reshape(-1, 3), rgb.reshape(-1, 3), comments=(f"width {W}", f"height {H}"))
     (out / "image.png").write_bytes(png_bytes(rgb))
     (out / "masks.png").write_bytes(png_bytes(labels))

@@ -251,6 +251,7 @@ def series_for_leaf(s: Session, leaf_id: str, metric: str = "length_mm") -> list
             scan_id=o.scan_id, captured_at=o.captured_at,
             value_mm=float("nan") if getattr(o, metric) is None else float(getattr(o, metric)),
             sigma_mm=float(getattr(o, sigma_col) or 0.0), flags=tuple(o.flags or ()),
+            width_mm=float(o.width_mm) if metric == "length_mm" and o.width_mm is not None else float("nan"),
         )
         for o in rows
     ]

@@ -16,8 +16,9 @@ from tests.scanfiles import LEAVES, multipart, write_files
 
 WEEKS = ["2026-03-02T08:00:00Z", "2026-03-09T08:00:00Z", "2026-03-16T08:00:00Z", "2026-03-23T08:00:00Z"]
 SCALES = [(1.0, 1.0), (1.15, 1.1), (1.3, 1.2), (0.95, 1.3)]  # per week, per leaf: length / week-0 length
+WIDTH_SCALES = [(1.0, 1.0), (1.0, 1.0), (1.0, 1.0), (0.8, 1.0)]  # leaf 1 narrows as it shrinks (curling)
 TRUE_LENGTH = [[2 * LEAVES[k][2] * s[k] for k in range(2)] for s in SCALES]  # mm, per week, per leaf
-TRUE_WIDTH = [2 * LEAVES[k][3] for k in range(2)]  # widths do not change
+TRUE_WIDTH = [[2 * LEAVES[k][3] * s[k] for k in range(2)] for s in WIDTH_SCALES]
 
 
 @pytest.fixture
@@ -27,8 +28,8 @@ def season(client, farm_key, tmp_path: Path) -> dict:
     assert r.status_code == 201, r.text
     plant_id = r.json()["id"]
     scan_ids = []
-    for week, (at, scales) in enumerate(zip(WEEKS, SCALES, strict=True)):
-        files, data = multipart(write_files(tmp_path / f"w{week}", scales), captured_at=at)
+    for week, (at, scales, widths) in enumerate(zip(WEEKS, SCALES, WIDTH_SCALES, strict=True)):
+        files, data = multipart(write_files(tmp_path / f"w{week}", scales, width_scale=widths), captured_at=at)
         r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
         assert r.status_code == 202, r.text
         done = wait_for_scan(client, farm_key, r.json()["id"])
@@ -81,7 +82,7 @@ def test_growth_curves_json_filters_and_metrics(client, season):
         obs = curves[leaf_id]["observations"]
         assert [o["captured_at"][:10] for o in obs] == [w[:10] for w in WEEKS]
         assert [o["length_mm"] for o in obs] == pytest.approx([w[k] for w in TRUE_LENGTH], abs=1.5)
-        assert [o["width_mm"] for o in obs] == pytest.approx([TRUE_WIDTH[k]] * 4, abs=1.5)
+        assert [o["width_mm"] for o in obs] == pytest.approx([w[k] for w in TRUE_WIDTH], abs=1.5)
         for o in obs:
             assert o["length_sigma_mm"] > 0 and len(o["centroid_mm"]) == 3 and isinstance(o["flags"], list)
     assert len(g["height"]) == 4 and all(h["height_mm"] == pytest.approx(50.0, abs=6.0) for h in g["height"])
@@ -196,7 +197,7 @@ def test_caliper_measurements_give_the_accuracy_report(client, season):
             json={
                 "measured_at": "2026-03-23T10:00:00Z",
                 "length_mm": TRUE_LENGTH[3][k],
-                "width_mm": TRUE_WIDTH[k],
+                "width_mm": TRUE_WIDTH[3][k],
             },
         )
         assert r.status_code == 201, r.text
@@ -287,9 +288,11 @@ def test_a_farm_that_asks_for_confirmation_gets_the_shrink_alert_one_scan_later(
     assert client.get("/api/v1/farm/alert-rules", headers=h).json()["confirm_scans"] == 1
     plant_id = client.post("/api/v1/plants", json={"code": "G4"}, headers=h).json()["id"]
     scans = []
-    for week, scales in enumerate([*SCALES, (0.96, 1.35)]):  # leaf 1 stays small after its drop
+    # leaf 1 stays small (and narrow) after its drop
+    for week, (scales, widths) in enumerate(zip([*SCALES, (0.96, 1.35)], [*WIDTH_SCALES, (0.8, 1.0)], strict=True)):
         files, data = multipart(
-            write_files(tmp_path / f"w{week}", scales), captured_at=f"2026-03-{2 + 7 * week:02d}T08:00:00Z"
+            write_files(tmp_path / f"w{week}", scales, width_scale=widths),
+            captured_at=f"2026-03-{2 + 7 * week:02d}T08:00:00Z",
         )
         r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
         assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
@@ -306,6 +309,33 @@ def test_a_farm_that_asks_for_confirmation_gets_the_shrink_alert_one_scan_later(
     assert a["evidence"]["current"]["value_mm"] == pytest.approx(2 * LEAVES[0][2] * 0.95, abs=1.5)
     r = client.put("/api/v1/farm/alert-rules", json={"confirm_scans": -1}, headers=h)
     assert r.status_code == 422 and "confirm_scans" in r.text
+
+
+@pytest.mark.parametrize("width_drop_ratio", [None, 0.0])
+def test_a_leaf_that_gets_shorter_but_not_narrower_raises_no_shrink_unless_the_farm_says_so(
+    client, farm_key, tmp_path: Path, width_drop_ratio
+):
+    """Leaf 1 loses a quarter of its length in week 3 but keeps its width (what a mask that lost the leaf's
+    tip looks like): the default rules raise nothing; a farm that judges the length alone
+    (``width_drop_ratio`` 0) gets the alert."""
+    h = auth(farm_key)
+    if width_drop_ratio is not None:
+        r = client.put("/api/v1/farm/alert-rules", json={"width_drop_ratio": width_drop_ratio}, headers=h)
+        assert r.status_code == 200 and r.json()["width_drop_ratio"] == width_drop_ratio
+    plant_id = client.post("/api/v1/plants", json={"code": "G6"}, headers=h).json()["id"]
+    for week, (at, scales) in enumerate(zip(WEEKS, SCALES, strict=True)):
+        files, data = multipart(write_files(tmp_path / f"w{week}", scales), captured_at=at)
+        r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
+        assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
+    items = client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
+    shrinks = [a for a in items if a["kind"] == "leaf_shrink"]
+    if width_drop_ratio is None:
+        assert shrinks == []
+        r = client.put("/api/v1/farm/alert-rules", json={"width_drop_ratio": 3}, headers=h)
+        assert r.status_code == 422 and "width_drop_ratio" in r.text
+    else:
+        (a,) = shrinks
+        assert a["evidence"]["width_drop_fraction"] == pytest.approx(0.0, abs=0.05)
 
 
 def test_an_observation_linked_by_the_droop_pass_is_flagged_drooped():
@@ -372,8 +402,8 @@ def test_leaflets_the_droop_pass_linked_raise_one_wilting_alert_and_no_shrink(
     assert client.put("/api/v1/farm/alert-rules", json={"wilt_min_leaflets": 2}, headers=h).status_code == 200
     plant_id = client.post("/api/v1/plants", json={"code": "G5"}, headers=h).json()["id"]
     scans = []
-    for week, (at, scales) in enumerate(zip(WEEKS, SCALES, strict=True)):
-        files, data = multipart(write_files(tmp_path / f"w{week}", scales), captured_at=at)
+    for week, (at, scales, widths) in enumerate(zip(WEEKS, SCALES, WIDTH_SCALES, strict=True)):
+        files, data = multipart(write_files(tmp_path / f"w{week}", scales, width_scale=widths), captured_at=at)
         r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
         assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
         scans.append(r.json()["id"])

@@ -44,6 +44,50 @@ def test_clean_shrink_raises_with_evidence() -> None:
     assert "100.0" in a.message and "82.0" in a.message
 
 
+def _with_widths(pts: list[SeriesPoint], widths: list[float]) -> list[SeriesPoint]:
+    from dataclasses import replace
+
+    return [replace(p, width_mm=float(w)) for p, w in zip(pts, widths, strict=True)]
+
+
+def test_a_shorter_leaf_must_be_narrower_too() -> None:
+    lengths = [40, 60, 80, 95, 100, 80]  # -20 % at s5
+    # curling: the width drops with the length (-15 % >= 0.5 x 20 %): raised, the width in the evidence
+    (a,) = evaluate_leaf(_with_widths(series(lengths), [20, 30, 40, 46, 50, 42.5]))
+    assert a.evidence["width_drop_fraction"] == pytest.approx(0.15)
+    assert a.evidence["current"]["width_mm"] == 42.5 and a.evidence["width_drop_ratio"] == 0.5
+    # the same length drop with the width unchanged (a mask that lost the leaf's tip): nothing ...
+    steady = _with_widths(series(lengths), [20, 30, 40, 46, 50, 50])
+    assert evaluate_leaf(steady) == []
+    # ... and a width that fell by less than half the length's fraction (9 % < 10 %) is not enough
+    assert evaluate_leaf(_with_widths(series(lengths), [20, 30, 40, 46, 50, 45.5])) == []
+    # the farm can turn the corroboration off (length alone), and a series without widths is judged
+    # on its length (the rule on measurement series, bench/alerts.py)
+    (b,) = evaluate_leaf(steady, AlertRules(width_drop_ratio=0.0))
+    assert "width_drop_fraction" in b.evidence and b.evidence["width_drop_ratio"] == 0.0
+    (c,) = evaluate_leaf(series(lengths))
+    assert "width_drop_fraction" not in c.evidence
+    # the below-band rule obeys it too: a leaf well under its growth model, the same width, raises nothing
+    t = np.arange(8) * 7.0
+    grown = list(logistic(t, 100.0, 0.15, 20.0))
+    low = [*grown[:-1], grown[-1] * 0.93]  # 7 % drop: under min_drop_fraction, under the band
+    rules = AlertRules(min_drop_fraction=0.10, sigma_factor=1.0)
+    assert [x.evidence["rule"] for x in evaluate_leaf(series(low, sigma=0.3), rules)] == ["below_band"]
+    same_width = _with_widths(series(low, sigma=0.3), [0.5 * v for v in grown[:-1]] + [0.5 * grown[-2]])
+    assert evaluate_leaf(same_width, rules) == []
+    with pytest.raises(ValueError, match="width_drop_ratio"):
+        AlertRules(width_drop_ratio=-0.1)
+
+
+def test_lookback_reference_uses_the_mean_width() -> None:
+    # a shrink over two scans (-6 % then -8.5 %): caught against the mean of the last two, whose width
+    # (the mean width) must have dropped too
+    lengths = [60, 80, 100, 94, 86]
+    (a,) = evaluate_leaf(_with_widths(series(lengths), [30, 40, 50, 47, 43]))
+    assert a.evidence["previous"]["scan_id"] == "s2+s3" and a.evidence["previous"]["width_mm"] == 48.5
+    assert evaluate_leaf(_with_widths(series(lengths), [30, 40, 50, 50, 50])) == []
+
+
 def test_noise_sized_drop_does_not_raise() -> None:
     # 8 % drop < 10 %: no alert; a 12 % drop with huge sigmas: under 3 sigma, no alert
     assert evaluate_leaf(series([50, 80, 100, 92], sigma=1.0), AlertRules(use_model_band=False)) == []

@@ -36,8 +36,10 @@ UPDATE_SHOTS = os.environ.get("LEAFGROW_SCREENSHOTS", "").lower() in ("1", "true
 IMG_DIR = ROOT / "docs" / "img"
 CHROMIUM = Path(os.environ.get("LEAFGROW_CHROMIUM", "/usr/bin/chromium"))  # Debian chromium
 IN_CI = os.environ.get("CI", "").lower() in ("1", "true", "yes")
-# (leaf 1 scale, leaf 2 scale) per weekly scan: both grow, leaf 2 shrinks by ~25 % in the last week.
+# (leaf 1 scale, leaf 2 scale) per weekly scan: both grow, leaf 2 shrinks by ~25 % in the last week (and
+# gets narrower by 20 %, as a curling leaf does: the shrink rule wants the width to drop too).
 WEEKS = [(1.0, 1.0), (1.08, 1.15), (1.16, 1.3), (1.24, 1.45), (1.3, 1.08)]
+WIDTH2 = [1.0, 1.0, 1.0, 1.0, 0.8]
 LAUNCH_ARGS = [
     "--no-sandbox",
     "--disable-gpu",
@@ -48,11 +50,14 @@ LAUNCH_ARGS = [
 ]
 
 
-def scan_files(out: Path, scale1: float, scale2: float, *, image: bool = True) -> dict[str, Path]:
-    """Scan files whose leaf 1 has length scale ``scale1`` and leaf 2 ``scale2`` (tests/scanfiles.py)."""
+def scan_files(
+    out: Path, scale1: float, scale2: float, *, width2: float = 1.0, image: bool = True
+) -> dict[str, Path]:
+    """Scan files whose leaf 1 has length scale ``scale1`` and leaf 2 ``scale2`` (width scale ``width2``)
+    (tests/scanfiles.py)."""
     out.mkdir(parents=True, exist_ok=True)
     xyz, rgb, labels = make_scan(scale1)
-    xyz2, rgb2, labels2 = make_scan(scale2)
+    xyz2, rgb2, labels2 = make_scan(scale2, width_scale=width2)
     old2, new2 = labels == 2, labels2 == 2
     bg = labels == 0
     xyz[old2] = xyz[bg][len(xyz[bg]) // 2]  # soil plane (the same everywhere)
@@ -150,8 +155,8 @@ def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
             return str(r.json()["id"])
 
         scan_ids = [
-            upload(plant.json()["id"], scan_files(tmp / f"w{i}", a, b), start + i * 7 * 86400)
-            for i, (a, b) in enumerate(WEEKS)
+            upload(plant.json()["id"], scan_files(tmp / f"w{i}", a, b, width2=w2), start + i * 7 * 86400)
+            for i, ((a, b), w2) in enumerate(zip(WEEKS, WIDTH2, strict=True))
         ]
         bare_scan = upload(bare.json()["id"], scan_files(tmp / "bare", 1.0, 1.0, image=False), start)
         deadline = time.monotonic() + 60

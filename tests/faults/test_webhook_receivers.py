@@ -35,10 +35,10 @@ from tests.scanfiles import H, W, make_scan, multipart, png_bytes, write_files
 
 
 def shrink_leaf1_files(out: Path, scale1: float) -> dict[str, Path]:
-    """Scan files whose leaf 1 has length scale ``scale1`` and leaf 2 is unchanged (scale 1)."""
+    """Scan files whose leaf 1 has length and width scale ``scale1`` and leaf 2 is unchanged (scale 1)."""
     out.mkdir(parents=True, exist_ok=True)
     xyz, rgb, labels = make_scan(1.0)
-    xyz1, rgb1, labels1 = make_scan(scale1)
+    xyz1, rgb1, labels1 = make_scan(scale1, width_scale=scale1)
     old1, new1 = labels == 1, labels1 == 1
     bg = labels == 0
     xyz[old1] = xyz[bg][len(xyz[bg]) // 2]  # soil plane
