@@ -217,6 +217,13 @@ def _width_check(prev: SeriesPoint, cur: SeriesPoint, drop_fraction: float, rule
     return rules.width_drop_ratio <= 0 or w_drop >= rules.width_drop_ratio * drop_fraction, w_drop
 
 
+def _width_text(prev: SeriesPoint, cur: SeriesPoint) -> str:
+    """``"; width 27.3 -> 23.0 mm"`` for an alert message, or "" when a width is unknown."""
+    if math.isfinite(prev.width_mm) and math.isfinite(cur.width_mm):
+        return f"; width {prev.width_mm:.1f} -> {cur.width_mm:.1f} mm"
+    return ""
+
+
 def _drop_check(
     prev: SeriesPoint, cur: SeriesPoint, fraction: float, rules: AlertRules
 ) -> tuple[bool, float, float, float]:
@@ -332,7 +339,7 @@ def _judge(
         msg = (
             f"Leaf shrank from {prev.value_mm:.1f} mm ({_fmt_date(prev)}) to {cur.value_mm:.1f} mm "
             f"({_fmt_date(cur)}): -{drop:.1f} mm ({100 * drop / max(prev.value_mm, 1e-9):.0f} %), "
-            f"threshold {thr:.1f} mm"
+            f"threshold {thr:.1f} mm{_width_text(prev, cur)}"
         )
         if r.confirm_scans:
             base["confirm_margin_mm"] = round(thr, 3)
@@ -352,7 +359,7 @@ def _judge(
     msg = (
         f"Leaf measured {cur.value_mm:.1f} mm on {_fmt_date(cur)}, below the growth model's band "
         f"({float(lo[0]):.1f}-{float(hi[0]):.1f} mm, expected {pred:.1f} mm) and "
-        f"{drop:.1f} mm below the previous scan"
+        f"{drop:.1f} mm below the previous scan{_width_text(prev, cur)}"
     )
     if r.confirm_scans:
         base["confirm_margin_mm"] = round(r.band_min_drop_sigmas * s, 3)

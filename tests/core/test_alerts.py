@@ -56,6 +56,7 @@ def test_a_shorter_leaf_must_be_narrower_too() -> None:
     (a,) = evaluate_leaf(_with_widths(series(lengths), [20, 30, 40, 46, 50, 42.5]))
     assert a.evidence["width_drop_fraction"] == pytest.approx(0.15)
     assert a.evidence["current"]["width_mm"] == 42.5 and a.evidence["width_drop_ratio"] == 0.5
+    assert a.message.endswith("; width 50.0 -> 42.5 mm")
     # the same length drop with the width unchanged (a mask that lost the leaf's tip): nothing ...
     steady = _with_widths(series(lengths), [20, 30, 40, 46, 50, 50])
     assert evaluate_leaf(steady) == []
