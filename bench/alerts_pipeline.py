@@ -7,8 +7,8 @@ one runs what the service runs on every scan, in the same order, on every plant 
     labels   <- the classical detector (``--detector classical``) or the simulator's true masks (``truth``)
     measure  <- service.adapters.fitters.measure (the scan's camera centre estimated once, as the worker)
     tracks   <- service.core.tracking.track_scan / updated_tracks (the track state a database would keep)
-    alerts   <- service.core.alerts.evaluate_leaf on each track's length series (every point, as if
-                the scans had arrived one by one)
+    alerts   <- service.core.alerts.evaluate_leaf on each track's length series, with its widths (every
+                point, as if the scans had arrived one by one)
 
 Clouds are moved into the frame of a robot that trusts its nominal pose (the simulator's default pose
 jitter, as in ``bench/tracking.py --source measured``); ``--exact-frame`` keeps the exact world frame
