@@ -21,6 +21,17 @@ TRUE_LENGTH = [[2 * LEAVES[k][2] * s[k] for k in range(2)] for s in SCALES]  # m
 TRUE_WIDTH = [[2 * LEAVES[k][3] * s[k] for k in range(2)] for s in WIDTH_SCALES]
 
 
+def _scan(client, farm_key: str, plant_id: str, folder: Path, at: str, scales, **files_kw) -> str:
+    """Upload one scan of the two test leaves (``tests.scanfiles.write_files(folder, scales, **files_kw)``)
+    captured at ``at``, wait for it to be processed, and return its id."""
+    files, data = multipart(write_files(folder, scales, **files_kw), captured_at=at)
+    r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=auth(farm_key))
+    assert r.status_code == 202, r.text
+    done = wait_for_scan(client, farm_key, r.json()["id"])
+    assert done["status"] == "done", done
+    return done["id"]
+
+
 @pytest.fixture
 def season(client, farm_key, tmp_path: Path) -> dict:
     h = auth(farm_key)
@@ -29,12 +40,7 @@ def season(client, farm_key, tmp_path: Path) -> dict:
     plant_id = r.json()["id"]
     scan_ids = []
     for week, (at, scales, widths) in enumerate(zip(WEEKS, SCALES, WIDTH_SCALES, strict=True)):
-        files, data = multipart(write_files(tmp_path / f"w{week}", scales, width_scale=widths), captured_at=at)
-        r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
-        assert r.status_code == 202, r.text
-        done = wait_for_scan(client, farm_key, r.json()["id"])
-        assert done["status"] == "done", done
-        scan_ids.append(done["id"])
+        scan_ids.append(_scan(client, farm_key, plant_id, tmp_path / f"w{week}", at, scales, width_scale=widths))
     leaves = client.get(f"/api/v1/plants/{plant_id}/leaves", headers=h).json()["items"]
     # which track is which true leaf: by the first scan's labels (label k = LEAVES[k - 1])
     by_label = {
@@ -181,9 +187,7 @@ def test_relink_merge_and_split_and_the_curves_follow(client, season, tmp_path: 
     r = client.post(f"/api/v1/leaves/{leaf2}/split", json={"from_captured_at": WEEKS[0]}, headers=h)
     assert r.status_code == 409 and "both sides" in r.text
     # the tracker goes on from the corrected tracks: week 5 joins leaf 1 and the split-off part of leaf 2
-    files, data = multipart(write_files(tmp_path / "w5", (1.0, 1.35)), captured_at="2026-03-30T08:00:00Z")
-    r = client.post(f"/api/v1/plants/{season['plant_id']}/scans", files=files, data=data, headers=h)
-    assert wait_for_scan(client, season["farm_key"], r.json()["id"])["status"] == "done"
+    _scan(client, season["farm_key"], season["plant_id"], tmp_path / "w5", "2026-03-30T08:00:00Z", (1.0, 1.35))
     counts = {lf["leaf_id"]: len(lf["observations"]) for lf in _curve(client, season)["leaves"]}
     assert counts == {leaf1: 5, leaf2: 2, part2: 3}
 
@@ -222,11 +226,7 @@ def test_a_leaf_gone_for_two_scans_raises_one_disappeared_alert(client, farm_key
     plant_id = client.post("/api/v1/plants", json={"code": "G2"}, headers=h).json()["id"]
     # leaf 2 is seen twice, then gone; a third leaf-free week later, still one alert
     for week, scales in enumerate([(1.0, 1.0), (1.1, 1.05), (1.2, 0), (1.3, 0), (1.4, 0)]):
-        files, data = multipart(
-            write_files(tmp_path / f"w{week}", scales), captured_at=f"2026-06-0{week + 1}T08:00:00Z"
-        )
-        r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
-        assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
+        _scan(client, farm_key, plant_id, tmp_path / f"w{week}", f"2026-06-0{week + 1}T08:00:00Z", scales)
         alerts = client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
         gone = [a for a in alerts if a["kind"] == "leaf_disappeared"]
         assert len(gone) == (1 if week >= 3 else 0), (week, gone)
@@ -239,9 +239,7 @@ def test_a_leaf_gone_for_two_scans_raises_one_disappeared_alert(client, farm_key
     assert a["evidence"]["line_of_sight"] == "clear"  # the camera sees the soil where the leaf was
     # acknowledged, the same disappearance is not reported again the next week
     assert client.post(f"/api/v1/alerts/{a['id']}/ack", headers=h).status_code == 200
-    files, data = multipart(write_files(tmp_path / "w5", (1.5, 0)), captured_at="2026-06-06T08:00:00Z")
-    r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
-    assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
+    _scan(client, farm_key, plant_id, tmp_path / "w5", "2026-06-06T08:00:00Z", (1.5, 0))
     alerts = client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
     assert [x["id"] for x in alerts if x["kind"] == "leaf_disappeared"] == [a["id"]]
 
@@ -262,12 +260,8 @@ def test_what_the_camera_sees_where_a_missing_leaf_was(
     plant_id = client.post("/api/v1/plants", json={"code": "G3"}, headers=h).json()["id"]
     for week in range(5):
         missing = {how: (2,)} if week >= 2 else {}
-        files, data = multipart(
-            write_files(tmp_path / f"w{week}", (1.0 + week / 10, 1.0), **missing),
-            captured_at=f"2026-07-0{week + 1}T08:00:00Z",
-        )
-        r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
-        assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
+        _scan(client, farm_key, plant_id, tmp_path / f"w{week}", f"2026-07-0{week + 1}T08:00:00Z",
+              (1.0 + week / 10, 1.0), **missing)  # fmt: skip
     alerts = client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
     gone = [a for a in alerts if a["kind"] == "leaf_disappeared"]
     leaves = client.get(f"/api/v1/plants/{plant_id}/leaves", headers=h).json()["items"]
@@ -290,13 +284,8 @@ def test_a_farm_that_asks_for_confirmation_gets_the_shrink_alert_one_scan_later(
     scans = []
     # leaf 1 stays small (and narrow) after its drop
     for week, (scales, widths) in enumerate(zip([*SCALES, (0.96, 1.35)], [*WIDTH_SCALES, (0.8, 1.0)], strict=True)):
-        files, data = multipart(
-            write_files(tmp_path / f"w{week}", scales, width_scale=widths),
-            captured_at=f"2026-03-{2 + 7 * week:02d}T08:00:00Z",
-        )
-        r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
-        assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
-        scans.append(r.json()["id"])
+        at = f"2026-03-{2 + 7 * week:02d}T08:00:00Z"
+        scans.append(_scan(client, farm_key, plant_id, tmp_path / f"w{week}", at, scales, width_scale=widths))
         shrinks = [
             a
             for a in client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
@@ -324,9 +313,7 @@ def test_a_leaf_that_gets_shorter_but_not_narrower_raises_no_shrink_unless_the_f
         assert r.status_code == 200 and r.json()["width_drop_ratio"] == width_drop_ratio
     plant_id = client.post("/api/v1/plants", json={"code": "G6"}, headers=h).json()["id"]
     for week, (at, scales) in enumerate(zip(WEEKS, SCALES, strict=True)):
-        files, data = multipart(write_files(tmp_path / f"w{week}", scales), captured_at=at)
-        r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
-        assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
+        _scan(client, farm_key, plant_id, tmp_path / f"w{week}", at, scales)
     items = client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
     shrinks = [a for a in items if a["kind"] == "leaf_shrink"]
     if width_drop_ratio is None:
@@ -403,10 +390,7 @@ def test_leaflets_the_droop_pass_linked_raise_one_wilting_alert_and_no_shrink(
     plant_id = client.post("/api/v1/plants", json={"code": "G5"}, headers=h).json()["id"]
     scans = []
     for week, (at, scales, widths) in enumerate(zip(WEEKS, SCALES, WIDTH_SCALES, strict=True)):
-        files, data = multipart(write_files(tmp_path / f"w{week}", scales, width_scale=widths), captured_at=at)
-        r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=h)
-        assert wait_for_scan(client, farm_key, r.json()["id"])["status"] == "done"
-        scans.append(r.json()["id"])
+        scans.append(_scan(client, farm_key, plant_id, tmp_path / f"w{week}", at, scales, width_scale=widths))
     alerts = client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
     assert [a["kind"] for a in alerts] == ["leaf_wilting"], alerts
     (a,) = alerts
