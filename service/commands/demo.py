@@ -81,7 +81,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"leafgrow is serving on {base} (API docs: {base}/docs)")
     headers = {"Authorization": f"Bearer {key.key}"}
     sim_dir = data_dir / "simulated"
-    config = SimConfig().at_resolution(args.width, args.height)  # the same field of view at any size
+    # the same field of view at any size; the season's guaranteed shrink goes on a leaflet nothing hides
+    # (at the simulator's default, 80 % visible, the demo's leaflet has a stem in front of its base, and
+    # the classical masks flag it occluded: no alert to show)
+    config = SimConfig(guarantee_shrink_min_visible=0.99).at_resolution(args.width, args.height)
     scan_ids: list[str] = []
     events: dict[tuple[str, str, str, int], dict] = {}  # the simulator's truth, for the summary
     dates: dict[int, str] = {}

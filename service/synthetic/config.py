@@ -39,6 +39,9 @@ class SimConfig:
     brightness_jitter: float = 0.15  # per-scan brightness factor 1 +- this
     event_rate: float = 1.0  # multiplier of the default shrink / wilt / prune rates (0: none)
     guarantee_shrink: bool = True  # simulate_season forces one shrink event when n_weeks >= 3
+    # ... on a leaflet at least this visible in the weeks before and of the drop (when one is): 0.99 = one
+    # nothing hides (the demo's choice: its shrink is there to be alerted)
+    guarantee_shrink_min_visible: float = 0.8
     leaf_motion_deg: float = 3.0  # week-to-week random leaf orientation changes
 
     @property

@@ -185,8 +185,9 @@ class SimPlant:
         """Put one well-visible shrink event (30 % over one week) on a mature, camera-facing leaflet.
 
         With ``camera_config`` (a SimConfig) the candidates are checked in small noise-free renders
-        from the nominal camera at the weeks before and of the drop: the chosen leaflet is at least 80 %
-        visible and not truncated in both when any candidate is.
+        from the nominal camera at the weeks before and of the drop: the chosen leaflet is at least
+        ``camera_config.guarantee_shrink_min_visible`` (80 % by default) visible and not truncated in
+        both when any candidate is, else the best-visible one.
         """
         s = max(2, self.n_weeks // 2)
         cands: list[tuple[float, str, str]] = []
@@ -211,7 +212,7 @@ class SimPlant:
                 }
                 for c in cands:
                     seen[c[1]] = min(seen.get(c[1], 1.0), vis.get(c[1], 0.0))
-            good = [c for c in cands if seen[c[1]] >= 0.8]
+            good = [c for c in cands if seen[c[1]] >= camera_config.guarantee_shrink_min_visible]
             best = good[0] if good else max(cands, key=lambda c: seen[c[1]])
         if best is None:  # very short season: take the oldest terminal leaflet
             cg = self.compounds[min(2, len(self.compounds) - 1)]

@@ -33,3 +33,22 @@ def test_demo_runs_the_main_job_end_to_end(tmp_path: Path):
     assert statuses == ["done"] * 3
     n_obs = db.execute("select count(*) from leaf_observations where leaf_id is not null").fetchone()[0]
     assert n_obs >= 10  # a young tomato has a dozen leaflets or more in view
+
+
+def test_demo_alerts_its_guaranteed_shrink_with_the_default_detector(tmp_path: Path):
+    # the demo's own resolution (960 x 600) and detector (classical): one plant, four weeks; its leaflet
+    # that shrinks 30 % in week 2 is alerted, and nothing else is
+    env = dict(os.environ)
+    for k in ("LEAFGROW_BROKER_URL", "LEAFGROW_DATABASE_URL", "LEAFGROW_DATA_DIR", "LEAFGROW_DETECTOR"):
+        env.pop(k, None)
+    r = subprocess.run(
+        [sys.executable, "-m", "service.cli", "demo", "--no-serve", "--plants", "1", "--weeks", "4",
+         "--port", str(_free_port()), "--data-dir", str(tmp_path / "demo")],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    out = r.stdout
+    assert "P01: leaflet P01-L006 shrinks 30 % in the week to 2026-03-16" in out
+    assert "open alerts: 1 (leaf_shrink: 1)" in out, out[-3000:]
+    alert = next(line for line in out.splitlines() if "[leaf_shrink] plant P01" in line)
+    assert "to 33.9 mm (2026-03-16)" in alert and "width" in alert

@@ -251,3 +251,18 @@ def test_wilting_droops_without_changing_true_length():
                 assert r[:, 1].mean() < r[:, 0].mean() - 0.03  # the standing leaf looks shorter
                 n_events += 1
     assert n_events >= 2
+
+
+def test_guaranteed_shrink_on_a_leaflet_nothing_hides_when_asked():
+    # the demo's setting (0.99): at the default (0.8) the demo's leaflet P01-L005 has a stem in front
+    # of its base (97.8 % visible); with 0.99 its sibling L006, which nothing hides, shrinks instead
+    seen = SimConfig().at_resolution(960, 600)
+    picks = {}
+    for v in (0.8, 0.99):
+        plant = make_plants(1, 5, seed=7, config=seen.replace(guarantee_shrink_min_visible=v))[0]
+        picks[v] = next(e["leaf_id"] for e in plant.events if e.get("forced"))
+    assert picks == {0.8: "P01-L005", 0.99: "P01-L006"}
+    scans = [s for s in simulate_season(1, 5, seed=7, config=seen.replace(guarantee_shrink_min_visible=0.99))]
+    for week in (1, 2):
+        leaf = next(x for x in scans[week].truth["leaves"] if x["leaf_id"] == "P01-L006")
+        assert leaf["visible_fraction"] >= 0.99 and not leaf["truncated"]
