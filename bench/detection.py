@@ -309,19 +309,19 @@ def failure_breakdown(
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="480x300 scans, small seasons, tiny Mask R-CNN")
-    ap.add_argument("--width", type=int, default=1920)
-    ap.add_argument("--height", type=int, default=1200)
+    ap.add_argument("--width", type=int, default=None, help="scan width (default 1920; --quick: 480)")
+    ap.add_argument("--height", type=int, default=None, help="scan height (default 1200; --quick: 300)")
     ap.add_argument("--train-seed", type=int, default=101)
     ap.add_argument("--test-seed", type=int, default=202)
-    ap.add_argument("--train-plants", type=int, default=4)
-    ap.add_argument("--train-weeks", type=int, default=5)
-    ap.add_argument("--test-plants", type=int, default=2)
-    ap.add_argument("--test-weeks", type=int, default=5)
-    ap.add_argument("--iterations", type=int, default=6000)
+    ap.add_argument("--train-plants", type=int, default=None, help="default 4 (--quick: 2)")
+    ap.add_argument("--train-weeks", type=int, default=None, help="default 5 (--quick: 4)")
+    ap.add_argument("--test-plants", type=int, default=None, help="default 2 (--quick: 2)")
+    ap.add_argument("--test-weeks", type=int, default=None, help="default 5 (--quick: 3)")
+    ap.add_argument("--iterations", type=int, default=None, help="default 6000 (--quick: 30)")
     ap.add_argument("--batch-size", type=int, default=2)
     ap.add_argument("--lr", type=float, default=0.01)
-    ap.add_argument("--min-size", type=int, default=800)
-    ap.add_argument("--max-size", type=int, default=1333)
+    ap.add_argument("--min-size", type=int, default=None, help="default 800 (--quick: 128)")
+    ap.add_argument("--max-size", type=int, default=None, help="default 1333 (--quick: 200)")
     ap.add_argument("--weights", default=None, help="use this Mask R-CNN checkpoint instead of training")
     ap.add_argument("--save-weights", default=None, help="keep the trained checkpoint here")
     ap.add_argument("--no-maskrcnn", action="store_true")
@@ -344,10 +344,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--device", default=None)
     args = ap.parse_args(argv)
+    # --quick changes the defaults only: options given on the command line win
+    defaults = {"width": 1920, "height": 1200, "train_plants": 4, "train_weeks": 5, "test_plants": 2,
+                "test_weeks": 5, "iterations": 6000, "min_size": 800, "max_size": 1333}  # fmt: skip
     if args.quick:
-        args.width, args.height = 480, 300
-        args.train_plants, args.train_weeks, args.test_plants, args.test_weeks = 2, 4, 2, 3
-        args.iterations, args.batch_size, args.min_size, args.max_size = 30, 2, 128, 200
+        defaults.update(width=480, height=300, train_plants=2, train_weeks=4, test_plants=2, test_weeks=3,
+                        iterations=30, min_size=128, max_size=200)  # fmt: skip
+    for k, v in defaults.items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
 
     t0 = time.perf_counter()
     test = _season(args.test_seed, args.test_plants, args.test_weeks, args.width, args.height)

@@ -47,7 +47,7 @@ from service.core.detection.base import LEAF_LABEL, Detections, masks_to_boxes
 from service.core.detection.postprocess import postprocess
 from service.core.types import CameraModel, ScanCloud
 
-CLASSICAL_VERSION = "1.3.0"
+CLASSICAL_VERSION = "1.4.0"
 
 
 @dataclass(frozen=True)
@@ -95,6 +95,18 @@ class ClassicalParams:
     stem_band_elongation: float = (
         5.0  # a 2D band narrower than stem_max_width_mm and longer than this x its width
     )
+    # ... but a region whose widest inscribed disk is this wide (mm) and that is at most this elongated in
+    # 2D is a leaf, whatever its 3D shape (a young or tilted leaflet whose few depth rows look narrow and
+    # long in 3D); the simulator's stems and petioles are at most 8.4 mm thick (tuning seasons)
+    leaf_min_disk_mm: float = 9.0
+    leaf_disk_max_elongation: float = 3.0
+    # ... and a narrow 2D band is a lanceolate leaf tilted about its long axis (foreshortened across in
+    # the image) when in 3D it is at most this elongated, at most this wide (flying pixels inflate a
+    # stem's 3D width much more) and it tapers: its two end tenths hold at most this share of its widest
+    # tenth's pixels (a stem piece keeps its width to its cut ends)
+    band_leaf_max_elongation_3d: float = 3.5
+    band_leaf_max_width_mm: float = 20.0
+    band_leaf_max_taper: float = 0.5
     min_fill: float = 0.6  # area / area of the inertia ellipse: leaves are compact, stem junctions are not
     strip_ratio: float = 0.35  # per-region opening radius (x its half-width) that cuts attached stems
     edge_assign_px: float = 5.0  # boundary/edge pixels up to this far from an instance join it
@@ -531,6 +543,19 @@ def _axes_2d(m: np.ndarray) -> tuple[np.ndarray, float]:
     return ev, float(np.sqrt(ev[1] / max(ev[0], 1e-9)))
 
 
+def _end_taper(m: np.ndarray) -> float:
+    """Pixels in the two end tenths of the mask ``m`` along its 2D principal axis, averaged, over those
+    of its fullest tenth: ~0.2-0.45 for a leaf that narrows to its ends, ~0.55-0.8 for a stem piece."""
+    rr, cc = np.nonzero(m)
+    xy = np.stack([rr, cc], axis=1).astype(np.float64)
+    xy -= xy.mean(axis=0)
+    axis = np.linalg.eigh(np.cov(xy.T))[1][:, 1] if len(xy) > 2 else np.array([1.0, 0.0])
+    t = xy @ axis
+    span = float(t.max() - t.min()) + 1.0
+    counts = np.bincount(np.clip(((t - t.min()) / span * 10).astype(int), 0, 9), minlength=10)
+    return float(counts[[0, 9]].mean() / max(int(counts.max()), 1))
+
+
 def _pca_normal(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(centroid (3,), unit normal (3,)) of the least-squares plane of ``points`` (K, 3), K >= 3."""
     c = points.mean(axis=0)
@@ -646,12 +671,18 @@ def _accept_regions(
             if elong2d > p.small_max_elongation:
                 continue
         elif np.isfinite(width3d):
-            if width3d < p.stem_max_width_mm and elong3d > p.stem_min_elongation:
+            disk_leaf = 2.0 * thick * pitch >= p.leaf_min_disk_mm and elong2d <= p.leaf_disk_max_elongation
+            if width3d < p.stem_max_width_mm and elong3d > p.stem_min_elongation and not disk_leaf:
                 continue
             # flying pixels at the stem's sides inflate its 3D width: a long, narrow 2D band is a stem
             if (
                 elong2d > p.stem_band_elongation
                 and 4.0 * np.sqrt(max(ev[0], 0.0)) * pitch < p.stem_max_width_mm
+                and not (
+                    elong3d <= p.band_leaf_max_elongation_3d
+                    and width3d <= p.band_leaf_max_width_mm
+                    and _end_taper(m) <= p.band_leaf_max_taper
+                )
             ):
                 continue
         else:

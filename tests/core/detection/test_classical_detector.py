@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from detection_scene import Leaf, Stem, demo_scene, render
+from detection_scene import Leaf, Stem, demo_scene, leaf_mask, render, stem_mask
 
-from service.core.detection import ClassicalDetector, match_detections, recall_precision
+from service.core.detection import ClassicalDetector, ClassicalParams, match_detections, recall_precision
+from service.core.detection.classical import _end_taper
 from service.core.types import ScanCloud
 
 
@@ -312,3 +313,24 @@ def test_small_rejected_piece_on_the_leaf_surface_rejoins_it() -> None:
     z[other] -= 10.0
     out2 = _rejoin_fragments(lab_all, lab, [1], np.stack([cc, rr, z], axis=-1), ClassicalParams())
     assert (out2[other] == 1).all() and (out2[stem] == 0).all()
+
+
+def test_leaflet_steeply_tilted_along_its_axis_is_a_leaf() -> None:
+    # 0.7 mm per pixel: a leaflet 40 x 16 px in the image (11 mm across its widest inscribed disk,
+    # compact in 2D) tilted 1.5 mm deeper per pixel along its axis, so 66 x 11 mm and elongated like a
+    # stem piece in 3D: the 2D disk says leaf (the simulator's stems are at most 8.4 mm thick)
+    for length, width, tilt in [(40, 16, 1.5), (36, 14, 1.5), (30, 14, 1.2)]:
+        sc = render([Leaf(240, 150, length, width, 0.0, 350.0, tilt=(tilt, 0.0))], h=300, w=480, seed=3)
+        det = ClassicalDetector().detect(sc.image, sc.cloud)
+        m = match_detections(det, sc.labels)
+        assert len(det) == 1 and len(m.pairs) == 1, (length, width, tilt)
+        assert m.ious.min() > 0.9
+        # without the disk rule (its width threshold out of reach) it is taken for a stem
+        wide = ClassicalDetector(ClassicalParams(leaf_min_disk_mm=1e3)).detect(sc.image, sc.cloud)
+        assert len(wide) == 0
+
+
+def test_end_taper_tells_a_leaf_from_a_stem_piece() -> None:
+    lance = leaf_mask(Leaf(100, 60, 120, 14, 0.3, 800.0), 120, 200)
+    band = stem_mask(Stem(30, 30, 170, 90, 8, 800.0), 120, 200)
+    assert _end_taper(lance) < 0.45 < 0.55 < _end_taper(band)

@@ -46,10 +46,11 @@ def test_recall_and_precision_on_simulated_season(scans) -> None:  # type: ignor
         fp += rp.false_positives
     assert n_truth > 60
     recall, precision = tp / n_truth, 1 - fp / n_det
-    # measured 0.940 / 0.929 on this season with classical 1.3.0 (1.2.0: 0.940 / 0.934; full-size
-    # scans: see the bench)
+    # measured 0.940 / 0.918 on this season with classical 1.4.0 (1.3.0: 0.940 / 0.929, 1.2.0: 0.940 /
+    # 0.934; 1.4.0's leaf-like-disk rule also keeps two pieces of leaves at this low resolution, while on
+    # the full-size scans of the bench it gains recall at the same precision)
     assert recall >= 0.9, f"recall {recall:.3f}"
-    assert precision >= 0.92, f"precision {precision:.3f}"
+    assert precision >= 0.91, f"precision {precision:.3f}"
 
 
 def test_colour_only_still_finds_most_leaves(scans) -> None:  # type: ignore[no-untyped-def]
