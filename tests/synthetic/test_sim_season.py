@@ -262,7 +262,7 @@ def test_guaranteed_shrink_on_a_leaflet_nothing_hides_when_asked():
         plant = make_plants(1, 5, seed=7, config=seen.replace(guarantee_shrink_min_visible=v))[0]
         picks[v] = next(e["leaf_id"] for e in plant.events if e.get("forced"))
     assert picks == {0.8: "P01-L005", 0.99: "P01-L006"}
-    scans = [s for s in simulate_season(1, 5, seed=7, config=seen.replace(guarantee_shrink_min_visible=0.99))]
+    scans = list(simulate_season(1, 5, seed=7, config=seen.replace(guarantee_shrink_min_visible=0.99)))
     for week in (1, 2):
         leaf = next(x for x in scans[week].truth["leaves"] if x["leaf_id"] == "P01-L006")
         assert leaf["visible_fraction"] >= 0.99 and not leaf["truncated"]
