@@ -26,9 +26,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from service.adapters.ply import write_ply
 from service.config import Settings
-from tests.scanfiles import H, W, make_scan, png_bytes
+from tests.scanfiles import H, W, write_files
 
 ROOT = Path(__file__).resolve().parents[2]
 # Screenshots go to docs/img only when asked (LEAFGROW_SCREENSHOTS=1), so a test run leaves the tree clean.
@@ -54,26 +53,11 @@ def scan_files(
     out: Path, scale1: float, scale2: float, *, width2: float = 1.0, image: bool = True
 ) -> dict[str, Path]:
     """Scan files whose leaf 1 has length scale ``scale1`` and leaf 2 ``scale2`` (width scale ``width2``)
-    (tests/scanfiles.py)."""
-    out.mkdir(parents=True, exist_ok=True)
-    xyz, rgb, labels = make_scan(scale1)
-    xyz2, rgb2, labels2 = make_scan(scale2, width_scale=width2)
-    old2, new2 = labels == 2, labels2 == 2
-    bg = labels == 0
-    xyz[old2] = xyz[bg][len(xyz[bg]) // 2]  # soil plane (the same everywhere)
-    rgb[old2] = rgb[bg][0]
-    labels[old2] = 0
-    xyz[new2], rgb[new2], labels[new2] = xyz2[new2], rgb2[new2], 2
-    files = {
-        "cloud": write_ply(
-            out / "cloud.ply", xyz.reshape(-1, 3), rgb.reshape(-1, 3), comments=(f"width {W}", f"height {H}")
-        )
-    }
-    if image:
-        (out / "image.png").write_bytes(png_bytes(rgb))
-        files["image"] = out / "image.png"
-    (out / "masks.png").write_bytes(png_bytes(labels))
-    files["masks"] = out / "masks.png"
+    (tests/scanfiles.py), without a camera file (and without the image when ``image`` is False)."""
+    files = write_files(out, (scale1, scale2), width_scale=(1.0, width2))
+    del files["camera"]
+    if not image:
+        del files["image"]
     return files
 
 

@@ -28,29 +28,17 @@ from pathlib import Path
 
 import pytest
 
-from service.adapters.ply import write_ply
 from service.config import Settings
 from tests.conftest import auth, new_farm_key, wait_for_scan
-from tests.scanfiles import H, W, make_scan, multipart, png_bytes, write_files
+from tests.scanfiles import multipart, write_files
 
 
 def shrink_leaf1_files(out: Path, scale1: float) -> dict[str, Path]:
-    """Scan files whose leaf 1 has length and width scale ``scale1`` and leaf 2 is unchanged (scale 1)."""
-    out.mkdir(parents=True, exist_ok=True)
-    xyz, rgb, labels = make_scan(1.0)
-    xyz1, rgb1, labels1 = make_scan(scale1, width_scale=scale1)
-    old1, new1 = labels == 1, labels1 == 1
-    bg = labels == 0
-    xyz[old1] = xyz[bg][len(xyz[bg]) // 2]  # soil plane
-    rgb[old1] = rgb[bg][0]
-    labels[old1] = 0
-    xyz[new1], rgb[new1], labels[new1] = xyz1[new1], rgb1[new1], 1
-    cloud = write_ply(
-        out / "cloud.ply", xyz.reshape(-1, 3), rgb.reshape(-1, 3), comments=(f"width {W}", f"height {H}")
-    )
-    (out / "image.png").write_bytes(png_bytes(rgb))
-    (out / "masks.png").write_bytes(png_bytes(labels))
-    return {"cloud": cloud, "image": out / "image.png", "masks": out / "masks.png"}
+    """Scan files (no camera file) whose leaf 1 has length and width scale ``scale1`` and leaf 2 is
+    unchanged (scale 1)."""
+    files = write_files(out, (scale1, 1.0), width_scale=(scale1, 1.0))
+    del files["camera"]
+    return files
 
 
 class Receiver:
