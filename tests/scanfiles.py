@@ -23,6 +23,10 @@ LEAVES = [  # (cx_px, cy_px, a_mm, b_mm, z_mm, angle_rad)
 ]
 
 
+def _per_leaf(v: float | tuple[float, ...]) -> tuple[float, ...]:
+    return (v,) * len(LEAVES) if isinstance(v, (int, float)) else tuple(v)
+
+
 def make_scan(
     length_scale: float | tuple[float, ...] = 1.0, hidden: tuple[int, ...] = (), unlabelled: tuple[int, ...] = (),
     width_scale: float | tuple[float, ...] = 1.0,
@@ -34,8 +38,7 @@ def make_scan(
     gets narrower too). Leaves numbered in ``hidden`` (1-based) are covered by a brown, non-leaf
     surface 100 mm nearer to the camera (at the origin, looking along +z); leaves in ``unlabelled`` are in
     the cloud and the image but not in the masks (a leaf the detector missed)."""
-    scales = (length_scale,) * len(LEAVES) if isinstance(length_scale, (int, float)) else tuple(length_scale)
-    wscales = (width_scale,) * len(LEAVES) if isinstance(width_scale, (int, float)) else tuple(width_scale)
+    scales, wscales = _per_leaf(length_scale), _per_leaf(width_scale)
     assert len(scales) == len(LEAVES) == len(wscales), "one length and one width scale per leaf"
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
     x_mm = (xx - W / 2) * PITCH_MM
