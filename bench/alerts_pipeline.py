@@ -217,6 +217,8 @@ class Result:
     found_all: int = 0
     missed: Counter[str] = field(default_factory=Counter)
     missed_drops: list[str] = field(default_factory=list)
+    # "cause: scan message [the track's observations up to it: week, true leaf, length, * = flagged]"
+    false_alerts: list[str] = field(default_factory=list)
     healthy_leaf_weeks: int = 0
     wilt_alerts: int = 0  # leaf_wilting alerts (plant-scans) ...
     wilt_right: int = 0  # ... in a week the plant has a wilting compound leaf, or the week after
@@ -288,13 +290,18 @@ def score(season: Season, series: dict[str, list[Point]], rules: AlertRules, min
                 continue
             prev = [q for q in pts[:k] if q.sp.valid]
             if p.truth is None:
-                res.fp["no leaf"] += 1
+                cause = "no leaf"
             elif prev and prev[-1].truth != p.truth:
-                res.fp["switch"] += 1
+                cause = "switch"
             elif (p.truth, p.week) in wilting:
-                res.fp["wilting"] += 1
+                cause = "wilting"
             else:
-                res.fp["measured"] += 1
+                cause = "measured"
+            res.fp[cause] += 1
+            trail = ", ".join(
+                f"w{q.week} {q.truth} {q.sp.value_mm:.1f}{'' if q.sp.valid else '*'}" for q in pts[: k + 1]
+            )
+            res.false_alerts.append(f"{cause}: {p.sp.scan_id} {a.message} [{trail}]")
         for j, p in enumerate(pts):
             truth = p.truth
             if (
@@ -399,7 +406,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--params", default="", help="JSON object of TrackingParams overrides")
     ap.add_argument("--rules", default="", help="JSON object of AlertRules overrides")
     ap.add_argument("--cache", type=Path, default=None, help="cache the measured seasons here")
-    ap.add_argument("--verbose", action="store_true", help="list the missed events")
+    ap.add_argument("--verbose", action="store_true", help="list the missed events and the false alerts")
     ap.add_argument("--no-progress", dest="progress", action="store_false")
     args = ap.parse_args(argv)
     import json  # noqa: PLC0415
@@ -420,6 +427,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         if args.verbose and r.missed_drops:
             print("   small drops:", "; ".join(r.missed_drops))
+        if args.verbose:
+            for line in r.false_alerts:
+                print("   false alert", line)
     fp = sum(total.fp.values())
     print(
         f"[{args.detector}, {args.plants}x{args.weeks}, seeds {args.seeds}] precision {total.precision:.3f} "
