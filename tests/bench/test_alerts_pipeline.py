@@ -54,6 +54,9 @@ def test_a_true_shrink_a_false_dip_and_a_flagged_shrink_are_scored_as_such():
     r = score(season, series, AlertRules(), min_visible=0.8)
     # A's shrink (at the drop, and again the scan after against the mean of the two before); B's dip
     assert r.tp == 2 and dict(r.fp) == {"measured": 1}
+    # --verbose lists it with its cause and the track's observations (* = flagged)
+    assert len(r.false_alerts) == 1 and r.false_alerts[0].startswith("measured: P01-w3 ")
+    assert r.false_alerts[0].endswith("[w0 B 60.0, w1 B 61.0, w2 B 62.0, w3 B 50.0]")
     assert (r.events, r.found) == (2, 1) and dict(r.missed) == {"flagged": 1}  # C: hidden, then cut off
     # with confirm_scans the dip raises nothing and A's shrink comes a scan later, still a hit
     r1 = score(season, series, AlertRules(confirm_scans=1), min_visible=0.8)
