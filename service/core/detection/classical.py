@@ -534,23 +534,23 @@ def _big_holes(mask: np.ndarray, max_hole: int) -> np.ndarray:
     return big[hl]
 
 
-def _axes_2d(m: np.ndarray) -> tuple[np.ndarray, float]:
-    """(ascending eigenvalues (2,) of the pixel covariance, px^2; major / minor axis ratio) of the mask
-    ``m`` (2D PCA); the identity (ratio 1) for 2 pixels or fewer."""
+def _axes_2d(m: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """(ascending eigenvalues (2,) of the pixel covariance, px^2; major / minor axis ratio; the major
+    axis, a unit (row, col) vector) of the mask ``m`` (2D PCA); the identity (ratio 1, axis along the
+    rows) for 2 pixels or fewer."""
     rr, cc = np.nonzero(m)
     cov = np.cov(np.stack([rr, cc]).astype(np.float64)) if rr.size > 2 else np.eye(2)
-    ev = np.sort(np.linalg.eigvalsh(cov))
-    return ev, float(np.sqrt(ev[1] / max(ev[0], 1e-9)))
+    ev, vec = np.linalg.eigh(cov)  # ascending
+    return ev, float(np.sqrt(ev[1] / max(ev[0], 1e-9))), vec[:, 1]
 
 
-def _end_taper(m: np.ndarray) -> float:
-    """Pixels in the two end tenths of the mask ``m`` along its 2D principal axis, averaged, over those
-    of its fullest tenth: ~0.2-0.45 for a leaf that narrows to its ends, ~0.55-0.8 for a stem piece."""
+def _end_taper(m: np.ndarray, axis: np.ndarray) -> float:
+    """Pixels in the two end tenths of the mask ``m`` along its 2D principal ``axis`` (``_axes_2d``),
+    averaged, over those of its fullest tenth: ~0.2-0.45 for a leaf that narrows to its ends, ~0.55-0.8
+    for a stem piece."""
     rr, cc = np.nonzero(m)
     xy = np.stack([rr, cc], axis=1).astype(np.float64)
-    xy -= xy.mean(axis=0)
-    axis = np.linalg.eigh(np.cov(xy.T))[1][:, 1] if len(xy) > 2 else np.array([1.0, 0.0])
-    t = xy @ axis
+    t = (xy - xy.mean(axis=0)) @ axis
     span = float(t.max() - t.min()) + 1.0
     counts = np.bincount(np.clip(((t - t.min()) / span * 10).astype(int), 0, 9), minlength=10)
     return float(counts[[0, 9]].mean() / max(int(counts.max()), 1))
@@ -649,7 +649,7 @@ def _accept_regions(
                 continue
         if not small and np.count_nonzero(m & opened[sl]) < p.min_core_fraction * area:
             continue  # mostly stem stubs around a small junction blob
-        ev, elong2d = _axes_2d(m)
+        ev, elong2d, major = _axes_2d(m)
         width3d, elong3d = (float("nan"), float("nan"))
         if xyz is not None and (not small or maybe_leaflet):
             width3d, elong3d = _shape_3d(xyz[sl][m])
@@ -681,7 +681,7 @@ def _accept_regions(
                 and not (
                     elong3d <= p.band_leaf_max_elongation_3d
                     and width3d <= p.band_leaf_max_width_mm
-                    and _end_taper(m) <= p.band_leaf_max_taper
+                    and _end_taper(m, major) <= p.band_leaf_max_taper
                 )
             ):
                 continue

@@ -7,7 +7,7 @@ import pytest
 from detection_scene import Leaf, Stem, demo_scene, leaf_mask, render, stem_mask
 
 from service.core.detection import ClassicalDetector, ClassicalParams, match_detections, recall_precision
-from service.core.detection.classical import _end_taper
+from service.core.detection.classical import _axes_2d, _end_taper
 from service.core.types import ScanCloud
 
 
@@ -333,4 +333,4 @@ def test_leaflet_steeply_tilted_along_its_axis_is_a_leaf() -> None:
 def test_end_taper_tells_a_leaf_from_a_stem_piece() -> None:
     lance = leaf_mask(Leaf(100, 60, 120, 14, 0.3, 800.0), 120, 200)
     band = stem_mask(Stem(30, 30, 170, 90, 8, 800.0), 120, 200)
-    assert _end_taper(lance) < 0.45 < 0.55 < _end_taper(band)
+    assert _end_taper(lance, _axes_2d(lance)[2]) < 0.45 < 0.55 < _end_taper(band, _axes_2d(band)[2])
