@@ -341,6 +341,10 @@ def main(argv: list[str] | None = None) -> int:
         help="print the N matched leaves with the largest length error per detector (truth id, visible "
         "fraction, detected vs truth area, IoU, length detected / with the truth mask / true)",
     )
+    ap.add_argument("--max-minutes", type=float, default=None,
+                    help="Mask R-CNN training budget (the schedule is planned to fit it)")
+    ap.add_argument("--amp", action="store_true", help="Mask R-CNN training in mixed precision")
+    ap.add_argument("--no-progress", dest="progress", action="store_false", help="no training progress bar")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--device", default=None)
     args = ap.parse_args(argv)
@@ -394,9 +398,11 @@ def main(argv: list[str] | None = None) -> int:
                 t = time.perf_counter()
                 hist = train(train_ann, train_ann.parent, weights, iterations=args.iterations,
                              batch_size=args.batch_size, lr=args.lr, config=cfg, seed=0, device=args.device,
-                             checkpoint_every=max(100, args.iterations // 10))  # fmt: skip
+                             checkpoint_every=max(100, args.iterations // 10), max_minutes=args.max_minutes,
+                             amp=args.amp, progress=args.progress)  # fmt: skip
                 k = max(1, min(20, len(hist) // 5))
-                print(f"maskrcnn trained on seed {args.train_seed}: {args.iterations} it x {args.batch_size} img, "
+                budget = f" of {args.iterations} planned (budget {args.max_minutes:g} min)" if args.max_minutes else ""
+                print(f"maskrcnn trained on seed {args.train_seed}: {len(hist)} it{budget} x {args.batch_size} img, "
                       f"{cfg.min_size}-{cfg.max_size} px, {time.perf_counter() - t:.0f} s, "
                       f"loss {np.mean(hist[:k]):.3f} -> {np.mean(hist[-k:]):.3f}")  # fmt: skip
             detectors.append(("maskrcnn", MaskRCNNDetector(weights, device=args.device, score_threshold=0.5)))

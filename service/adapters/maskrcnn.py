@@ -32,6 +32,10 @@ from service.core.types import ScanCloud
 CHECKPOINT_FORMAT = "leafgrow-maskrcnn-v1"
 ARCHITECTURE = "torchvision.maskrcnn_resnet50_fpn"
 MASKRCNN_VERSION = "1.0.0"
+# a training budget (max_minutes) is planned from the speed of PROBE_ITERATIONS iterations, timed after
+# the first PROBE_SKIP (which include the device's warm-up: cuDNN autotuning, allocator growth)
+PROBE_SKIP = 3
+PROBE_ITERATIONS = 10
 
 
 class DetectorWeightsError(ValueError):
@@ -287,7 +291,10 @@ class _TrainSet:
                 img = np.asarray(Image.fromarray(img).resize((nw, nh), Image.Resampling.BILINEAR))
                 if masks.shape[0]:
                     masks = np.stack(
-                        [np.asarray(Image.fromarray(m).resize((nw, nh), Image.Resampling.NEAREST)) for m in masks]
+                        [
+                            np.asarray(Image.fromarray(m).resize((nw, nh), Image.Resampling.NEAREST))
+                            for m in masks
+                        ]
                     )
                 else:
                     masks = np.zeros((0, nh, nw), bool)
@@ -339,6 +346,19 @@ def _lr_at(it: int, base: float, total: int, warmup: int) -> float:
     return base * f
 
 
+def planned_iterations(
+    done: int, seconds_left: float, seconds_per_iteration: float, most: int, budget_s: float
+) -> int:
+    """The schedule length that fits a training budget: the ``done`` iterations plus as many as fit in
+    ``seconds_left`` at the measured speed, less a margin for the final checkpoint (5 % of the budget,
+    at most 5 s), and at most ``most``."""
+    margin = min(5.0, 0.05 * budget_s)
+    if not (seconds_per_iteration > 0 and math.isfinite(seconds_per_iteration)):
+        return most
+    fit = done + int(max(seconds_left - margin, 0.0) / seconds_per_iteration)
+    return max(done, min(most, fit))
+
+
 def train(
     coco_json: str | Path,
     images_dir: str | Path,
@@ -355,6 +375,8 @@ def train(
     device: str | None = None,
     warmup: int | None = None,
     clip_grad_norm: float = 10.0,
+    max_minutes: float | None = None,
+    amp: bool = False,
 ) -> list[float]:
     """Train Mask R-CNN R50-FPN on a COCO export; returns the per-iteration total loss (whole history when
     resuming).
@@ -362,7 +384,19 @@ def train(
     SGD (momentum 0.9, weight decay 1e-4), linear warm-up, steps x0.1 at 75 % and 90 % of ``iterations``.
     With ``resume`` and an existing ``out_path``, continues from its iteration with its config, model and
     optimizer state. A checkpoint is written every ``checkpoint_every`` iterations and at the end.
+
+    max_minutes : a wall-clock budget for this call. After ``PROBE_ITERATIONS`` timed iterations (past the
+        first few, which include the device's warm-up) the schedule is re-planned to the iterations that
+        fit the budget (at most ``iterations``): warm-up and the x0.1 steps then fall at 75 % and 90 % of
+        the planned count, so a short run still ends at the small learning rate. Should the speed drop
+        later, training still stops at the budget. The checkpoint's metrics record ``iterations`` (the
+        schedule run), ``planned_iterations`` (asked for) and ``seconds_per_iteration``; resuming re-plans
+        the remaining iterations for the new call's budget.
+    amp : mixed precision (``torch.autocast``): bfloat16 on the CPU and on GPUs that support it, float16
+        with a gradient scaler on older GPUs. About twice as fast on recent GPUs; losses stay float32.
     """
+    import time
+
     import torch
 
     out_path = Path(out_path)
@@ -370,6 +404,8 @@ def train(
         raise ValueError("iterations must be >= 1")
     if batch_size < 1:
         raise ValueError("batch_size must be >= 1")
+    if max_minutes is not None and not (math.isfinite(max_minutes) and max_minutes > 0):
+        raise ValueError("max_minutes must be a positive number of minutes")
     dev = torch.device(device or default_device())
     ckpt: dict[str, Any] | None = None
     if resume and out_path.exists():
@@ -397,47 +433,92 @@ def train(
     data = _TrainSet(coco_json, images_dir, config)
     warm = min(100, max(1, iterations // 10)) if warmup is None else max(1, warmup)
     rng = np.random.default_rng([seed, start])
+    amp_dtype = None
+    scaler: Any = None
+    if amp:
+        bf16 = dev.type != "cuda" or torch.cuda.is_bf16_supported()
+        amp_dtype = torch.bfloat16 if bf16 else torch.float16
+        if not bf16:
+            scaler = torch.amp.GradScaler("cuda")
     model.train()
     bar: Any = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=iterations, initial=start, desc="train maskrcnn", unit="it")
+    total = iterations  # the schedule; a budget re-plans it once the speed is known
+    t_begin = time.monotonic()
+    deadline = None if max_minutes is None else t_begin + 60.0 * max_minutes
+    probe_from = start + PROBE_SKIP
+    t_probe = t_begin
+    per_it = math.nan
 
     def _save(it: int) -> None:
         save_checkpoint(
             out_path, model, config, optimizer=opt, iteration=it,
             metrics={"loss_history": history, "seed": seed, "lr": lr, "batch_size": batch_size,
-                     "iterations": iterations},
+                     "iterations": total, "planned_iterations": iterations, "max_minutes": max_minutes,
+                     "amp": bool(amp), "seconds_per_iteration": per_it},
         )  # fmt: skip
 
     try:
-        for it in range(start, iterations):
+        it = start
+        while it < total:
+            if deadline is not None:
+                now = time.monotonic()
+                if it == probe_from:
+                    t_probe = now
+                elif it == probe_from + PROBE_ITERATIONS:
+                    per_it = (now - t_probe) / PROBE_ITERATIONS
+                    total = planned_iterations(it, deadline - now, per_it, iterations, 60.0 * max_minutes)
+                    if bar is not None:
+                        bar.total = total
+                        bar.refresh()
+                    if it >= total:
+                        break
+                if now >= deadline:  # slower than planned: stop at the budget
+                    total = it
+                    break
             for g in opt.param_groups:
-                g["lr"] = _lr_at(it, lr, iterations, warm)
+                g["lr"] = _lr_at(it, lr, total, warm)
             idx = rng.integers(len(data), size=batch_size)
             images, targets = [], []
             for i in idx:
                 x, m = data.sample(int(i), rng)
                 images.append(torch.from_numpy(x).permute(2, 0, 1).to(dev))
                 targets.append(_target(m, torch, dev))
-            losses = model(images, targets)
+            if amp_dtype is not None:
+                with torch.autocast(device_type=dev.type, dtype=amp_dtype):
+                    losses = model(images, targets)
+            else:
+                losses = model(images, targets)
             loss = sum(losses.values())
             loss_value = float(loss.detach())
             if not math.isfinite(loss_value):
                 raise FloatingPointError(f"loss is {loss_value} at iteration {it}; lower --lr")
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            if scaler is not None:
+                scaler.scale(loss).backward()
+                scaler.unscale_(opt)
+            else:
+                loss.backward()
             if clip_grad_norm:
                 torch.nn.utils.clip_grad_norm_(params, clip_grad_norm)
-            opt.step()
+            if scaler is not None:
+                scaler.step(opt)
+                scaler.update()
+            else:
+                opt.step()
             history.append(loss_value)
+            it += 1
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{history[-1]:.3f}", lr=f"{opt.param_groups[0]['lr']:.2g}")
-            if checkpoint_every and (it + 1) % checkpoint_every == 0 and it + 1 < iterations:
-                _save(it + 1)
-        _save(max(iterations, start))
+            if checkpoint_every and it % checkpoint_every == 0 and it < total:
+                _save(it)
+        if deadline is not None and not math.isfinite(per_it) and it > start:
+            per_it = (time.monotonic() - t_begin) / (it - start)  # stopped before the probe ended
+        _save(max(it, start))
     finally:
         if bar is not None:
             bar.close()

@@ -28,6 +28,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint-every", type=int, default=500)
     parser.add_argument("--device", default=None, help="cpu, cuda, ... (default: cuda when available)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument(
+        "--max-minutes",
+        type=float,
+        default=None,
+        help="wall-clock budget: the schedule is re-planned, from the measured speed, to the iterations that fit",
+    )
+    parser.add_argument(
+        "--amp",
+        action="store_true",
+        help="mixed precision (bfloat16; float16 with a gradient scaler on GPUs without bfloat16)",
+    )
     parser.add_argument("--no-progress", action="store_true")
 
 
@@ -64,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             checkpoint_every=args.checkpoint_every,
             device=args.device,
+            max_minutes=args.max_minutes,
+            amp=args.amp,
         )
     except (DetectorWeightsError, ValueError, FloatingPointError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)

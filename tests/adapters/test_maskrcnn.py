@@ -24,6 +24,7 @@ from service.adapters.maskrcnn import (  # noqa: E402
     build_model,
     evaluate,
     load_checkpoint,
+    planned_iterations,
     save_checkpoint,
     train,
 )
@@ -105,6 +106,60 @@ def test_resume_continues_from_the_checkpoint(trained, coco_set, tmp_path) -> No
     assert load_checkpoint(resumed)["iteration"] == ITERS + 1
 
 
+def test_planned_iterations_fit_the_budget() -> None:
+    # 13 done, 100 s left at 0.5 s each, less the 5 s margin: 13 + 190
+    assert planned_iterations(13, 100.0, 0.5, 10_000, 420.0) == 203
+    assert planned_iterations(13, 100.0, 0.5, 50, 420.0) == 50  # never more than asked for
+    assert planned_iterations(13, 2.0, 0.5, 10_000, 420.0) == 13  # nothing more fits: stop now
+    assert planned_iterations(13, 10.0, 0.5, 10_000, 6.0) == 13 + 19  # margin 5 % of a short budget
+    assert planned_iterations(13, 10.0, float("nan"), 77, 6.0) == 77  # no speed measured: the request
+
+
+def test_training_budget_replans_the_schedule(coco_set, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import time
+
+    from service.adapters.maskrcnn import _lr_at
+
+    ann, images = coco_set
+    out = tmp_path / "budget.pt"
+    t0 = time.monotonic()
+    hist = train(ann, images, out, iterations=100_000, batch_size=1, lr=0.01, config=TINY, seed=0,
+                 progress=False, checkpoint_every=0, max_minutes=0.1)  # fmt: skip
+    elapsed = time.monotonic() - t0
+    ckpt = load_checkpoint(out)
+    m = ckpt["metrics"]
+    assert 0 < len(hist) < 100_000 and all(np.isfinite(hist))
+    assert ckpt["iteration"] == len(hist) == m["iterations"] and m["planned_iterations"] == 100_000
+    assert m["max_minutes"] == 0.1 and m["seconds_per_iteration"] > 0
+    # the model is built and the data loaded before the clock starts; the loop itself keeps to 6 s
+    # (a generous bound: this checks that training stops, not how fast it runs)
+    assert elapsed < 60.0
+    # the last step ran at the planned schedule's learning rate (warm-up 100 of the 100 000 asked for)
+    last_lr = ckpt["optimizer"]["param_groups"][0]["lr"]
+    assert last_lr == pytest.approx(_lr_at(len(hist) - 1, 0.01, m["iterations"], 100))
+
+
+def test_mixed_precision_trains_on_the_cpu(coco_set, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    ann, images = coco_set
+    out = tmp_path / "amp.pt"
+    hist = train(ann, images, out, iterations=3, batch_size=1, lr=0.01, config=TINY, seed=0,
+                 progress=False, amp=True)  # fmt: skip
+    assert len(hist) == 3 and all(np.isfinite(hist))
+    ckpt = load_checkpoint(out)
+    assert ckpt["metrics"]["amp"] is True
+    # the weights stay float32: the checkpoint loads and predicts like any other
+    assert all(v.dtype == torch.float32 for v in ckpt["model"].values() if v.is_floating_point())
+    det = MaskRCNNDetector(out, device="cpu", score_threshold=0.0)
+    assert det.detect(np.zeros((60, 96, 3), np.uint8)).masks.shape[1:] == (60, 96)
+
+
+def test_training_budget_must_be_positive(coco_set, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    ann, images = coco_set
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="max_minutes"):
+            train(ann, images, tmp_path / "x.pt", iterations=1, config=TINY, progress=False, max_minutes=bad)
+
+
 def test_evaluate_reports_coco_metrics(trained, coco_set) -> None:  # type: ignore[no-untyped-def]
     out, _ = trained
     res = evaluate(*coco_set, MaskRCNNDetector(out, device="cpu", score_threshold=0.05))
@@ -159,8 +214,9 @@ def test_cli_train_and_eval(coco_set, tmp_path, capsys) -> None:  # type: ignore
     out = tmp_path / "cli.pt"
     rc = main(["train-detector", "--coco", str(ann), "--images", str(images), "--out", str(out), "--small",
                "--min-size", "64", "--max-size", "96", "--iterations", "1", "--batch-size", "1", "--no-progress",
-               "--threads", "2"])  # fmt: skip
+               "--threads", "2", "--max-minutes", "5", "--amp"])  # fmt: skip
     assert rc == 0 and out.is_file()
+    assert load_checkpoint(out)["metrics"]["amp"] is True
     assert main(["eval-detector", "--coco", str(ann), "--images", str(images), "--weights", str(out)]) == 0
     assert "AP50" in capsys.readouterr().out
     assert (
