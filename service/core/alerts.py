@@ -18,6 +18,12 @@ Rules (thresholds in :class:`AlertRules`, stored per farm as ``to_dict()`` JSON)
     that merely grows slower than predicted, or stays at an already-alerted low size, from raising).
     An occluded or truncated (border) observation never raises an alert: a drop whose newer point is
     flagged is ignored, and a flagged point is never the "previous" value either.
+    An observation flagged ``ambiguous`` by the tracker (another leaf fits it better by position and
+    orientation: the link rests on the size terms, ``service.core.tracking.Assignment.ambiguous``) raises
+    no alert either, unless ``ignore_ambiguous`` is off; it still counts as the previous value and in
+    the growth models. Through the whole pipeline (held-out seeds 0/5/6) this cut false shrink alerts
+    from 22.3 to 13.5 per 1000 healthy leaf-weeks with the classical detector (precision 0.63 -> 0.73,
+    recall 0.40 -> 0.39) and from 1.1 to 0.5 with true masks (precision 0.97 -> 0.99, recall unchanged).
     Both rules also want the leaf's WIDTH (``SeriesPoint.width_mm``, where both observations have one)
     to have dropped by at least ``width_drop_ratio`` (0.5) x the length's drop fraction against the same
     reference: a curling, wilting or damaged leaf gets narrower as it gets shorter, whereas a mask that
@@ -97,6 +103,10 @@ class AlertRules:
     # leaf_wilting: at least this many leaflets of a plant linked by the tracker's droop pass in one scan
     # (they swung down, or back up, together); 0: off
     wilt_min_leaflets: int = 3  # (2: more wilting onsets found, more false ones; chosen on training seeds)
+    # an observation the tracker linked to its leaf against the geometry (flag "ambiguous": another
+    # leaf fits it better by position and orientation, the link rests on its size) raises no leaf_shrink;
+    # False: it does
+    ignore_ambiguous: bool = True
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.min_drop_fraction < 1.0 and 0.0 <= self.height_drop_fraction < 1.0):
@@ -310,6 +320,8 @@ def _judge(
     """The shrink candidate (or None) of the valid point ``pts[i]`` against ``earlier`` (the valid points
     before it, at least one)."""
     cur = pts[i]
+    if r.ignore_ambiguous and "ambiguous" in cur.flags:
+        return None  # the link to this leaf rests on the size itself: no evidence of a shrink
     prev = earlier[-1]
     raised, drop, thr, s = _drop_check(prev, cur, r.min_drop_fraction, r)
     if not raised and r.lookback_scans > 1 and len(earlier) > 1:

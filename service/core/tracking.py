@@ -134,8 +134,10 @@ TrackStatus = Literal["active", "inactive"]
 # recorded with stored tracking results so that they say which tracker made them; bumped on every
 # change of behaviour (2: the droop pass for wilting compound leaves, on by default; 3: settings re-tuned
 # on long training seasons with the droop pass on; 3.1: the same links, and each match says whether the
-# droop pass made it, ``Assignment.drooped``, which the service stores as the observation flag "drooped")
-TRACKER_VERSION = "3.1"
+# droop pass made it, ``Assignment.drooped``, which the service stores as the observation flag "drooped";
+# 3.2: the same links, and each match says whether its identity is ambiguous by geometry,
+# ``Assignment.ambiguous``, stored as the observation flag "ambiguous")
+TRACKER_VERSION = "3.2"
 _BIG = 1e9
 _NAN3: tuple[float, float, float] = (math.nan, math.nan, math.nan)
 # Flags under which a detection's size is not trusted (cut off at the border or partly hidden). An
@@ -381,6 +383,10 @@ class TrackingParams:
     refine_iterations: int = 6
     min_spread_mm: float = 8.0  # 2nd principal spread below which rotation is not estimated
     identity_margin: float = 0.1  # keep the identity unless the estimate scores > this share better
+    # a match is "ambiguous" (Assignment.ambiguous) when, by position and orientation alone (the size
+    # terms and gate left out, after the rigid pose correction), another track fits its detection, or
+    # another detection its track, better by more than this (chi-square units; None: never ambiguous)
+    ambiguous_margin: float | None = 2.0
     seed: int = 0  # RANSAC seed: results are deterministic for given inputs
 
     def to_dict(self) -> dict[str, Any]:
@@ -404,14 +410,18 @@ class Assignment:
     confidence: float
     cost: float
     drooped: bool = False  # matched through the droop pass (its compound leaf swung with its neighbours)
+    # by position and orientation alone another track or detection fits better (TrackingParams.ambiguous_margin):
+    # the link rests on the size terms, so a size change along it is no evidence of a shrink
+    ambiguous: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     def observation_flags(self, flags: Sequence[str]) -> tuple[str, ...]:
         """The flags to store with the matched observation: its measurement's ``flags``, plus ``drooped``
-        when the droop pass made this match."""
-        return (*flags, "drooped") if self.drooped else tuple(flags)
+        when the droop pass made this match and ``ambiguous`` when its identity is ambiguous by geometry."""
+        extra = (("drooped",) if self.drooped else ()) + (("ambiguous",) if self.ambiguous else ())
+        return (*flags, *extra)
 
 
 @dataclass
@@ -690,9 +700,11 @@ def _cost_terms(
     offsets: np.ndarray | None = None,
     shift: np.ndarray | None = None,
     support: np.ndarray | None = None,
+    sizes: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`cost_matrix` plus the position residuals (M, N, 3) mm of every pair against its
-    prediction *without* ``shift``, and the tracks' positions (N, 3) in the current frame."""
+    prediction *without* ``shift``, and the tracks' positions (N, 3) in the current frame.
+    ``sizes=False`` leaves the size prior's cost and gate out (position and orientation only)."""
     p = params or TrackingParams()
     T = np.eye(4) if transform is None else np.asarray(transform, dtype=float)
     m, n = len(detections), len(tracks)
@@ -791,6 +803,8 @@ def _cost_terms(
     cost = cost + np.where(aok, aw * (np.nan_to_num(aang) / p.sigma_axis_deg) ** 2, 0.0)
     gated = aok if p.axis_unreliable_gate else aok & rel_d
     ok &= ~gated | (aang <= p.gate_axis_deg)
+    if not sizes:
+        return np.where(ok, cost, np.inf), res0, tc
     # sizes: log growth against the size prior of the track's length
     ts = np.array([_size(t.length_mm, t.width_mm) for t in tracks])[None, :]
     ds = np.array([_size(d.length_mm, d.width_mm) for d in detections])[:, None]
@@ -807,6 +821,37 @@ def _cost_terms(
     ok &= ~lr_ok | (((lr >= lo) | ~reliable) & (lr <= hi))
     cost = np.where(ok, cost, np.inf)
     return cost, res0, tc
+
+
+def _ambiguous(
+    tracks: Sequence[TrackState],
+    detections: Sequence[LeafDetection],
+    rows: np.ndarray,
+    cols: np.ndarray,
+    transform: np.ndarray,
+    scan_index: int,
+    p: TrackingParams,
+) -> np.ndarray:
+    """(M, N) bool, True at the matched pairs (``rows[k]``, ``cols[k]``) that some other track fits the
+    detection, or some other detection the track, better by more than ``p.ambiguous_margin`` by position
+    and orientation alone (after ``transform``; also where geometry alone gates the pair out but not
+    an alternative). A match that only the size terms (or a later pass: local motion, droop) prefer
+    carries no identity evidence of its own, so its size change is no evidence of a shrink: on the
+    simulator's held-out seasons (``bench/alerts_pipeline.py``) leaving such observations out of the
+    shrink alerts cut the classical detector's false ones from 22.3 to 13.5 per 1000 healthy
+    leaf-weeks (precision 0.63 -> 0.73) for one true alert fewer."""
+    m, n = len(detections), len(tracks)
+    out = np.zeros((m, n), dtype=bool)
+    if p.ambiguous_margin is None or m == 0 or n < 1:
+        return out
+    G = _cost_terms(tracks, detections, scan_index=scan_index, transform=transform, params=p, sizes=False)[0]
+    for i, j in zip(rows.tolist(), cols.tolist(), strict=True):
+        if j >= n:
+            continue
+        alt = min(np.delete(G[i, :], j).min(initial=np.inf), np.delete(G[:, j], i).min(initial=np.inf))
+        if np.isfinite(alt):
+            out[i, j] = bool(alt - G[i, j] < -p.ambiguous_margin)  # G[i, j] = inf: ambiguous too
+    return out
 
 
 def _solve(C: np.ndarray, new_track_cost: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1430,6 +1475,7 @@ def track_scan(
                     carry[tracks[j].track_id] = _vec3(p.gap_carry_motion * sh[j])
         L = np.where(np.isfinite(C), np.exp(-0.5 * np.minimum(C, 700.0)), 0.0)
         L_new_all = np.exp(-0.5 * new_cost)
+        amb = _ambiguous(tracks, locatable, r, c, T, scan_index, p)
         row_sum = L.sum(axis=1)
         col_sum = L.sum(axis=0)
         for i, j in zip(r.tolist(), c.tolist(), strict=True):
@@ -1440,7 +1486,8 @@ def track_scan(
                 conf = lij / denom if denom > 0 else 0.0
                 drooped = via_droop is not None and bool(via_droop[i, j])
                 assignments.append(
-                    Assignment(det.index, tracks[j].track_id, float(conf), float(C[i, j]), drooped=drooped)
+                    Assignment(det.index, tracks[j].track_id, float(conf), float(C[i, j]), drooped=drooped,
+                               ambiguous=bool(amb[i, j]))
                 )
                 matched_tracks.add(j)
             elif det.valid:

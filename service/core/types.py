@@ -92,6 +92,8 @@ LEAF_FLAGS = (
     "end_filled",  # an end of the length had almost no measured depth (seen edge-on, dropout): usually short
     "drooped",  # (set by the tracker) its compound leaf swung down or up with its neighbours since the last
     # scan -- wilting or recovering -- so the leaf is seen bent or folded: its size is not its own
+    "ambiguous",  # (set by the tracker) by position and orientation another leaf fits this observation
+    # better: its link to the leaf rests on its size, so it raises no shrink alert (its size is trusted)
 )
 # flags under which a leaf's size is not to be trusted (cut off, partly hidden, not measured, an end
 # placed by the fill, or a drooping compound leaf): such sizes raise no alert and stay out of growth

@@ -144,15 +144,23 @@ def test_shrink_raises_one_alert_with_evidence_and_ack_closes_it(client, season)
     assert curves[season["leaf_ids"][1]]["alerts"] == []
 
 
-def test_relink_merge_and_split_and_the_curves_follow(client, season, tmp_path: Path):
+def test_relink_merge_and_split_and_the_curves_follow(client, season, settings, tmp_path: Path):
+    from service.db.models import LeafObservation
+    from service.db.session import session_scope
+
     h = season["h"]
     leaf1, leaf2 = season["leaf_ids"]
     obs1 = client.get(f"/api/v1/leaves/{leaf1}", headers=h).json()["observations"]
+    # say the tracker had been unsure of that link ("ambiguous"): a person's relink settles it
+    with session_scope(settings.resolved_database_url) as db:
+        o = db.get(LeafObservation, obs1[-1]["observation_id"])
+        o.flags = [*(o.flags or []), "ambiguous"]
     # relink leaf 1's last observation to a new leaf
     r = client.post(
         f"/api/v1/observations/{obs1[-1]['observation_id']}/relink", json={"leaf_id": None}, headers=h
     )
     assert r.status_code == 200, r.text
+    assert "ambiguous" not in r.json()["flags"]
     new_id = r.json()["leaf_id"]
     assert new_id not in (leaf1, leaf2)
     counts = {lf["leaf_id"]: len(lf["observations"]) for lf in _curve(client, season)["leaves"]}

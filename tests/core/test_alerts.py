@@ -115,6 +115,22 @@ def test_occluded_or_border_drop_does_not_raise() -> None:
     assert evaluate_leaf(series([60, 80, 100, float("nan")])) == []
 
 
+def test_ambiguous_link_raises_no_shrink_but_stays_a_valid_size() -> None:
+    # the tracker linked the 55 mm observation to this leaf against the geometry ("ambiguous"): the drop
+    # may be another leaf's size, so no alert; the size still counts as the next drop's reference
+    pts = series([60, 80, 100, 55], flags={3: ("ambiguous",)})
+    assert pts[3].valid and evaluate_leaf(pts) == []
+    (a,) = evaluate_leaf(pts, AlertRules(ignore_ambiguous=False))
+    assert a.scan_id == "s3"
+    pts = series([60, 80, 100, 101, 80], flags={3: ("ambiguous",)})
+    (a,) = evaluate_leaf(pts)
+    assert a.scan_id == "s4" and a.evidence["previous"]["scan_id"] == "s3"
+    # with confirm_scans the drop's own point is judged: ambiguous, nothing
+    pts = series([60, 80, 100, 55, 56], flags={3: ("ambiguous",)})
+    assert evaluate_leaf(pts, AlertRules(confirm_scans=1)) == []
+    assert AlertRules.from_dict({"ignore_ambiguous": False}).ignore_ambiguous is False
+
+
 def test_below_band_raises_when_drop_under_ten_percent() -> None:
     t = np.arange(8) * 7.0
     v = list(logistic(t, 100.0, 0.15, 20.0) + np.random.default_rng(1).normal(0, 0.5, t.size))

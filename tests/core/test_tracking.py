@@ -289,6 +289,27 @@ def test_confidence_drops_for_ambiguous_leaves() -> None:
     assert res.unmatched_tracks == ["b"]
 
 
+def test_a_link_that_rests_on_size_alone_is_ambiguous() -> None:
+    # a: a 50 mm leaf; b: an 80 mm one 35 mm beside it. A 50 mm detection right beside b is linked to a
+    # (b shrinking to it is gated out by size), with full confidence, but by position b fits it better
+    mk = lambda tid, c, L, W: TrackState(tid, c, (0.0, 0.0, 1.0), L, W, 0)  # noqa: E731
+    tracks = [mk("a", (100.0, 0.0, 100.0), 50.0, 30.0), mk("b", (100.0, 35.0, 100.0), 80.0, 48.0)]
+    p = TrackingParams(estimate_transform=False)
+
+    def link(y: float, params: TrackingParams = p):  # type: ignore[no-untyped-def]
+        det = LeafDetection(0, (100.0, y, 100.0), (0.0, 0.0, 1.0), 50.0, 30.0)
+        (a,) = track_scan(tracks, [det], scan_index=1, params=params).assignments
+        return a
+
+    near_a, near_b = link(2.0), link(30.0)
+    assert near_a.track_id == near_b.track_id == "a"
+    assert not near_a.ambiguous and near_a.observation_flags(("occluded",)) == ("occluded",)
+    assert near_b.ambiguous and near_b.confidence > 0.99
+    assert near_b.observation_flags(()) == ("ambiguous",)
+    assert not link(30.0, replace(p, ambiguous_margin=None)).ambiguous
+    assert not link(30.0, replace(p, ambiguous_margin=50.0)).ambiguous  # a wider margin forgives it
+
+
 def test_new_tracks_are_named_by_their_detection() -> None:
     """``new_id`` gets the detection index, so callers map new tracks without relying on order."""
     dets = [

@@ -228,6 +228,9 @@ def relink_observation(observation_id: str, body: RelinkIn, p: Admin) -> dict[st
         if clash and clash != o.id:
             raise ApiError(409, "leaf_id: that leaf already has an observation in this scan", field="leaf_id")
     o.leaf_id = target.id
+    if o.flags and "ambiguous" in o.flags:
+        # the tracker was unsure of this link; a person has now said which leaf it is
+        o.flags = [f for f in o.flags if f != "ambiguous"]
     p.session.flush()
     _refresh_track(p, target)
     if old is not None:

@@ -28,6 +28,7 @@ const FLAG_TEXT = {
   fit_failed: "could not be measured", curled: "curled", low_inliers: "uneven surface",
   depth_filled: "mostly without depth (shape from the fit)",
   end_filled: "an end without depth (usually short)", drooped: "drooping with its compound leaf",
+  ambiguous: "identity unsure (another leaf fits its place better)",
 };
 const UNRELIABLE = new Set(["border", "occluded", "too_few_points", "fit_failed", "end_filled", "drooped"]);
 
