@@ -389,9 +389,10 @@ def train(
         first few, which include the device's warm-up) the schedule is re-planned to the iterations that
         fit the budget (at most ``iterations``): warm-up and the x0.1 steps then fall at 75 % and 90 % of
         the planned count, so a short run still ends at the small learning rate. Should the speed drop
-        later, training still stops at the budget. The checkpoint's metrics record ``iterations`` (the
-        schedule run), ``planned_iterations`` (asked for) and ``seconds_per_iteration``; resuming re-plans
-        the remaining iterations for the new call's budget.
+        later, training still stops at the budget (``stopped_at_budget``; the checkpoint's ``iteration``
+        is then short of the schedule). The checkpoint's metrics record ``iterations`` (the schedule),
+        ``planned_iterations`` (asked for) and ``seconds_per_iteration``; resuming re-plans the remaining
+        iterations for the new call's budget.
     amp : mixed precision (``torch.autocast``): bfloat16 on the CPU and on GPUs that support it, float16
         with a gradient scaler on older GPUs. About twice as fast on recent GPUs; losses stay float32.
     """
@@ -452,13 +453,14 @@ def train(
     probe_from = start + PROBE_SKIP
     t_probe = t_begin
     per_it = math.nan
+    stopped = False  # the budget ran out before the planned schedule did
 
     def _save(it: int) -> None:
         save_checkpoint(
             out_path, model, config, optimizer=opt, iteration=it,
             metrics={"loss_history": history, "seed": seed, "lr": lr, "batch_size": batch_size,
                      "iterations": total, "planned_iterations": iterations, "max_minutes": max_minutes,
-                     "amp": bool(amp), "seconds_per_iteration": per_it},
+                     "stopped_at_budget": stopped, "amp": bool(amp), "seconds_per_iteration": per_it},
         )  # fmt: skip
 
     try:
@@ -471,13 +473,15 @@ def train(
                 elif it == probe_from + PROBE_ITERATIONS:
                     per_it = (now - t_probe) / PROBE_ITERATIONS
                     total = planned_iterations(it, deadline - now, per_it, iterations, 60.0 * max_minutes)
+                    if warmup is None:  # the default warm-up, a tenth of the schedule, follows it
+                        warm = min(warm, max(1, total // 10))
                     if bar is not None:
                         bar.total = total
                         bar.refresh()
                     if it >= total:
                         break
-                if now >= deadline:  # slower than planned: stop at the budget
-                    total = it
+                if now >= deadline:  # slower than planned: stop at the budget, short of the schedule
+                    stopped = True
                     break
             for g in opt.param_groups:
                 g["lr"] = _lr_at(it, lr, total, warm)

@@ -115,28 +115,45 @@ def test_planned_iterations_fit_the_budget() -> None:
     assert planned_iterations(13, 10.0, float("nan"), 77, 6.0) == 77  # no speed measured: the request
 
 
-def test_training_budget_replans_the_schedule(coco_set, tmp_path) -> None:  # type: ignore[no-untyped-def]
+def test_training_budget_replans_the_schedule(coco_set, tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     import time
 
-    from service.adapters.maskrcnn import _lr_at
+    from service.adapters.maskrcnn import PROBE_ITERATIONS, PROBE_SKIP
 
     ann, images = coco_set
+    clock = {"t": 1000.0, "step": 0.1}
+
+    def fake_monotonic() -> float:  # every reading is 0.1 s after the last: one iteration = 0.1 s
+        clock["t"] += clock["step"]
+        return clock["t"]
+
+    monkeypatch.setattr(time, "monotonic", fake_monotonic)
     out = tmp_path / "budget.pt"
-    t0 = time.monotonic()
     hist = train(ann, images, out, iterations=100_000, batch_size=1, lr=0.01, config=TINY, seed=0,
-                 progress=False, checkpoint_every=0, max_minutes=0.1)  # fmt: skip
-    elapsed = time.monotonic() - t0
-    ckpt = load_checkpoint(out)
-    m = ckpt["metrics"]
-    assert 0 < len(hist) < 100_000 and all(np.isfinite(hist))
-    assert ckpt["iteration"] == len(hist) == m["iterations"] and m["planned_iterations"] == 100_000
-    assert m["max_minutes"] == 0.1 and m["seconds_per_iteration"] > 0
-    # the model is built and the data loaded before the clock starts; the loop itself keeps to 6 s
-    # (a generous bound: this checks that training stops, not how fast it runs)
-    assert elapsed < 60.0
-    # the last step ran at the planned schedule's learning rate (warm-up 100 of the 100 000 asked for)
-    last_lr = ckpt["optimizer"]["param_groups"][0]["lr"]
-    assert last_lr == pytest.approx(_lr_at(len(hist) - 1, 0.01, m["iterations"], 100))
+                 progress=False, checkpoint_every=0, max_minutes=0.05)  # fmt: skip
+    m = load_checkpoint(out)["metrics"]
+    probe_end = PROBE_SKIP + PROBE_ITERATIONS
+    # 3 s budget: the probe ends 1.4 s in (the start, then one reading per iteration), 1.6 s are left,
+    # less the 0.15 s margin: 14 more iterations of 0.1 s
+    assert len(hist) == m["iterations"] == probe_end + 14 and m["planned_iterations"] == 100_000
+    assert not m["stopped_at_budget"] and m["seconds_per_iteration"] == pytest.approx(0.1)
+    assert all(np.isfinite(hist))
+    # the schedule (warm-up and steps) was re-planned to those 27: the last ran at 1 % of the rate
+    assert load_checkpoint(out)["optimizer"]["param_groups"][0]["lr"] == pytest.approx(0.01 * 0.01)
+    # the machine slows down after the probe: training stops at the budget, short of its schedule
+    clock.update(t=1000.0, step=0.1)
+    readings = {"n": 0}
+
+    def slowing() -> float:
+        readings["n"] += 1
+        clock["t"] += 0.1 if readings["n"] <= probe_end + 3 else 1.0
+        return clock["t"]
+
+    monkeypatch.setattr(time, "monotonic", slowing)
+    hist2 = train(ann, images, tmp_path / "slow.pt", iterations=100_000, batch_size=1, lr=0.01, config=TINY,
+                  seed=0, progress=False, checkpoint_every=0, max_minutes=0.05)  # fmt: skip
+    m2 = load_checkpoint(tmp_path / "slow.pt")["metrics"]
+    assert m2["stopped_at_budget"] and len(hist2) < m2["iterations"] == probe_end + 14
 
 
 def test_mixed_precision_trains_on_the_cpu(coco_set, tmp_path) -> None:  # type: ignore[no-untyped-def]
