@@ -81,7 +81,11 @@ size prior, sigma_log_size_young 0.095, was left out: it unlinks the real Tomato
 
 The match confidence is the assignment's likelihood share against every competing explanation of the
 same detection and track (other tracks, other detections, a new track); it is 0..1 and falls when two
-leaves are close together.
+leaves are close together. It includes the size terms, so a link the size gate alone decides can have
+full confidence; ``Assignment.ambiguous`` says when position and orientation alone would pair the
+detection or the track otherwise (``TrackingParams.ambiguous_margin``): the service stores it as the
+observation flag ``ambiguous``, and such an observation raises no shrink alert (its size change is
+what made the link).
 
 Measured on the simulator (bench/tracking.py): the pose correction itself works (naive matching without
 it loses 10-25 points of accuracy under the default jitter), but week-to-week motion of young, fast
