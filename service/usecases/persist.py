@@ -142,7 +142,7 @@ def persist_results(
 def _observation(scan: Scan, m: LeafMeasurement, leaf_id: str | None, conf: float | None,
                  result: ScanMeasurement, *, flags: Sequence[str] | None = None) -> LeafObservation:
     """The observation row of measured leaf ``m``; ``flags``: those to store (default: the measurement's;
-    the tracker may add ``drooped``, :meth:`service.core.tracking.Assignment.observation_flags`)."""
+    the tracker may add ``drooped`` and ``ambiguous``, :meth:`service.core.tracking.Assignment.observation_flags`)."""
     return LeafObservation(
         farm_id=scan.farm_id, plant_id=scan.plant_id, scan_id=scan.id, leaf_id=leaf_id,
         captured_at=scan.captured_at, label=int(m.label), length_mm=_f(m.length_mm), width_mm=_f(m.width_mm),
