@@ -11,7 +11,7 @@
 #
 # It needs only python3 with torch, torchvision, numpy, scipy, scikit-image, pillow and tqdm (a stock
 # PyTorch image) plus .whl/: the rest of leafgrow is not installed, the repository is put on PYTHONPATH.
-# Settings (environment): MINUTES (training budget, default 6: the whole run then takes about 9 min),
+# Settings (environment): MINUTES (training budget, default 6: the whole run should then take about 9 min),
 # DEVICE (cuda), PYTHON (python3), OUT (where the report goes; default bench/out/device), PY_VERSION
 # (the GPU machine's Python for --fetch-wheels, default 3.12). The checkpoint (170 MB) stays in /tmp.
 set -euo pipefail
