@@ -704,16 +704,15 @@ def _cost_terms(
     offsets: np.ndarray | None = None,
     shift: np.ndarray | None = None,
     support: np.ndarray | None = None,
-    sizes: bool = True,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`cost_matrix` plus the position residuals (M, N, 3) mm of every pair against its
-    prediction *without* ``shift``, and the tracks' positions (N, 3) in the current frame.
-    ``sizes=False`` leaves the size prior's cost and gate out (position and orientation only)."""
+    prediction *without* ``shift``, the tracks' positions (N, 3) in the current frame, and the cost
+    without the size prior's terms and gate (M, N): position and orientation only."""
     p = params or TrackingParams()
     T = np.eye(4) if transform is None else np.asarray(transform, dtype=float)
     m, n = len(detections), len(tracks)
     if m == 0 or n == 0:
-        return np.full((m, n), np.inf), np.full((m, n, 3), np.nan), np.zeros((n, 3))
+        return np.full((m, n), np.inf), np.full((m, n, 3), np.nan), np.zeros((n, 3)), np.full((m, n), np.inf)
     tc = _apply(T, np.array([t.centroid_mm for t in tracks], dtype=float))
     tn = _unit_rows(np.array([t.normal for t in tracks], dtype=float) @ T[:3, :3].T)
     dc = np.array([d.centroid_mm for d in detections], dtype=float)
@@ -807,8 +806,7 @@ def _cost_terms(
     cost = cost + np.where(aok, aw * (np.nan_to_num(aang) / p.sigma_axis_deg) ** 2, 0.0)
     gated = aok if p.axis_unreliable_gate else aok & rel_d
     ok &= ~gated | (aang <= p.gate_axis_deg)
-    if not sizes:
-        return np.where(ok, cost, np.inf), res0, tc
+    geo = np.where(ok, cost, np.inf)
     # sizes: log growth against the size prior of the track's length
     ts = np.array([_size(t.length_mm, t.width_mm) for t in tracks])[None, :]
     ds = np.array([_size(d.length_mm, d.width_mm) for d in detections])[:, None]
@@ -824,31 +822,22 @@ def _cost_terms(
     lo, hi = math.log(p.min_size_ratio), math.log(p.max_size_ratio) + math.log(2.0) * (gap - 1)
     ok &= ~lr_ok | (((lr >= lo) | ~reliable) & (lr <= hi))
     cost = np.where(ok, cost, np.inf)
-    return cost, res0, tc
+    return cost, res0, tc, geo
 
 
-def _ambiguous(
-    tracks: Sequence[TrackState],
-    detections: Sequence[LeafDetection],
-    rows: np.ndarray,
-    cols: np.ndarray,
-    transform: np.ndarray,
-    scan_index: int,
-    p: TrackingParams,
-) -> np.ndarray:
+def _ambiguous(G: np.ndarray, rows: np.ndarray, cols: np.ndarray, p: TrackingParams) -> np.ndarray:
     """(M, N) bool, True at the matched pairs (``rows[k]``, ``cols[k]``) that some other track fits the
     detection, or some other detection the track, better by more than ``p.ambiguous_margin`` by position
-    and orientation alone (after ``transform``; also where geometry alone gates the pair out but not
-    an alternative). A match that only the size terms (or a later pass: local motion, droop) prefer
+    and orientation alone (``G``: :func:`_cost_terms`' cost without the size terms, after the pose
+    correction; also where geometry alone gates the pair out but not an alternative). A match that only the size terms (or a later pass: local motion, droop) prefer
     carries no identity evidence of its own, so its size change is no evidence of a shrink: on the
     simulator's held-out seasons (``bench/alerts_pipeline.py``) leaving such observations out of the
     shrink alerts cut the classical detector's false ones from 22.3 to 13.5 per 1000 healthy
     leaf-weeks (precision 0.63 -> 0.73) for one true alert fewer."""
-    m, n = len(detections), len(tracks)
+    m, n = G.shape
     out = np.zeros((m, n), dtype=bool)
     if p.ambiguous_margin is None or m == 0 or n < 1:
         return out
-    G = _cost_terms(tracks, detections, scan_index=scan_index, transform=transform, params=p, sizes=False)[0]
     for i, j in zip(rows.tolist(), cols.tolist(), strict=True):
         if j >= n:
             continue
@@ -1426,7 +1415,8 @@ def track_scan(
         ss = np.array([_size(t.length_mm, t.width_mm) for t in tracks])
         dsz = np.array([_size(d.length_mm, d.width_mm) if d.size_reliable else math.nan for d in locatable])
         T, n_in = estimate_rigid_transform(src, dst, src_size=ss, dst_size=dsz, params=p)
-    C = cost_matrix(tracks, locatable, scan_index=scan_index, transform=T, params=p)
+    terms = _cost_terms(tracks, locatable, scan_index=scan_index, transform=T, params=p)
+    C = terms[0]
     m, n = C.shape
     assignments: list[Assignment] = []
     matched_tracks: set[int] = set()
@@ -1434,11 +1424,9 @@ def track_scan(
     if m:
         new_cost = new_track_costs(locatable, params=p)
         r, c = _solve(C, new_cost)
-        terms: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         lengths = np.array([t.length_mm for t in tracks], dtype=float)
         if p.local_motion and n >= 2:
-            terms = _cost_terms(tracks, locatable, scan_index=scan_index, transform=T, params=p)
-            _, res, pos = terms
+            _, res, pos, _ = terms
             for _ in range(p.local_iterations):
                 sh, sup = local_motion(C, res, pos, lengths, r, c, params=p)
                 C = cost_matrix(
@@ -1468,8 +1456,6 @@ def track_scan(
                 via_droop = None
         if p.gap_carry_motion > 0 and n >= 2:
             # unmatched tracks follow their matched neighbours' unexplained motion
-            if terms is None:
-                terms = _cost_terms(tracks, locatable, scan_index=scan_index, transform=T, params=p)
             sh, _ = local_motion(C, terms[1], terms[2], lengths, r, c, params=p)
             got = {
                 int(j) for i, j in zip(r.tolist(), c.tolist(), strict=True) if j < n and np.isfinite(C[i, j])
@@ -1479,7 +1465,7 @@ def track_scan(
                     carry[tracks[j].track_id] = _vec3(p.gap_carry_motion * sh[j])
         L = np.where(np.isfinite(C), np.exp(-0.5 * np.minimum(C, 700.0)), 0.0)
         L_new_all = np.exp(-0.5 * new_cost)
-        amb = _ambiguous(tracks, locatable, r, c, T, scan_index, p)
+        amb = _ambiguous(terms[3], r, c, p)
         row_sum = L.sum(axis=1)
         col_sum = L.sum(axis=0)
         for i, j in zip(r.tolist(), c.tolist(), strict=True):
