@@ -20,9 +20,12 @@ Pipeline for one leaf (``measure_leaf``), after Xing et al. ("Look how they have
    The mask decides the outline (``fill_mask``): every mask pixel whose depth is missing or was
    rejected (flying pixels at the outline, spikes, holes) counts for the areas and the extents at the
    local fit's range on its ray, where that fit rests on at least ``fill_min_support`` x window^2 kept
-   pixels; mask pixels beyond its reach take the range of a quadratic in pixel coordinates fitted to
-   the kept pixels when they have no depth (a projector shadow or grazing dropout over a tip) or their
-   own depth agrees with it within the put-back tolerance (a thin tip) (``fill_missing_depth``). With
+   pixels; mask pixels beyond its reach, when they have no depth (a projector shadow or grazing dropout
+   over a tip) or their own depth agrees within the put-back tolerance (a thin tip)
+   (``fill_missing_depth``), take the point where their camera ray meets the leaf's surface: a
+   quadratic height over the least-squares plane of the kept points (``fill_model="surface"``; a bent
+   leaf's tip curves on where the camera lost it; the earlier rule, ``"range"``, a quadratic of the
+   range in pixel coordinates, stays the fallback where a ray misses that surface). With
    ``fill_mask=False`` only the eroded interior's pixels are filled, for the areas only. The put-back
    test runs on every other row and column (the wide fit needs no more) and repeats
    ``ring_grow_iterations`` times where pixels were just put back, so thin tips beyond the first
@@ -58,6 +61,7 @@ Degenerate input (no, too few, collinear or NaN points) gives a LeafMeasurement 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass
 from functools import partial
@@ -95,6 +99,13 @@ NAN = float("nan")
 # relative range variance of mask pixels filled from the leaf-wide quadratic (no own depth): they count
 # in the midrib profile like a one-sided window's fit
 _FILL_LEVERAGE = 0.05
+# _surface_range extrapolates the quadric only when it explains the kept points better than their plane
+# by at least this F statistic (5 and n - 6 degrees of freedom): noise alone is not bent on into a tip
+_QUADRIC_F = 10.0
+# ... and only when the (denoised) kept points lie within this RMS of their quadric: a single leaf's do
+# (0.06-0.10 mm on the simulator's tuning seasons), a mask over two leaves' does not (1.1 mm), and
+# extending its surface throws its pixels without depth far out (+12 mm on one 505 leaf)
+_SURFACE_MAX_RMS_MM = 0.5
 
 
 @dataclass(frozen=True)
@@ -127,10 +138,14 @@ class MeasureParams:
     # fill_min_support x window^2 kept pixels; False: only those of the eroded interior (the earlier rule)
     fill_mask: bool = True
     fill_min_support: float = 0.1
-    # ... and mask pixels beyond the local fit's reach at the range of a quadratic fitted to the leaf's
-    # kept pixels: those without depth (projector shadows, grazing dropouts) and those whose own depth
-    # agrees with the quadratic (thin tips)
+    # ... and mask pixels beyond the local fit's reach, those without depth (projector shadows, grazing
+    # dropouts) and those whose own depth agrees with the fill (thin tips), from the leaf's overall shape:
     fill_missing_depth: bool = True
+    # "surface": where the pixel's ray meets a quadratic surface fitted to the kept points (pipeline
+    # 0.3.3); "range": at a quadratic of the range in pixel coordinates (pipeline <= 0.3.2; it runs short
+    # on bent leaves whose tip the camera lost at grazing incidence; see _surface_range). Where a ray
+    # misses the surface, "range" fills the pixel
+    fill_model: str = "surface"
     # flag "depth_filled" when more than this share of the leaf's area pixels had no measured depth (their
     # geometry comes from the fitted surface, not from the camera)
     depth_filled_share: float = 0.5
@@ -146,6 +161,10 @@ class MeasureParams:
     # plus the expected sub-pixel gap to the true outline, leaf_size.end_position); 0: the outermost
     # point plus half a pixel
     end_pixels: int = 12
+
+    def __post_init__(self) -> None:
+        if self.fill_model not in ("surface", "range"):
+            raise ValueError(f"fill_model must be 'surface' or 'range', not {self.fill_model!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -357,6 +376,75 @@ def _quadratic_range(
     return val, dx, dy
 
 
+def _surface_range(
+    rng_img: np.ndarray, rays: np.ndarray, known: np.ndarray, at: np.ndarray, min_known: int = 30
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Range (and its column / row slopes) at the ``at`` pixels (K,) where their camera rays meet the
+    leaf's surface fitted to the ``known`` pixels' points: a quadratic height h(s, t) over the points'
+    least-squares plane (s, t in it), or that plane itself where the curvature is within the noise
+    (F test). ``rng_img`` (h, w) ranges and ``rays`` (h, w, 3) unit rays from the camera centre (NaN
+    where unknown). NaN where a ray misses the surface (grazing, or beyond the fold of the quadric);
+    None with fewer than ``min_known`` known points.
+
+    Why not a quadratic of the RANGE in pixel coordinates (the earlier fill, ``_quadratic_range``): even
+    a flat leaf's range is not polynomial in the pixels (its inverse depth is affine), and a leaf that
+    bends away from the camera, so that its tip turns grazing and loses its depth, curves on in 3D, which
+    the surface extrapolates and the range polynomial does not. On the simulator's tuning seasons (true
+    masks, leaves at least 80 % visible) this cut the length RMSE of ``end_filled`` leaves from 7.2-11.7
+    to 6.8-8.4 mm and of all leaves from 1.0-3.8 to 0.8-2.9 mm.
+    """
+    ok = known & np.isfinite(rng_img)
+    rr, cc = np.nonzero(ok)
+    if rr.size < min_known:
+        return None
+    step = max(1, rr.size // 4000)  # a regular subset: six coefficients
+    rr, cc = rr[::step], cc[::step]
+    p = rng_img[rr, cc, None] * rays[rr, cc]  # the points relative to the camera centre
+    c0 = p.mean(axis=0)
+    _, _, vt = np.linalg.svd(p - c0, full_matrices=False)
+    e1, e2, nrm = vt[0], vt[1], vt[2]
+    q = p - c0
+    s_k, t_k, h_k = q @ e1, q @ e2, q @ nrm
+    scale = max(float(np.ptp(s_k)), float(np.ptp(t_k)), 1.0)
+
+    def design(s_: np.ndarray, t_: np.ndarray) -> np.ndarray:
+        return np.stack([np.ones_like(s_), s_, t_, s_ * s_, s_ * t_, t_ * t_], axis=-1)
+
+    coef, res, rank, _ = np.linalg.lstsq(design(s_k / scale, t_k / scale), h_k, rcond=None)
+    n_k = h_k.size
+    rss1 = float(res[0]) if res.size else float(np.sum((design(s_k / scale, t_k / scale) @ coef - h_k) ** 2))
+    rss0 = float(np.sum(h_k**2))  # the plane's (h is measured from it)
+    f_stat = (rss0 - rss1) / 5.0 / max(rss1 / max(n_k - 6, 1), 1e-12)
+    if math.sqrt(rss1 / max(n_k, 1)) > _SURFACE_MAX_RMS_MM:
+        return None  # the points are no one smooth surface (a mask over two leaves): nothing to extend
+    if rank < 6 or f_stat < _QUADRIC_F:
+        coef = np.zeros(6)  # no curvature the noise does not explain (or a strip): the plane
+    # the rays over the targets' bounding box, one pixel wider for the slopes
+    ra, ca = np.nonzero(at)
+    r_a, r_b = max(int(ra.min()) - 1, 0), min(int(ra.max()) + 2, rng_img.shape[0])
+    c_a, c_b = max(int(ca.min()) - 1, 0), min(int(ca.max()) + 2, rng_img.shape[1])
+    box = (slice(r_a, r_b), slice(c_a, c_b))
+    in_box = np.zeros(at.shape, dtype=bool)
+    in_box[box] = True
+    ray_b = _fill_rays(rays, in_box)[box]  # the same affine ray model as the area pixels get later
+    ds, dt, dh = ray_b @ e1 / scale, ray_b @ e2 / scale, ray_b @ nrm
+    o_s, o_t, o_h = -(c0 @ e1) / scale, -(c0 @ e2) / scale, -(c0 @ nrm)  # the camera centre
+    # the plane's intersection, then Newton steps on f(r) = h(r) - quadric(s(r), t(r))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.where(np.abs(dh) > 0.05, -o_h / dh, np.nan)
+        for _ in range(4):
+            s_r, t_r = o_s + r * ds, o_t + r * dt
+            f = o_h + r * dh - design(s_r, t_r) @ coef
+            dq_ds = coef[1] + 2 * coef[3] * s_r + coef[4] * t_r
+            dq_dt = coef[2] + coef[4] * s_r + 2 * coef[5] * t_r
+            df = dh - dq_ds * ds - dq_dt * dt
+            r = np.where(np.abs(df) > 0.05, r - f / df, np.nan)
+    r[~(r > 0)] = np.nan
+    gy, gx = np.gradient(r) if min(r.shape) > 1 else (np.full(r.shape, np.nan), np.full(r.shape, np.nan))
+    sub = at[box]
+    return r[sub], gx[sub], gy[sub]
+
+
 def _fill_rays(rays: np.ndarray, where: np.ndarray) -> np.ndarray:
     """Rays for pixels without a point (missing depth): affine fit of the known rays over the crop."""
     ok = np.isfinite(rays[..., 0])
@@ -551,6 +639,16 @@ def measure_leaf(
             # fitted to the kept pixels (the leaf's smooth overall shape)
             # no depth at all; and (thin tips) pixels whose own depth agrees with the quadratic
             far = mask & ~np.isfinite(fit) & (~valid | ~ext)
+            if far.any() and params.fill_model == "surface":
+                # the denoised ranges of the kept pixels (raw ones, noisy along their rays, tilt the
+                # least-squares plane of an obliquely seen leaf)
+                q = _surface_range(fit, rays, ext, far)
+                if q is not None:
+                    ok_q = np.isfinite(q[0]) & (~valid[far] | (np.abs(rng_img[far] - q[0]) <= tol))
+                    idx = np.flatnonzero(far)[ok_q]
+                    fit.flat[idx], gx.flat[idx], gy.flat[idx] = q[0][ok_q], q[1][ok_q], q[2][ok_q]
+                    lev_img.flat[idx] = _FILL_LEVERAGE
+                    far = mask & ~np.isfinite(fit) & (~valid | ~ext)  # rays that missed: the range rule
             if far.any():
                 # a quadratic extrapolated over more than the known part of the leaf runs away: a
                 # plane in pixel coordinates then

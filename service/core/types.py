@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-PIPELINE_VERSION = "0.3.2"
+PIPELINE_VERSION = "0.3.3"
 """Version of the whole measurement pipeline; stored on every observation. Bump when results change."""
 
 

@@ -171,6 +171,34 @@ def test_tip_without_depth_is_measured_from_the_mask():
     assert "depth_filled" in dark.flags and np.isfinite(dark.length_mm)
 
 
+@pytest.mark.parametrize("side", ["first", "last"])
+def test_a_bent_leaf_s_lost_tip_curves_on_with_its_surface(side):
+    # a leaf bent 60 degrees along its midrib, seen steeply (pitch 1.2 rad), with 45 % of its length
+    # without depth at either end, as where a tip bends away and turns grazing: its ray meets the
+    # quadratic surface of the rest of the leaf where the tip is; a quadratic of the range in pixel
+    # coordinates (pipeline 0.3.2, fill_model="range") runs 5-7 mm short
+    from dataclasses import replace
+
+    for seed in (0, 1):
+        leaf = render(LeafSpec(60, 30, kb=np.deg2rad(60) / 60, pitch=1.2, distance=450), rng=np.random.default_rng(seed))
+        m = leaf.labels == 1
+        _, cc = np.nonzero(m)
+        cols = np.arange(m.shape[1])[None, :]
+        lost = cols <= cc.min() + 0.45 * np.ptp(cc) if side == "first" else cols >= cc.max() - 0.45 * np.ptp(cc)
+        xyz = leaf.xyz.copy()
+        xyz[m & lost] = np.nan
+        cloud = ScanCloud(xyz=xyz, rgb=None, camera=leaf.camera)
+        lab = m.astype(np.int32)
+        true_len = leaf.truth.length_natural
+        lf = measure_scan(cloud, lab, params=P).leaves[0]
+        old = measure_scan(cloud, lab, params=replace(P, fill_model="range")).leaves[0]
+        assert abs(lf.length_mm - true_len) < 1.5, (seed, lf.length_mm, true_len)
+        assert old.length_mm < true_len - 4.0
+        assert "end_filled" in lf.flags  # the end is still an extrapolation, and said so
+    with pytest.raises(ValueError, match="fill_model"):
+        MeasureParams(fill_model="spline")
+
+
 def test_flying_pixels_at_the_outline_do_not_shrink_the_area():
     from dataclasses import replace
 
@@ -230,10 +258,12 @@ def test_thin_tip_of_a_long_bent_leaf_grows_back():
                     yaw=0.22402, distance=595.8, kind="maize")  # fmt: skip
     leaf = render(spec, rng=np.random.default_rng(1))
     tr = leaf.truth
-    one = _measure(leaf, params=replace(P, ring_grow_iterations=1))
+    one = _measure(leaf, params=replace(P, ring_grow_iterations=1, fill_model="range"))
     lf = _measure(leaf)
     assert abs(lf.length_mm - tr.length_natural) < 6.0  # 0.8 %
-    assert one.length_mm < tr.length_natural - 12.0  # one pass: the tip is lost
+    # one pass with the range fill: the tip is lost (the surface fill would not step in either: this
+    # long leaf is no one quadric, 13.5 mm RMS)
+    assert one.length_mm < tr.length_natural - 12.0
     assert abs(lf.surface_length_mm - tr.surface_length) / tr.surface_length < 0.01
 
 
@@ -242,4 +272,49 @@ def test_end_pixels_zero_keeps_the_half_pixel_rule(flat_clean):
 
     lf = _measure(flat_clean, params=replace(P, end_pixels=0))
     assert abs(lf.length_mm - 50) < 0.3 and abs(lf.width_mm - 25) < 0.3
-    assert PIPELINE_VERSION == "0.3.2"
+    assert PIPELINE_VERSION == "0.3.3"
+
+
+def _pinhole_rays(h, w, f=1700.0):
+    rr, cc = np.mgrid[0:h, 0:w].astype(float)
+    d = np.stack([(cc - w / 2) / f, (rr - h / 2) / f, np.ones_like(cc)], axis=-1)
+    return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def _bent_leaf_ranges(rays, pitch, bend):
+    """Ranges of a surface 450 mm away, tilted by ``pitch`` about the camera's y axis and bent along its
+    own s axis: h = bend * s^2 (the nearer intersection of each ray; NaN where a ray misses)."""
+    e1 = np.array([np.cos(pitch), 0.0, np.sin(pitch)])
+    n = np.array([-np.sin(pitch), 0.0, np.cos(pitch)])
+    c = np.array([0.0, 0.0, 450.0])
+    de, dn = rays @ e1, rays @ n
+    # bend * (r de - c.e1)^2 = r dn - c.n, i.e. A r^2 + B r + C = 0
+    a, b, cc = bend * de**2, -(2 * bend * de * (c @ e1) + dn), bend * (c @ e1) ** 2 + c @ n
+    with np.errstate(invalid="ignore", divide="ignore"):
+        disc = np.sqrt(b * b - 4 * a * cc)
+        r1, r2 = 2 * cc / (-b + disc), 2 * cc / (-b - disc)
+    return np.where((r1 > 0) & ((r1 < r2) | ~(r2 > 0)), r1, r2), e1
+
+
+@pytest.mark.parametrize(("pitch", "bend", "max_err_mm", "old_min_err_mm"), [(0.9, 0.0, 0.1, 3.0), (0.6, 0.005, 0.5, 5.0)])
+def test_surface_fill_extends_the_leaf_s_own_shape(pitch, bend, max_err_mm, old_min_err_mm):
+    # 60 % of a leaf without depth (a grazing tip): its rays meet the quadric of the measured 40 %
+    from service.core.measure import _quadratic_range, _surface_range
+
+    h, w = 60, 140
+    rays = _pinhole_rays(h, w)
+    rng, e1 = _bent_leaf_ranges(rays, pitch, bend)
+    known = np.zeros((h, w), bool)
+    known[:, : int(0.4 * w)] = True
+    at = ~known
+    img = np.where(known, rng, np.nan)
+    val, dx, dy = _surface_range(img, np.where(known[..., None], rays, np.nan), known, at)
+    along = np.abs((val - rng[at]) * (rays[at] @ e1))  # the error along the leaf's length
+    assert np.nanmax(along) < max_err_mm
+    assert np.allclose(dx, np.gradient(rng, axis=1)[at], atol=0.05)
+    assert np.allclose(dy, np.gradient(rng, axis=0)[at], atol=0.05)
+    old, _, _ = _quadratic_range(img, known, at, linear=True)  # the 0.3.2 rule here
+    assert np.max(np.abs((old - rng[at]) * (rays[at] @ e1))) > old_min_err_mm
+    # points of two surfaces 12 mm apart (a mask over two leaves) are no surface to extend
+    two = np.where(np.arange(w)[None, :] < 0.2 * w, img, img + 12.0)
+    assert _surface_range(two, rays, known, at) is None
