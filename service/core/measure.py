@@ -104,7 +104,9 @@ _FILL_LEVERAGE = 0.05
 _QUADRIC_F = 10.0
 # ... and only when the (denoised) kept points lie within this RMS of their quadric: a single leaf's do
 # (0.06-0.10 mm on the simulator's tuning seasons), a mask over two leaves' does not (1.1 mm), and
-# extending its surface throws its pixels without depth far out (+12 mm on one 505 leaf)
+# extending its surface throws its pixels without depth far out (+12 mm on one 505 leaf). Real leaves are
+# wavier than the simulator's quadrics (0.7-4.3 mm on the shared real single leaves): those keep the range
+# rule
 _SURFACE_MAX_RMS_MM = 0.5
 
 
