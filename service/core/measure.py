@@ -391,9 +391,10 @@ def _surface_range(
     Why not a quadratic of the RANGE in pixel coordinates (the earlier fill, ``_quadratic_range``): even
     a flat leaf's range is not polynomial in the pixels (its inverse depth is affine), and a leaf that
     bends away from the camera, so that its tip turns grazing and loses its depth, curves on in 3D, which
-    the surface extrapolates and the range polynomial does not. On the simulator's tuning seasons (true
-    masks, leaves at least 80 % visible) this cut the length RMSE of ``end_filled`` leaves from 7.2-11.7
-    to 6.8-8.4 mm and of all leaves from 1.0-3.8 to 0.8-2.9 mm.
+    the surface extrapolates and the range polynomial does not. On the simulator's tuning seasons 303 /
+    404 / 505 / 606 (true masks, leaves at least 80 % visible) this cut the length RMSE of ``end_filled``
+    leaves from 7.2 / 11.7 / 10.5 / 2.6 to 5.0 / 6.8 / 7.1 / 1.8 mm, and of all leaves from 2.45 / 3.56 /
+    3.83 / 1.02 to 1.75 / 2.16 / 2.67 / 0.87 mm.
     """
     ok = known & np.isfinite(rng_img)
     rr, cc = np.nonzero(ok)
