@@ -417,9 +417,9 @@ def _surface_range(
     n_k = h_k.size
     rss1 = float(res[0]) if res.size else float(np.sum((design(s_k / scale, t_k / scale) @ coef - h_k) ** 2))
     rss0 = float(np.sum(h_k**2))  # the plane's (h is measured from it)
-    f_stat = (rss0 - rss1) / 5.0 / max(rss1 / max(n_k - 6, 1), 1e-12)
     if math.sqrt(rss1 / max(n_k, 1)) > _SURFACE_MAX_RMS_MM:
         return None  # the points are no one smooth surface (a mask over two leaves): nothing to extend
+    f_stat = (rss0 - rss1) / 5.0 / max(rss1 / max(n_k - 6, 1), 1e-12)
     if rank < 6 or f_stat < _QUADRIC_F:
         coef = np.zeros(6)  # no curvature the noise does not explain (or a strip): the plane
     # the rays over the targets' bounding box, one pixel wider for the slopes
@@ -638,9 +638,9 @@ def measure_leaf(
                 fit[weak] = gx[weak] = gy[weak] = np.nan
         if params.fill_mask and params.fill_missing_depth:
             # mask pixels beyond the local fit's reach (depth missing over a wide patch: projector
-            # shadow, grazing dropout): the leaf's range there from a quadratic in pixel coordinates
-            # fitted to the kept pixels (the leaf's smooth overall shape)
-            # no depth at all; and (thin tips) pixels whose own depth agrees with the quadratic
+            # shadow, grazing dropout; or, thin tips, pixels whose own depth agrees with the fill): the
+            # leaf's range there from its smooth overall shape, where the pixel's ray meets the quadric
+            # of the kept points (fill_model "surface"), else from a quadratic in pixel coordinates
             far = mask & ~np.isfinite(fit) & (~valid | ~ext)
             if far.any() and params.fill_model == "surface":
                 # the denoised ranges of the kept pixels (raw ones, noisy along their rays, tilt the
