@@ -404,7 +404,9 @@ def _surface_range(
     rr, cc = rr[::step], cc[::step]
     p = rng_img[rr, cc, None] * rays[rr, cc]  # the points relative to the camera centre
     c0 = p.mean(axis=0)
-    _, _, vt = np.linalg.svd(p - c0, full_matrices=False)
+    _, sv, vt = np.linalg.svd(p - c0, full_matrices=False)
+    if sv[1] < 0.05 * sv[0]:
+        return None  # a strip (a few pixel rows) spans no surface to extend
     e1, e2, nrm = vt[0], vt[1], vt[2]
     q = p - c0
     s_k, t_k, h_k = q @ e1, q @ e2, q @ nrm

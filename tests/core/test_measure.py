@@ -318,3 +318,10 @@ def test_surface_fill_extends_the_leaf_s_own_shape(pitch, bend, max_err_mm, old_
     # points of two surfaces 12 mm apart (a mask over two leaves) are no surface to extend
     two = np.where(np.arange(w)[None, :] < 0.2 * w, img, img + 12.0)
     assert _surface_range(two, rays, known, at) is None
+    # a strip of two pixel rows spans no surface; too few known pixels give nothing either
+    strip = np.zeros((h, w), bool)
+    strip[30:32, :56] = True
+    assert _surface_range(np.where(strip, rng, np.nan), rays, strip, at) is None
+    few = np.zeros((h, w), bool)
+    few[30, 50:60] = True
+    assert _surface_range(np.where(few, rng, np.nan), rays, few, at) is None
