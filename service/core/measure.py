@@ -415,9 +415,10 @@ def _surface_range(
     def design(s_: np.ndarray, t_: np.ndarray) -> np.ndarray:
         return np.stack([np.ones_like(s_), s_, t_, s_ * s_, s_ * t_, t_ * t_], axis=-1)
 
-    coef, res, rank, _ = np.linalg.lstsq(design(s_k / scale, t_k / scale), h_k, rcond=None)
+    a_k = design(s_k / scale, t_k / scale)
+    coef, res, rank, _ = np.linalg.lstsq(a_k, h_k, rcond=None)
     n_k = h_k.size
-    rss1 = float(res[0]) if res.size else float(np.sum((design(s_k / scale, t_k / scale) @ coef - h_k) ** 2))
+    rss1 = float(res[0]) if res.size else float(np.sum((a_k @ coef - h_k) ** 2))
     rss0 = float(np.sum(h_k**2))  # the plane's (h is measured from it)
     if math.sqrt(rss1 / max(n_k, 1)) > _SURFACE_MAX_RMS_MM:
         return None  # the points are no one smooth surface (a mask over two leaves): nothing to extend
@@ -644,25 +645,25 @@ def measure_leaf(
             # leaf's range there from its smooth overall shape, where the pixel's ray meets the quadric
             # of the kept points (fill_model "surface"), else from a quadratic in pixel coordinates
             far = mask & ~np.isfinite(fit) & (~valid | ~ext)
-            if far.any() and params.fill_model == "surface":
-                # the denoised ranges of the kept pixels (raw ones, noisy along their rays, tilt the
-                # least-squares plane of an obliquely seen leaf)
-                q = _surface_range(fit, rays, ext, far)
-                if q is not None:
-                    ok_q = np.isfinite(q[0]) & (~valid[far] | (np.abs(rng_img[far] - q[0]) <= tol))
-                    idx = np.flatnonzero(far)[ok_q]
-                    fit.flat[idx], gx.flat[idx], gy.flat[idx] = q[0][ok_q], q[1][ok_q], q[2][ok_q]
-                    lev_img.flat[idx] = _FILL_LEVERAGE
-                    far = mask & ~np.isfinite(fit) & (~valid | ~ext)  # rays that missed: the range rule
-            if far.any():
-                # a quadratic extrapolated over more than the known part of the leaf runs away: a
-                # plane in pixel coordinates then
-                q = _quadratic_range(rng_img, ext, far, linear=2 * int(ext.sum()) < int(mask.sum()))
-                if q is not None:
-                    ok_q = ~valid[far] | (np.abs(rng_img[far] - q[0]) <= tol)
-                    idx = np.flatnonzero(far)[ok_q]
-                    fit.flat[idx], gx.flat[idx], gy.flat[idx] = q[0][ok_q], q[1][ok_q], q[2][ok_q]
-                    lev_img.flat[idx] = _FILL_LEVERAGE
+            # the surface first (fill_model "surface"), then the range rule for the rays that missed it
+            for rule in ("surface", "range") if params.fill_model == "surface" else ("range",):
+                if not far.any():
+                    break
+                if rule == "surface":
+                    # the denoised ranges of the kept pixels (raw ones, noisy along their rays, tilt the
+                    # least-squares plane of an obliquely seen leaf)
+                    q = _surface_range(fit, rays, ext, far)
+                else:
+                    # a quadratic extrapolated over more than the known part of the leaf runs away: a
+                    # plane in pixel coordinates then
+                    q = _quadratic_range(rng_img, ext, far, linear=2 * int(ext.sum()) < int(mask.sum()))
+                if q is None:
+                    continue
+                ok_q = np.isfinite(q[0]) & (~valid[far] | (np.abs(rng_img[far] - q[0]) <= tol))
+                idx = np.flatnonzero(far)[ok_q]
+                fit.flat[idx], gx.flat[idx], gy.flat[idx] = q[0][ok_q], q[1][ok_q], q[2][ok_q]
+                lev_img.flat[idx] = _FILL_LEVERAGE
+                far &= ~np.isfinite(fit)
         good = ext & np.isfinite(fit)
         d_hat = np.where(good, fit, rng_img) if params.denoise else rng_img
         # relative noise variance of each point's range: the fit's leverage (1 for a raw range)
