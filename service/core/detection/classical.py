@@ -15,7 +15,10 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    h-maximum whose dynamic is a fraction of the component's thickness; a shallower neck splits too
    when the bands along the boundary lie on two surfaces (planes >= ``crease_angle_deg`` apart, or
    brightness differing by ``crease_gray_ratio``): a leaflet lying across another at another angle;
-5. per instance: an opening scaled to its own half-width strips attached stem stubs; stem pieces are
+5. per instance: an opening scaled to its own half-width strips attached stem stubs; its thin ends
+   come back up to a distance, a longer one in full when it is the leaf's tip (it ends free at the end
+   of the long axis away from the stalk; :func:`_with_free_tips`), and the root of the stalk that the
+   restoration took in is cut; stem pieces are
    rejected by their 3D shape (robust PCA of the smoothed points: narrower than ``stem_max_width_mm``
    and elongated), or without a cloud by 2D width/elongation; branched pieces by compactness; small
    regions (young leaflets) only when they stand alone on at most one stalk, judged by their 2D shape,
@@ -47,7 +50,7 @@ from service.core.detection.base import LEAF_LABEL, Detections, masks_to_boxes
 from service.core.detection.postprocess import postprocess
 from service.core.types import CameraModel, ScanCloud
 
-CLASSICAL_VERSION = "1.4.0"
+CLASSICAL_VERSION = "1.5.0"
 
 
 @dataclass(frozen=True)
@@ -115,6 +118,17 @@ class ClassicalParams:
     tip_restore_ratio: float = (
         0.5  # pixels up to (1 + this) x that radius beyond the opened leaf are kept (tips)
     )
+    # a thin end beyond that distance comes back whole when it is the leaf's tip: it ends free (touches
+    # no vegetation outside the region) at the end of the region's long axis away from its stalk (a long
+    # pointed tip; a stem segment that ends free lies along a side or at the stalk's end) ...
+    free_tips: bool = True
+    tip_min_px: int = 4  # ... has at least this many pixels ...
+    tip_max_share: float = 0.25  # ... and at most this share of the region's ...
+    tip_end_ratio: float = 0.5  # ... its centroid beyond this share of the half-length from the centre ...
+    tip_axis_ratio: float = 0.35  # ... within this share of the half-width of the long axis ...
+    tip_max_reach: float = 1.0  # ... and reaches at most this share of the half-length beyond the core
+    # what the restoration took in beyond the leaf's outline and touches the stalk (its root) is cut
+    stub_cut: bool = True
     min_core_fraction: float = 0.6  # >= this share of a leaf's pixels survive the stem-removing opening
     surface_out_mm: float = 4.5  # with a cloud: region pixels this far off the leaf's surface are cut
     surface_out_rms: float = 4.0  # ... or this many times the fit's RMS if larger
@@ -600,6 +614,9 @@ def _accept_regions(
     scores: list[float] = []
     if int(lab.max()) == 0:
         return out, ids, scores
+    # specks of a few pixels (the watershed's leftovers at edges) do not stop a leaf's tip from ending free
+    speck = np.bincount(lab.ravel()) < p.min_isolated_area_px
+    speck[0] = False
     for k, sl0 in enumerate(ndi.find_objects(lab), start=1):
         if sl0 is None:
             continue
@@ -643,7 +660,8 @@ def _accept_regions(
                 sizes = np.bincount(cl.ravel())
                 sizes[0] = 0
                 core = cl == int(np.argmax(sizes))
-            m = m & (ndi.distance_transform_edt(~core) <= r * (1.0 + p.tip_restore_ratio) + 1.5)
+            near = ndi.distance_transform_edt(~core)
+            m = _with_free_tips(m, near, r, veg[sl] & (lab[sl] == 0), veg[sl] & (lab[sl] != k) & ~speck[lab[sl]], p)
             area = int(m.sum())
             if area < p.min_isolated_area_px:
                 continue
@@ -697,6 +715,76 @@ def _accept_regions(
         ids.append(k)
         out[sl][m] = k
     return out, ids, scores
+
+
+def _with_free_tips(
+    m: np.ndarray, near: np.ndarray, r: float, stalk: np.ndarray, other: np.ndarray, p: ClassicalParams
+) -> np.ndarray:
+    """The region ``m`` after the opening that strips its attached stems: its core's pixels restored up to
+    ``r`` x (1 + ``tip_restore_ratio``) + 1.5 px, then its leaf tip restored in full and the root of its
+    stalk cut (``ClassicalParams.free_tips``, ``stub_cut``).
+
+    near : distance (px) to the region's core (its pixels deeper than ``r``); stalk : vegetation no region
+    holds (stems and petioles); other : vegetation outside the region. All (h, w), cropped 2 px around
+    the region.
+
+    The stalk's side: the end of the region's long axis where it touches the stalk (none found: either
+    end). A piece beyond the restored distance is the tip, and comes back, when it ends free (touches no
+    ``other`` vegetation), has ``tip_min_px`` to ``tip_max_share`` x the region's pixels, reaches at most
+    ``tip_max_reach`` x the half-length beyond the core, and its centroid lies at the other end of the
+    long axis (beyond ``tip_end_ratio`` of the half-length from the centre, within ``tip_axis_ratio`` of
+    the half-width of the axis): a long pointed tip, which the distance limit cut. A stem segment that
+    ends free lies along a side, at the stalk's end, or is longer. With ``stub_cut``, what
+    the restoration added beyond the body (the core restored by ``r`` + 1.5 px) and touches the stalk
+    goes: the root of the stalk, which would lengthen the leaf by several mm.
+    """
+    ring = np.ones((3, 3), bool)
+    restored = m & (near <= r * (1.0 + p.tip_restore_ratio) + 1.5)
+    body = m & (near <= r + 1.5)
+    rr, cc = np.nonzero(body)
+    if rr.size < 10:
+        return restored
+    xy = np.stack([rr, cc], axis=1).astype(np.float64)
+    centre = xy.mean(axis=0)
+    axis = np.linalg.eigh(np.cov((xy - centre).T))[1][:, 1]
+    across = np.array([-axis[1], axis[0]])
+    half = 0.5 * float(np.ptp((xy - centre) @ axis))
+    half_w = 0.5 * float(np.ptp((xy - centre) @ across))
+    touch = ndi.binary_dilation(stalk, ring)
+    base = np.argwhere(restored & touch)
+    base_side = float(np.sign(np.mean((base - centre) @ axis))) if len(base) else 0.0
+    out = restored.copy()
+    if p.stub_cut:
+        sl, ns = ndi.label(restored & ~body, structure=ring)
+        if ns:
+            hit = np.zeros(ns + 1, bool)
+            hit[np.unique(sl[touch & (sl > 0)])] = True
+            hit[0] = False
+            out &= ~hit[sl]
+    if not p.free_tips:
+        return out
+    ends = ndi.binary_dilation(other & ~m, ring)
+    # the region lies 2 px inside its crop, so only a piece cut by the image border reaches the frame:
+    # it may run on out of view
+    ends[[0, -1], :] = True
+    ends[:, [0, -1]] = True
+    area = int(m.sum())
+    pl, n = ndi.label(m & ~restored, structure=ring)
+    for k in range(1, n + 1):
+        piece = pl == k
+        size = int(piece.sum())
+        if size < p.tip_min_px or size > p.tip_max_share * area or (ends & piece).any():
+            continue
+        if float(near[piece].max()) > p.tip_max_reach * half:
+            continue  # longer than a tip: a stem segment along the axis
+        pc = np.argwhere(piece).mean(axis=0) - centre
+        t, u = float(pc @ axis), float(pc @ across)
+        if abs(t) < p.tip_end_ratio * half or abs(u) > p.tip_axis_ratio * half_w:
+            continue
+        if base_side != 0.0 and np.sign(t) == base_side:
+            continue
+        out |= piece
+    return out
 
 
 def _rejoin_fragments(

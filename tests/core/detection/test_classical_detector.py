@@ -334,3 +334,49 @@ def test_end_taper_tells_a_leaf_from_a_stem_piece() -> None:
     lance = leaf_mask(Leaf(100, 60, 120, 14, 0.3, 800.0), 120, 200)
     band = stem_mask(Stem(30, 30, 170, 90, 8, 800.0), 120, 200)
     assert _end_taper(lance, _axes_2d(lance)[2]) < 0.45 < 0.55 < _end_taper(band, _axes_2d(band)[2])
+
+
+def _acuminate_leaf_scene(tip_length: float) -> tuple[np.ndarray, ScanCloud, np.ndarray]:
+    """One flat leaf (x 110..290) drawn out into a long pointed tip (a narrow leaf inside its right end,
+    reaching x 290 + ``tip_length`` - 20) in one colour and shading: (image, cloud, truth mask)."""
+    body = Leaf(200, 150, 180, 80, 0.0, 800.0)
+    sc = render([body, Leaf(270 + tip_length / 2 - 50, 150, tip_length, 14, 0.0, 800.0)], h=300, w=480, seed=3)
+    truth = sc.labels > 0
+    cc = np.mgrid[0:300, 0:480][1] + 0.5
+    shade = 0.85 + 0.3 * (cc - body.cx) / body.length
+    img = sc.image.astype(np.float64)
+    noise = np.random.default_rng(0).normal(0, 3, (int(truth.sum()), 3))
+    img[truth] = np.array(body.color, float) * shade[truth][:, None] + noise
+    image = np.clip(img, 0, 255).astype(np.uint8)
+    return image, ScanCloud(xyz=sc.cloud.xyz, rgb=image, camera=sc.cloud.camera), truth
+
+
+def test_long_pointed_tip_is_kept_whole() -> None:
+    # the opening that strips attached stems cuts a leaf's thin end; up to a distance it comes back
+    # (tip_restore_ratio), a longer pointed tip that ends free comes back whole (free_tips)
+    image, cloud, truth = _acuminate_leaf_scene(100.0)
+    right = int(np.nonzero(truth.any(axis=0))[0].max())
+    assert right >= 315
+    det = ClassicalDetector().detect(image, cloud)
+    assert len(det) == 1
+    assert np.nonzero(det.masks[0].any(axis=0))[0].max() >= right - 2
+    assert match_detections(det, truth.astype(np.int32)).ious.min() > 0.9
+    old = ClassicalDetector(ClassicalParams(free_tips=False, stub_cut=False)).detect(image, cloud)
+    assert len(old) == 1
+    assert np.nonzero(old.masks[0].any(axis=0))[0].max() < right - 20  # the tip's last 20+ px were lost
+
+
+def test_stem_segment_ending_free_is_no_tip() -> None:
+    # a stem segment leaving the leaf near its end but off its long axis, and one along the axis longer
+    # than the leaf's half-length, both ending free: neither comes back as the leaf's tip
+    corner = [Stem(195, 158, 230, 190, 5, 800.0)]
+    sc = render([Leaf(150, 150, 120, 50, 0.0, 800.0)], corner, h=300, w=480, seed=4)
+    det = ClassicalDetector().detect(sc.image, sc.cloud)
+    m = match_detections(det, sc.labels)
+    assert len(m.pairs) == 1
+    assert det.masks[int(m.pairs[0][0])][175:, :].sum() <= 5  # with tip_axis_ratio 99: 31 px
+    along = [Stem(210, 150, 460, 150, 4, 800.0)]
+    sc2 = render([Leaf(150, 150, 120, 50, 0.0, 800.0)], along, h=300, w=480, seed=4)
+    det2 = ClassicalDetector().detect(sc2.image, sc2.cloud)
+    assert len(det2) == 1
+    assert det2.masks[0][:, 240:].sum() == 0
