@@ -29,7 +29,8 @@ Recall is reported over the events of leaves the camera saw well: at least ``--m
 one is put down to the first cause that applies: ``undetected`` (no observation of the leaf in one of
 those weeks), ``flagged`` (observed, but every observation before or inside flagged: its size is not
 trusted), ``split`` (valid observations before and inside, but in different tracks), ``small`` (one
-track, but the measured drop did not pass the rule; the measured drop is printed).
+track, but the measured drop did not pass the rule; with --verbose the drop is printed, with both sizes,
+sigmas and widths).
 
 Also scored: ``leaf_wilting`` alerts (``evaluate_wilting`` on the leaflets the tracker's droop pass linked
 in a scan), per plant and scan: right when the plant has a wilting compound leaf that week or the week
