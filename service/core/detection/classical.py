@@ -661,7 +661,9 @@ def _accept_regions(
                 sizes[0] = 0
                 core = cl == int(np.argmax(sizes))
             near = ndi.distance_transform_edt(~core)
-            m = _with_free_tips(m, near, r, veg[sl] & (lab[sl] == 0), veg[sl] & (lab[sl] != k) & ~speck[lab[sl]], p)
+            stalk = veg[sl] & (lab[sl] == 0)
+            other = veg[sl] & (lab[sl] != k) & ~speck[lab[sl]]
+            m = _with_free_tips(m, near, r, stalk, other, p)
             area = int(m.sum())
             if area < p.min_isolated_area_px:
                 continue
