@@ -337,10 +337,9 @@ def score(season: Season, series: dict[str, list[Point]], rules: AlertRules, min
                 cause = "small"
                 tid = next(iter({o[1] for o in before if o[2]} & {o[1] for o in during if o[2]}))
                 pts = {p.week: p.sp for p in series[tid]}
-                v0 = pts[s - 1].value_mm
-                v1 = min(pts[w].value_mm for w in range(s, e + 1) if w in pts and pts[w].valid)
-                w1 = min(range(s, e + 1), key=lambda w: pts[w].value_mm if w in pts and pts[w].valid else np.inf)
-                p0, p1 = pts[s - 1], pts[w1]
+                p0 = pts[s - 1]
+                p1 = min((pts[w] for w in range(s, e + 1) if w in pts and pts[w].valid), key=lambda q: q.value_mm)
+                v0, v1 = p0.value_mm, p1.value_mm
                 res.missed_drops.append(
                     f"{lid} {frac:.0%} true, {1 - v1 / v0:.0%} measured ({v0:.1f} +- {p0.sigma_mm:.1f} -> "
                     f"{v1:.1f} +- {p1.sigma_mm:.1f} mm, width {p0.width_mm:.1f} -> {p1.width_mm:.1f} mm)"
