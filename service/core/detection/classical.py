@@ -10,7 +10,9 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    jump, or whose smoothed surface normals differ by more than an angle, cut the vegetation mask;
    this separates overlapping leaves at different heights; a pixel without a point is a boundary too
    when the valid points around it lie on two surfaces (the seam of missing points a depth camera
-   leaves between a stem and the leaf behind it, which the jump test cannot see);
+   leaves between a stem and the leaf behind it, which the jump test cannot see); where the vegetation
+   is only a few pixels thick, a jump to a pixel on its outline (a flying pixel) is no boundary, so a
+   young leaflet is not eaten away by its own outline;
 4. touching leaves at the same height: marker watershed on the distance transform, one marker per
    h-maximum whose dynamic is a fraction of the component's thickness; a shallower neck splits too
    when the bands along the boundary lie on two surfaces (planes >= ``crease_angle_deg`` apart, or
@@ -50,7 +52,7 @@ from service.core.detection.base import LEAF_LABEL, Detections, masks_to_boxes
 from service.core.detection.postprocess import postprocess
 from service.core.types import CameraModel, ScanCloud
 
-CLASSICAL_VERSION = "1.5.0"
+CLASSICAL_VERSION = "1.6.0"
 
 
 @dataclass(frozen=True)
@@ -74,6 +76,10 @@ class ClassicalParams:
     nan_edge_px: int = 1  # a pixel without a point is a 3D boundary when the valid points this many
     nan_edge_ratio: float = 2.0  # pixels around it differ by more than this x that x the jump threshold
     nan_edge_min_depth_px: float = 2.0  # ... and it lies this deep inside the vegetation mask
+    # a depth jump to a pixel this close to the vegetation's outline (a flying pixel) is no boundary where
+    # the vegetation is at most outline_jump_thin_px thick (its half-width, px: a young leaflet); 0: off
+    outline_jump_px: float = 1.0
+    outline_jump_thin_px: float = 3.5
     edge_min_px: int = 6  # 3D boundary pieces (8-connected) smaller than this are noise, not boundaries
     split_ratio: float = 0.3  # two basins are two leaves if their neck is < (1 - this) x the smaller's peak
     split_min_px: float = 2.0  # ... and >= this many pixels
@@ -230,11 +236,19 @@ def _surface_edges(
     thr = max(params.depth_jump_mm, params.depth_jump_ratio * pitch)
     jx = (np.where(np.isfinite(dxv), dxv, 0.0) > thr) & mask[:, 1:] & mask[:, :-1]
     jy = (np.where(np.isfinite(dyv), dyv, 0.0) > thr) & mask[1:] & mask[:-1]
-    edges = np.zeros(mask.shape, bool)
-    edges[:, 1:] |= jx
-    edges[:, :-1] |= jx
-    edges[1:] |= jy
-    edges[:-1] |= jy
+    edges = _pair_marks(mask.shape, jx, jy)
+    uncut = np.zeros(mask.shape, bool)
+    if params.outline_jump_px > 0:
+        # where the vegetation is thin (a young leaflet a few pixels across), a jump to a pixel on the
+        # mask's outline is most often a flying pixel (its depth mixed with the background's) and cuts
+        # nothing off; the cut and its dilation would eat the leaflet away (a wide leaf gets its cut
+        # border back from its neighbours). Such pixels stay out of the smoothing but are no boundary
+        dist_in = ndi.distance_transform_edt(mask)
+        inner = (dist_in > params.outline_jump_px) | (
+            ndi.maximum_filter(dist_in, size=9) > params.outline_jump_thin_px
+        )
+        cut = _pair_marks(mask.shape, jx & inner[:, 1:] & inner[:, :-1], jy & inner[1:] & inner[:-1])
+        uncut = edges & ~cut
     if params.nan_edge_px > 0:
         # pixels without a point between two surfaces (a stem in front of a leaf, seen through a seam
         # of missing points) join them without a jump: they are a boundary when the valid points
@@ -274,7 +288,7 @@ def _surface_edges(
         cy &= good[step:] & good[:-step]
         edges[:, step // 2 : -step // 2 or None] |= cx  # mark the pixel between the two compared ones
         edges[step // 2 : -step // 2 or None] |= cy
-    edges &= mask
+    edges &= mask & ~uncut
     if params.edge_min_px > 1 and edges.any():
         # isolated speckles (a noisy or flying pixel jumps against all its neighbours) are not
         # boundaries: they would punch holes into leaves and split them in the watershed
@@ -283,6 +297,16 @@ def _surface_edges(
         big[0] = False
         edges = big[el]
     return edges, sm
+
+
+def _pair_marks(shape: tuple[int, ...], jx: np.ndarray, jy: np.ndarray) -> np.ndarray:
+    """Both pixels of each marked horizontal (``jx``, (h, w-1)) and vertical (``jy``, (h-1, w)) pair."""
+    out = np.zeros(shape[:2], bool)
+    out[:, 1:] |= jx
+    out[:, :-1] |= jx
+    out[1:] |= jy
+    out[:-1] |= jy
+    return out
 
 
 def _lateral_pitch(xyz: np.ndarray, mask: np.ndarray, camera: CameraModel | None, f: int) -> float:

@@ -380,3 +380,29 @@ def test_stem_segment_ending_free_is_no_tip() -> None:
     det2 = ClassicalDetector().detect(sc2.image, sc2.cloud)
     assert len(det2) == 1
     assert det2.masks[0][:, 240:].sum() == 0
+
+
+def test_flying_pixels_on_a_young_leaflets_outline_cut_nothing() -> None:
+    # flying pixels (depth mixed with the soil's) on the outline of a big leaf and of a young leaflet of
+    # 62 px: on the leaflet, 4 px across, the jumps to them and their dilation would eat it away; there
+    # they are no boundary, while the big leaf's outline keeps its jumps (its cut border grows back)
+    from scipy import ndimage as ndi
+
+    from service.core.detection.classical import _surface_edges, vegetation_mask
+
+    sc = render([Leaf(150, 150, 120, 50, 0.0, 350.0), Leaf(330, 120, 16, 6, 0.4, 350.0)], h=300, w=480, seed=7)
+    rng = np.random.default_rng(7)
+    xyz = sc.cloud.xyz.copy()
+    for label in (1, 2):
+        m = sc.labels == label
+        fly = m & ~ndi.binary_erosion(m) & (rng.random(m.shape) < 0.8)
+        z = xyz[..., 2][fly]
+        xyz[fly] *= (1.0 + rng.uniform(0.2, 0.8, z.size) * (1000.0 / z - 1.0))[:, None]
+    veg = vegetation_mask(sc.image, ClassicalParams())
+    big, leaflet = sc.labels == 1, sc.labels == 2
+    ring = big & ~ndi.binary_erosion(big)
+    edges, _ = _surface_edges(xyz, veg, ClassicalParams())
+    assert np.count_nonzero(edges & leaflet) == 0
+    assert np.count_nonzero(edges & ring) > 0.7 * np.count_nonzero(ring)
+    edges_before, _ = _surface_edges(xyz, veg, ClassicalParams(outline_jump_px=0))
+    assert np.count_nonzero(ndi.binary_dilation(edges_before) & leaflet) > 0.7 * np.count_nonzero(leaflet)
