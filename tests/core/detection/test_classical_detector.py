@@ -384,7 +384,7 @@ def test_stem_segment_ending_free_is_no_tip() -> None:
 
 def test_flying_pixels_on_a_young_leaflets_outline_cut_nothing() -> None:
     # flying pixels (depth mixed with the soil's) on the outline of a big leaf and of a young leaflet of
-    # 62 px: on the leaflet, 4 px across, the jumps to them and their dilation would eat it away; there
+    # 62 px: on the leaflet, at most 6 px across, the jumps to them and their dilation would eat it away; there
     # they are no boundary, while the big leaf's outline keeps its jumps (its cut border grows back)
     from scipy import ndimage as ndi
 
