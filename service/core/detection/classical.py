@@ -193,11 +193,12 @@ def _downscale(image: np.ndarray, f: int) -> np.ndarray:
     return s.sum(axis=1).astype(np.float32) / float(f * f)
 
 
-def _opening(mask: np.ndarray, radius: float) -> np.ndarray:
-    """Binary opening with a Euclidean disk of ``radius`` pixels (via two distance transforms)."""
+def _opening(mask: np.ndarray, radius: float, depth: np.ndarray | None = None) -> np.ndarray:
+    """Binary opening with a Euclidean disk of ``radius`` pixels (via two distance transforms; ``depth``:
+    the mask's own, ``ndi.distance_transform_edt(mask)``, when the caller has it)."""
     if radius <= 0:
         return mask.copy()
-    eroded = ndi.distance_transform_edt(mask) > radius
+    eroded = (ndi.distance_transform_edt(mask) if depth is None else depth) > radius
     if not eroded.any():
         return eroded
     return ndi.distance_transform_edt(~eroded) <= radius
@@ -217,12 +218,13 @@ def _smooth_cloud(xyz: np.ndarray, weight: np.ndarray, sigma: float) -> np.ndarr
 
 
 def _surface_edges(
-    xyz: np.ndarray, mask: np.ndarray, params: ClassicalParams
+    xyz: np.ndarray, mask: np.ndarray, params: ClassicalParams, depth: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """Pixels on a 3D boundary (depth jump or normal angle jump) inside ``mask``, and the cloud smoothed
     within each surface (NaN off the mask; None when there are too few points).
 
-    xyz : (h, w, 3) float, mm, NaN where invalid.
+    xyz : (h, w, 3) float, mm, NaN where invalid; depth : ``ndi.distance_transform_edt(mask)`` when the
+    caller has it (computed here otherwise).
     """
     valid = np.isfinite(xyz).all(axis=2)
     dxv = np.linalg.norm(xyz[:, 1:] - xyz[:, :-1], axis=2)  # (h, w-1)
@@ -232,6 +234,8 @@ def _surface_edges(
     both = np.concatenate([dxv[sel_x], dyv[sel_y]])
     if both.size < 10:
         return np.zeros(mask.shape, bool), None
+    if depth is None:
+        depth = ndi.distance_transform_edt(mask)
     pitch = float(np.median(both))
     thr = max(params.depth_jump_mm, params.depth_jump_ratio * pitch)
     jx = (np.where(np.isfinite(dxv), dxv, 0.0) > thr) & mask[:, 1:] & mask[:, :-1]
@@ -243,10 +247,7 @@ def _surface_edges(
         # mask's outline is most often a flying pixel (its depth mixed with the background's) and cuts
         # nothing off; the cut and its dilation would eat the leaflet away (a wide leaf gets its cut
         # border back from its neighbours). Such pixels stay out of the smoothing but are no boundary
-        dist_in = ndi.distance_transform_edt(mask)
-        inner = (dist_in > params.outline_jump_px) | (
-            ndi.maximum_filter(dist_in, size=9) > params.outline_jump_thin_px
-        )
+        inner = (depth > params.outline_jump_px) | (ndi.maximum_filter(depth, size=9) > params.outline_jump_thin_px)
         cut = _pair_marks(mask.shape, jx & inner[:, 1:] & inner[:, :-1], jy & inner[1:] & inner[:-1])
         uncut = edges & ~cut
     if params.nan_edge_px > 0:
@@ -268,7 +269,7 @@ def _surface_edges(
                 # only inside vegetation wide at this resolution (a leaf behind a stem), not where
                 # stems and petioles a few pixels wide meet: a junction cut off its stalks by such
                 # seams would pass for a young leaflet
-                seam &= ndi.distance_transform_edt(mask) >= params.nan_edge_min_depth_px
+                seam &= depth >= params.nan_edge_min_depth_px
             edges |= seam
     sm = _smooth_cloud(xyz, valid & mask & ~edges, params.normal_smooth_px)
     if params.use_normals:
@@ -490,6 +491,7 @@ class ClassicalDetector:
         if not veg.any():
             return empty
         veg = ndi.binary_fill_holes(veg) & ~_big_holes(veg, p.hole_area_px)
+        veg_depth = ndi.distance_transform_edt(veg)  # shared by the 3D boundaries and the opening
         xyz = None
         smooth: np.ndarray | None = None
         pitch = float("nan")
@@ -498,13 +500,13 @@ class ClassicalDetector:
             xyz = np.asarray(
                 cloud.xyz[f // 2 : f // 2 + h * f : f, f // 2 : f // 2 + w * f : f], dtype=np.float32
             )
-            edges, smooth = _surface_edges(xyz, veg, p)
+            edges, smooth = _surface_edges(xyz, veg, p, depth=veg_depth)
             pitch = _lateral_pitch(xyz, veg, cloud.camera, f)
         if np.isfinite(pitch) and pitch > 0:
             radius = 0.5 * p.stem_width_mm / pitch
         else:
             radius = 0.5 * p.stem_width_px
-        opened = _opening(veg, radius)
+        opened = _opening(veg, radius, depth=veg_depth)
         if not opened.any():
             return empty
         dist_open = ndi.distance_transform_edt(~opened)
