@@ -52,7 +52,7 @@ from service.core.detection.base import LEAF_LABEL, Detections, masks_to_boxes
 from service.core.detection.postprocess import postprocess
 from service.core.types import CameraModel, ScanCloud
 
-CLASSICAL_VERSION = "1.6.0"
+CLASSICAL_VERSION = "1.7.0"
 
 
 @dataclass(frozen=True)
@@ -88,6 +88,12 @@ class ClassicalParams:
     crease_angle_deg: float = 20.0  # ... whose best planes differ by this angle ...
     crease_gray_ratio: float = 0.12  # ... or whose mean brightness differs by this share ...
     crease_band_px: float = 3.0  # ... in bands this wide along their common boundary
+    # two basins both this thick (working pixels) split at a neck < crease_big_neck_ratio x the smaller
+    # peak when their bands' planes differ by crease_big_angle_deg (two big leaflets meeting at a clear
+    # neck; the necks inside one leaf were all shallower on the tuning seasons)
+    crease_big_peak_px: float = 8.0
+    crease_big_neck_ratio: float = 0.85
+    crease_big_angle_deg: float = 10.0
     min_area_px: int = 80  # minimum instance area at the working resolution ...
     min_isolated_area_px: int = 20  # ... down to this for a region standing alone (a young leaflet) ...
     isolated_max_contact: float = 0.3  # ... with at most this share of its outer ring on other regions
@@ -399,15 +405,16 @@ def _split_touching(
     use_crease = params.crease_neck_ratio > keep_ratio and (xyz is not None or gray is not None)
     basin_sl = ndi.find_objects(ws) if use_crease else []
     cos_crease = np.cos(np.deg2rad(params.crease_angle_deg))
+    cos_big = np.cos(np.deg2rad(params.crease_big_angle_deg))
 
-    def two_surfaces(i: int, k: int) -> bool:
-        """The bands (``crease_band_px`` wide) of basins i and k along their common boundary lie on
-        two surfaces: planes at ``crease_angle_deg`` or more, or brightness differing by
-        ``crease_gray_ratio``. Local, so a leaf that bends or shades gradually along its length is not
-        split."""
+    def surfaces(i: int, k: int) -> tuple[float, float]:
+        """(|cosine| of the angle between the best planes; brightness difference as a share of the
+        brighter) of the bands (``crease_band_px`` wide) of basins i and k along their common boundary; NaN
+        where unknown. Local, so a leaf that bends or shades gradually along its length is not split."""
+        cos_ik, gray_diff = float("nan"), float("nan")
         si, sk = basin_sl[i - 1], basin_sl[k - 1]
         if si is None or sk is None:
-            return False
+            return cos_ik, gray_diff
         b = params.crease_band_px
         sl = (
             slice(max(min(si[0].start, sk[0].start) - 1, 0), max(si[0].stop, sk[0].stop) + 1),
@@ -422,12 +429,11 @@ def _split_touching(
             pi, pk = pi[np.isfinite(pi).all(axis=1)], pk[np.isfinite(pk).all(axis=1)]
             if len(pi) >= 10 and len(pk) >= 10:
                 ni, nk = _pca_normal(pi)[1], _pca_normal(pk)[1]
-                if abs(float(ni @ nk)) <= cos_crease:
-                    return True
+                cos_ik = abs(float(ni @ nk))
         if gray is not None and bi.any() and bk.any():
             gi, gk = float(gray[sl][bi].mean()), float(gray[sl][bk].mean())
-            return abs(gi - gk) >= params.crease_gray_ratio * max(gi, gk, 1e-6)
-        return False
+            gray_diff = abs(gi - gk) / max(gi, gk, 1e-6)
+        return cos_ik, gray_diff
 
     for j in np.argsort(-saddle, kind="stable"):
         ra, rb = root(int(key[j] // (nm + 1))), root(int(key[j] % (nm + 1)))
@@ -437,13 +443,16 @@ def _split_touching(
         sd = float(saddle[j])
         if sd < keep_ratio * small and small - sd >= params.split_min_px:
             continue  # a real neck: two leaves
-        if (
-            use_crease
-            and small >= params.crease_min_peak_px
-            and sd < params.crease_neck_ratio * small
-            and two_surfaces(int(key[j] // (nm + 1)), int(key[j] % (nm + 1)))
-        ):
-            continue  # a shallow neck between two differently oriented or lit surfaces: two leaves
+        if use_crease and small >= params.crease_min_peak_px and sd < params.crease_neck_ratio * small:
+            cos_ik, gray_diff = surfaces(int(key[j] // (nm + 1)), int(key[j] % (nm + 1)))
+            if cos_ik <= cos_crease or gray_diff >= params.crease_gray_ratio:
+                continue  # a shallow neck between two differently oriented or lit surfaces: two leaves
+            if (
+                small >= params.crease_big_peak_px
+                and sd < params.crease_big_neck_ratio * small
+                and cos_ik <= cos_big
+            ):
+                continue  # two big leaves meeting at a clear neck, at a smaller angle
         parent[rb] = ra
         gpeak[ra] = max(gpeak[ra], gpeak[rb])
     roots = np.array([root(i) for i in range(nm + 1)])

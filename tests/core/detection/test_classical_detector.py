@@ -238,6 +238,36 @@ def test_two_surfaces_test_is_local_to_the_boundary() -> None:
     assert _split_touching(core, p).max() == 1
 
 
+def test_two_big_leaves_at_a_clear_neck_and_a_small_angle_are_split() -> None:
+    from service.core.detection.classical import ClassicalParams, _split_touching
+
+    # two big leaflets meeting at a clear neck (0.84 of their half-width) whose planes differ by 14
+    # degrees, less than a crease needs: two leaves; at 6 degrees, or at a shallower neck (0.91), or when
+    # both are narrow (the neck test alone is noisy there): one
+    def peanut(radius: float, gap: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        h, w = int(4 * radius), int(6 * radius)
+        rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
+        c0, c1 = 1.5 * radius, 1.5 * radius + gap
+        core = ((rr - h / 2) ** 2 + (cc - c0) ** 2 < radius**2) | ((rr - h / 2) ** 2 + (cc - c1) ** 2 < radius**2)
+        return core, rr, cc - 0.5 * (c0 + c1)
+
+    def folded(rr: np.ndarray, cc: np.ndarray, deg: float) -> np.ndarray:
+        z = np.where(cc > 0, cc * np.tan(np.deg2rad(deg)), 0.0)
+        return np.stack([cc, rr, z], axis=-1)
+
+    p = ClassicalParams()
+    core, rr, cc = peanut(26, 28)
+    assert _split_touching(core, p, folded(rr, cc, 0.0)).max() == 1
+    split = _split_touching(core, p, folded(rr, cc, 14.0))
+    assert len(np.unique(split[core])) == 2
+    assert len(np.unique(split[core & (cc < -4)])) == 1 and len(np.unique(split[core & (cc > 4)])) == 1
+    assert _split_touching(core, p, folded(rr, cc, 6.0)).max() == 1
+    core, rr, cc = peanut(26, 22)  # neck 0.91
+    assert _split_touching(core, p, folded(rr, cc, 14.0)).max() == 1
+    core, rr, cc = peanut(7, 7.5)  # narrow leaflets, neck ~0.84
+    assert _split_touching(core, p, folded(rr, cc, 14.0)).max() == 1
+
+
 def test_two_surfaces_by_brightness() -> None:
     from service.core.detection.classical import ClassicalParams, _split_touching
 
