@@ -253,7 +253,9 @@ def _surface_edges(
         # mask's outline is most often a flying pixel (its depth mixed with the background's) and cuts
         # nothing off; the cut and its dilation would eat the leaflet away (a wide leaf gets its cut
         # border back from its neighbours). Such pixels stay out of the smoothing but are no boundary
-        inner = (depth > params.outline_jump_px) | (ndi.maximum_filter(depth, size=9) > params.outline_jump_thin_px)
+        inner = (depth > params.outline_jump_px) | (
+            ndi.maximum_filter(depth, size=9) > params.outline_jump_thin_px
+        )
         cut = _pair_marks(mask.shape, jx & inner[:, 1:] & inner[:, :-1], jy & inner[1:] & inner[:-1])
         uncut = edges & ~cut
     if params.nan_edge_px > 0:

@@ -248,7 +248,9 @@ def test_two_big_leaves_at_a_clear_neck_and_a_small_angle_are_split() -> None:
         h, w = int(4 * radius), int(6 * radius)
         rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
         c0, c1 = 1.5 * radius, 1.5 * radius + gap
-        core = ((rr - h / 2) ** 2 + (cc - c0) ** 2 < radius**2) | ((rr - h / 2) ** 2 + (cc - c1) ** 2 < radius**2)
+        core = ((rr - h / 2) ** 2 + (cc - c0) ** 2 < radius**2) | (
+            (rr - h / 2) ** 2 + (cc - c1) ** 2 < radius**2
+        )
         return core, rr, cc - 0.5 * (c0 + c1)
 
     def folded(rr: np.ndarray, cc: np.ndarray, deg: float) -> np.ndarray:
@@ -370,7 +372,9 @@ def _acuminate_leaf_scene(tip_length: float) -> tuple[np.ndarray, ScanCloud, np.
     """One flat leaf (x 110..290) drawn out into a long pointed tip (a narrow leaf inside its right end,
     reaching x 290 + ``tip_length`` - 20) in one colour and shading: (image, cloud, truth mask)."""
     body = Leaf(200, 150, 180, 80, 0.0, 800.0)
-    sc = render([body, Leaf(270 + tip_length / 2 - 50, 150, tip_length, 14, 0.0, 800.0)], h=300, w=480, seed=3)
+    sc = render(
+        [body, Leaf(270 + tip_length / 2 - 50, 150, tip_length, 14, 0.0, 800.0)], h=300, w=480, seed=3
+    )
     truth = sc.labels > 0
     cc = np.mgrid[0:300, 0:480][1] + 0.5
     shade = 0.85 + 0.3 * (cc - body.cx) / body.length
@@ -420,7 +424,9 @@ def test_flying_pixels_on_a_young_leaflets_outline_cut_nothing() -> None:
 
     from service.core.detection.classical import _surface_edges, vegetation_mask
 
-    sc = render([Leaf(150, 150, 120, 50, 0.0, 350.0), Leaf(330, 120, 16, 6, 0.4, 350.0)], h=300, w=480, seed=7)
+    sc = render(
+        [Leaf(150, 150, 120, 50, 0.0, 350.0), Leaf(330, 120, 16, 6, 0.4, 350.0)], h=300, w=480, seed=7
+    )
     rng = np.random.default_rng(7)
     xyz = sc.cloud.xyz.copy()
     for label in (1, 2):
