@@ -52,7 +52,7 @@ from service.core.detection.base import LEAF_LABEL, Detections, masks_to_boxes
 from service.core.detection.postprocess import postprocess
 from service.core.types import CameraModel, ScanCloud
 
-CLASSICAL_VERSION = "1.7.0"
+CLASSICAL_VERSION = "1.8.0"
 
 
 @dataclass(frozen=True)
@@ -141,6 +141,13 @@ class ClassicalParams:
     tip_max_reach: float = 1.0  # ... and reaches at most this share of the half-length beyond the core
     # what the restoration took in beyond the leaf's outline and touches the stalk (its root) is cut
     stub_cut: bool = True
+    # at full resolution (with a cloud, for the pitch), thin pieces of a mask (an opening with a disk of
+    # stub_radius_mm removes them) that touch vegetation outside it which goes on (a connected part of
+    # at least stub_stalk_min_mm2 within stub_context_mm of the mask's box) are cut: stalk stubs
+    stub_cut_full: bool = True
+    stub_radius_mm: float = 2.2
+    stub_stalk_min_mm2: float = 25.0
+    stub_context_mm: float = 4.0
     min_core_fraction: float = 0.6  # >= this share of a leaf's pixels survive the stem-removing opening
     surface_out_mm: float = 4.5  # with a cloud: region pixels this far off the leaf's surface are cut
     surface_out_rms: float = 4.0  # ... or this many times the fit's RMS if larger
@@ -556,6 +563,8 @@ class ClassicalDetector:
             for i, (x0, y0, x1, y1) in enumerate(masks_to_boxes(masks).astype(int)):
                 crop = masks[i, y0:y1, x0:x1]
                 masks[i, y0:y1, x0:x1] = _without_far_chunks(crop, cloud.xyz[y0:y1, x0:x1], p)
+        if cloud is not None and p.stub_cut_full and np.isfinite(pitch) and pitch > 0:
+            _cut_stalk_stubs(masks, veg_full, pitch / f, p)
         det = Detections(
             masks=masks,
             boxes=np.zeros((len(keep_ids), 4)),  # postprocess computes the tight boxes
@@ -957,6 +966,68 @@ def _off_surface_trimmed(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> 
     if keep.sum() < 0.5 * m.sum():
         return m
     return keep
+
+
+def _cut_stalk_stubs(masks: np.ndarray, veg_full: np.ndarray, pitch_full: float, p: ClassicalParams) -> None:
+    """Cut, in place, the thin pieces of each full-resolution mask that lead into other vegetation.
+
+    A piece of a mask that an opening with a disk of ``stub_radius_mm`` removes (thinner than a stem)
+    is cut when it touches, on at least 3 pixels, vegetation outside the mask that goes on: a connected
+    part of at least ``stub_stalk_min_mm2`` within ``stub_context_mm`` of the mask's box (its stalk, or
+    a stem it lies across; a few pixels of the leaf's own tip that the mask missed are no such part).
+    A thin piece that ends free (a pointed tip) stays; one lying on other vegetation goes too, which
+    costs some tips (measured: a net gain, see the README). Parts of the mask left smaller than the
+    disk go with the cut pieces; a leaf cut in two by a stem keeps both parts.
+    masks : (N, H, W) bool; veg_full : (H, W) bool; pitch_full : mm per full-resolution pixel.
+    """
+    r = p.stub_radius_mm / pitch_full
+    if r < 1.0 or not masks.any():
+        return
+    pad = int(np.ceil(p.stub_context_mm / pitch_full)) + 2
+    H, W = veg_full.shape
+    eight = np.ones((3, 3), bool)
+    for i, (x0, y0, x1, y1) in enumerate(masks_to_boxes(masks).astype(int)):
+        sl = (slice(max(y0 - pad, 0), min(y1 + pad + 1, H)), slice(max(x0 - pad, 0), min(x1 + pad + 1, W)))
+        m = masks[i][sl]
+        if not m.any():
+            continue
+        core = ndi.distance_transform_edt(m) > r
+        if not core.any():
+            continue
+        thin = m & (ndi.distance_transform_edt(~core) > r + 1.0)
+        if not thin.any():
+            continue
+        outside = veg_full[sl] & ~m
+        out_lab = ndi.label(outside, structure=eight)[0]
+        goes_on = np.bincount(out_lab.ravel()) * pitch_full**2 >= p.stub_stalk_min_mm2
+        goes_on[0] = False
+        beyond = goes_on[out_lab]
+        if not beyond.any():
+            continue
+        tl, n = ndi.label(thin, structure=eight)
+        # the thin pieces with at least 3 such pixels within 2 pixels (4-connected steps)
+        touch = ndi.binary_dilation(beyond, iterations=2) & thin
+        hits = np.bincount(tl[touch], minlength=n + 1)
+        hits[0] = 0
+        cut_ids = hits >= 1
+        if not cut_ids.any():
+            continue
+        cut = np.zeros_like(m)
+        for k in np.nonzero(cut_ids)[0]:
+            piece = tl == k
+            if np.count_nonzero(ndi.binary_dilation(piece, iterations=2) & beyond) >= 3:
+                cut |= piece
+        if cut.any():
+            keep = m & ~cut
+            lab, nl = ndi.label(keep, structure=eight)
+            if nl > 1:
+                ksz = np.bincount(lab.ravel())
+                big = ksz >= np.pi * r * r
+                big[0] = False
+                big[int(np.argmax(np.where(np.arange(nl + 1) > 0, ksz, 0)))] = True
+                keep = big[lab]
+            if keep.sum() >= 0.8 * m.sum():
+                masks[i][sl] = keep
 
 
 def _upsample_instances(

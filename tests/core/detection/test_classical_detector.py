@@ -442,3 +442,33 @@ def test_flying_pixels_on_a_young_leaflets_outline_cut_nothing() -> None:
     assert np.count_nonzero(edges & ring) > 0.7 * np.count_nonzero(ring)
     edges_before, _ = _surface_edges(xyz, veg, ClassicalParams(outline_jump_px=0))
     assert np.count_nonzero(ndi.binary_dilation(edges_before) & leaflet) > 0.7 * np.count_nonzero(leaflet)
+
+
+def test_stalk_stub_is_cut_a_free_tip_stays() -> None:
+    from service.core.detection.classical import ClassicalParams, _cut_stalk_stubs
+
+    # full resolution, 0.25 mm per pixel: a leaf 50 x 25 mm whose mask took in 10 mm of its 3 mm stalk;
+    # the stalk goes on outside the mask for 2 mm, into a stem 3 mm thick; at the leaf's other end a
+    # pointed tip 2 mm wide
+    h, w = 200, 400
+    rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
+    leaf = ((cc - 200) / 100) ** 2 + ((rr - 100) / 50) ** 2 < 1
+    stalk_in = (np.abs(rr - 100) < 6) & (cc >= 60) & (cc < 105)
+    stalk_out = ((np.abs(rr - 100) < 6) & (cc >= 52) & (cc < 60)) | (np.abs(cc - 46) < 6)
+    tip = (np.abs(rr - 100) < 4) & (cc >= 295) & (cc < 330)
+    mask = leaf | stalk_in | tip
+    p = ClassicalParams()
+
+    def cut(m: np.ndarray, veg: np.ndarray) -> np.ndarray:
+        masks = m[None].copy()
+        _cut_stalk_stubs(masks, veg, 0.25, p)
+        return masks[0]
+
+    out = cut(mask, mask | stalk_out)
+    assert not (out & stalk_in & (cc < 95)).any()  # the stub is gone ...
+    assert (out & tip).sum() == tip.sum()  # ... the free tip is whole
+    assert (out & leaf).sum() >= 0.99 * leaf.sum()
+    # vegetation that ends within a few pixels (the leaf's own unassigned tip pixels) is no stalk
+    assert (cut(mask, mask | (stalk_out & (cc >= 57))) & stalk_in).sum() == stalk_in.sum()
+    # nothing outside the mask: nothing is cut
+    np.testing.assert_array_equal(cut(mask, mask), mask)
