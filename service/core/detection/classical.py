@@ -148,6 +148,7 @@ class ClassicalParams:
     stub_radius_mm: float = 2.2
     stub_stalk_min_mm2: float = 25.0
     stub_context_mm: float = 4.0
+    stub_max_share: float = 0.1  # ... and hold at most this share of the mask's pixels (a long tip lying on a stem stays)
     min_core_fraction: float = 0.6  # >= this share of a leaf's pixels survive the stem-removing opening
     surface_out_mm: float = 4.5  # with a cloud: region pixels this far off the leaf's surface are cut
     surface_out_rms: float = 4.0  # ... or this many times the fit's RMS if larger
@@ -1013,8 +1014,11 @@ def _cut_stalk_stubs(masks: np.ndarray, veg_full: np.ndarray, pitch_full: float,
         if not cut_ids.any():
             continue
         cut = np.zeros_like(m)
+        max_px = p.stub_max_share * np.count_nonzero(m)
         for k in np.nonzero(cut_ids)[0]:
             piece = tl == k
+            if np.count_nonzero(piece) > max_px:
+                continue  # a stub is small beside its leaf; a long tip lying on something is not
             if np.count_nonzero(ndi.binary_dilation(piece, iterations=2) & beyond) >= 3:
                 cut |= piece
         if cut.any():
