@@ -143,8 +143,10 @@ class ClassicalParams:
     stub_cut: bool = True
     # at full resolution (with a cloud, for the pitch), thin pieces of a mask (an opening with a disk of
     # stub_radius_mm removes them) that touch vegetation outside it which goes on (a connected part of
-    # at least stub_stalk_min_mm2 within stub_context_mm of the mask's box) are cut: stalk stubs
-    stub_cut_full: bool = True
+    # at least stub_stalk_min_mm2 within stub_context_mm of the mask's box) are cut: stalk stubs. Off by
+    # default: widths improve on every season measured, lengths on four of six, but the held-out 202's
+    # length and the shrink alerts' precision get worse (README, Results)
+    stub_cut_full: bool = False
     stub_radius_mm: float = 2.2
     stub_stalk_min_mm2: float = 25.0
     stub_context_mm: float = 4.0
