@@ -17,6 +17,7 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    h-maximum whose dynamic is a fraction of the component's thickness; a shallower neck splits too
    when the bands along the boundary lie on two surfaces (planes >= ``crease_angle_deg`` apart, or
    brightness differing by ``crease_gray_ratio``): a leaflet lying across another at another angle;
+   two big basins meeting at a clear neck split at a smaller angle (``crease_big_*``);
 5. per instance: an opening scaled to its own half-width strips attached stem stubs; its thin ends
    come back up to a distance, a longer one in full when it is the leaf's tip (it ends free at the end
    of the long axis away from the stalk; :func:`_with_free_tips`), and the root of the stalk that the
@@ -31,7 +32,9 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    they lie on its surface; what sticks out of a kept region's leaf surface (a quadratic height field) by more than
    ``surface_out_mm`` (an attached stem or petiole piece) is cut off; at full resolution, connected
    pieces of a mask whose points lie far from the instance (another surface at its boundary) go too;
-   boundary/edge pixels and short thin tips go back to the nearest instance; everything goes through
+   boundary/edge pixels and short thin tips go back to the nearest instance; optionally
+   (``stub_cut_full``, off by default) thin pieces of a full-resolution mask that lead into other
+   vegetation (stalk stubs) are cut; everything goes through
    :func:`service.core.detection.postprocess.postprocess`.
 
 The pixel pitch (mm per working pixel) comes from the camera when the cloud carries one (median
@@ -150,7 +153,7 @@ class ClassicalParams:
     stub_radius_mm: float = 2.2
     stub_stalk_min_mm2: float = 25.0
     stub_context_mm: float = 4.0
-    stub_max_share: float = 0.1  # ... and hold at most this share of the mask's pixels (a long tip lying on a stem stays)
+    stub_max_share: float = 0.1  # ... holding at most this share of the mask (a long tip stays)
     min_core_fraction: float = 0.6  # >= this share of a leaf's pixels survive the stem-removing opening
     surface_out_mm: float = 4.5  # with a cloud: region pixels this far off the leaf's surface are cut
     surface_out_rms: float = 4.0  # ... or this many times the fit's RMS if larger
@@ -369,6 +372,9 @@ def _split_touching(
     (smoothed cloud ``xyz`` (h, w, 3) mm, NaN where unknown) differ by ``crease_angle_deg`` or more, or
     their mean brightness (``gray`` (h, w)) by ``crease_gray_ratio`` of the brighter one: a leaflet lying
     across another at a different angle, which a single leaf's midrib fold (10-15 degrees) is not.
+    Two basins both at least ``crease_big_peak_px`` thick also split at a neck below
+    ``crease_big_neck_ratio`` x the smaller peak when their bands' planes differ by
+    ``crease_big_angle_deg``: two big leaflets meeting at a clear neck.
     """
     dt = ndi.distance_transform_edt(core).astype(np.float64)
     if not core.any():
@@ -979,7 +985,7 @@ def _cut_stalk_stubs(masks: np.ndarray, veg_full: np.ndarray, pitch_full: float,
     part of at least ``stub_stalk_min_mm2`` within ``stub_context_mm`` of the mask's box (its stalk, or
     a stem it lies across; a few pixels of the leaf's own tip that the mask missed are no such part).
     A thin piece that ends free (a pointed tip) stays; one lying on other vegetation goes too, which
-    costs some tips (measured: a net gain, see the README). Parts of the mask left smaller than the
+    costs some tips (the README has the measured trade-off; off by default). Parts of the mask left smaller than the
     disk go with the cut pieces; a leaf cut in two by a stem keeps both parts.
     masks : (N, H, W) bool; veg_full : (H, W) bool; pitch_full : mm per full-resolution pixel.
     """
@@ -1008,11 +1014,11 @@ def _cut_stalk_stubs(masks: np.ndarray, veg_full: np.ndarray, pitch_full: float,
         if not beyond.any():
             continue
         tl, n = ndi.label(thin, structure=eight)
-        # the thin pieces with at least 3 such pixels within 2 pixels (4-connected steps)
+        # candidates: the thin pieces with a pixel within 2 (4-connected) steps of such vegetation; each
+        # is then asked for at least 3 such pixels around it
         touch = ndi.binary_dilation(beyond, iterations=2) & thin
-        hits = np.bincount(tl[touch], minlength=n + 1)
-        hits[0] = 0
-        cut_ids = hits >= 1
+        cut_ids = np.bincount(tl[touch], minlength=n + 1) > 0
+        cut_ids[0] = False
         if not cut_ids.any():
             continue
         cut = np.zeros_like(m)
@@ -1024,6 +1030,7 @@ def _cut_stalk_stubs(masks: np.ndarray, veg_full: np.ndarray, pitch_full: float,
             if np.count_nonzero(ndi.binary_dilation(piece, iterations=2) & beyond) >= 3:
                 cut |= piece
         if cut.any():
+            # a leaf a stem piece was cut out of may fall in two: both parts stay, only crumbs go
             keep = m & ~cut
             lab, nl = ndi.label(keep, structure=eight)
             if nl > 1:
