@@ -985,8 +985,8 @@ def _cut_stalk_stubs(masks: np.ndarray, veg_full: np.ndarray, pitch_full: float,
     part of at least ``stub_stalk_min_mm2`` within ``stub_context_mm`` of the mask's box (its stalk, or
     a stem it lies across; a few pixels of the leaf's own tip that the mask missed are no such part).
     A thin piece that ends free (a pointed tip) stays; one lying on other vegetation goes too, which
-    costs some tips (the README has the measured trade-off; off by default). Parts of the mask left smaller than the
-    disk go with the cut pieces; a leaf cut in two by a stem keeps both parts.
+    costs some tips (the README has the measured trade-off; off by default). Parts of the mask left
+    smaller than the disk go with the cut pieces; a leaf cut in two by a stem keeps both parts.
     masks : (N, H, W) bool; veg_full : (H, W) bool; pitch_full : mm per full-resolution pixel.
     """
     r = p.stub_radius_mm / pitch_full
@@ -1035,9 +1035,9 @@ def _cut_stalk_stubs(masks: np.ndarray, veg_full: np.ndarray, pitch_full: float,
             lab, nl = ndi.label(keep, structure=eight)
             if nl > 1:
                 ksz = np.bincount(lab.ravel())
+                ksz[0] = 0
                 big = ksz >= np.pi * r * r
-                big[0] = False
-                big[int(np.argmax(np.where(np.arange(nl + 1) > 0, ksz, 0)))] = True
+                big[int(np.argmax(ksz))] = True  # the largest part stays whatever its size
                 keep = big[lab]
             if keep.sum() >= 0.8 * m.sum():
                 masks[i][sl] = keep
