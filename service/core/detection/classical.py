@@ -31,10 +31,12 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    small rejected pieces (a leaf cut at a false boundary) go back to the kept region they touch when
    they lie on its surface; what sticks out of a kept region's leaf surface (a quadratic height field) by more than
    ``surface_out_mm`` (an attached stem or petiole piece) is cut off; at full resolution, connected
-   pieces of a mask whose points lie far from the instance (another surface at its boundary) go too;
-   boundary/edge pixels and short thin tips go back to the nearest instance; optionally
-   (``stub_cut_full``, off by default) thin pieces of a full-resolution mask that lead into other
-   vegetation (stalk stubs) are cut; everything goes through
+   pieces of a mask whose points lie far from the instance (another surface at its boundary) go too,
+   boundary/edge pixels and short thin tips go back to the nearest instance; optionally (off by
+   default) each full-resolution mask grows back the pointed tip the downscaled image lost
+   (``tip_grow_full``: vegetation no mask holds that ends free at an end of its long axis, within
+   ``tip_grow_mm``; :func:`_grow_free_tips`, before the far-chunk cut) and thin pieces of it that lead
+   into other vegetation (stalk stubs) are cut (``stub_cut_full``); everything goes through
    :func:`service.core.detection.postprocess.postprocess`.
 
 The pixel pitch (mm per working pixel) comes from the camera when the cloud carries one (median
@@ -55,7 +57,7 @@ from service.core.detection.base import LEAF_LABEL, Detections, masks_to_boxes
 from service.core.detection.postprocess import postprocess
 from service.core.types import CameraModel, ScanCloud
 
-CLASSICAL_VERSION = "1.8.0"
+CLASSICAL_VERSION = "1.9.0"
 
 
 @dataclass(frozen=True)
@@ -154,6 +156,22 @@ class ClassicalParams:
     stub_stalk_min_mm2: float = 25.0
     stub_context_mm: float = 4.0
     stub_max_share: float = 0.1  # ... holding at most this share of the mask (a long tip stays)
+    # at full resolution each mask grows into the vegetation no mask holds, up to tip_grow_mm
+    # (tip_max_px x the downscale factor without a cloud), where what it grows ends free (reaches no
+    # further vegetation, no other mask, not the image border) at an end of its long axis: the pointed
+    # tip the downscaled image lost (centroid beyond tip_end_ratio of the half-length from the centre,
+    # within tip_grow_axis_ratio of the half-width of the axis); pieces within tip_grow_ring_px of the
+    # mask (its outline's mixed pixels) come only with such a tip, and a piece has tip_grow_min_px to
+    # tip_grow_max_share x the mask's pixels. Off by default: alone it leaves the length as it was
+    # (better on two of six seasons, worse on three), since a mask that lacked its tip often carried a
+    # stalk stub at its other end; with stub_cut_full it gives the best lengths and widths measured,
+    # but the shrink alerts' precision that stub_cut_full costs stays lost (README, Results)
+    tip_grow_full: bool = False
+    tip_grow_mm: float = 7.0
+    tip_grow_ring_px: float = 2.0
+    tip_grow_min_px: int = 12
+    tip_grow_max_share: float = 0.15
+    tip_grow_axis_ratio: float = 0.6
     min_core_fraction: float = 0.6  # >= this share of a leaf's pixels survive the stem-removing opening
     surface_out_mm: float = 4.5  # with a cloud: region pixels this far off the leaf's surface are cut
     surface_out_rms: float = 4.0  # ... or this many times the fit's RMS if larger
@@ -566,6 +584,12 @@ class ClassicalDetector:
         # upsample to full resolution and refine with the full-resolution vegetation mask
         veg_full = vegetation_mask(image, p)
         masks = _upsample_instances(lab, keep_ids, f, H, W, veg_full)
+        if p.tip_grow_full:  # before the far-chunk cut, which takes off what it grew into elsewhere
+            if np.isfinite(pitch) and pitch > 0:
+                grow_px = int(np.ceil(p.tip_grow_mm * f / pitch))
+            else:
+                grow_px = int(np.ceil(p.tip_max_px * f))
+            _grow_free_tips(masks, veg_full, grow_px, p)
         if cloud is not None and p.far_chunk_ratio > 0:
             # a piece of another surface taken in at the boundary (where the working cloud had no
             # smoothed points) would stretch the leaf's measured size
@@ -975,6 +999,74 @@ def _off_surface_trimmed(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> 
     if keep.sum() < 0.5 * m.sum():
         return m
     return keep
+
+
+def _grow_free_tips(masks: np.ndarray, veg_full: np.ndarray, reach_px: int, p: ClassicalParams) -> None:
+    """Grow, in place, each full-resolution mask by the pointed tip the working resolution lost.
+
+    The working image is downscaled, so a tip narrower than a working pixel or two fades out of the
+    vegetation mask or goes with the stem-removing opening, and the upsampled mask stops short of it
+    (a too-short leaf, several mm on a pointed leaflet). Each mask grows into the vegetation no mask
+    holds by at most ``reach_px`` 8-connected steps. The grown pixels farther than ``tip_grow_ring_px``
+    from the mask form pieces; a piece is the leaf's tip, and joins the mask, when it ends free (it
+    reaches no further vegetation within the crop, no other mask, not the crop's frame), has
+    ``tip_grow_min_px`` to ``tip_grow_max_share`` x the mask's pixels and lies at an end of the mask's
+    long axis (centroid beyond ``tip_end_ratio`` of the half-length from the centre, within
+    ``tip_grow_axis_ratio`` of the half-width of the axis). A stalk or stem runs on into other
+    vegetation or another mask, a neighbour's undetected part lies along a side; the ring of grown
+    pixels next to the mask (its outline's mixed pixels, whose depth is not the leaf's) joins only
+    with a tip it leads to. Masks grow one after the other; what one took is no longer free.
+    masks : (N, H, W) bool; veg_full : (H, W) bool.
+    """
+    if reach_px < 1 or not masks.any():
+        return
+    H, W = veg_full.shape
+    eight = np.ones((3, 3), bool)
+    claimed: np.ndarray = np.any(masks, axis=0)
+    pad = reach_px + 2
+    for i, (x0, y0, x1, y1) in enumerate(masks_to_boxes(masks).astype(int)):
+        sl = (slice(max(y0 - pad, 0), min(y1 + pad + 1, H)), slice(max(x0 - pad, 0), min(x1 + pad + 1, W)))
+        m = masks[i][sl]
+        area = int(np.count_nonzero(m))
+        if area < 30:
+            continue
+        room = (veg_full[sl] & ~claimed[sl]) | m
+        grown = ndi.binary_dilation(m, eight, iterations=reach_px, mask=room) & ~m
+        if not grown.any():
+            continue
+        # what one more step would reach: a piece next to it goes on beyond the reach
+        beyond = ndi.binary_dilation(grown | m, eight, mask=room) & ~(grown | m)
+        dist = ndi.distance_transform_edt(~m)
+        pl, n = ndi.label(grown & (dist > p.tip_grow_ring_px), structure=eight)
+        if n == 0:
+            continue
+        goes_on = beyond | (claimed[sl] & ~m)
+        goes_on[[0, -1], :] = True
+        goes_on[:, [0, -1]] = True
+        open_ids = np.bincount(pl[ndi.binary_dilation(goes_on, eight) & (pl > 0)], minlength=n + 1) > 0
+        sizes = np.bincount(pl.ravel(), minlength=n + 1)
+        ok = ~open_ids & (sizes >= p.tip_grow_min_px) & (sizes <= p.tip_grow_max_share * area)
+        ok[0] = False
+        if not ok.any():
+            continue
+        xy = np.argwhere(m).astype(np.float64)
+        centre = xy.mean(axis=0)
+        axis = np.linalg.eigh(np.cov((xy - centre).T))[1][:, 1]
+        across = np.array([-axis[1], axis[0]])
+        half = 0.5 * float(np.ptp((xy - centre) @ axis))
+        half_w = 0.5 * float(np.ptp((xy - centre) @ across))
+        add = np.zeros_like(m)
+        ring = grown & (dist <= p.tip_grow_ring_px)
+        for k in np.flatnonzero(ok):
+            piece = pl == k
+            pc = np.argwhere(piece).mean(axis=0) - centre
+            t, u = float(pc @ axis), float(pc @ across)
+            if abs(t) < p.tip_end_ratio * half or abs(u) > p.tip_grow_axis_ratio * half_w:
+                continue
+            add |= piece | (ndi.binary_dilation(piece, eight, iterations=int(p.tip_grow_ring_px) + 1) & ring)
+        if add.any():
+            masks[i][sl] |= add
+            claimed[sl] |= add
 
 
 def _cut_stalk_stubs(masks: np.ndarray, veg_full: np.ndarray, pitch_full: float, p: ClassicalParams) -> None:

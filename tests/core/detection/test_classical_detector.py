@@ -472,3 +472,48 @@ def test_stalk_stub_is_cut_a_free_tip_stays() -> None:
     assert (cut(mask, mask | (stalk_out & (cc >= 57))) & stalk_in).sum() == stalk_in.sum()
     # nothing outside the mask: nothing is cut
     np.testing.assert_array_equal(cut(mask, mask), mask)
+
+
+def test_lost_tip_grows_back_a_stalk_and_a_neighbour_do_not() -> None:
+    from service.core.detection.classical import ClassicalParams, _grow_free_tips
+
+    # full resolution: a leaf 200 x 100 px whose upsampled mask stops 25 px short of its pointed tip;
+    # at the other end its stalk runs on into a stem; along its side an undetected piece of vegetation
+    # of a neighbour that ends free; a second mask lies below
+    h, w = 240, 420
+    rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
+    leaf = ((cc - 200) / 100) ** 2 + ((rr - 100) / 50) ** 2 < 1
+    tip = (cc >= 300) & (cc < 325) & (np.abs(rr - 100) < 0.25 * (325 - cc))
+    stalk = (np.abs(rr - 100) < 3) & (cc >= 60) & (cc < 101) | ((np.abs(cc - 62) < 4) & (rr < 100))
+    side = ((cc - 200) / 30) ** 2 + ((rr - 160) / 12) ** 2 < 1
+    side &= ~leaf
+    other = ((cc - 200) / 60) ** 2 + ((rr - 215) / 18) ** 2 < 1
+    other &= ~leaf & ~side
+    mask = leaf & (cc < 300)
+    veg = leaf | tip | stalk | side | other
+    p = ClassicalParams()
+
+    def grow(masks: np.ndarray, veg: np.ndarray, reach: int = 30) -> np.ndarray:
+        out = masks.copy()
+        _grow_free_tips(out, veg, reach, p)
+        return out
+
+    out = grow(np.stack([mask, other]), veg)
+    assert (out[0] & tip).sum() >= 0.95 * tip.sum()  # the tip is back ...
+    assert not (out[0] & stalk & (cc < 97)).any()  # ... the stalk goes on into the stem: not taken
+    assert not (out[0] & side).any()  # a neighbour's piece along the side is no tip
+    np.testing.assert_array_equal(out[1], other)  # the other mask holds its pixels
+    # a tip longer than the reach goes on beyond it: it may be a stem, so it stays out
+    assert not (grow(np.stack([mask, other]), veg, reach=10)[0] & tip & (cc > 305)).any()
+    # with the vegetation ending at the mask, nothing grows
+    np.testing.assert_array_equal(grow(np.stack([mask, other]), mask | other), np.stack([mask, other]))
+
+
+def test_full_resolution_refinements_keep_the_demo_scene_whole(scene) -> None:  # type: ignore[no-untyped-def]
+    # the two optional full-resolution steps (tip growth, stub cut) on a scene with stems and overlaps
+    p = ClassicalParams(tip_grow_full=True, stub_cut_full=True)
+    det = ClassicalDetector(p).detect(scene.image, scene.cloud)
+    rp = recall_precision(det, scene.labels, iou_threshold=0.5)
+    assert rp.recall == 1.0 and rp.precision == 1.0
+    assert match_detections(det, scene.labels, iou_threshold=0.5).ious.min() > 0.85
+    assert not (det.masks.sum(axis=0) > 1).any()  # no pixel in two masks
