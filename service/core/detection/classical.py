@@ -31,7 +31,7 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    small rejected pieces (a leaf cut at a false boundary) go back to the kept region they touch when
    they lie on its surface; what sticks out of a kept region's leaf surface (a quadratic height field) by more than
    ``surface_out_mm`` (an attached stem or petiole piece) is cut off; at full resolution, connected
-   pieces of a mask whose points lie far from the instance (another surface at its boundary) go too,
+   pieces of a mask whose points lie far from the instance (another surface at its boundary) go too;
    boundary/edge pixels and short thin tips go back to the nearest instance; optionally (off by
    default) each full-resolution mask grows back the pointed tip the downscaled image lost
    (``tip_grow_full``: vegetation no mask holds that ends free at an end of its long axis, within
@@ -162,10 +162,10 @@ class ClassicalParams:
     # tip the downscaled image lost (centroid beyond tip_end_ratio of the half-length from the centre,
     # within tip_grow_axis_ratio of the half-width of the axis); pieces within tip_grow_ring_px of the
     # mask (its outline's mixed pixels) come only with such a tip, and a piece has tip_grow_min_px to
-    # tip_grow_max_share x the mask's pixels. Off by default: alone it leaves the length as it was
-    # (better on two of six seasons, worse on three), since a mask that lacked its tip often carried a
-    # stalk stub at its other end; with stub_cut_full it gives the best lengths and widths measured,
-    # but the shrink alerts' precision that stub_cut_full costs stays lost (README, Results)
+    # tip_grow_max_share x the mask's pixels. Off by default: alone it leaves the length about as it
+    # was (better on two tuning seasons, worse on the other two), since a mask that lacked its tip often
+    # carried a stalk stub at its other end; with stub_cut_full it gives the best lengths and widths
+    # measured, but not the shrink alerts' precision that stub_cut_full costs (README, Results)
     tip_grow_full: bool = False
     tip_grow_mm: float = 7.0
     tip_grow_ring_px: float = 2.0
