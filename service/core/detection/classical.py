@@ -637,6 +637,17 @@ def _axes_2d(m: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
     return ev, float(np.sqrt(ev[1] / max(ev[0], 1e-9))), vec[:, 1]
 
 
+def _axis_frame(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """(centre, long axis, the axis across it (unit (row, col) vectors), half-length, half-width along
+    them) of the pixel coordinates ``xy`` (n, 2), n >= 2."""
+    centre = xy.mean(axis=0)
+    axis = np.linalg.eigh(np.cov((xy - centre).T))[1][:, 1]
+    across = np.array([-axis[1], axis[0]])
+    half = 0.5 * float(np.ptp((xy - centre) @ axis))
+    half_w = 0.5 * float(np.ptp((xy - centre) @ across))
+    return centre, axis, across, half, half_w
+
+
 def _end_taper(m: np.ndarray, axis: np.ndarray) -> float:
     """Pixels in the two end tenths of the mask ``m`` along its 2D principal ``axis`` (``_axes_2d``),
     averaged, over those of its fullest tenth: ~0.2-0.45 for a leaf that narrows to its ends, ~0.55-0.8
@@ -825,12 +836,7 @@ def _with_free_tips(
     rr, cc = np.nonzero(body)
     if rr.size < 10:
         return restored
-    xy = np.stack([rr, cc], axis=1).astype(np.float64)
-    centre = xy.mean(axis=0)
-    axis = np.linalg.eigh(np.cov((xy - centre).T))[1][:, 1]
-    across = np.array([-axis[1], axis[0]])
-    half = 0.5 * float(np.ptp((xy - centre) @ axis))
-    half_w = 0.5 * float(np.ptp((xy - centre) @ across))
+    centre, axis, across, half, half_w = _axis_frame(np.stack([rr, cc], axis=1).astype(np.float64))
     touch = ndi.binary_dilation(stalk, ring)
     base = np.argwhere(restored & touch)
     base_side = float(np.sign(np.mean((base - centre) @ axis))) if len(base) else 0.0
@@ -1049,12 +1055,7 @@ def _grow_free_tips(masks: np.ndarray, veg_full: np.ndarray, reach_px: int, p: C
         ok[0] = False
         if not ok.any():
             continue
-        xy = np.argwhere(m).astype(np.float64)
-        centre = xy.mean(axis=0)
-        axis = np.linalg.eigh(np.cov((xy - centre).T))[1][:, 1]
-        across = np.array([-axis[1], axis[0]])
-        half = 0.5 * float(np.ptp((xy - centre) @ axis))
-        half_w = 0.5 * float(np.ptp((xy - centre) @ across))
+        centre, axis, across, half, half_w = _axis_frame(np.argwhere(m).astype(np.float64))
         add = np.zeros_like(m)
         ring = grown & (dist <= p.tip_grow_ring_px)
         for k in np.flatnonzero(ok):
