@@ -8,8 +8,9 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
-from pydantic import Field
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -29,6 +30,10 @@ class Settings(BaseSettings):
         "default: the broker when it is Redis, else counted in-process")
     detector: str = Field("classical", description="leaf detector: classical | maskrcnn")
     detector_weights: Path | None = Field(None, description="local Mask R-CNN checkpoint for detector=maskrcnn")
+    detector_params: dict[str, Any] = Field(
+        default_factory=dict,
+        description="JSON object of ClassicalParams overrides for detector=classical, "
+        'e.g. {"tip_grow_full": true, "stub_cut_full": true}')
     method: str = Field("leafgrow", description="plane fitting method used by the pipeline")
     seed: int = Field(0, description="seed for every random choice of the pipeline")
 
@@ -43,6 +48,21 @@ class Settings(BaseSettings):
     )
 
     log_json: bool = Field(False, description="structured JSON logs")
+
+    @field_validator("detector_params")
+    @classmethod
+    def _known_detector_params(cls, v: dict[str, Any]) -> dict[str, Any]:
+        if v:  # checked when the settings load, so a typo stops the service at start, not each scan
+            from service.core.detection.classical import ClassicalParams  # noqa: PLC0415
+
+            ClassicalParams.from_overrides(v)
+        return v
+
+    @model_validator(mode="after")
+    def _params_need_classical(self) -> Settings:
+        if self.detector_params and self.detector.strip().lower() != "classical":
+            raise ValueError("detector_params applies to detector=classical only")
+        return self
 
     @property
     def resolved_database_url(self) -> str:

@@ -5,6 +5,9 @@ torch is imported only when the Mask R-CNN detector is asked for.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 from service.core.detection.base import LeafDetector
 from service.core.detection.classical import ClassicalDetector, ClassicalParams
 
@@ -12,11 +15,15 @@ DETECTORS = ("classical", "maskrcnn")
 
 
 def get_detector(
-    name: str = "classical", weights: str | None = None, device: str | None = None
+    name: str = "classical",
+    weights: str | None = None,
+    device: str | None = None,
+    params: Mapping[str, Any] | None = None,
 ) -> LeafDetector:
     """Build a leaf detector by name.
 
-    classical : the default colour + 3D segmenter (no weights; ``weights`` must be None).
+    classical : the default colour + 3D segmenter (no weights; ``weights`` must be None); ``params``
+        overrides its :class:`ClassicalParams` by name (``LEAFGROW_DETECTOR_PARAMS``).
     maskrcnn : Mask R-CNN R50-FPN from a local leafgrow checkpoint (``weights`` required); ``device`` is
         "cpu", "cuda", "cuda:1", ... or None for CUDA when available.
     Raises ValueError for an unknown name or wrong arguments; ``DetectorWeightsError`` (a ValueError)
@@ -26,8 +33,10 @@ def get_detector(
     if key == "classical":
         if weights is not None:
             raise ValueError("the classical detector takes no weights")
-        return ClassicalDetector(ClassicalParams())
+        return ClassicalDetector(ClassicalParams.from_overrides(params or {}))
     if key in ("maskrcnn", "mask-rcnn", "mask_rcnn"):
+        if params:
+            raise ValueError("detector parameters apply to the classical detector only")
         if not weights:
             raise ValueError(
                 "the maskrcnn detector needs a weights file (train one with `leafgrow train-detector`)"

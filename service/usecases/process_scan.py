@@ -9,6 +9,7 @@ never duplicates observations or leaf tracks. No database session is held while 
 from __future__ import annotations
 
 import io
+import json
 import logging
 import time
 from collections.abc import Callable
@@ -190,20 +191,24 @@ def _compute(
 def _detect(cloud: Any, settings: Settings) -> tuple[np.ndarray, dict[str, Any]]:
     if cloud.rgb is None:
         raise BadScan("image: no colour image and no colour in the cloud: cannot detect leaves")
-    detector = _cached_detector(settings.detector, str(settings.detector_weights or ""))
+    detector = _cached_detector(settings.detector, str(settings.detector_weights or ""), settings.detector_params)
     detections = detector.detect(cloud.rgb, cloud)
-    return detections.to_label_image(), detections.info()
+    info = detections.info()
+    params = detector.info().get("params") if hasattr(detector, "info") else None
+    if params is not None:  # the parameters it ran with are data too (LEAFGROW_DETECTOR_PARAMS)
+        info["params"] = params
+    return detections.to_label_image(), info
 
 
-_DETECTORS: dict[tuple[str, str], Any] = {}
+_DETECTORS: dict[tuple[str, str, str], Any] = {}
 
 
-def _cached_detector(name: str, weights: str) -> Any:
+def _cached_detector(name: str, weights: str, params: dict[str, Any] | None = None) -> Any:
     from service.adapters.detectors import get_detector
 
-    key = (name, weights)
+    key = (name, weights, json.dumps(params or {}, sort_keys=True))
     if key not in _DETECTORS:
-        _DETECTORS[key] = get_detector(name, weights or None)
+        _DETECTORS[key] = get_detector(name, weights or None, params=params or None)
     return _DETECTORS[key]
 
 

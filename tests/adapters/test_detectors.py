@@ -226,3 +226,34 @@ def test_eval_detector_on_a_simulator_export(tmp_path, capsys) -> None:  # type:
     res = json.loads(capsys.readouterr().out)
     assert res["n_truth"] == n_ann and res["n_images"] == 1
     assert res["recall50"] >= 0.5 and res["precision50"] >= 0.8 and res["AP50"] >= 40.0
+
+
+def test_classical_parameters_by_name_with_clear_errors() -> None:
+    from pydantic import ValidationError
+
+    from service.config import Settings
+    from service.core.detection import ClassicalParams
+
+    det = get_detector("classical", params={"tip_grow_full": True, "tip_grow_mm": 5, "surface_trim_pct": [70, 80]})
+    assert isinstance(det, ClassicalDetector)
+    assert det.params.tip_grow_full is True and det.params.tip_grow_mm == 5.0
+    assert det.params.surface_trim_pct == (70.0, 80.0)
+    assert det.params.stub_cut_full is False  # the rest stay at their defaults
+    assert get_detector("classical", params={}).params == ClassicalParams()
+    for bad, match in (
+        ({"tip_grow": True}, "unknown classical detector parameter 'tip_grow'"),
+        ({"tip_grow_full": 1}, "'tip_grow_full' must be true or false"),
+        ({"tip_grow_min_px": 12.5}, "'tip_grow_min_px' must be an integer"),
+        ({"tip_grow_mm": "7"}, "'tip_grow_mm' must be a number"),
+        ({"tip_grow_mm": float("nan")}, "'tip_grow_mm' must be a number"),
+        ({"surface_trim_pct": []}, "'surface_trim_pct' must be a list of numbers"),
+    ):
+        with pytest.raises(ValueError, match=match):
+            get_detector("classical", params=bad)
+        with pytest.raises(ValidationError, match=match):  # a typo in the setting stops the service at start
+            Settings(detector_params=bad)
+    with pytest.raises(ValueError, match="classical detector only"):
+        get_detector("maskrcnn", weights="x.pt", params={"tip_grow_full": True})
+    with pytest.raises(ValidationError, match="detector=classical only"):
+        Settings(detector="maskrcnn", detector_params={"tip_grow_full": True})
+    assert Settings(detector_params={"tip_grow_full": True}).detector_params == {"tip_grow_full": True}

@@ -93,3 +93,32 @@ def test_reprocess_replaces_results_without_duplicates(client, farm_key, tmp_pat
     after = client.get(f"/api/v1/scans/{sid}/leaves", headers=auth(farm_key)).json()["items"]
     assert len(after) == len(before) == 2
     assert {a["leaf_id"] for a in after} == {b["leaf_id"] for b in before}
+
+
+def test_detector_params_setting_is_used_and_recorded(db_url, tmp_path: Path):
+    # LEAFGROW_DETECTOR_PARAMS: the classical detector runs with the overrides, and the scan records
+    # the parameters it ran with
+    from fastapi.testclient import TestClient
+
+    from service.api.app import create_app
+    from service.config import Settings
+    from tests.conftest import new_farm_key
+
+    params = {"tip_grow_full": True, "stub_cut_full": True}
+    settings = Settings(data_dir=tmp_path / "data", database_url=db_url, storage_dir=tmp_path / "scans",
+                        upload_rate_per_minute=1000, detector_params=params)
+    with TestClient(create_app(settings)) as client:
+        key = new_farm_key(settings.resolved_database_url, "Params farm")
+        plant_id = _plant(client, key)
+        paths = write_files(tmp_path / "s1")
+        del paths["masks"]  # no masks: the detector finds the leaves
+        files, data = multipart(paths, captured_at="2026-03-02T08:00:00Z")
+        r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data=data, headers=auth(key))
+        assert r.status_code == 202, r.text
+        done = wait_for_scan(client, key, r.json()["id"])
+    assert done["status"] == "done", done
+    assert done["leaf_count"] == 2
+    assert done["detector"]["name"] == "classical"
+    recorded = done["detector"]["params"]
+    assert recorded["tip_grow_full"] is True and recorded["stub_cut_full"] is True
+    assert recorded["tip_grow_mm"] == 7.0  # the rest at their defaults, recorded too

@@ -45,7 +45,8 @@ camera-frame depth x factor / fx), else from 3D distances between pixels 6 apart
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 import numpy as np
@@ -189,6 +190,44 @@ class ClassicalParams:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @classmethod
+    def from_overrides(cls, overrides: Mapping[str, Any]) -> ClassicalParams:
+        """The defaults with ``overrides`` (parameter name -> value, e.g. parsed JSON) applied.
+
+        Raises ValueError naming the parameter for an unknown name or a value of the wrong kind: a
+        flag takes true/false, a count an integer, a measure any finite number, a tuple a list of
+        finite numbers.
+        """
+        defaults = cls()
+        known = {f.name for f in fields(cls)}
+        values: dict[str, Any] = {}
+        for name, value in overrides.items():
+            if name not in known:
+                raise ValueError(f"unknown classical detector parameter {name!r}")
+            default = getattr(defaults, name)
+            if isinstance(default, bool):
+                ok = isinstance(value, bool)
+                kind = "true or false"
+            elif isinstance(default, int):
+                ok = isinstance(value, int) and not isinstance(value, bool)
+                kind = "an integer"
+            elif isinstance(default, float):
+                ok = _finite_number(value)
+                value = float(value) if ok else value
+                kind = "a number"
+            else:  # a tuple of numbers
+                ok = isinstance(value, list | tuple) and len(value) > 0 and all(map(_finite_number, value))
+                value = tuple(float(v) for v in value) if ok else value
+                kind = "a list of numbers"
+            if not ok:
+                raise ValueError(f"classical detector parameter {name!r} must be {kind}, got {value!r}")
+            values[name] = value
+        return replace(defaults, **values)
+
+
+def _finite_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and bool(np.isfinite(v))
 
 
 def _rgb_features(img: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
