@@ -2,7 +2,7 @@
 
     leafgrow measure CLOUD [--image IMG] [--masks MASKS.png | --coco FILE.json] [--camera CAM.json]
                      [--depth D.png] [--units mm|m] [--method leafgrow|open3d|pyransac3d|paper|pca]
-                     [--format table|json|csv] [--seed N]
+                     [--format table|json|csv] [--seed N] [--detector-params JSON]
 
 CLOUD may be "-" (or omitted with --depth) to build the scan from a depth PNG + camera. Without masks
 the leaf detector (``service.adapters.detectors``) segments the image. JSON output is
@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", choices=METHODS, default="leafgrow", help="plane fitting method")
     parser.add_argument("--format", choices=("table", "json", "csv"), default="table", dest="fmt")
     parser.add_argument("--seed", type=int, default=0, help="random seed of the plane fits")
+    parser.add_argument(
+        "--detector-params", default=None, metavar="JSON",
+        help='ClassicalParams overrides for the detector (no masks given), e.g. \'{"tip_grow_full": true}\'')
 
 
 def _fail(msg: str) -> int:
@@ -57,6 +60,22 @@ def run(args: argparse.Namespace) -> int:
     cloud_path = None if args.cloud in (None, "-") else args.cloud
     if cloud_path is None and args.depth is None:
         return _fail("give a CLOUD file or --depth with --camera")
+    detector_params: dict = {}
+    if args.detector_params is not None:
+        if args.masks or args.coco:
+            return _fail("--detector-params applies to the detector: not with --masks or --coco")
+        try:
+            detector_params = json.loads(args.detector_params)
+        except json.JSONDecodeError as exc:
+            return _fail(f"--detector-params: not JSON ({exc})")
+        if not isinstance(detector_params, dict):
+            return _fail("--detector-params: give a JSON object of parameter names and values")
+        from service.core.detection.classical import ClassicalParams
+
+        try:
+            ClassicalParams.from_overrides(detector_params)
+        except ValueError as exc:
+            return _fail(f"--detector-params: {exc}")
     try:
         from service.adapters import scan_io
 
@@ -81,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
                     "no masks given and no image to detect leaves in (pass --masks, --coco or --image)"
                 )
             try:
-                detector = get_detector("classical")
+                detector = get_detector("classical", params=detector_params)
                 labels = detector.detect(cloud.rgb, cloud).to_label_image()
             except ImportError as exc:
                 return _fail(f"no masks given and no detector available ({exc})")

@@ -257,3 +257,20 @@ def test_classical_parameters_by_name_with_clear_errors() -> None:
     with pytest.raises(ValidationError, match="detector=classical only"):
         Settings(detector="maskrcnn", detector_params={"tip_grow_full": True})
     assert Settings(detector_params={"tip_grow_full": True}).detector_params == {"tip_grow_full": True}
+
+
+def test_cli_measure_detects_with_detector_params(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    # `leafgrow measure` without masks: the classical detector, with the given parameter overrides
+    from service.cli import main
+    from tests.scanfiles import write_files
+
+    paths = write_files(tmp_path / "s")
+    args = ["measure", str(paths["cloud"]), "--image", str(paths["image"]), "--camera", str(paths["camera"]),
+            "--format", "json"]  # fmt: skip
+    assert main(args) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert main([*args, "--detector-params", '{"tip_grow_full": true, "stub_cut_full": true}']) == 0
+    tuned = json.loads(capsys.readouterr().out)
+    assert len(plain["leaves"]) == len(tuned["leaves"]) == 2  # two leaves on bare soil: the same
+    for a, b in zip(plain["leaves"], tuned["leaves"], strict=True):
+        assert abs(a["length_mm"] - b["length_mm"]) < 0.5

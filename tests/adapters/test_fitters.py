@@ -124,6 +124,11 @@ def test_cli_bad_input_exit_2_without_traceback(tmp_path, small_scan):
         (["measure", str(tmp_path / "cut.ply"), "--masks", str(tmp_path / "m.png")], "declares"),
         (["measure", str(ply), "--masks", str(tmp_path / "small.png")], "masks: masks are 100x100"),
         (["measure", str(tmp_path / "missing.ply")], "cannot read"),
+        (["measure", str(ply), "--detector-params", "{tip"], "--detector-params: not JSON"),
+        (["measure", str(ply), "--detector-params", "[1]"], "give a JSON object"),
+        (["measure", str(ply), "--detector-params", '{"tip_grow": true}'], "unknown classical detector parameter 'tip_grow'"),
+        (["measure", str(ply), "--detector-params", '{"tip_grow_full": 1}'], "must be true or false"),
+        (["measure", str(ply), "--masks", str(tmp_path / "m.png"), "--detector-params", "{}"], "not with --masks"),
     ]
     for args, msg in cases:
         r = _run_cli(args, tmp_path)
