@@ -111,7 +111,7 @@ def measure_season(seed: int, args: argparse.Namespace) -> Season:
 
     cfg = SimConfig(event_rate=args.event_rate)
     cfg = cfg.at_resolution(args.width, round(args.width * cfg.height / cfg.width))
-    detector = get_detector("classical") if args.detector == "classical" else None
+    detector = get_detector("classical", params=_detector_params(args)) if args.detector == "classical" else None
     season = Season(seed, {}, {})
     n = args.plants * args.weeks
     t0 = time.perf_counter()
@@ -370,6 +370,21 @@ def _score_wilting(season: Season, series: dict[str, list[Point]], rules: AlertR
             prev = r.wilting
 
 
+def _detector_params(args: argparse.Namespace) -> dict:
+    import json  # noqa: PLC0415
+
+    return json.loads(args.detector_params) if getattr(args, "detector_params", "") else {}
+
+
+def _params_tag(args: argparse.Namespace) -> str:
+    """'' for the detector's defaults, else a short hash of its overrides (one cache file each)."""
+    import hashlib  # noqa: PLC0415
+    import json  # noqa: PLC0415
+
+    ov = _detector_params(args) if args.detector == "classical" else {}
+    return "_" + hashlib.sha256(json.dumps(ov, sort_keys=True).encode()).hexdigest()[:10] if ov else ""
+
+
 def _cached_season(seed: int, args: argparse.Namespace) -> Season:
     if args.cache is None:
         return measure_season(seed, args)
@@ -378,7 +393,7 @@ def _cached_season(seed: int, args: argparse.Namespace) -> Season:
 
     key = (
         f"alerts_pipeline_s{seed}_p{args.plants}_w{args.weeks}_{args.width}_{args.detector}_r{args.event_rate:g}"
-        f"_{'exact' if args.exact_frame else 'robot'}_{PIPELINE_VERSION}_{CLASSICAL_VERSION}.pkl"
+        f"_{'exact' if args.exact_frame else 'robot'}_{PIPELINE_VERSION}_{CLASSICAL_VERSION}{_params_tag(args)}.pkl"
     )
     f = args.cache / key
     if f.exists():  # plain containers (a pickled class of a script would be __main__'s)
@@ -409,6 +424,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--min-visible", type=float, default=0.8, help="recall counts events of leaves this visible"
     )
     ap.add_argument("--params", default="", help="JSON object of TrackingParams overrides")
+    ap.add_argument(
+        "--detector-params", default="", help="JSON object of ClassicalParams overrides (as LEAFGROW_DETECTOR_PARAMS)"
+    )
     ap.add_argument("--rules", default="", help="JSON object of AlertRules overrides")
     ap.add_argument("--cache", type=Path, default=None, help="cache the measured seasons here")
     ap.add_argument("--verbose", action="store_true", help="list the missed events and the false alerts")
