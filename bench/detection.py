@@ -6,6 +6,8 @@ simulated seasons, plus the whole pipeline's leaf-size accuracy with each detect
     # against an earlier classical detector, same scans and measurement
     git show edc2376:service/core/detection/classical.py > /tmp/classical_before.py
     .venv/bin/python bench/detection.py --no-maskrcnn --baseline /tmp/classical_before.py
+    # the classical detector with parameter overrides too (as LEAFGROW_DETECTOR_PARAMS), row "tuned"
+    .venv/bin/python bench/detection.py --no-maskrcnn --detector-params '{"tip_grow_full": true, "stub_cut_full": true}'
     # what causes the length RMSE: the 20 matched leaves with the largest length error
     .venv/bin/python bench/detection.py --no-maskrcnn --worst 20
     # the paper's recipe (GPU): 1920x1200 scans, 6000 iterations, batch 2, 800-1333 px inputs
@@ -31,6 +33,7 @@ Paper (Xing et al.): AP 45.2 / AP50 53.6 / AP75 48.7; length RMSE 9.77 mm R^2 0.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
@@ -47,6 +50,7 @@ from service.core.detection import Detections, match_detections, recall_precisio
 from service.core.types import UNTRUSTED_SIZE_FLAGS  # noqa: E402
 
 MIN_VISIBLE = 0.8
+CLASSICAL_ROWS = ("classical", "baseline", "tuned")  # the rows that get the organized cloud
 SIZE_BINS_PX = (0, 500, 1600, 6000)  # recall is also printed per visible-size bin (pixels at 1920 x 1200)
 
 
@@ -332,6 +336,13 @@ def main(argv: list[str] | None = None) -> int:
         help="also run the ClassicalDetector of this Python file (e.g. an older classical.py from git show), "
         "same scans, same measurement",
     )
+    ap.add_argument(
+        "--detector-params",
+        default="",
+        metavar="JSON",
+        help="also run the classical detector with these ClassicalParams overrides (as "
+        "LEAFGROW_DETECTOR_PARAMS), row 'tuned', same scans, same measurement",
+    )
     ap.add_argument("--no-breakdown", action="store_true", help="skip the failure breakdown")
     ap.add_argument(
         "--worst",
@@ -368,6 +379,8 @@ def main(argv: list[str] | None = None) -> int:
     detectors.append(("classical", get_detector("classical")))
     if args.baseline:
         detectors.append(("baseline", _load_baseline(args.baseline)))
+    if args.detector_params:
+        detectors.append(("tuned", get_detector("classical", params=json.loads(args.detector_params))))
     tmp = tempfile.TemporaryDirectory(prefix="leafgrow-bench-det-")
     work = Path(tmp.name)
     test_ann = _write(test, work / "test")
@@ -429,7 +442,7 @@ def main(argv: list[str] | None = None) -> int:
     rows_out = []
     for name, det in detectors:
         res = evaluate_coco(
-            test_ann, test_ann.parent, det, cloud_for=cloud_for if name in ("classical", "baseline") else None
+            test_ann, test_ann.parent, det, cloud_for=cloud_for if name in CLASSICAL_ROWS else None
         )
         tp = nt = nd = fp = 0
         sizes: list[tuple[float, float, float, float, float]] = []
@@ -440,7 +453,7 @@ def main(argv: list[str] | None = None) -> int:
         details: list[dict[str, Any]] = []
         for k, s in enumerate(test):
             c0 = time.process_time()
-            d = det.detect(s.image, s.cloud if name in ("classical", "baseline") else None)
+            d = det.detect(s.image, s.cloud if name in CLASSICAL_ROWS else None)
             cpu += time.process_time() - c0
             rp = recall_precision(d, s.labels.astype(np.int64), evaluate_labels=_evaluated_labels(s))
             found = set(int(t) for t in match_detections(d, s.labels.astype(np.int64)).pairs[:, 1])
