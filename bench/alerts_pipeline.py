@@ -111,7 +111,7 @@ def measure_season(seed: int, args: argparse.Namespace) -> Season:
 
     cfg = SimConfig(event_rate=args.event_rate)
     cfg = cfg.at_resolution(args.width, round(args.width * cfg.height / cfg.width))
-    detector = get_detector("classical", params=_detector_params(args)) if args.detector == "classical" else None
+    detector = get_detector("classical", params=args.detector_overrides) if args.detector == "classical" else None
     season = Season(seed, {}, {})
     n = args.plants * args.weeks
     t0 = time.perf_counter()
@@ -370,18 +370,12 @@ def _score_wilting(season: Season, series: dict[str, list[Point]], rules: AlertR
             prev = r.wilting
 
 
-def _detector_params(args: argparse.Namespace) -> dict:
-    import json  # noqa: PLC0415
-
-    return json.loads(args.detector_params) if getattr(args, "detector_params", "") else {}
-
-
 def _params_tag(args: argparse.Namespace) -> str:
     """'' for the detector's defaults, else a short hash of its overrides (one cache file each)."""
     import hashlib  # noqa: PLC0415
     import json  # noqa: PLC0415
 
-    ov = _detector_params(args) if args.detector == "classical" else {}
+    ov = args.detector_overrides if args.detector == "classical" else {}
     return "_" + hashlib.sha256(json.dumps(ov, sort_keys=True).encode()).hexdigest()[:10] if ov else ""
 
 
@@ -434,6 +428,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     import json  # noqa: PLC0415
 
+    args.detector_overrides = json.loads(args.detector_params) if args.detector_params else {}
     params = TrackingParams(**json.loads(args.params)) if args.params else TrackingParams()
     rules = AlertRules.from_dict(json.loads(args.rules)) if args.rules else AlertRules()
     total = Result()
