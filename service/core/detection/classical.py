@@ -27,7 +27,9 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    regions (young leaflets) only when they stand alone on at most one stalk, judged by their 2D shape,
    or, whatever their stalk count, when they are compact, wider than a petiole in 2D (minor extent x
    pitch >= ``leaflet_min_width_mm``: a foreshortened leaflet can look narrower than its true width,
-   never wider) and not elongated in 3D (a petiole piece is a cylinder segment);
+   never wider) and not elongated in 3D (a petiole piece is a cylinder segment), or when they touch
+   almost no other region and hang from at most one stalk, judged by their 2D shape alone, narrow young
+   leaflets included (``lone_*``, :func:`_lone_leaflet`);
    small rejected pieces (a leaf cut at a false boundary) go back to the kept region they touch when
    they lie on its surface; what sticks out of a kept region's leaf surface (a quadratic height field) by more than
    ``surface_out_mm`` (an attached stem or petiole piece) is cut off; at full resolution, connected
@@ -58,7 +60,7 @@ from service.core.detection.base import LEAF_LABEL, Detections, masks_to_boxes
 from service.core.detection.postprocess import postprocess
 from service.core.types import CameraModel, ScanCloud
 
-CLASSICAL_VERSION = "1.9.0"
+CLASSICAL_VERSION = "1.10.0"
 
 
 @dataclass(frozen=True)
@@ -110,6 +112,16 @@ class ClassicalParams:
     leaflet_min_width_mm: float = 3.8  # ... wider than a petiole (2D minor extent x pitch) ...
     leaflet_max_elongation_3d: float = 3.5  # ... not elongated in 3D (a petiole piece is) ...
     leaflet_min_fill: float = 0.75  # ... and filling their inertia ellipse (whatever their stalk count)
+    # a region smaller than leaflet_max_area_px that touches other regions on at most lone_max_contact
+    # of its outer ring and hangs from at most lone_max_stalks thin attachments is a young leaflet when it
+    # is at most lone_max_elongation x as long as wide in 2D, at least lone_min_width_mm across and fills
+    # lone_min_fill of its inertia ellipse, whatever its 3D shape (a few noisy depth rows) and its stem
+    # core; the stem pieces standing that alone on the tuning seasons were longer or narrower (0: off)
+    lone_max_contact: float = 0.1
+    lone_max_stalks: int = 1
+    lone_max_elongation: float = 4.0
+    lone_min_width_mm: float = 2.5
+    lone_min_fill: float = 0.85
     max_elongation: float = 5.0  # without a cloud: major/minor axis ratio above which a region is a stem
     stem_max_width_mm: float = 12.0  # with a cloud: a region narrower than this in 3D ...
     stem_min_elongation: float = 2.5  # ... and more elongated than this is a stem piece
@@ -766,11 +778,18 @@ def _accept_regions(
             others = np.count_nonzero((lab[sl] != 0) & (lab[sl] != k) & ring)
             contact = others / max(int(ring.sum()), 1)
             stalks = int(ndi.label(ring & veg[sl], structure=np.ones((3, 3)))[1])
+        lone = (
+            area < p.leaflet_max_area_px
+            and contact <= p.lone_max_contact
+            and stalks <= p.lone_max_stalks
+            and np.isfinite(pitch)
+            and _lone_leaflet(m, pitch, p)
+        )
         # a compact leaflet standing alone is judged by its own shape below, not by the stalk count
         maybe_leaflet = (
             area < p.leaflet_max_area_px and contact <= p.isolated_max_contact and np.isfinite(pitch)
         )
-        if small and not maybe_leaflet:
+        if small and not maybe_leaflet and not lone:
             # a small region is a young leaflet only when it stands alone (background or petioles
             # around it); one that touches other regions is a fragment of a leaf
             if contact > p.isolated_max_contact:
@@ -796,7 +815,7 @@ def _accept_regions(
             area = int(m.sum())
             if area < p.min_isolated_area_px:
                 continue
-        if not small and np.count_nonzero(m & opened[sl]) < p.min_core_fraction * area:
+        if not small and not lone and np.count_nonzero(m & opened[sl]) < p.min_core_fraction * area:
             continue  # mostly stem stubs around a small junction blob
         ev, elong2d, major = _axes_2d(m)
         width3d, elong3d = (float("nan"), float("nan"))
@@ -811,7 +830,7 @@ def _accept_regions(
             and elong3d <= p.leaflet_max_elongation_3d  # NaN (too few 3D points): not a leaflet
             and fill >= p.leaflet_min_fill
         )
-        if leaflet:
+        if leaflet or lone:
             pass  # a young leaflet: compact, wider than a petiole, alone, not a long 3D cylinder
         elif small and maybe_leaflet and stalks > p.small_max_stalks:
             continue
@@ -846,6 +865,20 @@ def _accept_regions(
         ids.append(k)
         out[sl][m] = k
     return out, ids, scores
+
+
+def _lone_leaflet(m: np.ndarray, pitch: float, p: ClassicalParams) -> bool:
+    """The 2D shape test of a region that stands alone (``ClassicalParams.lone_*``): not too elongated,
+    wide enough, filling its inertia ellipse. m : (h, w) bool region; pitch : mm per pixel."""
+    if p.lone_max_contact <= 0:
+        return False
+    ev, elong2d, _major = _axes_2d(m)
+    fill = min(1.0, int(m.sum()) / max(4.0 * np.pi * np.sqrt(max(ev[0], 1e-9) * ev[1]), 1.0))
+    return bool(
+        elong2d <= p.lone_max_elongation
+        and 4.0 * np.sqrt(max(ev[0], 0.0)) * pitch >= p.lone_min_width_mm
+        and fill >= p.lone_min_fill
+    )
 
 
 def _with_free_tips(

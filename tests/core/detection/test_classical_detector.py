@@ -191,6 +191,31 @@ def test_compact_leaflet_kept_short_petiole_piece_rejected() -> None:
         assert not det.masks[:, 235:275, 50:95].any()  # nothing on the petiole piece
 
 
+def test_narrow_young_leaflet_standing_alone_is_found_a_stem_piece_is_not() -> None:
+    # 0.7 mm per pixel: a lanceolate leaflet of 18-20 x 5-6 mm (2D elongation ~3.1-3.6, narrower than the
+    # 3.8 mm of the compact-leaflet rule) standing alone, its stalk hidden: found by the lone-leaflet
+    # rule (classical 1.10), missed with the rule off; a stem piece standing alone stays rejected
+    for length, width in [(26, 8), (28, 7)]:
+        sc = render(
+            [Leaf(150, 150, 120, 50, 0.0, 350.0), Leaf(330, 120, length, width, 0.4, 350.0, tilt=(0.2, 0.1))],
+            h=300,
+            w=480,
+            seed=7,
+        )
+        assert np.count_nonzero(sc.labels == 2) < 200
+        det = ClassicalDetector().detect(sc.image, sc.cloud)
+        m = match_detections(det, sc.labels)
+        assert len(det) == 2 and sorted(m.pairs[:, 1].tolist()) == [1, 2], (length, width)
+        assert m.ious.min() > 0.8
+        off = ClassicalDetector(ClassicalParams(lone_max_contact=0.0)).detect(sc.image, sc.cloud)
+        assert sorted(match_detections(off, sc.labels).pairs[:, 1].tolist()) == [1], (length, width)
+    sc = render(
+        [Leaf(150, 150, 120, 50, 0.0, 350.0)], [Stem(320, 120, 350, 125, 5, 350.0)], h=300, w=480, seed=7
+    )
+    det = ClassicalDetector().detect(sc.image, sc.cloud)
+    assert len(det) == 1 and not det.masks[:, 110:135, 310:360].any()
+
+
 def test_side_by_side_leaves_at_different_angles_are_split() -> None:
     # two leaves side by side, same colour, the same depth along the edge they share, the second tilted
     # 21 degrees across (0.6 mm per 1.6 mm pixel): the neck between them is shallow (the distance
