@@ -63,19 +63,19 @@ def test_stems_are_rejected() -> None:
     assert recall_precision(det, sc2.labels).recall == 1.0
 
 
+def _beside_a_big_leaf(small: Leaf, stems: list[Stem] | None = None, params: ClassicalParams | None = None):  # type: ignore[no-untyped-def]
+    """A big leaf at (150, 150), as deep as ``small``, beside it (300 x 480, seed 7): scene, detections
+    and their match with the truth."""
+    sc = render([Leaf(150, 150, 120, 50, 0.0, small.z), small], stems or [], h=300, w=480, seed=7)
+    det = ClassicalDetector(params or ClassicalParams()).detect(sc.image, sc.cloud)
+    return sc, det, match_detections(det, sc.labels)
+
+
 def test_young_leaflet_on_a_stalk_is_found() -> None:
     # a leaflet of ~80 px (below the 80 px of an ordinary region at this resolution) hanging from one
     # thin stalk, next to a normal leaf: both found, the stalk not part of the leaflet
-    sc = render(
-        [Leaf(150, 150, 120, 50, 0.0, 800.0), Leaf(330, 120, 16, 8, 0.4, 800.0)],
-        [Stem(260, 200, 323, 123, 2, 805.0)],
-        h=300,
-        w=480,
-        seed=7,
-    )
+    sc, det, m = _beside_a_big_leaf(Leaf(330, 120, 16, 8, 0.4, 800.0), [Stem(260, 200, 323, 123, 2, 805.0)])
     assert np.count_nonzero(sc.labels == 2) < 100
-    det = ClassicalDetector().detect(sc.image, sc.cloud)
-    m = match_detections(det, sc.labels)
     assert len(det) == 2 and sorted(m.pairs[:, 1].tolist()) == [1, 2]
     assert m.ious.min() > 0.8
 
@@ -176,16 +176,10 @@ def test_compact_leaflet_kept_short_petiole_piece_rejected() -> None:
     # (elongation ~2.7, a cylinder-like 3D elongation for a petiole test) standing alone is a leaflet;
     # a petiole piece of about the same area (25 x 7 px, elongation ~3.6) is not
     for length, width in [(22, 9), (24, 9), (24, 10)]:
-        sc = render(
-            [Leaf(150, 150, 120, 50, 0.0, 350.0), Leaf(330, 120, length, width, 0.4, 350.0)],
-            [Stem(60, 260, 85, 250, 7, 352.0)],
-            h=300,
-            w=480,
-            seed=7,
+        sc, det, m = _beside_a_big_leaf(
+            Leaf(330, 120, length, width, 0.4, 350.0), [Stem(60, 260, 85, 250, 7, 352.0)]
         )
         assert 100 < np.count_nonzero(sc.labels == 2) < 200
-        det = ClassicalDetector().detect(sc.image, sc.cloud)
-        m = match_detections(det, sc.labels)
         assert len(det) == 2 and sorted(m.pairs[:, 1].tolist()) == [1, 2], (length, width)
         assert m.ious.min() > 0.8
         assert not det.masks[:, 235:275, 50:95].any()  # nothing on the petiole piece
@@ -196,19 +190,13 @@ def test_narrow_young_leaflet_standing_alone_is_found_a_stem_piece_is_not() -> N
     # 3.8 mm of the compact-leaflet rule) standing alone, its stalk hidden: found by the lone-leaflet
     # rule (classical 1.10), missed with the rule off; a stem piece standing alone stays rejected
     for length, width in [(26, 8), (28, 7)]:
-        sc = render(
-            [Leaf(150, 150, 120, 50, 0.0, 350.0), Leaf(330, 120, length, width, 0.4, 350.0, tilt=(0.2, 0.1))],
-            h=300,
-            w=480,
-            seed=7,
-        )
+        small = Leaf(330, 120, length, width, 0.4, 350.0, tilt=(0.2, 0.1))
+        sc, det, m = _beside_a_big_leaf(small)
         assert np.count_nonzero(sc.labels == 2) < 200
-        det = ClassicalDetector().detect(sc.image, sc.cloud)
-        m = match_detections(det, sc.labels)
         assert len(det) == 2 and sorted(m.pairs[:, 1].tolist()) == [1, 2], (length, width)
         assert m.ious.min() > 0.8
-        off = ClassicalDetector(ClassicalParams(lone_max_contact=0.0)).detect(sc.image, sc.cloud)
-        assert sorted(match_detections(off, sc.labels).pairs[:, 1].tolist()) == [1], (length, width)
+        _, _, off = _beside_a_big_leaf(small, params=ClassicalParams(lone_max_contact=0.0))
+        assert sorted(off.pairs[:, 1].tolist()) == [1], (length, width)
     sc = render(
         [Leaf(150, 150, 120, 50, 0.0, 350.0)], [Stem(320, 120, 350, 125, 5, 350.0)], h=300, w=480, seed=7
     )
