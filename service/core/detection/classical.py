@@ -821,8 +821,7 @@ def _accept_regions(
         width3d, elong3d = (float("nan"), float("nan"))
         if xyz is not None and (not small or maybe_leaflet):
             width3d, elong3d = _shape_3d(xyz[sl][m])
-        ellipse_area = 4.0 * np.pi * np.sqrt(max(ev[0], 1e-9) * ev[1])
-        fill = min(1.0, area / max(ellipse_area, 1.0))
+        fill = _ellipse_fill(area, ev)
         leaflet = (
             maybe_leaflet
             and elong2d <= p.leaflet_max_elongation
@@ -873,12 +872,17 @@ def _lone_leaflet(m: np.ndarray, pitch: float, p: ClassicalParams) -> bool:
     if p.lone_max_contact <= 0:
         return False
     ev, elong2d, _major = _axes_2d(m)
-    fill = min(1.0, int(m.sum()) / max(4.0 * np.pi * np.sqrt(max(ev[0], 1e-9) * ev[1]), 1.0))
     return bool(
         elong2d <= p.lone_max_elongation
         and 4.0 * np.sqrt(max(ev[0], 0.0)) * pitch >= p.lone_min_width_mm
-        and fill >= p.lone_min_fill
+        and _ellipse_fill(int(m.sum()), ev) >= p.lone_min_fill
     )
+
+
+def _ellipse_fill(area: int, ev: np.ndarray) -> float:
+    """How much of its inertia ellipse (eigenvalues ``ev`` of the pixel covariance, ``_axes_2d``) a region
+    of ``area`` pixels fills, at most 1: compact leaves fill it, branched or ragged pieces do not."""
+    return min(1.0, area / max(4.0 * np.pi * np.sqrt(max(ev[0], 1e-9) * ev[1]), 1.0))
 
 
 def _with_free_tips(

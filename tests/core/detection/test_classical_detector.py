@@ -4,10 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from detection_scene import Leaf, Stem, demo_scene, leaf_mask, render, stem_mask
+from detection_scene import Leaf, Scene, Stem, demo_scene, leaf_mask, render, stem_mask
 
-from service.core.detection import ClassicalDetector, ClassicalParams, match_detections, recall_precision
+from service.core.detection import (
+    ClassicalDetector,
+    ClassicalParams,
+    Detections,
+    match_detections,
+    recall_precision,
+)
 from service.core.detection.classical import _axes_2d, _end_taper
+from service.core.detection.matching import MatchResult
 from service.core.types import ScanCloud
 
 
@@ -63,7 +70,9 @@ def test_stems_are_rejected() -> None:
     assert recall_precision(det, sc2.labels).recall == 1.0
 
 
-def _beside_a_big_leaf(small: Leaf, stems: list[Stem] | None = None, params: ClassicalParams | None = None):  # type: ignore[no-untyped-def]
+def _beside_a_big_leaf(
+    small: Leaf, stems: list[Stem] | None = None, params: ClassicalParams | None = None
+) -> tuple[Scene, Detections, MatchResult]:
     """A big leaf at (150, 150), as deep as ``small``, beside it (300 x 480, seed 7): scene, detections
     and their match with the truth."""
     sc = render([Leaf(150, 150, 120, 50, 0.0, small.z), small], stems or [], h=300, w=480, seed=7)
