@@ -33,6 +33,8 @@ Rules (thresholds in :class:`AlertRules`, stored per farm as ``to_dict()`` JSON)
     detector (precision 0.49 -> 0.64, recall 0.43 -> 0.41) and from 3.7 to 1.1 with true masks
     (precision 0.91 -> 0.97, recall unchanged). It misses a leaf that only loses its tip (a broken or
     eaten tip keeps the width): a farm that wants those sets ``width_drop_ratio`` 0 (length alone).
+    With ``soft_end_sigma_mm`` > 0 (off by default) an observation flagged ``soft_end`` (at an end its
+    mask stops inside a continuous surface, not at a depth edge) has that much more sigma, in quadrature.
     With ``confirm_scans`` = N > 0 (off by default) a drop is raised only at the N-th valid scan after
     it, when those scans stay below the previous value by the rule's margin too: a one-scan dip (a mask
     error, a wilting leaf that recovers) then raises nothing, at the cost of a week's delay and of the
@@ -107,11 +109,20 @@ class AlertRules:
     # leaf fits it better by position and orientation, the link rests on its size) raises no leaf_shrink;
     # False: it does
     ignore_ambiguous: bool = True
+    # an observation flagged soft_end (its mask stops inside a continuous surface at an end: where the leaf
+    # ends there is the detector's guess) has this much more length sigma, in quadrature. 0 (the default):
+    # none. 2 mm: fewer false shrink alerts for some true ones through the whole pipeline (README)
+    soft_end_sigma_mm: float = 0.0
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.min_drop_fraction < 1.0 and 0.0 <= self.height_drop_fraction < 1.0):
             raise ValueError("drop fractions must be in [0, 1)")
-        if self.sigma_factor < 0 or self.band_min_drop_sigmas < 0 or self.min_sigma_mm < 0:
+        if (
+            self.sigma_factor < 0
+            or self.band_min_drop_sigmas < 0
+            or self.min_sigma_mm < 0
+            or self.soft_end_sigma_mm < 0
+        ):
             raise ValueError("sigma factors must be >= 0")
         if self.disappear_min_observations < 1:
             raise ValueError("disappear_min_observations >= 1 required")
@@ -197,7 +208,10 @@ class AlertCandidate:
 
 def _sigma(p: SeriesPoint, rules: AlertRules) -> float:
     s = p.sigma_mm
-    return max(s, rules.min_sigma_mm) if math.isfinite(s) else rules.min_sigma_mm
+    s = max(s, rules.min_sigma_mm) if math.isfinite(s) else rules.min_sigma_mm
+    if rules.soft_end_sigma_mm > 0 and "soft_end" in p.flags:
+        s = math.hypot(s, rules.soft_end_sigma_mm)
+    return s
 
 
 def _sorted(points: Sequence[SeriesPoint]) -> list[SeriesPoint]:
@@ -217,7 +231,9 @@ def _point_ev(p: SeriesPoint, rules: AlertRules) -> dict[str, Any]:
     return ev
 
 
-def _width_check(prev: SeriesPoint, cur: SeriesPoint, drop_fraction: float, rules: AlertRules) -> tuple[bool, float]:
+def _width_check(
+    prev: SeriesPoint, cur: SeriesPoint, drop_fraction: float, rules: AlertRules
+) -> tuple[bool, float]:
     """(the width agrees with the length's drop, the width's drop fraction or NaN). Agrees when the rule is
     off, when either width is unknown, or when the width dropped by >= ``width_drop_ratio`` x the length's
     drop fraction."""

@@ -150,6 +150,46 @@ def erode(mask: np.ndarray, px: float) -> np.ndarray:
     return out
 
 
+def _end_contact(
+    rows: np.ndarray,
+    cols: np.ndarray,
+    ring: np.ndarray,
+    rng_crop: np.ndarray,
+    ir: np.ndarray,
+    ic: np.ndarray,
+    zone: float,
+    same_mm: float,
+) -> float:
+    """The larger, over the two ends of the mask's long image axis, of the share of the outline ring
+    whose surface continues the leaf's (range within ``same_mm`` of the nearest own pixel's).
+
+    rows, cols : the mask's pixels in the crop; ring : (h, w) bool; rng_crop : (h, w) ranges (NaN: none);
+    ir, ic : the nearest valid own pixel of every crop pixel. A ring pixel belongs to an end when its
+    nearest own pixel lies within ``zone`` x the mask's extent of that end; ring pixels without depth
+    count in the share's denominator (they continue nothing).
+    """
+    if rows.size < 3:
+        return 0.0
+    yy, xx = rows.astype(np.float64), cols.astype(np.float64)
+    cy, cx = yy.mean(), xx.mean()
+    ax = np.linalg.eigh(np.cov(np.stack([yy - cy, xx - cx])))[1][:, -1]
+    t_own = (yy - cy) * ax[0] + (xx - cx) * ax[1]
+    lo, hi = float(t_own.min()), float(t_own.max())
+    span = hi - lo
+    if not span > 0:
+        return 0.0
+    ry, rx = np.nonzero(ring)
+    ny, nx = ir[ry, rx], ic[ry, rx]
+    t_ring = (ny - cy) * ax[0] + (nx - cx) * ax[1]
+    same = np.abs(np.nan_to_num(rng_crop[ry, rx] - rng_crop[ny, nx], nan=np.inf)) < same_mm
+    worst = 0.0
+    for end in (t_ring <= lo + zone * span, t_ring >= hi - zone * span):
+        n = int(np.count_nonzero(end))
+        if n:
+            worst = max(worst, float(np.count_nonzero(same & end)) / n)
+    return worst
+
+
 def extract_leaf(
     xyz: np.ndarray,
     labels: np.ndarray,
@@ -163,6 +203,9 @@ def extract_leaf(
     border_fraction: float = 0.07,
     min_run_px: int = 4,
     flying_mm: float = 6.0,
+    soft_end_share: float = 0.0,
+    soft_end_mm: float = 5.0,
+    soft_end_zone: float = 0.08,
 ) -> LeafPixels:
     """Points, pixels and context flags of one label (see module). xyz : (H, W, 3) mm."""
     h_img, w_img = labels.shape
@@ -178,7 +221,7 @@ def extract_leaf(
     if box[0].start == 0 or box[1].start == 0 or box[0].stop == h_img or box[1].stop == w_img:
         flags.append("border")
     ring = dilate_square(own, ring_px) & ~own
-    occluded = False
+    occluded = soft_end = False
     if ring.any():
         # Hidden means something borders the mask *in front of* it: another leaf or any surface nearer to
         # the camera than the leaf's own nearest pixel by margin_mm. A neighbour behind it hides nothing.
@@ -200,6 +243,9 @@ def extract_leaf(
         cand = ring & np.isfinite(rng_crop)
         if own_valid.any() and cand.any():
             ir, ic = ndimage.distance_transform_edt(~own_valid, return_distances=False, return_indices=True)
+            if soft_end_share > 0:
+                share = _end_contact(rows, cols, ring, rng_crop, ir, ic, soft_end_zone, soft_end_mm)
+                soft_end = share >= soft_end_share
             near = rng_crop[ir[cand], ic[cand]]
             closer = near - rng_crop[cand] > margin_mm
             other = (lab[cand] != 0) & (lab[cand] != label)
@@ -224,4 +270,6 @@ def extract_leaf(
                 occluded = _hull_count(own, front) >= min_pixels
     if occluded:
         flags.append("occluded")
+    if soft_end:
+        flags.append("soft_end")
     return LeafPixels(label=int(label), points=points, pixels=pixels, flags=tuple(flags))

@@ -132,6 +132,12 @@ class MeasureParams:
     occlusion_ring_px: int = 2
     occlusion_margin_mm: float = 10.0
     occlusion_flying_mm: float = 6.0  # own pixels this much farther than a 3x3 neighbour: no range reference
+    # flag "soft_end" when at an end of the mask's long image axis (its outermost soft_end_zone) at least
+    # soft_end_share of the outline ring continues the leaf's surface (range within soft_end_mm): the mask
+    # stops inside a surface, not at a depth edge, so where the leaf ends is the detector's guess (0: off)
+    soft_end_share: float = 0.3
+    soft_end_mm: float = 5.0
+    soft_end_zone: float = 0.08
     max_iterations: int = 1000
     confidence: float = 0.999
     plant_height: bool = True
@@ -854,6 +860,7 @@ def measure_scan(
         lp = extract_leaf(
             cloud.xyz, labels, lab, box, camera_center=cam, ring_px=params.occlusion_ring_px,
             margin_mm=params.occlusion_margin_mm, flying_mm=params.occlusion_flying_mm,
+            soft_end_share=params.soft_end_share, soft_end_mm=params.soft_end_mm, soft_end_zone=params.soft_end_zone,
         )  # fmt: skip
         leaves.append(
             measure_leaf(

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-PIPELINE_VERSION = "0.3.3"
+PIPELINE_VERSION = "0.3.4"
 """Version of the whole measurement pipeline; stored on every observation. Bump when results change."""
 
 
@@ -90,6 +90,9 @@ LEAF_FLAGS = (
     "low_inliers",  # less than half the points are plane inliers: curled or noisy leaf
     "depth_filled",  # most of the leaf had no measured depth (shadow, dropout): its shape comes from the fit
     "end_filled",  # an end of the length had almost no measured depth (seen edge-on, dropout): usually short
+    "soft_end",  # at an end the mask stops inside a continuous surface, not at a depth edge: where the leaf
+    # ends there is the detector's guess (a stalk or a neighbour at the same depth, or the leaf going on);
+    # its size is trusted, the alert rules give it more sigma (AlertRules.soft_end_sigma_mm)
     "drooped",  # (set by the tracker) its compound leaf swung down or up with its neighbours since the last
     # scan -- wilting or recovering -- so the leaf is seen bent or folded: its size is not its own
     "ambiguous",  # (set by the tracker) by position and orientation another leaf fits this observation

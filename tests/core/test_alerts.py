@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
@@ -113,6 +114,24 @@ def test_occluded_or_border_drop_does_not_raise() -> None:
     assert a.evidence["previous"]["scan_id"] == "s2" and a.evidence["skipped_invalid_scans"] == ["s3"]
     # NaN value is invalid too
     assert evaluate_leaf(series([60, 80, 100, float("nan")])) == []
+
+
+def test_soft_end_observation_needs_a_larger_drop() -> None:
+    # 100 -> 85 mm (15 %) with 1 mm sigmas raises; when the newer mask stops inside a surface at an end
+    # ("soft_end"), its sigma grows by soft_end_sigma_mm in quadrature: 3 x hypot(1, hypot(1, 5)) = 15.6 mm
+    pts = series([60, 80, 100, 85], flags={3: ("soft_end",)})
+    assert pts[3].valid
+    assert evaluate_leaf(pts, AlertRules(soft_end_sigma_mm=5.0)) == []
+    (a,) = evaluate_leaf(pts, AlertRules(soft_end_sigma_mm=0.0))
+    assert a.scan_id == "s3" and a.evidence["current"]["sigma_mm"] == pytest.approx(1.0)
+    (a,) = evaluate_leaf(series([60, 80, 100, 85]), AlertRules(soft_end_sigma_mm=5.0))  # no flag: raises
+    assert a.scan_id == "s3"
+    (a,) = evaluate_leaf(
+        series([60, 80, 100, 70], flags={3: ("soft_end",)}), AlertRules(soft_end_sigma_mm=5.0)
+    )
+    assert a.evidence["current"]["sigma_mm"] == pytest.approx(math.hypot(1.0, 5.0), abs=1e-3)
+    with pytest.raises(ValueError):
+        AlertRules(soft_end_sigma_mm=-1.0)
 
 
 def test_ambiguous_link_raises_no_shrink_but_stays_a_valid_size() -> None:

@@ -47,6 +47,22 @@ def test_occluded_by_neighbour_in_front_and_by_closer_surface():
     assert "occluded" not in extract_leaf(xyz3, labels2, 1, r2[1]).flags
 
 
+def test_soft_end_when_the_mask_stops_inside_a_surface():
+    # a leaf 10 x 20 px at 450 mm over a background at 500 mm: its outline is a depth edge all round; a
+    # mask of its left 14 columns stops inside the leaf's surface at its right end
+    xyz = _flat_scene()
+    xyz[10:20, 10:30, 2] = 450.0
+    whole = np.zeros((40, 60), np.int32)
+    whole[10:20, 10:30] = 1
+    part = np.zeros_like(whole)
+    part[10:20, 10:24] = 1
+    for lab, soft in ((whole, False), (part, True)):
+        lp = extract_leaf(xyz, lab, 1, dict(leaf_regions(lab))[1], soft_end_share=0.3)
+        assert ("soft_end" in lp.flags) == soft
+        assert "occluded" not in lp.flags
+    assert "soft_end" not in extract_leaf(xyz, part, 1, dict(leaf_regions(part))[1]).flags  # 0: off
+
+
 def test_flying_outline_pixels_are_no_range_reference():
     # A leaf whose outline column is flying pixels (ranges mixed with what lies behind: 40 mm too far),
     # next to an unlabelled surface at the leaf's own depth: that surface hides nothing, but against the

@@ -272,7 +272,7 @@ def test_end_pixels_zero_keeps_the_half_pixel_rule(flat_clean):
 
     lf = _measure(flat_clean, params=replace(P, end_pixels=0))
     assert abs(lf.length_mm - 50) < 0.3 and abs(lf.width_mm - 25) < 0.3
-    assert PIPELINE_VERSION == "0.3.3"
+    assert PIPELINE_VERSION == "0.3.4"
 
 
 def _pinhole_rays(h, w, f=1700.0):

@@ -29,6 +29,7 @@ const FLAG_TEXT = {
   depth_filled: "mostly without depth (shape from the fit)",
   end_filled: "an end without depth (usually short)", drooped: "drooping with its compound leaf",
   ambiguous: "identity unsure (another leaf fits its place better)",
+  soft_end: "an end not at a depth edge (where it ends is less sure)",
 };
 const UNRELIABLE = new Set(["border", "occluded", "too_few_points", "fit_failed", "end_filled", "drooped"]);
 
