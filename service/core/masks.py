@@ -13,6 +13,9 @@
     touching leaf behind this one, or a petiole meeting its base, does not make it occluded. The leaf's
     own range is taken from its solid pixels: a mask pixel more than ``flying_mm`` farther than the
     nearest of its 3 x 3 own neighbours is a flying pixel (mixed with the background) and no reference.
+  - ``soft_end`` (with ``soft_end_share`` > 0): at an end of the mask's long image axis (its outermost
+    ``soft_end_zone``) at least ``soft_end_share`` of the ring continues the leaf's surface (range within
+    ``soft_end_mm`` of the nearest own pixel, :func:`_end_contact`): the mask stops inside a surface.
 * ``erode(mask, px)``: pixels whose Euclidean distance to the outside exceeds ``px``.
 """
 
