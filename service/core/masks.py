@@ -29,6 +29,8 @@ from scipy.spatial import ConvexHull, QhullError
 from skimage.measure import grid_points_in_poly
 from skimage.util import unique_rows
 
+from service.core.leaf_size import main_axes
+
 
 def _norm3(a: np.ndarray) -> np.ndarray:
     """Euclidean norm over the last axis of (..., 3) (einsum: faster than np.linalg.norm here)."""
@@ -173,17 +175,15 @@ def _end_contact(
     """
     if rows.size < 3:
         return 0.0
-    yy, xx = rows.astype(np.float64), cols.astype(np.float64)
-    cy, cx = yy.mean(), xx.mean()
-    ax = np.linalg.eigh(np.cov(np.stack([yy - cy, xx - cx])))[1][:, -1]
-    t_own = (yy - cy) * ax[0] + (xx - cx) * ax[1]
+    centre, axes = main_axes(np.stack([rows, cols], axis=1).astype(np.float64))
+    t_own = (np.stack([rows, cols], axis=1) - centre) @ axes[0]
     lo, hi = float(t_own.min()), float(t_own.max())
     span = hi - lo
     if not span > 0:
         return 0.0
     ry, rx = np.nonzero(ring)
     ny, nx = ir[ry, rx], ic[ry, rx]
-    t_ring = (ny - cy) * ax[0] + (nx - cx) * ax[1]
+    t_ring = (np.stack([ny, nx], axis=1) - centre) @ axes[0]
     same = np.abs(np.nan_to_num(rng_crop[ry, rx] - rng_crop[ny, nx], nan=np.inf)) < same_mm
     worst = 0.0
     for end in (t_ring <= lo + zone * span, t_ring >= hi - zone * span):
