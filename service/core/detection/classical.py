@@ -779,7 +779,8 @@ def _accept_regions(
             contact = others / max(int(ring.sum()), 1)
             stalks = int(ndi.label(ring & veg[sl], structure=np.ones((3, 3)))[1])
         lone = (
-            area < p.leaflet_max_area_px
+            p.lone_max_contact > 0
+            and area < p.leaflet_max_area_px
             and contact <= p.lone_max_contact
             and stalks <= p.lone_max_stalks
             and np.isfinite(pitch)
@@ -869,8 +870,6 @@ def _accept_regions(
 def _lone_leaflet(m: np.ndarray, pitch: float, p: ClassicalParams) -> bool:
     """The 2D shape test of a region that stands alone (``ClassicalParams.lone_*``): not too elongated,
     wide enough, filling its inertia ellipse. m : (h, w) bool region; pitch : mm per pixel."""
-    if p.lone_max_contact <= 0:
-        return False
     ev, elong2d, _major = _axes_2d(m)
     return bool(
         elong2d <= p.lone_max_elongation
