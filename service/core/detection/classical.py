@@ -47,6 +47,7 @@ camera-frame depth x factor / fx), else from 3D distances between pixels 6 apart
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
@@ -60,7 +61,7 @@ from service.core.detection.base import LEAF_LABEL, Detections, masks_to_boxes
 from service.core.detection.postprocess import postprocess
 from service.core.types import CameraModel, ScanCloud
 
-CLASSICAL_VERSION = "1.10.0"
+CLASSICAL_VERSION = "1.11.0"
 
 
 @dataclass(frozen=True)
@@ -192,6 +193,19 @@ class ClassicalParams:
     far_chunk_ratio: float = 3.0  # with a cloud: pieces of a mask farther than this x its median ...
     far_chunk_min_mm: float = 40.0  # ... (and this) from its median point ...
     far_chunk_min_px: int = 20  # ... of at least this many full-resolution pixels are cut
+    # with a camera pose: a projector shadow (a run without depth that a nearer leaf's edge leaves on
+    # the leaf behind, see projector_shadow_model) is cut out of the nearer leaf's mask ...
+    shadow_cut: bool = True
+    shadow_min_step_mm: float = 10.0  # ... where the farther surface lies at least this much farther ...
+    shadow_min_runs: int = 30  # ... once the scan shows this many such runs of one width law ...
+    shadow_width_lo: float = 0.6  # ... and the run is this share ...
+    shadow_width_hi: float = 1.5  # ... to this share of the law's width ...
+    shadow_edge_px: int = 3  # ... (depths from this many points past each end of the run) ...
+    shadow_min_rows: int = 3  # ... in a band of at least this many rows; ...
+    # ... with the farther surface's other pixels that came along: a piece without depth connected to
+    # the shadow, holding at least this many of its points ...
+    shadow_far_min_points: int = 20
+    shadow_far_max_share: float = 0.3  # ... that make at most this share of the piece (not a whole leaf)
     rejoin_max_area_px: int = 80  # with a cloud: a rejected piece smaller than this (working px) ...
     rejoin_min_area_px: int = 3  # ... and at least this large ...
     rejoin_max_elongation: float = 3.5  # ... not a stem segment (2D major / minor axis) ...
@@ -647,6 +661,9 @@ class ClassicalDetector:
             for i, (x0, y0, x1, y1) in enumerate(masks_to_boxes(masks).astype(int)):
                 crop = masks[i, y0:y1, x0:x1]
                 masks[i, y0:y1, x0:x1] = _without_far_chunks(crop, cloud.xyz[y0:y1, x0:x1], p)
+        if cloud is not None and cloud.camera is not None and p.shadow_cut:
+            # after the far-chunk cut: a shadow's few points on the leaf behind are too scattered for it
+            _cut_projector_shadows(masks, _camera_depth(cloud.xyz, cloud.camera), cloud.xyz, veg_full, p)
         if cloud is not None and p.stub_cut_full and np.isfinite(pitch) and pitch > 0:
             _cut_stalk_stubs(masks, veg_full, pitch / f, p)
         det = Detections(
@@ -1004,27 +1021,183 @@ def _rejoin_fragments(
     return out
 
 
+def _camera_depth(xyz: np.ndarray, camera: CameraModel) -> np.ndarray:
+    """(H, W) camera-frame depth z (mm) of an organized cloud, NaN where it has no point."""
+    pose = np.asarray(camera.pose, dtype=np.float64)
+    z = (xyz.reshape(-1, 3).astype(np.float64) - pose[:3, 3]) @ pose[:3, 2]
+    z = z.reshape(xyz.shape[:2])
+    z[~(z > 0)] = np.nan
+    return z
+
+
+def _row_runs(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Runs of pixels without depth along the rows of ``z`` (H, W), bounded by points on both sides:
+    (row, first column, last column) of each."""
+    valid = np.isfinite(z)
+    hole = ~valid
+    start = hole.copy()
+    start[:, 1:] &= valid[:, :-1]
+    start[:, 0] = False  # a run must have a point on its left
+    end = hole.copy()
+    end[:, :-1] &= valid[:, 1:]
+    end[:, -1] = False
+    rs, cs = np.nonzero(start)
+    re, ce = np.nonzero(end)
+    # pair each start with the first end at or after it on its row (runs touching the border drop out)
+    key_s = rs.astype(np.int64) * (z.shape[1] + 1) + cs
+    key_e = re.astype(np.int64) * (z.shape[1] + 1) + ce
+    j = np.searchsorted(key_e, key_s)
+    ok = j < key_e.size
+    j = np.minimum(j, max(key_e.size - 1, 0))
+    ok &= (re[j] == rs) if key_e.size else np.zeros(key_s.size, bool)
+    return rs[ok], cs[ok], ce[j[ok]]
+
+
+def projector_shadow_model(z: np.ndarray, p: ClassicalParams) -> tuple[int, float] | None:
+    """(side, k) of the structured-light projector's shadows in a scan, from its own holes; None when
+    the scan shows no consistent ones.
+
+    A projector beside the camera (epipolar lines along the rows) cannot light a far surface just
+    beside a nearer one's edge, on the side away from the projector: the camera sees it without depth, a
+    run of ``k (1 / z_near - 1 / z_far)`` pixels along the row (``k`` = fx x baseline). side +1: the
+    nearer surface bounds such runs on their right (projector to the camera's right), -1 on their left.
+    Estimated as the most common run width per inverse-depth step among the runs between two depths
+    at least ``shadow_min_step_mm`` apart.
+    """
+    r, c0, c1 = _row_runs(z)
+    if r.size == 0:
+        return None
+    z_l, z_r = z[r, c0 - 1], z[r, c1 + 1]
+    width = (c1 - c0 + 1).astype(np.float64)
+    step = np.abs(z_l - z_r) >= p.shadow_min_step_mm
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = width / (1.0 / z_r - 1.0 / z_l)  # > 0: the nearer side on the right
+    q = q[step & np.isfinite(q) & (width >= 2)]
+    best: tuple[int, float, int] | None = None
+    for side in (1, -1):
+        qs = np.log(q[side * q > 0] * side)
+        if qs.size < p.shadow_min_runs:
+            continue
+        hist, edges = np.histogram(qs, bins=np.arange(qs.min(), qs.max() + 0.2, 0.1))
+        i = int(np.argmax(hist))
+        centre = 0.5 * (edges[i] + edges[i + 1])
+        near = np.abs(qs - centre) <= 0.25
+        n = int(near.sum())
+        if best is None or n > best[2]:
+            best = (side, float(np.exp(np.median(qs[near]))), n)
+    if best is None or best[2] < p.shadow_min_runs:
+        return None
+    return best[0], best[1]
+
+
+def _shadow_runs(z: np.ndarray, model: tuple[int, float], p: ClassicalParams) -> tuple[np.ndarray, ...]:
+    """The runs of ``_row_runs(z)`` that are projector shadows under ``model`` (side, k): the nearer
+    surface on the model's side, at least ``shadow_min_step_mm`` nearer, and a width within
+    [``shadow_width_lo``, ``shadow_width_hi``] x k (1 / z_near - 1 / z_far). Returns (row, first column,
+    last column, column of the nearer bounding point, column of the farther one) of each."""
+    side, k = model
+    r, c0, c1 = _row_runs(z)
+    near_c = c1 + 1 if side > 0 else c0 - 1
+    far_c = c0 - 1 if side > 0 else c1 + 1
+    w = z.shape[1]
+    # the nearer surface's depth from its first points past the run (its edge pixel may be a flying
+    # pixel, its depth mixed with the far one), the farther one's from its last points
+    z_n = np.stack([z[r, np.clip(near_c + side * j, 0, w - 1)] for j in range(p.shadow_edge_px)])
+    z_f = np.stack([z[r, np.clip(far_c - side * j, 0, w - 1)] for j in range(p.shadow_edge_px)])
+    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: no depth, no shadow
+        zn, zf = np.nanmin(z_n, axis=0), np.nanmedian(z_f, axis=0)
+        pred = k * (1.0 / zn - 1.0 / zf)
+        width = (c1 - c0 + 1).astype(np.float64)
+        ok = (zf - zn >= p.shadow_min_step_mm) & (width >= p.shadow_width_lo * pred)
+        ok &= width <= p.shadow_width_hi * pred
+    return r[ok], c0[ok], c1[ok], near_c[ok], far_c[ok]
+
+
+def _cut_projector_shadows(
+    masks: np.ndarray, z: np.ndarray, xyz: np.ndarray, veg: np.ndarray, p: ClassicalParams
+) -> None:
+    """Take out of each mask (N, H, W), in place, the projector shadows its leaf casts on the leaf
+    behind (see ``projector_shadow_model``; ``z`` (H, W) camera depth, ``xyz`` the cloud, ``veg`` the
+    vegetation mask). Green and without points, such a shadow joins the nearer leaf's mask where the
+    working cloud could not tell the two apart, and stretches the nearer leaf's measured size. Only runs
+    whose nearer bounding point is in the mask and whose farther one is vegetation outside it are cut (a
+    shadow a stem casts on the mask's own leaf stays), in bands of ``shadow_min_rows`` rows, together
+    with the rest of the leaf behind that came along: pixels without depth connected to the shadow and
+    its few points far from the mask's (as ``_without_far_chunks``).
+    """
+    if masks.shape[0] == 0:
+        return
+    model = projector_shadow_model(z, p)
+    if model is None:
+        return
+    r, c0, c1, near_c, far_c = _shadow_runs(z, model, p)
+    on_veg = veg[r, far_c]
+    r, c0, c1, near_c, far_c = r[on_veg], c0[on_veg], c1[on_veg], near_c[on_veg], far_c[on_veg]
+    if r.size == 0:
+        return
+    mid = (c0 + c1) // 2
+    for i, (x0, y0, x1, y1) in enumerate(masks_to_boxes(masks).astype(int)):
+        m = masks[i]
+        sel = m[r, near_c] & ~m[r, far_c] & m[r, mid]
+        if not sel.any():
+            continue
+        crop = m[y0:y1, x0:x1]
+        shadow = np.zeros_like(crop)
+        for rr, a, b in zip(r[sel], c0[sel], c1[sel], strict=True):
+            shadow[rr - y0, max(a, x0) - x0 : min(b + 1, x1) - x0] = True
+        shadow &= crop
+        # a projector shadow is a band along the nearer leaf's edge: runs on several rows of one piece
+        bands, n_b = ndi.label(shadow, structure=np.ones((3, 3)))
+        rows_b, cols_b = np.nonzero(bands)
+        pairs = np.unique(bands[rows_b, cols_b] * (crop.shape[0] + 1) + rows_b)
+        n_rows = np.bincount(pairs // (crop.shape[0] + 1), minlength=n_b + 1)
+        n_rows[0] = 0
+        shadow = (n_rows >= p.shadow_min_rows)[bands]
+        if not shadow.any():
+            continue
+        far = _far_pixels(crop, xyz[y0:y1, x0:x1], p)
+        if far is not None:
+            valid = np.isfinite(z[y0:y1, x0:x1])
+            pieces, n = ndi.label(crop & (~valid | far), structure=np.ones((3, 3)))
+            n_far = np.bincount(pieces[far], minlength=n + 1)
+            size = np.bincount(pieces.ravel(), minlength=n + 1)
+            hit = np.zeros(n + 1, bool)
+            hit[pieces[shadow]] = True
+            # mostly without depth, a few points of the farther surface: the leaf behind in the shadow
+            # (not a whole leaf behind, mostly points, which is another question)
+            hit &= (n_far >= p.shadow_far_min_points) & (n_far <= p.shadow_far_max_share * size)
+            hit[0] = False
+            shadow |= hit[pieces]
+        crop &= ~shadow
+
+
+def _far_pixels(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> np.ndarray | None:
+    """(h, w) bool: the pixels of ``m`` whose 3D points lie farther than max(``far_chunk_min_mm``,
+    ``far_chunk_ratio`` x the median distance) from the mask's median point; None with fewer than 30
+    points."""
+    ok = m & np.isfinite(xyz).all(axis=2)
+    if np.count_nonzero(ok) < 30:
+        return None
+    pts = xyz[ok].astype(np.float64)
+    d = np.linalg.norm(pts - np.median(pts, axis=0), axis=1)
+    thr = max(p.far_chunk_min_mm, p.far_chunk_ratio * float(np.median(d)))
+    far = np.zeros_like(m)
+    far[ok] = d > thr
+    return far
+
+
 def _without_far_chunks(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> np.ndarray:
     """The mask ``m`` without connected pieces of pixels whose 3D points lie far from the instance.
 
     Far: more than max(``far_chunk_min_mm``, ``far_chunk_ratio`` x the median distance) from the median
-    point. Only pieces of >= ``far_chunk_min_px`` such pixels go (another surface seen at the boundary);
-    scattered flying pixels stay for the measurement's own cleaning. m : (h, w) bool; xyz : (h, w, 3) mm.
+    point (``_far_pixels``). Only pieces of >= ``far_chunk_min_px`` such pixels go (another surface seen
+    at the boundary); scattered flying pixels stay for the measurement's own cleaning. m : (h, w) bool;
+    xyz : (h, w, 3) mm.
     """
-    pts = xyz[m].astype(np.float64)
-    ok = np.isfinite(pts).all(axis=1)
-    if np.count_nonzero(ok) < 30:
+    far = _far_pixels(m, xyz, p)
+    if far is None or np.count_nonzero(far) < p.far_chunk_min_px:
         return m
-    med = np.median(pts[ok], axis=0)
-    d = np.linalg.norm(pts[ok] - med, axis=1)
-    thr = max(p.far_chunk_min_mm, p.far_chunk_ratio * float(np.median(d)))
-    far_pts = np.zeros(pts.shape[0], bool)
-    far_pts[np.nonzero(ok)[0]] = d > thr
-    if np.count_nonzero(far_pts) < p.far_chunk_min_px:
-        return m
-    far = np.zeros_like(m)
-    rr, cc = np.nonzero(m)
-    far[rr[far_pts], cc[far_pts]] = True
     fl, n = ndi.label(far, structure=np.ones((3, 3)))
     big = np.bincount(fl.ravel()) >= p.far_chunk_min_px
     big[0] = False
