@@ -539,3 +539,73 @@ def test_full_resolution_refinements_keep_the_demo_scene_whole(scene) -> None:  
     assert rp.recall == 1.0 and rp.precision == 1.0
     assert match_detections(det, scene.labels, iou_threshold=0.5).ious.min() > 0.85
     assert not (det.masks.sum(axis=0) > 1).any()  # no pixel in two masks
+
+
+def _shadow_scene(
+    k: float = 20000.0, side: int = 1, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A leaf behind (z 600 mm) and a nearer leaf (z 400 mm) overlapping it, seen by a camera with a
+    projector on its right (``side`` +1; -1 mirrors the scene): the projector cannot light the leaf
+    behind just left of the nearer leaf's edge, a band k (1/400 - 1/600) px wide without depth, with a
+    few scattered points. Returns (z, xyz, vegetation, near leaf, shadow band), camera frame."""
+    rng = np.random.default_rng(seed)
+    h, w, fx = 120, 200, 500.0
+    rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
+    far = (rr - 60) ** 2 / 45**2 + (cc - 80) ** 2 / 70**2 < 1.0
+    near = (rr - 60) ** 2 / 35**2 + (cc - 120) ** 2 / 45**2 < 1.0
+    z = np.where(near, 400.0, np.where(far, 600.0, 900.0)) + rng.normal(0, 0.3, (h, w))
+    width = k * (1 / 400 - 1 / 600)  # 16.7 px for the default k
+    left_edge = np.argmax(near, axis=1)  # each row's first near pixel (0 where none)
+    band = far & ~near & (cc < left_edge[:, None]) & (cc >= left_edge[:, None] - width)
+    band &= near.any(axis=1)[:, None]
+    z[band & (rng.random((h, w)) > 0.03)] = np.nan  # 3 % of the shadowed leaf keeps a point
+    # other scenes' holes: random drop-outs, and runs between surfaces at random widths
+    z[rng.random((h, w)) < 0.002] = np.nan
+    if side < 0:
+        z, near, band, far = z[:, ::-1].copy(), near[:, ::-1], band[:, ::-1], far[:, ::-1]
+    x = (cc - w / 2) * z / fx
+    y = (rr - h / 2) * z / fx
+    xyz = np.stack([x, y, z], axis=-1)
+    return z, xyz, far | near, near, band
+
+
+def test_projector_shadow_law_is_found_from_the_scan_itself() -> None:
+    from service.core.detection.classical import projector_shadow_model
+
+    p = ClassicalParams(shadow_min_runs=10)
+    for side in (1, -1):
+        z, *_ = _shadow_scene(k=20000.0, side=side)
+        model = projector_shadow_model(z, p)
+        assert model is not None
+        assert model[0] == side
+        assert model[1] == pytest.approx(20000.0, rel=0.08)
+    # no shadows (holes only at random): no law
+    z, *_ = _shadow_scene()
+    z = np.where(np.isnan(z), 400.0, z)
+    z[np.random.default_rng(1).random(z.shape) < 0.01] = np.nan
+    assert projector_shadow_model(z, p) is None
+
+
+def test_projector_shadow_on_the_leaf_behind_is_cut_from_the_nearer_leafs_mask() -> None:
+    from service.core.detection.classical import _cut_projector_shadows
+
+    p = ClassicalParams(shadow_min_runs=10)
+    z, xyz, veg, near, band = _shadow_scene()
+    assert band.sum() > 500
+    own_hole = np.zeros_like(near)
+    own_hole[55:60, 115:125] = True  # a hole inside the nearer leaf (a stem's shadow on it) stays
+    z[own_hole] = np.nan
+    xyz[own_hole] = np.nan
+    masks = np.stack([near | band, veg & ~near & ~band])  # the nearer leaf took the shadow along
+    _cut_projector_shadows(masks, z, xyz, veg, p)
+    assert not masks[0][band].any()
+    assert np.array_equal(masks[0], near)  # its own hole stays, and nothing else goes
+    assert np.array_equal(masks[1], veg & ~near & ~band)  # the leaf behind casts no shadow here
+    # without the shadow's few points taken along, the runs between them stay in the mask
+    masks = np.stack([near | band])
+    _cut_projector_shadows(masks, z, xyz, veg, ClassicalParams(shadow_min_runs=10, shadow_far_max_share=0.0))
+    assert masks[0][band].any()
+    # where the leaf behind has its depth, nothing is a shadow
+    masks = np.stack([near | band])
+    _cut_projector_shadows(masks, np.where(band, 600.0, z), xyz, veg, p)
+    assert np.array_equal(masks[0], near | band)
