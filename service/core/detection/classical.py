@@ -37,8 +37,10 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    boundary/edge pixels and short thin tips go back to the nearest instance; optionally (off by
    default) each full-resolution mask grows back the pointed tip the downscaled image lost
    (``tip_grow_full``: vegetation no mask holds that ends free at an end of its long axis, within
-   ``tip_grow_mm``; :func:`_grow_free_tips`, before the far-chunk cut) and thin pieces of it that lead
-   into other vegetation (stalk stubs) are cut (``stub_cut_full``); everything goes through
+   ``tip_grow_mm``; :func:`_grow_free_tips`, before the far-chunk cut), thin pieces of it that lead
+   into other vegetation (stalk stubs) are cut (``stub_cut_full``), and, with the camera pose, the
+   projector shadow its leaf casts on the leaf behind is cut out (``shadow_cut``: runs without depth
+   obeying the scan's own shadow law, :func:`projector_shadow_model`); everything goes through
    :func:`service.core.detection.postprocess.postprocess`.
 
 The pixel pitch (mm per working pixel) comes from the camera when the cloud carries one (median
