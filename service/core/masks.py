@@ -175,8 +175,9 @@ def _end_contact(
     """
     if rows.size < 3:
         return 0.0
-    centre, axes = main_axes(np.stack([rows, cols], axis=1).astype(np.float64))
-    t_own = (np.stack([rows, cols], axis=1) - centre) @ axes[0]
+    own_rc = np.stack([rows, cols], axis=1).astype(np.float64)
+    centre, axes = main_axes(own_rc)
+    t_own = (own_rc - centre) @ axes[0]
     lo, hi = float(t_own.min()), float(t_own.max())
     span = hi - lo
     if not span > 0:

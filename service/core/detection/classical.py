@@ -1057,7 +1057,9 @@ def _row_runs(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return rs[ok], cs[ok], ce[j[ok]]
 
 
-def projector_shadow_model(z: np.ndarray, p: ClassicalParams) -> tuple[int, float] | None:
+def projector_shadow_model(
+    z: np.ndarray, p: ClassicalParams, runs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+) -> tuple[int, float] | None:
     """(side, k) of the structured-light projector's shadows in a scan, from its own holes; None when
     the scan shows no consistent ones.
 
@@ -1066,9 +1068,9 @@ def projector_shadow_model(z: np.ndarray, p: ClassicalParams) -> tuple[int, floa
     run of ``k (1 / z_near - 1 / z_far)`` pixels along the row (``k`` = fx x baseline). side +1: the
     nearer surface bounds such runs on their right (projector to the camera's right), -1 on their left.
     Estimated as the most common run width per inverse-depth step among the runs between two depths
-    at least ``shadow_min_step_mm`` apart.
+    at least ``shadow_min_step_mm`` apart. ``runs``: ``_row_runs(z)`` when the caller has it.
     """
-    r, c0, c1 = _row_runs(z)
+    r, c0, c1 = _row_runs(z) if runs is None else runs
     if r.size == 0:
         return None
     z_l, z_r = z[r, c0 - 1], z[r, c1 + 1]
@@ -1094,13 +1096,18 @@ def projector_shadow_model(z: np.ndarray, p: ClassicalParams) -> tuple[int, floa
     return best[0], best[1]
 
 
-def _shadow_runs(z: np.ndarray, model: tuple[int, float], p: ClassicalParams) -> tuple[np.ndarray, ...]:
-    """The runs of ``_row_runs(z)`` that are projector shadows under ``model`` (side, k): the nearer
+def _shadow_runs(
+    z: np.ndarray,
+    model: tuple[int, float],
+    p: ClassicalParams,
+    runs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, ...]:
+    """The runs of ``_row_runs(z)`` (``runs`` when the caller has them) that are projector shadows under ``model`` (side, k): the nearer
     surface on the model's side, at least ``shadow_min_step_mm`` nearer, and a width within
     [``shadow_width_lo``, ``shadow_width_hi``] x k (1 / z_near - 1 / z_far). Returns (row, first column,
     last column, column of the nearer bounding point, column of the farther one) of each."""
     side, k = model
-    r, c0, c1 = _row_runs(z)
+    r, c0, c1 = _row_runs(z) if runs is None else runs
     near_c = c1 + 1 if side > 0 else c0 - 1
     far_c = c0 - 1 if side > 0 else c1 + 1
     w = z.shape[1]
@@ -1132,10 +1139,11 @@ def _cut_projector_shadows(
     """
     if masks.shape[0] == 0:
         return
-    model = projector_shadow_model(z, p)
+    runs = _row_runs(z)
+    model = projector_shadow_model(z, p, runs)
     if model is None:
         return
-    r, c0, c1, near_c, far_c = _shadow_runs(z, model, p)
+    r, c0, c1, near_c, far_c = _shadow_runs(z, model, p, runs)
     on_veg = veg[r, far_c]
     r, c0, c1, near_c, far_c = r[on_veg], c0[on_veg], c1[on_veg], near_c[on_veg], far_c[on_veg]
     if r.size == 0:
