@@ -30,7 +30,11 @@ one is put down to the first cause that applies: ``undetected`` (no observation 
 those weeks), ``flagged`` (observed, but every observation before or inside flagged: its size is not
 trusted), ``split`` (valid observations before and inside, but in different tracks), ``small`` (one
 track, but the measured drop did not pass the rule; with --verbose the drop is printed, with both sizes,
-sigmas and widths).
+sigmas and widths). The "detectable" recall counts only the events whose TRUE projected length (what an
+ideal plane-projection measurement gives) fell by at least ``--detectable-fraction`` (10 %, the rule's
+floor) between the week before and the event's weeks: a 10-40 % shrink of a leaf that is still growing
+can leave its length nearly unchanged, and no 10 % rule can see that (``bench/alerts.py`` counts the
+same way).
 
 Also scored: ``leaf_wilting`` alerts (``evaluate_wilting`` on the leaflets the tracker's droop pass linked
 in a scan), per plant and scan: right when the plant has a wilting compound leaf that week or the week
@@ -59,7 +63,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from service.core.alerts import AlertRules, SeriesPoint, evaluate_leaf, evaluate_wilting  # noqa: E402
+from service.core.alerts import (  # noqa: E402
+    AlertRules,
+    SeriesPoint,
+    evaluate_leaf,
+    evaluate_wilting,
+    usable_for_shrink,
+)
 from service.core.tracking import LeafDetection, TrackingParams, TrackState, track_scan, updated_tracks  # noqa: E402
 
 
@@ -74,6 +84,8 @@ class ScanRecord:
     truth_ids: list[str | None]  # true leaf of each detection (None: no leaf at IoU >= 0.5)
     visible: dict[str, float]  # true leaf -> visible fraction (0 when cut by the border)
     wilting: set[str] = field(default_factory=set)  # true leaves whose compound leaf wilts this week
+    # true leaf -> its true projected length (mm: what an ideal plane-projection measurement gives)
+    true_length: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass
@@ -111,7 +123,9 @@ def measure_season(seed: int, args: argparse.Namespace) -> Season:
 
     cfg = SimConfig(event_rate=args.event_rate)
     cfg = cfg.at_resolution(args.width, round(args.width * cfg.height / cfg.width))
-    detector = get_detector("classical", params=args.detector_overrides) if args.detector == "classical" else None
+    detector = (
+        get_detector("classical", params=args.detector_overrides) if args.detector == "classical" else None
+    )
     season = Season(seed, {}, {})
     n = args.plants * args.weeks
     t0 = time.perf_counter()
@@ -157,6 +171,9 @@ def measure_season(seed: int, args: argparse.Namespace) -> Season:
                     str(lf["leaf_id"])
                     for lf in scan.truth["leaves"]
                     if any(ev.get("type") == "wilt" and ev.get("active") for ev in lf.get("events") or [])
+                },
+                true_length={
+                    str(lf["leaf_id"]): float(lf["projected_length_mm"]) for lf in scan.truth["leaves"]
                 },
             )
         )
@@ -216,6 +233,10 @@ class Result:
     found: int = 0
     events_all: int = 0
     found_all: int = 0
+    # the counted events whose TRUE projected length fell by at least --detectable-fraction between the
+    # week before and the event's weeks (growth can hide a shrink), and how many of them were alerted
+    events_clear: int = 0
+    found_clear: int = 0
     missed: Counter[str] = field(default_factory=Counter)
     missed_drops: list[str] = field(default_factory=list)
     # "cause: scan message [the track's observations up to it: week, true leaf, length, * = flagged]"
@@ -246,15 +267,32 @@ class Result:
     def recall(self) -> float:
         return self.found / self.events if self.events else math.nan
 
+    @property
+    def detectable_recall(self) -> float:
+        return self.found_clear / self.events_clear if self.events_clear else math.nan
 
-def score(season: Season, series: dict[str, list[Point]], rules: AlertRules, min_visible: float) -> Result:
+
+def score(
+    season: Season,
+    series: dict[str, list[Point]],
+    rules: AlertRules,
+    min_visible: float,
+    detectable_fraction: float = 0.10,
+) -> Result:
     res = Result()
+
+    def ok(sp: SeriesPoint) -> bool:  # a size the shrink rule takes (valid, or as the rules allow)
+        return usable_for_shrink(sp, rules)
+
+    true_len: dict[tuple[str, int], float] = {
+        (lid, r.week): v for recs in season.plants.values() for r in recs for lid, v in r.true_length.items()
+    }
     # every observation of each true leaf: (week, track, valid)
     seen: dict[str, list[tuple[int, str, bool]]] = {}
     for tid, pts in series.items():
         for p in pts:
             if p.truth is not None:
-                seen.setdefault(p.truth, []).append((p.week, tid, p.sp.valid))
+                seen.setdefault(p.truth, []).append((p.week, tid, ok(p.sp)))
     visible: dict[str, dict[int, float]] = {}
     wilting: set[tuple[str, int]] = set()
     for recs in season.plants.values():
@@ -289,7 +327,7 @@ def score(season: Season, series: dict[str, list[Point]], rules: AlertRules, min
             if any(e < p.week <= e + 2 for _s, e in wins):
                 res.late += 1
                 continue
-            prev = [q for q in pts[:k] if q.sp.valid]
+            prev = [q for q in pts[:k] if ok(q.sp)]
             if p.truth is None:
                 cause = "no leaf"
             elif prev and prev[-1].truth != p.truth:
@@ -300,14 +338,14 @@ def score(season: Season, series: dict[str, list[Point]], rules: AlertRules, min
                 cause = "measured"
             res.fp[cause] += 1
             trail = ", ".join(
-                f"w{q.week} {q.truth} {q.sp.value_mm:.1f}{'' if q.sp.valid else '*'}" for q in pts[: k + 1]
+                f"w{q.week} {q.truth} {q.sp.value_mm:.1f}{'' if ok(q.sp) else '*'}" for q in pts[: k + 1]
             )
             res.false_alerts.append(f"{cause}: {p.sp.scan_id} {a.message} [{trail}]")
         for j, p in enumerate(pts):
             truth = p.truth
             if (
                 j > 0
-                and p.sp.valid
+                and ok(p.sp)
                 and truth is not None
                 and not any(s <= p.week <= e for s, e in windows(truth))
             ):
@@ -315,15 +353,20 @@ def score(season: Season, series: dict[str, list[Point]], rules: AlertRules, min
     for lid, evs in season.events.items():
         vis = visible.get(lid, {})
         obs = seen.get(lid, [])
-        for j, ((s, e), (_s, _e, frac)) in enumerate(zip(windows(lid), evs, strict=True)):
+        for j, ((s, e), (_s, ev_end, frac)) in enumerate(zip(windows(lid), evs, strict=True)):
             res.events_all += 1
             res.found_all += (lid, j) in hits
             inside_w = [w for w in range(s, e + 1) if vis.get(w, 0.0) >= min_visible]
             if vis.get(s - 1, 0.0) < min_visible or not inside_w:
                 continue
             res.events += 1
+            ref = true_len.get((lid, s - 1), math.nan)
+            low = min((true_len.get((lid, w), math.inf) for w in range(s, ev_end + 1)), default=math.inf)
+            clear = bool(ref > 0 and ref - low >= detectable_fraction * ref)
+            res.events_clear += clear
             if (lid, j) in hits:
                 res.found += 1
+                res.found_clear += clear
                 continue
             before = [o for o in obs if o[0] == s - 1]
             during = [o for o in obs if s <= o[0] <= e]
@@ -338,7 +381,9 @@ def score(season: Season, series: dict[str, list[Point]], rules: AlertRules, min
                 tid = next(iter({o[1] for o in before if o[2]} & {o[1] for o in during if o[2]}))
                 pts = {p.week: p.sp for p in series[tid]}
                 p0 = pts[s - 1]
-                p1 = min((pts[w] for w in range(s, e + 1) if w in pts and pts[w].valid), key=lambda q: q.value_mm)
+                p1 = min(
+                    (pts[w] for w in range(s, e + 1) if w in pts and ok(pts[w])), key=lambda q: q.value_mm
+                )
                 v0, v1 = p0.value_mm, p1.value_mm
                 res.missed_drops.append(
                     f"{lid} {frac:.0%} true, {1 - v1 / v0:.0%} measured ({v0:.1f} +- {p0.sigma_mm:.1f} -> "
@@ -394,13 +439,32 @@ def _cached_season(seed: int, args: argparse.Namespace) -> Season:
         with f.open("rb") as fh:
             blob = pickle.load(fh)  # noqa: S301 - our own cache files
         plants = {pid: [ScanRecord(**r) for r in recs] for pid, recs in blob["plants"].items()}
-        return Season(blob["seed"], plants, blob["events"])
-    out = measure_season(seed, args)
+        out = Season(blob["seed"], plants, blob["events"])
+        if all(r.true_length for recs in plants.values() for r in recs):
+            return out
+        _add_true_lengths(out, args)  # a cache written before the true lengths were recorded
+    else:
+        out = measure_season(seed, args)
     args.cache.mkdir(parents=True, exist_ok=True)
     with f.open("wb") as fh:
         plain = {pid: [vars(r) for r in recs] for pid, recs in out.plants.items()}
         pickle.dump({"seed": out.seed, "plants": plain, "events": out.events}, fh)
     return out
+
+
+def _add_true_lengths(season: Season, args: argparse.Namespace) -> None:
+    """Fill each record's ``true_length`` from the simulator's plant states (no rendering needed)."""
+    from service.synthetic import SimConfig  # noqa: PLC0415
+    from service.synthetic.season import make_plants  # noqa: PLC0415
+    from service.synthetic.truth import leaf_truth  # noqa: PLC0415
+
+    cfg = SimConfig(event_rate=args.event_rate)
+    cfg = cfg.at_resolution(args.width, round(args.width * cfg.height / cfg.width))
+    for plant in make_plants(args.plants, args.weeks, seed=season.seed, config=cfg):
+        for r in season.plants.get(plant.plant_id, []):
+            r.true_length = {
+                lf.leaf_id: float(leaf_truth(lf)["projected_length_mm"]) for lf in plant.state(r.week).leaves
+            }
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -419,9 +483,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     ap.add_argument("--params", default="", help="JSON object of TrackingParams overrides")
     ap.add_argument(
-        "--detector-params", default="", help="JSON object of ClassicalParams overrides (as LEAFGROW_DETECTOR_PARAMS)"
+        "--detector-params",
+        default="",
+        help="JSON object of ClassicalParams overrides (as LEAFGROW_DETECTOR_PARAMS)",
     )
     ap.add_argument("--rules", default="", help="JSON object of AlertRules overrides")
+    ap.add_argument(
+        "--detectable-fraction",
+        type=float,
+        default=0.10,
+        help="true projected-length drop that makes an event detectable (the rule's 10 %% floor)",
+    )
     ap.add_argument("--cache", type=Path, default=None, help="cache the measured seasons here")
     ap.add_argument("--verbose", action="store_true", help="list the missed events and the false alerts")
     ap.add_argument("--no-progress", dest="progress", action="store_false")
@@ -435,12 +507,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     for seed in [int(s) for s in args.seeds.split(",") if s.strip()]:
         season = _cached_season(seed, args)
-        r = score(season, track_season(season, params), rules, args.min_visible)
+        r = score(season, track_season(season, params), rules, args.min_visible, args.detectable_fraction)
         total.add(r)
         print(
             f"[seed {seed}] precision {r.precision:.3f} ({r.tp}/{r.tp + sum(r.fp.values())}, false: "
             f"{dict(r.fp)})  recall {r.recall:.3f} ({r.found}/{r.events} events of well-visible leaves; "
-            f"missed: {dict(r.missed)})  all events {r.found_all}/{r.events_all}  late repeats {r.late}  "
+            f"missed: {dict(r.missed)}; detectable {r.detectable_recall:.3f} ({r.found_clear}/{r.events_clear}))  "
+            f"all events {r.found_all}/{r.events_all}  late repeats {r.late}  "
             f"wilting alerts right {r.wilt_right}/{r.wilt_alerts}, onsets found {r.wilt_found}/{r.wilt_onsets}"
         )
         if args.verbose and r.missed_drops:
@@ -451,7 +524,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     fp = sum(total.fp.values())
     print(
         f"[{args.detector}, {args.plants}x{args.weeks}, seeds {args.seeds}] precision {total.precision:.3f} "
-        f"({total.tp}/{total.tp + fp})  recall {total.recall:.3f} ({total.found}/{total.events})  false alerts "
+        f"({total.tp}/{total.tp + fp})  recall {total.recall:.3f} ({total.found}/{total.events}), detectable "
+        f"{total.detectable_recall:.3f} ({total.found_clear}/{total.events_clear})  false alerts "
         f"{1000.0 * fp / max(total.healthy_leaf_weeks, 1):.2f} per 1000 healthy leaf-weeks "
         f"({fp}/{total.healthy_leaf_weeks}: {dict(total.fp)})  missed {dict(total.missed)}  all events "
         f"{total.found_all}/{total.events_all}  leaf_wilting alerts: right {total.wilt_right}/{total.wilt_alerts}, "

@@ -62,9 +62,10 @@ is open only updates its evidence, closing when the condition clears -- belongs 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from datetime import datetime
+from functools import partial
 from typing import Any, Literal
 
 import numpy as np
@@ -113,6 +114,10 @@ class AlertRules:
     # ends there is the detector's guess) has this much more length sigma, in quadrature. 0 (the default):
     # none. 2 mm: fewer false shrink alerts for some true ones through the whole pipeline (README)
     soft_end_sigma_mm: float = 0.0
+    # the shrink rule also trusts a length flagged end_filled (an end the fill placed where the camera saw
+    # no depth: a curling leaf's tip turned edge-on) when no other flag keeps it out and its mask ends at a
+    # depth edge (no soft_end). Growth models still leave such sizes out. False (the default): not trusted
+    trust_end_filled: bool = False
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.min_drop_fraction < 1.0 and 0.0 <= self.height_drop_fraction < 1.0):
@@ -276,15 +281,30 @@ def _iter_targets(pts: list[SeriesPoint], newest_only: bool) -> range:
     return range(len(pts) - 1, len(pts)) if newest_only else range(len(pts))
 
 
+def usable_for_shrink(p: SeriesPoint, rules: AlertRules) -> bool:
+    """Whether the shrink rule takes ``p``'s length: a valid point, or with ``rules.trust_end_filled`` one
+    whose only untrusting flag is ``end_filled`` and whose mask ends at a depth edge (no ``soft_end``)."""
+    if p.valid:
+        return True
+    return (
+        rules.trust_end_filled
+        and math.isfinite(p.value_mm)
+        and UNTRUSTED_SIZE_FLAGS.intersection(p.flags) == {"end_filled"}
+        and "soft_end" not in p.flags
+    )
+
+
 def _judged(
-    pts: list[SeriesPoint], newest_only: bool
+    pts: list[SeriesPoint], newest_only: bool, usable: Callable[[SeriesPoint], bool] | None = None
 ) -> Iterator[tuple[int, SeriesPoint, list[SeriesPoint]]]:
-    """(index, point, earlier valid points) for each valid point to judge that has a valid predecessor."""
+    """(index, point, earlier usable points) for each usable point to judge that has a usable predecessor
+    (usable: ``usable(p)``, by default ``p.valid``)."""
+    ok = usable or (lambda p: p.valid)
     for i in _iter_targets(pts, newest_only):
         cur = pts[i]
-        if not cur.valid:
+        if not ok(cur):
             continue
-        earlier = [p for p in pts[:i] if p.valid]
+        earlier = [p for p in pts[:i] if ok(p)]
         if earlier:
             yield i, cur, earlier
 
@@ -306,9 +326,12 @@ def evaluate_leaf(
     """
     r = rules or AlertRules()
     pts = _sorted(points)
+    usable = partial(usable_for_shrink, rules=r)
     if r.confirm_scans == 0:
-        return [c for i, _cur, earlier in _judged(pts, newest_only) if (c := _judge(pts, i, earlier, r))]
-    valid = [i for i, p in enumerate(pts) if p.valid]
+        return [
+            c for i, _cur, earlier in _judged(pts, newest_only, usable) if (c := _judge(pts, i, earlier, r))
+        ]
+    valid = [i for i, p in enumerate(pts) if usable(p)]
     rank = {i: k for k, i in enumerate(valid)}
     out: list[AlertCandidate] = []
     for i in _iter_targets(pts, newest_only):
@@ -348,7 +371,11 @@ def _judge(
     width_ok, w_drop = _width_check(prev, cur, drop / prev.value_mm if prev.value_mm > 0 else 0.0, r)
     if not width_ok:
         return None  # shorter but not narrower: a measurement (mask) change more likely than a shrink
-    skipped = [p.scan_id for p in pts[:i] if not p.valid and as_utc(p.captured_at) > as_utc(prev.captured_at)]
+    skipped = [
+        p.scan_id
+        for p in pts[:i]
+        if not usable_for_shrink(p, r) and as_utc(p.captured_at) > as_utc(prev.captured_at)
+    ]
     base: dict[str, Any] = {
         "previous": _point_ev(prev, r),
         "current": _point_ev(cur, r),

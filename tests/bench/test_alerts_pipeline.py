@@ -13,7 +13,10 @@ T0 = datetime(2026, 3, 2, 9, 0, tzinfo=UTC)
 PLACES = {"A": (60.0, 0.0, 200.0), "B": (-60.0, 0.0, 260.0), "C": (0.0, 60.0, 320.0)}
 
 
-def _season(lengths: dict[str, list[float]], flags: dict[tuple[str, int], tuple[str, ...]], events) -> Season:
+def _season(
+    lengths: dict[str, list[float]], flags: dict[tuple[str, int], tuple[str, ...]], events, true=None
+) -> Season:
+    true = true or lengths  # the true (projected) lengths: by default the measured ones
     recs = []
     for w in range(len(next(iter(lengths.values())))):
         dets, ids = [], []
@@ -38,17 +41,17 @@ def _season(lengths: dict[str, list[float]], flags: dict[tuple[str, int], tuple[
                 sigmas=[1.0] * len(dets),
                 truth_ids=ids,
                 visible=dict.fromkeys(lengths, 1.0),
+                true_length={leaf: float(ls[w]) for leaf, ls in true.items()},
             )
         )
     return Season(seed=0, plants={"P01": recs}, events=events)
 
 
 def test_a_true_shrink_a_false_dip_and_a_flagged_shrink_are_scored_as_such():
-    season = _season(
-        {"A": [50, 52, 53, 36, 37], "B": [60, 61, 62, 50, 62], "C": [40, 41, 42, 30, 30]},
-        flags={("C", 3): ("occluded",), ("C", 4): ("border",)},
-        events={"A": [(3, 3, 0.3)], "C": [(3, 3, 0.3)]},
-    )
+    measured = {"A": [50, 52, 53, 36, 37], "B": [60, 61, 62, 50, 62], "C": [40, 41, 42, 30, 30]}
+    flags = {("C", 3): ("occluded",), ("C", 4): ("border",)}
+    events = {"A": [(3, 3, 0.3)], "C": [(3, 3, 0.3)]}
+    season = _season(measured, flags, events)
     series = track_season(season, TrackingParams())
     assert sorted(len(v) for v in series.values()) == [5, 5, 5]  # three tracks, one per leaf
     r = score(season, series, AlertRules(), min_visible=0.8)
@@ -58,6 +61,12 @@ def test_a_true_shrink_a_false_dip_and_a_flagged_shrink_are_scored_as_such():
     assert len(r.false_alerts) == 1 and r.false_alerts[0].startswith("measured: P01-w3 ")
     assert r.false_alerts[0].endswith("[w0 B 60.0, w1 B 61.0, w2 B 62.0, w3 B 50.0]")
     assert (r.events, r.found) == (2, 1) and dict(r.missed) == {"flagged": 1}  # C: hidden, then cut off
+    # both events' true lengths fell by >= 10 %: both are detectable
+    assert (r.events_clear, r.found_clear) == (2, 1)
+    # a shrink that growth hides (A's true length 53 -> 50 mm, 6 %) counts in the recall, not as detectable
+    true = {"A": [50, 52, 53, 50, 51], "B": [60, 61, 62, 62, 62], "C": [40, 41, 42, 30, 30]}
+    rt = score(_season(measured, flags, events, true=true), series, AlertRules(), min_visible=0.8)
+    assert (rt.events, rt.found, rt.events_clear, rt.found_clear) == (2, 1, 1, 0)
     # with confirm_scans the dip raises nothing and A's shrink comes a scan later, still a hit
     r1 = score(season, series, AlertRules(confirm_scans=1), min_visible=0.8)
     assert r1.tp == 1 and sum(r1.fp.values()) == 0 and r1.found == 1
@@ -71,4 +80,4 @@ def test_the_bench_runs_the_real_pipeline_and_catches_the_guaranteed_shrink(caps
     argv = ["--seeds", "1", "--plants", "1", "--weeks", "3", "--width", "480", "--detector", "truth"]
     assert main([*argv, "--exact-frame", "--no-progress"]) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
-    assert "precision 1.000 (1/1)" in last and "recall 1.000 (1/1)" in last, last
+    assert "precision 1.000 (1/1)" in last and "recall 1.000 (1/1), detectable 1.000 (1/1)" in last, last

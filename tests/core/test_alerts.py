@@ -134,6 +134,32 @@ def test_soft_end_observation_needs_a_larger_drop() -> None:
         AlertRules(soft_end_sigma_mm=-1.0)
 
 
+def test_trust_end_filled_lets_the_shrink_rule_take_such_lengths() -> None:
+    ef = ("end_filled",)
+    # a curling leaf's tip turns edge-on: 100 -> 70 mm, the newer length placed by the fill
+    pts = series([60, 80, 100, 70], flags={3: ef})
+    assert evaluate_leaf(pts) == []  # the default: end_filled is not trusted
+    (a,) = evaluate_leaf(pts, AlertRules(trust_end_filled=True))
+    assert a.scan_id == "s3" and a.evidence["current"]["flags"] == ["end_filled"]
+    # ... as the previous value too: (end_filled 100) -> 70
+    (a,) = evaluate_leaf(series([60, 80, 100, 70], flags={2: ef}), AlertRules(trust_end_filled=True))
+    assert a.evidence["previous"]["scan_id"] == "s2"
+    # not with another untrusting flag, nor when the mask also stops inside a surface (soft_end)
+    for extra in (("occluded",), ("border",), ("drooped",), ("soft_end",)):
+        pts = series([60, 80, 100, 70], flags={3: ef + extra})
+        assert evaluate_leaf(pts, AlertRules(trust_end_filled=True)) == [], extra
+    # an untrusted point in between is skipped and listed, a trusted end_filled one is not
+    pts = series([60, 80, 100, 99, 70], flags={3: ef})
+    (a,) = evaluate_leaf(pts)
+    assert a.evidence["skipped_invalid_scans"] == ["s3"]
+    (a,) = evaluate_leaf(pts, AlertRules(trust_end_filled=True))
+    assert a.evidence["previous"]["scan_id"] == "s3" and a.evidence["skipped_invalid_scans"] == []
+    # the option round-trips through the farm's stored rules
+    assert AlertRules.from_dict({"trust_end_filled": True}).trust_end_filled
+    with pytest.raises(ValueError):
+        AlertRules.from_dict({"trust_end_filled": "yes"})
+
+
 def test_ambiguous_link_raises_no_shrink_but_stays_a_valid_size() -> None:
     # the tracker linked the 55 mm observation to this leaf against the geometry ("ambiguous"): the drop
     # may be another leaf's size, so no alert; the size still counts as the next drop's reference
