@@ -35,6 +35,10 @@ Rules (thresholds in :class:`AlertRules`, stored per farm as ``to_dict()`` JSON)
     eaten tip keeps the width): a farm that wants those sets ``width_drop_ratio`` 0 (length alone).
     With ``soft_end_sigma_mm`` > 0 (off by default) an observation flagged ``soft_end`` (at an end its
     mask stops inside a continuous surface, not at a depth edge) has that much more sigma, in quadrature.
+    With ``trust_end_filled`` (off by default) the shrink rule also takes a length flagged ``end_filled``
+    (a curling leaf's tip turned edge-on and lost its depth) when that is its only untrusting flag and it
+    carries no ``soft_end``: with the simulator's true masks more shrinks are found at the same precision,
+    with the classical detector's masks precision falls (README, Results).
     With ``confirm_scans`` = N > 0 (off by default) a drop is raised only at the N-th valid scan after
     it, when those scans stay below the previous value by the rule's margin too: a one-scan dip (a mask
     error, a wilting leaf that recovers) then raises nothing, at the cost of a week's delay and of the
