@@ -308,6 +308,16 @@ def test_a_farm_that_asks_for_confirmation_gets_the_shrink_alert_one_scan_later(
     assert r.status_code == 422 and "confirm_scans" in r.text
 
 
+def test_a_farm_can_let_the_shrink_rule_trust_end_filled_lengths(client, farm_key):
+    h = auth(farm_key)
+    assert client.get("/api/v1/farm/alert-rules", headers=h).json()["trust_end_filled"] is False
+    r = client.put("/api/v1/farm/alert-rules", json={"trust_end_filled": True}, headers=h)
+    assert r.status_code == 200 and r.json()["trust_end_filled"] is True
+    assert client.get("/api/v1/farm/alert-rules", headers=h).json()["trust_end_filled"] is True
+    r = client.put("/api/v1/farm/alert-rules", json={"trust_end_filled": "yes"}, headers=h)
+    assert r.status_code == 422 and "trust_end_filled" in r.text
+
+
 @pytest.mark.parametrize("width_drop_ratio", [None, 0.0])
 def test_a_leaf_that_gets_shorter_but_not_narrower_raises_no_shrink_unless_the_farm_says_so(
     client, farm_key, tmp_path: Path, width_drop_ratio
