@@ -33,7 +33,10 @@ Pipeline (on a downscaled working image, masks upsampled and refined at full res
    small rejected pieces (a leaf cut at a false boundary) go back to the kept region they touch when
    they lie on its surface; what sticks out of a kept region's leaf surface (a quadratic height field) by more than
    ``surface_out_mm`` (an attached stem or petiole piece) is cut off; at full resolution, connected
-   pieces of a mask whose points lie far from the instance (another surface at its boundary) go too;
+   pieces of a mask whose points lie far from the instance (another surface at its boundary) go too,
+   and optionally (off by default) what sticks out of the mask's leaf surface (``surface_out_full``: the
+   petiole stub or stem edge the full-resolution vegetation added at the outline;
+   :func:`_off_surface_cut_full`);
    boundary/edge pixels and short thin tips go back to the nearest instance; optionally (off by
    default) each full-resolution mask grows back the pointed tip the downscaled image lost
    (``tip_grow_full``: vegetation no mask holds that ends free at an end of its long axis, within
@@ -63,7 +66,7 @@ from service.core.detection.base import LEAF_LABEL, Detections, masks_to_boxes
 from service.core.detection.postprocess import postprocess
 from service.core.types import CameraModel, ScanCloud
 
-CLASSICAL_VERSION = "1.11.0"
+CLASSICAL_VERSION = "1.12.0"
 
 
 @dataclass(frozen=True)
@@ -192,6 +195,12 @@ class ClassicalParams:
     surface_out_mm: float = 4.5  # with a cloud: region pixels this far off the leaf's surface are cut
     surface_out_rms: float = 4.0  # ... or this many times the fit's RMS if larger
     surface_trim_pct: tuple[float, ...] = (80.0, 80.0, 80.0)  # the fit's successive inlier percentiles
+    # with a cloud: the same cut on each full-resolution mask (what the upsampling took in at the outline:
+    # petiole stubs, a stem's edge, flying pixels); crumbs it leaves under this share of the largest piece
+    # go with it. Off by default: better lengths and widths on 1920 x 1200 scans, but more false shrink
+    # alerts through the whole pipeline (README, Results)
+    surface_out_full: bool = False
+    surface_full_crumb_share: float = 0.1
     far_chunk_ratio: float = 3.0  # with a cloud: pieces of a mask farther than this x its median ...
     far_chunk_min_mm: float = 40.0  # ... (and this) from its median point ...
     far_chunk_min_px: int = 20  # ... of at least this many full-resolution pixels are cut
@@ -665,6 +674,13 @@ class ClassicalDetector:
             for i, (x0, y0, x1, y1) in enumerate(masks_to_boxes(masks).astype(int)):
                 crop = masks[i, y0:y1, x0:x1]
                 masks[i, y0:y1, x0:x1] = _without_far_chunks(crop, cloud.xyz[y0:y1, x0:x1], p)
+        if cloud is not None and p.surface_out_full and p.surface_out_mm > 0 and f > 1:
+            # what the upsampling took in (at f = 1 the regions were cut at this resolution already);
+            # after the far-chunk cut (which takes whole far pieces), before the shadow and stub cuts,
+            # which judge the mask's outline
+            for i, (x0, y0, x1, y1) in enumerate(masks_to_boxes(masks).astype(int)):
+                crop = masks[i, y0:y1, x0:x1]
+                masks[i, y0:y1, x0:x1] = _off_surface_cut_full(crop, cloud.xyz[y0:y1, x0:x1], p)
         if cloud is not None and cloud.camera is not None and p.shadow_cut:
             # after the far-chunk cut: a shadow's few points on the leaf behind are too scattered for it
             _cut_projector_shadows(masks, _camera_depth(cloud.xyz, cloud.camera), cloud.xyz, veg_full, p)
@@ -1216,18 +1232,16 @@ def _without_far_chunks(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> n
     return m & ~big[fl]
 
 
-def _off_surface_trimmed(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> np.ndarray:
-    """The region ``m`` without what sticks out of its leaf surface (an attached stem or petiole piece).
-
-    A quadratic height field over the region's best plane (trimmed PCA) is fitted to its points within
-    4 x ``surface_out_mm`` of that plane (three times, on the 80 % nearest), pixels farther than max(``surface_out_mm``, 4 x the fit's RMS) from it are dropped, and
-    the largest 8-connected piece is kept, unless that would drop half the region (then ``m`` as is).
-    m : (h, w) bool; xyz : (h, w, 3) mm (NaN where unknown; such pixels stay).
-    """
+def _off_surface_pixels(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> np.ndarray | None:
+    """(h, w) bool: the pixels of ``m`` whose points stick out of its leaf surface, or None (fewer than 30
+    points, or no plane). A quadratic height field over the region's best plane (trimmed PCA) is fitted
+    to its points within 4 x ``surface_out_mm`` of that plane (refitted on the ``surface_trim_pct``
+    nearest), and a pixel is off when its point lies farther than max(``surface_out_mm``,
+    ``surface_out_rms`` x the fit's RMS) from it. m : (h, w) bool; xyz : (h, w, 3) mm (NaN: not off)."""
     pts = xyz[m].astype(np.float64)
     ok = np.isfinite(pts).all(axis=1)
     if np.count_nonzero(ok) < 30:
-        return m
+        return None
     q = pts[ok]
     # the plane first (trimmed PCA): a quadratic could bend towards a chunk of another surface
     sub = q
@@ -1238,30 +1252,73 @@ def _off_surface_trimmed(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> 
         r = np.abs((sub - c) @ evec[:, 0])
         sub = sub[r <= np.percentile(r, 80)]
         if sub.shape[0] < 30:
-            return m
+            return None
     loc = (q - c) @ evec[:, ::-1]  # a, b in the plane, h along the normal
     a, b, h = loc[:, 0], loc[:, 1], loc[:, 2]
     design = np.stack([np.ones_like(a), a, b, a * a, a * b, b * b], axis=1)
     use = np.abs(h) <= 4.0 * p.surface_out_mm  # bent leaves deviate from their plane by a few mm
     if np.count_nonzero(use) < 30:
-        return m
+        return None
     res = h
     for pct in p.surface_trim_pct:
         coef = np.linalg.lstsq(design[use], h[use], rcond=None)[0]
         res = np.abs(h - design @ coef)
         use = res <= np.percentile(res, pct)
     rms = float(np.sqrt(np.mean(res[use] ** 2)))
-    off = np.zeros(pts.shape[0], bool)
-    off[np.nonzero(ok)[0]] = res > max(p.surface_out_mm, p.surface_out_rms * rms)
-    if not off.any():
+    off_pt = np.zeros(pts.shape[0], bool)
+    off_pt[np.nonzero(ok)[0]] = res > max(p.surface_out_mm, p.surface_out_rms * rms)
+    off = np.zeros_like(m)
+    off[m] = off_pt
+    return off
+
+
+def _off_surface_trimmed(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> np.ndarray:
+    """The region ``m`` without what sticks out of its leaf surface (an attached stem or petiole piece).
+
+    The pixels :func:`_off_surface_pixels` finds are dropped and the largest 8-connected piece is kept,
+    unless that would drop half the region (then ``m`` as is). m : (h, w) bool; xyz : (h, w, 3) mm
+    (NaN where unknown; such pixels stay).
+    """
+    off = _off_surface_pixels(m, xyz, p)
+    if off is None or not off.any():
         return m
-    keep = m.copy()
-    keep[np.nonzero(m)[0][off], np.nonzero(m)[1][off]] = False
+    keep = m & ~off
     lab, n = ndi.label(keep, structure=np.ones((3, 3)))
     if n > 1:
         sizes = np.bincount(lab.ravel())
         sizes[0] = 0
         keep = lab == int(np.argmax(sizes))
+    if keep.sum() < 0.5 * m.sum():
+        return m
+    return keep
+
+
+def _off_surface_cut_full(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> np.ndarray:
+    """The full-resolution mask ``m`` without what sticks out of its leaf surface
+    (:func:`_off_surface_pixels`): the petiole stub or stem edge that the upsampling to the full-resolution
+    vegetation took in at the mask's outline, a few pixels in 2D but tens of mm off the leaf in 3D, which
+    the projection on the leaf's plane turns into millimetres of length. The crumbs the cut leaves (pieces
+    smaller than ``surface_full_crumb_share`` x the largest that touch a cut pixel, the pixels without
+    depth around a cut stub included) go too; a piece the mask already had apart (a leaf a stem crosses)
+    stays. The outline's flying pixels (their depth mixed with what lies behind) go as well: they are
+    leaf pixels, so the masks overlap the true ones a little less (AP), but they too stretched the
+    measured length. Nothing changes when the cut would take half the mask. m : (H, W) bool; xyz :
+    (H, W, 3) mm.
+    """
+    off = _off_surface_pixels(m, xyz, p)
+    if off is None or not off.any():
+        return m
+    eight = np.ones((3, 3), bool)
+    keep = m & ~off
+    lab, n = ndi.label(keep, structure=eight)
+    if n > 1:
+        sizes = np.bincount(lab.ravel())
+        sizes[0] = 0
+        touch = np.zeros(n + 1, bool)
+        touch[np.unique(lab[ndi.binary_dilation(off, eight) & keep])] = True
+        crumb = touch & (sizes < p.surface_full_crumb_share * sizes.max())
+        crumb[0] = False
+        keep &= ~crumb[lab]
     if keep.sum() < 0.5 * m.sum():
         return m
     return keep

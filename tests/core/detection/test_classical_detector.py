@@ -160,6 +160,40 @@ def test_piece_off_the_leaf_surface_is_cut() -> None:
     np.testing.assert_array_equal(_off_surface_trimmed(leaf, flat, ClassicalParams()), leaf)
 
 
+def test_full_resolution_cut_takes_a_petiole_stub_off_the_outline_and_keeps_a_leaf_a_stem_crosses() -> None:
+    from service.core.detection.classical import ClassicalParams, _off_surface_cut_full
+
+    rng = np.random.default_rng(2)
+    h, w = 90, 120
+    rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
+    leaf = (rr - 45) ** 2 / 30**2 + (cc - 55) ** 2 / 45**2 < 1.0  # 0.25 mm per pixel: 22 x 15 mm
+    stub = (cc >= 100) & (cc < 109) & (rr >= 43) & (rr < 47) & ~leaf  # a petiole stub at the outline
+    hole = (cc >= 96) & (rr >= 43) & (rr < 47) & leaf  # no depth where it meets the leaf
+    m = leaf | stub
+    # a leaf tilted 30 degrees from the camera, 0.5 mm noise; the petiole 18 mm nearer the camera
+    z = 500.0 + 0.25 * cc * np.tan(np.radians(30)) + rng.normal(0, 0.5, (h, w))
+    z[stub] -= 18.0
+    z[hole] = np.nan
+    xyz = np.stack([cc * 0.25, rr * 0.25, z], axis=-1)
+    out = _off_surface_cut_full(m, xyz, ClassicalParams())
+    assert not out[stub].any()  # the stub goes
+    assert np.array_equal(out, m & ~stub)  # the rest stays, the pixels without depth in the leaf too
+    # a stem across the leaf (not in the mask) leaves two pieces: both stay; the stub still goes
+    across = (cc >= 40) & (cc < 46)
+    out = _off_surface_cut_full(m & ~across, xyz, ClassicalParams())
+    assert np.array_equal(out, m & ~across & ~stub)
+    # the stub's pixels without depth beyond the outline go with it (crumbs of the cut)
+    z2 = z.copy()
+    tail = stub & (cc >= 105)
+    z2[tail] = np.nan
+    out = _off_surface_cut_full(m, np.stack([cc * 0.25, rr * 0.25, z2], axis=-1), ClassicalParams())
+    assert not out[stub].any() and out[leaf].all()
+    # nothing off the surface: unchanged
+    np.testing.assert_array_equal(_off_surface_cut_full(leaf, xyz, ClassicalParams()), leaf)
+    assert not ClassicalParams().surface_out_full  # off by default (README, Results)
+    assert ClassicalParams.from_overrides({"surface_out_full": True}).surface_out_full
+
+
 def test_far_chunk_of_another_surface_is_cut_scattered_flying_pixels_stay() -> None:
     from service.core.detection.classical import ClassicalParams, _without_far_chunks
 
