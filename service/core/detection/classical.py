@@ -668,19 +668,21 @@ class ClassicalDetector:
             else:
                 grow_px = int(np.ceil(p.tip_max_px * f))
             _grow_free_tips(masks, veg_full, grow_px, p)
-        if cloud is not None and p.far_chunk_ratio > 0:
-            # a piece of another surface taken in at the boundary (where the working cloud had no
-            # smoothed points) would stretch the leaf's measured size
+        far_cut = cloud is not None and p.far_chunk_ratio > 0
+        # what the upsampling took in (at f = 1 the regions were cut at this resolution already)
+        surface_cut = cloud is not None and p.surface_out_full and p.surface_out_mm > 0 and f > 1
+        if cloud is not None and (far_cut or surface_cut):
             for i, (x0, y0, x1, y1) in enumerate(masks_to_boxes(masks).astype(int)):
-                crop = masks[i, y0:y1, x0:x1]
-                masks[i, y0:y1, x0:x1] = _without_far_chunks(crop, cloud.xyz[y0:y1, x0:x1], p)
-        if cloud is not None and p.surface_out_full and p.surface_out_mm > 0 and f > 1:
-            # what the upsampling took in (at f = 1 the regions were cut at this resolution already);
-            # after the far-chunk cut (which takes whole far pieces), before the shadow and stub cuts,
-            # which judge the mask's outline
-            for i, (x0, y0, x1, y1) in enumerate(masks_to_boxes(masks).astype(int)):
-                crop = masks[i, y0:y1, x0:x1]
-                masks[i, y0:y1, x0:x1] = _off_surface_cut_full(crop, cloud.xyz[y0:y1, x0:x1], p)
+                crop, crop_xyz = masks[i, y0:y1, x0:x1], cloud.xyz[y0:y1, x0:x1]
+                if far_cut:
+                    # a piece of another surface taken in at the boundary (where the working cloud had
+                    # no smoothed points) would stretch the leaf's measured size
+                    crop = _without_far_chunks(crop, crop_xyz, p)
+                if surface_cut:
+                    # after the far-chunk cut (which takes whole far pieces), before the shadow and stub
+                    # cuts, which judge the mask's outline
+                    crop = _off_surface_cut_full(crop, crop_xyz, p)
+                masks[i, y0:y1, x0:x1] = crop
         if cloud is not None and cloud.camera is not None and p.shadow_cut:
             # after the far-chunk cut: a shadow's few points on the leaf behind are too scattered for it
             _cut_projector_shadows(masks, _camera_depth(cloud.xyz, cloud.camera), cloud.xyz, veg_full, p)
