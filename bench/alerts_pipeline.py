@@ -36,6 +36,13 @@ floor) between the week before and the event's weeks: a 10-40 % shrink of a leaf
 can leave its length nearly unchanged, and no 10 % rule can see that (``bench/alerts.py`` counts the
 same way).
 
+``--views AZ:EL,...`` scans every plant-week from several viewpoints (azimuth: where the camera stands
+seen from the plant, -90 is the simulator's; elevation above the horizontal, 50 is its), as a robot that
+takes several shots per visit would: each view is one scan of the plant (20 minutes apart, each with its
+own pose error), the tracker links them all, the views of a week count as one visit for its growth prior,
+and the rules get one size per track and week (``one_per_visit``: of the views' sizes the rule takes,
+the one with the smallest sigma). A leaf is then counted as visible by its best view.
+
 Also scored: ``leaf_wilting`` alerts (``evaluate_wilting`` on the leaflets the tracker's droop pass linked
 in a scan), per plant and scan: right when the plant has a wilting compound leaf that week or the week
 before (the leaflets swing back up when it recovers); onsets found = weeks where a compound leaf starts
@@ -55,7 +62,7 @@ import sys
 import time
 from collections import Counter
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -86,6 +93,7 @@ class ScanRecord:
     wilting: set[str] = field(default_factory=set)  # true leaves whose compound leaf wilts this week
     # true leaf -> its true projected length (mm: what an ideal plane-projection measurement gives)
     true_length: dict[str, float] = field(default_factory=dict)
+    view: int = 0  # index of the viewpoint in --views (0: the simulator's camera)
 
 
 @dataclass
@@ -112,79 +120,135 @@ def _truth_ids(
     return out
 
 
-def measure_season(seed: int, args: argparse.Namespace) -> Season:
-    """Simulate, detect and measure one season (the expensive part; cached with ``--cache``)."""
-    from service.adapters.detectors import get_detector  # noqa: PLC0415
-    from service.adapters.fitters import measure  # noqa: PLC0415
-    from service.core.camera_estimate import scan_camera_center  # noqa: PLC0415
-    from service.core.types import ScanCloud  # noqa: PLC0415
-    from service.synthetic import SimConfig, simulate_season  # noqa: PLC0415
-    from service.synthetic.camera import nominal_pose  # noqa: PLC0415
+def parse_views(text: str) -> list[tuple[float, float]]:
+    """``"AZ:EL,AZ:EL"`` (degrees: where the camera stands seen from the plant, and its elevation) as
+    a list of (azimuth, elevation); ``""`` is the simulator's one camera."""
+    from service.synthetic import SimConfig  # noqa: PLC0415
 
-    cfg = SimConfig(event_rate=args.event_rate)
-    cfg = cfg.at_resolution(args.width, round(args.width * cfg.height / cfg.width))
+    if not text.strip():
+        return [(SimConfig.azimuth_deg, SimConfig.elevation_deg)]
+    out = []
+    for item in text.split(","):
+        az, _, el = item.partition(":")
+        out.append((float(az), float(el) if el else SimConfig.elevation_deg))
+    return out
+
+
+def view_seed_offset(azimuth_deg: float, elevation_deg: float) -> int:
+    """Render-seed offset of a viewpoint: 0 for the simulator's own camera (its scans are those of
+    ``simulate_season``), else a pure function of the viewpoint."""
+    from service.synthetic import SimConfig  # noqa: PLC0415
+
+    if (azimuth_deg, elevation_deg) == (SimConfig.azimuth_deg, SimConfig.elevation_deg):
+        return 0
+    return int(1000 * (azimuth_deg + 360) + elevation_deg)
+
+
+def measure_season(seed: int, args: argparse.Namespace) -> Season:
+    """Simulate, detect and measure one season (the expensive part; cached with ``--cache``).
+
+    With several ``--views`` each plant-week is rendered from each viewpoint (the robot's nominal pose
+    there, with its own pose error), 20 minutes apart, and every view is one scan of the plant."""
+    from datetime import timedelta  # noqa: PLC0415
+
+    from service.adapters.detectors import get_detector  # noqa: PLC0415
+    from service.synthetic import SimConfig  # noqa: PLC0415
+    from service.synthetic.render import render_scan  # noqa: PLC0415
+    from service.synthetic.season import make_plants, scan_seed  # noqa: PLC0415
+
+    base = SimConfig(event_rate=args.event_rate)
+    base = base.at_resolution(args.width, round(args.width * base.height / base.width))
+    views = parse_views(getattr(args, "views", ""))
+    cfgs = [replace(base, azimuth_deg=az, elevation_deg=el) for az, el in views]
     detector = (
         get_detector("classical", params=args.detector_overrides) if args.detector == "classical" else None
     )
     season = Season(seed, {}, {})
-    n = args.plants * args.weeks
+    plants = make_plants(args.plants, args.weeks, seed=seed, config=base)
+    n = args.plants * args.weeks * len(views)
     t0 = time.perf_counter()
-    for k, scan in enumerate(simulate_season(args.plants, args.weeks, seed=seed, config=cfg)):
-        xyz = np.asarray(scan.cloud.xyz, dtype=np.float64)
-        if not args.exact_frame:
-            E = nominal_pose(cfg) @ np.linalg.inv(np.asarray(scan.camera.pose, dtype=float))
-            xyz = xyz @ E[:3, :3].T + E[:3, 3]
-        cloud = ScanCloud(xyz=xyz.astype(np.float32), rgb=scan.cloud.rgb, camera=scan.cloud.camera)
-        if detector is None:
-            labels = np.asarray(scan.labels)
-        else:
-            labels = detector.detect(cloud.rgb, cloud).to_label_image()
-        m = measure(cloud, labels, method="leafgrow", camera_center_mm=scan_camera_center(cloud))
-        l2l = {int(lf["label"]): str(lf["leaf_id"]) for lf in scan.truth["leaves"]}
-        tids = _truth_ids(labels, np.asarray(scan.labels), l2l, [int(lf.label) for lf in m.leaves])
-        vis = {
-            str(lf["leaf_id"]): 0.0 if lf.get("truncated") else float(lf.get("visible_fraction", 1.0))
-            for lf in scan.truth["leaves"]
-        }
-        for lf in scan.truth["leaves"]:
-            for ev in lf.get("events") or []:
-                if ev.get("type") != "shrink":
-                    continue
-                s = int(ev["start_week"])
-                item = (
-                    s,
-                    int(ev.get("end_week", s + int(ev.get("duration_weeks", 1)) - 1)),
-                    float(ev["fraction"]),
+    k = 0
+    for week in range(args.weeks):  # week-major, as simulate_season
+        for plant in plants:
+            state = plant.state(week)
+            captured = state.captured_at + timedelta(minutes=plant.index)
+            for vi, (cfg, (az, el)) in enumerate(zip(cfgs, views, strict=True)):
+                state.captured_at = captured + timedelta(minutes=20 * vi)
+                scan = render_scan(
+                    state, cfg, seed=scan_seed(seed, plant.index, week) + view_seed_offset(az, el)
                 )
-                lst = season.events.setdefault(str(lf["leaf_id"]), [])
-                if item not in lst:
-                    lst.append(item)
-        season.plants.setdefault(scan.plant_id, []).append(
-            ScanRecord(
-                week=int(scan.week),
-                captured_at=scan.captured_at,
-                detections=[LeafDetection.from_measurement(i, lf) for i, lf in enumerate(m.leaves)],
-                sigmas=[float(lf.length_sigma_mm) for lf in m.leaves],
-                truth_ids=tids,
-                visible=vis,
-                wilting={
-                    str(lf["leaf_id"])
-                    for lf in scan.truth["leaves"]
-                    if any(ev.get("type") == "wilt" and ev.get("active") for ev in lf.get("events") or [])
-                },
-                true_length={
-                    str(lf["leaf_id"]): float(lf["projected_length_mm"]) for lf in scan.truth["leaves"]
-                },
-            )
-        )
-        if args.progress:
-            el = time.perf_counter() - t0
-            print(f"\r  seed {seed}: {k + 1}/{n} scans, {el:.0f} s", end="", file=sys.stderr, flush=True)
+                season.plants.setdefault(scan.plant_id, []).append(
+                    _measured_record(scan, cfg, vi, args, detector)
+                )
+                _add_events(season, scan)
+                k += 1
+                if args.progress:
+                    el_s = time.perf_counter() - t0
+                    print(
+                        f"\r  seed {seed}: {k}/{n} scans, {el_s:.0f} s", end="", file=sys.stderr, flush=True
+                    )
     if args.progress:
         print(file=sys.stderr)
     for recs in season.plants.values():
-        recs.sort(key=lambda r: r.week)
+        recs.sort(key=lambda r: (r.week, r.view))
     return season
+
+
+def _add_events(season: Season, scan: Any) -> None:
+    """The shrink events in ``scan``'s truth, each once per leaf."""
+    for lf in scan.truth["leaves"]:
+        for ev in lf.get("events") or []:
+            if ev.get("type") != "shrink":
+                continue
+            s = int(ev["start_week"])
+            item = (
+                s,
+                int(ev.get("end_week", s + int(ev.get("duration_weeks", 1)) - 1)),
+                float(ev["fraction"]),
+            )
+            lst = season.events.setdefault(str(lf["leaf_id"]), [])
+            if item not in lst:
+                lst.append(item)
+
+
+def _measured_record(scan: Any, cfg: Any, view: int, args: argparse.Namespace, detector: Any) -> ScanRecord:
+    """Detect and measure one rendered scan, as the worker does (in the robot's frame)."""
+    from service.adapters.fitters import measure  # noqa: PLC0415
+    from service.core.camera_estimate import scan_camera_center  # noqa: PLC0415
+    from service.core.types import ScanCloud  # noqa: PLC0415
+    from service.synthetic.camera import nominal_pose  # noqa: PLC0415
+
+    xyz = np.asarray(scan.cloud.xyz, dtype=np.float64)
+    if not args.exact_frame:
+        E = nominal_pose(cfg) @ np.linalg.inv(np.asarray(scan.camera.pose, dtype=float))
+        xyz = xyz @ E[:3, :3].T + E[:3, 3]
+    cloud = ScanCloud(xyz=xyz.astype(np.float32), rgb=scan.cloud.rgb, camera=scan.cloud.camera)
+    if detector is None:
+        labels = np.asarray(scan.labels)
+    else:
+        labels = detector.detect(cloud.rgb, cloud).to_label_image()
+    m = measure(cloud, labels, method="leafgrow", camera_center_mm=scan_camera_center(cloud))
+    l2l = {int(lf["label"]): str(lf["leaf_id"]) for lf in scan.truth["leaves"]}
+    tids = _truth_ids(labels, np.asarray(scan.labels), l2l, [int(lf.label) for lf in m.leaves])
+    vis = {
+        str(lf["leaf_id"]): 0.0 if lf.get("truncated") else float(lf.get("visible_fraction", 1.0))
+        for lf in scan.truth["leaves"]
+    }
+    return ScanRecord(
+        week=int(scan.week),
+        captured_at=scan.captured_at,
+        detections=[LeafDetection.from_measurement(i, lf) for i, lf in enumerate(m.leaves)],
+        sigmas=[float(lf.length_sigma_mm) for lf in m.leaves],
+        truth_ids=tids,
+        visible=vis,
+        wilting={
+            str(lf["leaf_id"])
+            for lf in scan.truth["leaves"]
+            if any(ev.get("type") == "wilt" and ev.get("active") for ev in lf.get("events") or [])
+        },
+        true_length={str(lf["leaf_id"]): float(lf["projected_length_mm"]) for lf in scan.truth["leaves"]},
+        view=view,
+    )
 
 
 @dataclass
@@ -195,13 +259,17 @@ class Point:
 
 
 def track_season(season: Season, params: TrackingParams) -> dict[str, list[Point]]:
-    """Run the tracker over every plant as the worker does; returns track id -> its observations."""
+    """Run the tracker over every plant as the worker does; returns track id -> its observations.
+
+    The views of one week are one visit: their scans share the tracker's scan index (the growth prior
+    counts visits, not views)."""
     series: dict[str, list[Point]] = {}
     for pid, recs in season.plants.items():
         tracks: list[TrackState] = []
         counter = itertools.count(1)
-        for idx, r in enumerate(recs):
-            res = track_scan(tracks, r.detections, scan_index=idx, params=params)
+        visit = {w: i for i, w in enumerate(sorted({r.week for r in recs}))}
+        for r in recs:
+            res = track_scan(tracks, r.detections, scan_index=visit[r.week], params=params)
             born: dict[int, str] = {}  # detection index -> its new track
             tracks = updated_tracks(
                 tracks,
@@ -213,7 +281,7 @@ def track_season(season: Season, params: TrackingParams) -> dict[str, list[Point
                 tid = a.track_id if a.track_id is not None else born[a.detection_index]
                 d = r.detections[a.detection_index]
                 sp = SeriesPoint(
-                    scan_id=f"{pid}-w{r.week}",
+                    scan_id=f"{pid}-w{r.week}" + (f"v{r.view}" if r.view else ""),
                     captured_at=r.captured_at,
                     value_mm=float(d.length_mm) if d.valid else math.nan,
                     sigma_mm=r.sigmas[a.detection_index],
@@ -222,6 +290,22 @@ def track_season(season: Season, params: TrackingParams) -> dict[str, list[Point
                 )
                 series.setdefault(tid, []).append(Point(sp, r.week, r.truth_ids[a.detection_index]))
     return series
+
+
+def one_per_visit(series: dict[str, list[Point]], rules: AlertRules) -> dict[str, list[Point]]:
+    """Each track's observations with one per week (visit): of several views, the size the shrink rule
+    takes with the smallest sigma (the last view when none is usable). One view: unchanged."""
+    out: dict[str, list[Point]] = {}
+    for tid, pts in series.items():
+        by_week: dict[int, list[Point]] = {}
+        for p in pts:
+            by_week.setdefault(p.week, []).append(p)
+        kept = []
+        for _w, ps in sorted(by_week.items()):
+            usable = [p for p in ps if usable_for_shrink(p.sp, rules)]
+            kept.append(min(usable, key=lambda p: p.sp.sigma_mm) if usable else ps[-1])
+        out[tid] = kept
+    return out
 
 
 @dataclass
@@ -297,8 +381,9 @@ def score(
     wilting: set[tuple[str, int]] = set()
     for recs in season.plants.values():
         for r in recs:
-            for lid, v in r.visible.items():
-                visible.setdefault(lid, {})[r.week] = v
+            for lid, v in r.visible.items():  # several views: the best-placed one's
+                vw = visible.setdefault(lid, {})
+                vw[r.week] = max(v, vw.get(r.week, 0.0))
             wilting.update((lid, r.week) for lid in r.wilting)
 
     def windows(lid: str) -> list[tuple[int, int]]:
@@ -397,22 +482,25 @@ def score(
 def _score_wilting(season: Season, series: dict[str, list[Point]], rules: AlertRules, res: Result) -> None:
     """leaf_wilting alerts per plant-scan (evaluate_wilting on the tracks linked by the droop pass) against
     the truth: right when the plant has a wilting compound leaf that week or the week before (recovery)."""
-    drooped: dict[tuple[str, int], list[str]] = {}
+    drooped: dict[tuple[str, int], set[str]] = {}
     for tid, pts in series.items():
         for p in pts:
             if "drooped" in p.sp.flags:
-                drooped.setdefault((p.sp.scan_id.rsplit("-w", 1)[0], p.week), []).append(tid)
+                drooped.setdefault((p.sp.scan_id.rsplit("-w", 1)[0], p.week), set()).add(tid)
     for pid, recs in season.plants.items():
-        wilting = {r.week for r in recs if r.wilting}
-        prev: set[str] = set()
+        weeks: dict[int, set[str]] = {}  # the week's wilting leaves (several views: one visit)
         for r in recs:
-            alert = bool(evaluate_wilting(drooped.get((pid, r.week), []), rules))
+            weeks.setdefault(r.week, set()).update(r.wilting)
+        wilting = {w for w, s in weeks.items() if s}
+        prev: set[str] = set()
+        for w, now in sorted(weeks.items()):
+            alert = bool(evaluate_wilting(sorted(drooped.get((pid, w), ())), rules))
             res.wilt_alerts += alert
-            res.wilt_right += alert and (r.week in wilting or r.week - 1 in wilting)
-            if r.wilting - prev:
+            res.wilt_right += alert and (w in wilting or w - 1 in wilting)
+            if now - prev:
                 res.wilt_onsets += 1
                 res.wilt_found += alert
-            prev = r.wilting
+            prev = now
 
 
 def _params_tag(args: argparse.Namespace) -> str:
@@ -421,7 +509,11 @@ def _params_tag(args: argparse.Namespace) -> str:
     import json  # noqa: PLC0415
 
     ov = args.detector_overrides if args.detector == "classical" else {}
-    return "_" + hashlib.sha256(json.dumps(ov, sort_keys=True).encode()).hexdigest()[:10] if ov else ""
+    tag = "_" + hashlib.sha256(json.dumps(ov, sort_keys=True).encode()).hexdigest()[:10] if ov else ""
+    views = parse_views(getattr(args, "views", ""))
+    if len(views) > 1 or views != parse_views(""):
+        tag += "_v" + "_".join(f"{az:g}:{el:g}" for az, el in views)
+    return tag
 
 
 def _cached_season(seed: int, args: argparse.Namespace) -> Season:
@@ -494,6 +586,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=0.10,
         help="true projected-length drop that makes an event detectable (the rule's 10 %% floor)",
     )
+    ap.add_argument(
+        "--views",
+        default="",
+        help="viewpoints 'AZ:EL,...' in degrees (default: the simulator's camera, -90:50); several: each "
+        "plant-week is scanned from each, the alert rules get one size per week (see one_per_visit)",
+    )
     ap.add_argument("--cache", type=Path, default=None, help="cache the measured seasons here")
     ap.add_argument("--verbose", action="store_true", help="list the missed events and the false alerts")
     ap.add_argument("--no-progress", dest="progress", action="store_false")
@@ -507,7 +605,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     for seed in [int(s) for s in args.seeds.split(",") if s.strip()]:
         season = _cached_season(seed, args)
-        r = score(season, track_season(season, params), rules, args.min_visible, args.detectable_fraction)
+        series = one_per_visit(track_season(season, params), rules)
+        r = score(season, series, rules, args.min_visible, args.detectable_fraction)
         total.add(r)
         print(
             f"[seed {seed}] precision {r.precision:.3f} ({r.tp}/{r.tp + sum(r.fp.values())}, false: "

@@ -3,9 +3,10 @@ for real; detection and measurement are replaced by the detections they would gi
 
 from __future__ import annotations
 
+from dataclasses import replace
 from datetime import UTC, datetime, timedelta
 
-from bench.alerts_pipeline import ScanRecord, Season, score, track_season
+from bench.alerts_pipeline import ScanRecord, Season, one_per_visit, parse_views, score, track_season
 from service.core.alerts import AlertRules
 from service.core.tracking import LeafDetection, TrackingParams
 
@@ -81,3 +82,35 @@ def test_the_bench_runs_the_real_pipeline_and_catches_the_guaranteed_shrink(caps
     assert main([*argv, "--exact-frame", "--no-progress"]) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
     assert "precision 1.000 (1/1)" in last and "recall 1.000 (1/1), detectable 1.000 (1/1)" in last, last
+
+
+def test_several_views_are_one_visit_and_a_leaf_hidden_in_one_is_judged_from_the_other():
+    """Two views a week: C is hidden in the first view from the week before its shrink on but seen whole in
+    the second, so its shrink is found; the views of a week share the tracker's scan index and the rules
+    get one size per track and week."""
+    measured = {"A": [50, 52, 53, 36, 37], "B": [60, 61, 62, 62, 62], "C": [40, 41, 42, 30, 30]}
+    events = {"A": [(3, 3, 0.3)], "C": [(3, 3, 0.3)]}
+    one = _season(measured, {("C", w): ("occluded",) for w in (2, 3, 4)}, events)
+    alone = score(one, one_per_visit(track_season(one, TrackingParams()), AlertRules()), AlertRules(), 0.8)
+    assert (alone.events, alone.found) == (2, 1) and dict(alone.missed) == {"flagged": 1}
+    recs = []
+    for r in one.plants["P01"]:
+        seen = replace(  # the second view, 20 minutes later: C unflagged, a little less well measured
+            r,
+            captured_at=r.captured_at + timedelta(minutes=20),
+            detections=[replace(d, flags=()) for d in r.detections],
+            sigmas=[1.5] * len(r.detections),
+            view=1,
+        )
+        recs += [r, seen]
+    two = Season(seed=0, plants={"P01": recs}, events=events)
+    series = track_season(two, TrackingParams())
+    assert sorted(len(v) for v in series.values()) == [10, 10, 10]  # both views linked to the same tracks
+    visits = one_per_visit(series, AlertRules())
+    assert sorted(len(v) for v in visits.values()) == [5, 5, 5]
+    # of two usable sizes the smaller sigma's (view 0) is kept; C's hidden weeks take view 1's
+    c = next(v for v in visits.values() if v[0].truth == "C")
+    assert [p.sp.scan_id for p in c] == ["P01-w0", "P01-w1", "P01-w2v1", "P01-w3v1", "P01-w4v1"]
+    r = score(two, visits, AlertRules(), min_visible=0.8)
+    assert (r.events, r.found) == (2, 2) and sum(r.fp.values()) == 0
+    assert parse_views("") == [(-90.0, 50.0)] and parse_views("-90:50,90") == [(-90.0, 50.0), (90.0, 50.0)]
