@@ -44,7 +44,7 @@ and the rules get one size per track and week (``one_per_visit``: of the views' 
 the one with the smallest sigma). A leaf is then counted as visible by its best view.
 
 Also scored: ``leaf_wilting`` alerts (``evaluate_wilting`` on the leaflets the tracker's droop pass linked
-in a scan), per plant and scan: right when the plant has a wilting compound leaf that week or the week
+in a scan), per plant and week: right when the plant has a wilting compound leaf that week or the week
 before (the leaflets swing back up when it recovers); onsets found = weeks where a compound leaf starts
 to wilt that have one.
 
@@ -480,8 +480,9 @@ def score(
 
 
 def _score_wilting(season: Season, series: dict[str, list[Point]], rules: AlertRules, res: Result) -> None:
-    """leaf_wilting alerts per plant-scan (evaluate_wilting on the tracks linked by the droop pass) against
-    the truth: right when the plant has a wilting compound leaf that week or the week before (recovery)."""
+    """leaf_wilting alerts per plant and week (evaluate_wilting on the tracks linked by the droop pass in that
+    week's views) against the truth: right when the plant has a wilting compound leaf that week or the week
+    before (recovery)."""
     drooped: dict[tuple[str, int], set[str]] = {}
     for tid, pts in series.items():
         for p in pts:
@@ -511,7 +512,7 @@ def _params_tag(args: argparse.Namespace) -> str:
     ov = args.detector_overrides if args.detector == "classical" else {}
     tag = "_" + hashlib.sha256(json.dumps(ov, sort_keys=True).encode()).hexdigest()[:10] if ov else ""
     views = parse_views(getattr(args, "views", ""))
-    if len(views) > 1 or views != parse_views(""):
+    if views != parse_views(""):
         tag += "_v" + "_".join(f"{az:g}:{el:g}" for az, el in views)
     return tag
 
