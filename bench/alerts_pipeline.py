@@ -308,6 +308,20 @@ def one_per_visit(series: dict[str, list[Point]], rules: AlertRules) -> dict[str
     return out
 
 
+def same_visit_alerts(series: dict[str, list[Point]], rules: AlertRules) -> tuple[int, int]:
+    """(shrink alerts, those whose previous size is a view of the same visit) when the rules get every
+    view's size, without ``one_per_visit``: what a service that took each view for a visit would raise."""
+    total = same = 0
+    for pts in series.values():
+        pts = sorted(pts, key=lambda p: p.sp.captured_at)
+        week = {p.sp.scan_id: p.week for p in pts}
+        for a in evaluate_leaf([p.sp for p in pts], rules, newest_only=False):
+            total += 1
+            prev = str(a.evidence["previous"]["scan_id"]).split("+")[0]  # a lookback mean joins its scans
+            same += week.get(prev) == week[a.scan_id or ""]
+    return total, same
+
+
 @dataclass
 class Result:
     tp: int = 0
@@ -606,9 +620,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     for seed in [int(s) for s in args.seeds.split(",") if s.strip()]:
         season = _cached_season(seed, args)
-        series = one_per_visit(track_season(season, params), rules)
-        r = score(season, series, rules, args.min_visible, args.detectable_fraction)
+        every = track_season(season, params)
+        r = score(season, one_per_visit(every, rules), rules, args.min_visible, args.detectable_fraction)
         total.add(r)
+        if len(parse_views(args.views)) > 1:
+            n_all, n_same = same_visit_alerts(every, rules)
+            print(
+                f"[seed {seed}] without one size per visit the rules would raise {n_all} shrink alerts, "
+                f"{n_same} of them between two views of one visit"
+            )
         print(
             f"[seed {seed}] precision {r.precision:.3f} ({r.tp}/{r.tp + sum(r.fp.values())}, false: "
             f"{dict(r.fp)})  recall {r.recall:.3f} ({r.found}/{r.events} events of well-visible leaves; "

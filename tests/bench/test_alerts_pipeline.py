@@ -6,7 +6,15 @@ from __future__ import annotations
 from dataclasses import replace
 from datetime import UTC, datetime, timedelta
 
-from bench.alerts_pipeline import ScanRecord, Season, one_per_visit, parse_views, score, track_season
+from bench.alerts_pipeline import (
+    ScanRecord,
+    Season,
+    one_per_visit,
+    parse_views,
+    same_visit_alerts,
+    score,
+    track_season,
+)
 from service.core.alerts import AlertRules
 from service.core.tracking import LeafDetection, TrackingParams
 
@@ -113,4 +121,20 @@ def test_several_views_are_one_visit_and_a_leaf_hidden_in_one_is_judged_from_the
     assert [p.sp.scan_id for p in c] == ["P01-w0", "P01-w1", "P01-w2v1", "P01-w3v1", "P01-w4v1"]
     r = score(two, visits, AlertRules(), min_visible=0.8)
     assert (r.events, r.found) == (2, 2) and sum(r.fp.values()) == 0
+    # taken view by view, the same views raise no alert between two views of one visit ...
+    assert same_visit_alerts(series, AlertRules())[1] == 0
+    # ... until one view measures B a fifth shorter than the other view of its visit did
+    b = recs[5].detections[1]  # week 2, view 1
+    recs[5] = replace(
+        recs[5],
+        detections=[
+            *recs[5].detections[:1],
+            replace(b, length_mm=49.6, width_mm=24.8),
+            *recs[5].detections[2:],
+        ],
+    )
+    n_all, n_same = same_visit_alerts(
+        track_season(Season(0, {"P01": recs}, events), TrackingParams()), AlertRules()
+    )
+    assert n_same == 1 and n_all > n_same
     assert parse_views("") == [(-90.0, 50.0)] and parse_views("-90:50,90") == [(-90.0, 50.0), (90.0, 50.0)]
