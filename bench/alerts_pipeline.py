@@ -76,6 +76,7 @@ from service.core.alerts import (  # noqa: E402
     evaluate_leaf,
     evaluate_wilting,
     usable_for_shrink,
+    visit_representative,
 )
 from service.core.tracking import LeafDetection, TrackingParams, TrackState, track_scan, updated_tracks  # noqa: E402
 
@@ -293,8 +294,10 @@ def track_season(season: Season, params: TrackingParams) -> dict[str, list[Point
 
 
 def one_per_visit(series: dict[str, list[Point]], rules: AlertRules) -> dict[str, list[Point]]:
-    """Each track's observations with one per week (visit): of several views, the size the shrink rule
-    takes with the smallest sigma (the last view when none is usable). One view: unchanged."""
+    """Each track's observations with one per week (visit): of several views, the one the service's rule
+    would judge (``service.core.alerts.visit_representative``: of the sizes the shrink rule takes, the one
+    with the smallest sigma). One view: unchanged. (The service groups a visit's scans by time,
+    ``AlertRules.visit_minutes``; here the week is known.)"""
     out: dict[str, list[Point]] = {}
     for tid, pts in series.items():
         by_week: dict[int, list[Point]] = {}
@@ -302,8 +305,8 @@ def one_per_visit(series: dict[str, list[Point]], rules: AlertRules) -> dict[str
             by_week.setdefault(p.week, []).append(p)
         kept = []
         for _w, ps in sorted(by_week.items()):
-            usable = [p for p in ps if usable_for_shrink(p.sp, rules)]
-            kept.append(min(usable, key=lambda p: p.sp.sigma_mm) if usable else ps[-1])
+            rep = visit_representative([p.sp for p in ps], rules)
+            kept.append(next(p for p in ps if p.sp is rep))
         out[tid] = kept
     return out
 
@@ -626,7 +629,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if len(parse_views(args.views)) > 1:
             n_all, n_same = same_visit_alerts(every, rules)
             print(
-                f"[seed {seed}] without one size per visit the rules would raise {n_all} shrink alerts, "
+                f"[seed {seed}] given every view's size the rules propose {n_all} shrink-alert candidates, "
                 f"{n_same} of them between two views of one visit"
             )
         print(

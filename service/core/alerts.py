@@ -44,6 +44,10 @@ Rules (thresholds in :class:`AlertRules`, stored per farm as ``to_dict()`` JSON)
     error, a wilting leaf that recovers) then raises nothing, at the cost of a week's delay and of the
     shrinks whose next scans are flagged (``bench/alerts_pipeline.py``, held-out seasons: false alerts
     29.9 -> 4.9 per 1000 healthy leaf-weeks with the classical detector, recall 0.28 -> 0.14).
+    With ``visit_minutes`` > 0 (off by default) the scans of a plant within that many minutes of a
+    visit's first scan are one visit (a robot that shoots several views per round): the rule takes one size
+    per leaf and visit, of the sizes it trusts the one with the smallest sigma, so two views of one visit
+    are never compared (on the simulator's three-view seasons, 89 of 274 classical candidates would be).
 ``height_drop``
     The plant height dropped between the two newest valid points by more than
     ``max(height_drop_fraction * previous, sigma_factor * sqrt(s1^2 + s2^2))``.
@@ -122,6 +126,11 @@ class AlertRules:
     # no depth: a curling leaf's tip turned edge-on) when no other flag keeps it out and its mask ends at a
     # depth edge (no soft_end). Growth models still leave such sizes out. False (the default): not trusted
     trust_end_filled: bool = False
+    # a robot that shoots several views of a plant per round: scans of a plant at most this many minutes
+    # after the first scan of a visit belong to that visit. The shrink rule then takes one size per leaf and
+    # visit (``visit_representative``) and the tracker counts visits, not scans (its unseen-scan counts,
+    # the leaf_disappeared rule). 0 (the default): every scan is a visit of its own
+    visit_minutes: float = 0.0
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.min_drop_fraction < 1.0 and 0.0 <= self.height_drop_fraction < 1.0):
@@ -145,6 +154,8 @@ class AlertRules:
             raise ValueError("lookback_mode must be 'mean' or 'max'")
         if self.overdue_days <= 0:
             raise ValueError("overdue_days must be > 0")
+        if not 0.0 <= self.visit_minutes <= 24 * 60:
+            raise ValueError("visit_minutes must be in [0, 1440]")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -225,6 +236,41 @@ def _sigma(p: SeriesPoint, rules: AlertRules) -> float:
 
 def _sorted(points: Sequence[SeriesPoint]) -> list[SeriesPoint]:
     return sorted(points, key=lambda p: as_utc(p.captured_at))
+
+
+def visit_index(times: Sequence[datetime], minutes: float) -> list[int]:
+    """0-based visit of each of ``times`` (ascending): a visit starts at the first scan more than
+    ``minutes`` after the start of the one before (0: scans at the same instant share a visit)."""
+    out: list[int] = []
+    start: datetime | None = None
+    for t in times:
+        u = as_utc(t)
+        if start is None or (u - start).total_seconds() > 60.0 * minutes:
+            start = u
+            out.append(out[-1] + 1 if out else 0)
+        else:
+            out.append(out[-1])
+    return out
+
+
+def visit_representative(points: Sequence[SeriesPoint], rules: AlertRules) -> SeriesPoint:
+    """The one size of a visit's views (``points``, at least one) that the shrink rule judges: of those it
+    takes (``usable_for_shrink``), the one with the smallest sigma; the newest when it takes none."""
+    usable = [p for p in points if usable_for_shrink(p, rules)]
+    if not usable:
+        return _sorted(points)[-1]
+    return min(usable, key=lambda p: p.sigma_mm if math.isfinite(p.sigma_mm) else math.inf)
+
+
+def one_per_visit(points: Sequence[SeriesPoint], rules: AlertRules) -> list[SeriesPoint]:
+    """``points`` in time order with one point per visit (``rules.visit_minutes``; 0: all of them)."""
+    pts = _sorted(points)
+    if rules.visit_minutes <= 0 or len(pts) < 2:
+        return pts
+    groups: dict[int, list[SeriesPoint]] = {}
+    for v, p in zip(visit_index([p.captured_at for p in pts], rules.visit_minutes), pts, strict=True):
+        groups.setdefault(v, []).append(p)
+    return [visit_representative(g, rules) for _v, g in sorted(groups.items())]
 
 
 def _point_ev(p: SeriesPoint, rules: AlertRules) -> dict[str, Any]:
@@ -326,10 +372,12 @@ def evaluate_leaf(
     point against the points before it (benchmarks). At most one candidate per judged point.
     With ``rules.confirm_scans`` = N > 0 a drop found at a point is proposed at the N-th valid point
     after it, and only when those N points all stay below the drop's previous value by the rule's margin
-    (evidence ``confirmed_by``).
+    (evidence ``confirmed_by``). With ``rules.visit_minutes`` > 0 the points of one visit (several views
+    of the plant in one round) count as one, :func:`visit_representative`: a candidate is then about that
+    point's scan, which need not be the visit's newest.
     """
     r = rules or AlertRules()
-    pts = _sorted(points)
+    pts = one_per_visit(points, r)  # sorted; several views of one visit: one size
     usable = partial(usable_for_shrink, rules=r)
     if r.confirm_scans == 0:
         return [

@@ -91,7 +91,7 @@ def persist_results(
         s.execute(delete(PlantObservation).where(PlantObservation.scan_id == scan.id))
         s.flush()
 
-        assignments, matched = _track(s, plant, scan, result)
+        assignments, matched = _track(s, plant, scan, result, rules.visit_minutes)
         for idx, leaf in enumerate(result.leaves):
             track_id, conf = assignments.get(idx, (None, None))
             flags = matched[idx].observation_flags(leaf.flags) if idx in matched else leaf.flags
@@ -156,13 +156,14 @@ def _observation(scan: Scan, m: LeafMeasurement, leaf_id: str | None, conf: floa
     )
 
 
-def _track(s: Session, plant: Plant, scan: Scan,
-           result: ScanMeasurement) -> tuple[dict[int, tuple[str, float]], dict[int, Assignment]]:
+def _track(s: Session, plant: Plant, scan: Scan, result: ScanMeasurement,
+           visit_minutes: float = 0.0) -> tuple[dict[int, tuple[str, float]], dict[int, Assignment]]:
     """Assign each valid detection to a leaf track; create new tracks. Returns index -> (leaf id, confidence),
-    and index -> the tracker's assignment."""
+    and index -> the tracker's assignment. ``visit_minutes``: the farm's ``AlertRules.visit_minutes`` (the
+    tracker counts visits)."""
     from service.usecases.process_scan import plant_scan_index
 
-    scan_index = plant_scan_index(s, plant.id, scan.captured_at)
+    scan_index = plant_scan_index(s, plant.id, scan.captured_at, visit_minutes)
     leaves = list(s.scalars(select(Leaf).where(Leaf.plant_id == plant.id, Leaf.status != "merged")))
     nan = float("nan")
     tracks = [
@@ -293,7 +294,7 @@ def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
             assignments: dict[int, tuple[str, float]],
             sightline: Callable[[np.ndarray], list[str]] | None = None,
             drooped_leaves: set[str] | None = None) -> list[Alert]:
-    from service.usecases.process_scan import plant_scan_index
+    from service.usecases.process_scan import latest_scan_index, plant_scan_index
 
     created: list[Alert] = []
     for leaf_id in sorted({tid for tid, _ in assignments.values()}):
@@ -324,8 +325,8 @@ def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
             if a:
                 created.append(a)
     touched = {tid for tid, _ in assignments.values()}
-    current = plant_scan_index(s, plant.id, scan.captured_at)
-    latest = current >= plant_scan_index(s, plant.id, utcnow()) - 1
+    current = plant_scan_index(s, plant.id, scan.captured_at, rules.visit_minutes)
+    latest = current >= latest_scan_index(s, plant.id, rules.visit_minutes)
     if latest:
         seen = dict(s.execute(select(LeafObservation.leaf_id, func.count()).where(
             LeafObservation.plant_id == plant.id, LeafObservation.leaf_id.is_not(None))

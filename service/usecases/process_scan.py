@@ -250,11 +250,29 @@ def is_transient(exc: BaseException) -> bool:
     return isinstance(exc, OperationalError | IntegrityError | StorageError | ConnectionError | TimeoutError)
 
 
-def plant_scan_index(s: Session, plant_id: str, captured_at: Any) -> int:
-    """0-based index of a scan in its plant's chronological sequence."""
-    return int(
-        s.scalar(select(func.count()).select_from(Scan).where(Scan.plant_id == plant_id,
-                                                              Scan.captured_at < captured_at)) or 0
-    )
+def plant_scan_index(s: Session, plant_id: str, captured_at: Any, visit_minutes: float = 0.0) -> int:
+    """0-based index of a scan in its plant's chronological sequence: the number of its scans before it, or
+    with ``visit_minutes`` > 0 (``AlertRules.visit_minutes``) the index of its visit (scans within that many
+    minutes of a visit's first scan are one visit, :func:`service.core.alerts.visit_index`)."""
+    if visit_minutes <= 0:
+        return int(
+            s.scalar(select(func.count()).select_from(Scan).where(Scan.plant_id == plant_id,
+                                                                  Scan.captured_at < captured_at)) or 0
+        )
+    from service.core.alerts import visit_index
+
+    times = list(s.scalars(select(Scan.captured_at).where(Scan.plant_id == plant_id, Scan.captured_at < captured_at)
+                           .order_by(Scan.captured_at)))
+    return visit_index([*times, captured_at], visit_minutes)[-1]
+
+
+def latest_scan_index(s: Session, plant_id: str, visit_minutes: float = 0.0) -> int:
+    """:func:`plant_scan_index` of the plant's latest scan (-1 without scans; scans dated in the future do
+    not count)."""
+    if visit_minutes <= 0:
+        return plant_scan_index(s, plant_id, utcnow()) - 1
+    newest = s.scalar(select(func.max(Scan.captured_at)).where(Scan.plant_id == plant_id,
+                                                               Scan.captured_at < utcnow()))
+    return -1 if newest is None else plant_scan_index(s, plant_id, newest, visit_minutes)
 
 

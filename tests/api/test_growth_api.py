@@ -40,7 +40,9 @@ def season(client, farm_key, tmp_path: Path) -> dict:
     plant_id = r.json()["id"]
     scan_ids = []
     for week, (at, scales, widths) in enumerate(zip(WEEKS, SCALES, WIDTH_SCALES, strict=True)):
-        scan_ids.append(_scan(client, farm_key, plant_id, tmp_path / f"w{week}", at, scales, width_scale=widths))
+        scan_ids.append(
+            _scan(client, farm_key, plant_id, tmp_path / f"w{week}", at, scales, width_scale=widths)
+        )
     leaves = client.get(f"/api/v1/plants/{plant_id}/leaves", headers=h).json()["items"]
     # which track is which true leaf: by the first scan's labels (label k = LEAVES[k - 1])
     by_label = {
@@ -195,7 +197,9 @@ def test_relink_merge_and_split_and_the_curves_follow(client, season, settings, 
     r = client.post(f"/api/v1/leaves/{leaf2}/split", json={"from_captured_at": WEEKS[0]}, headers=h)
     assert r.status_code == 409 and "both sides" in r.text
     # the tracker goes on from the corrected tracks: week 5 joins leaf 1 and the split-off part of leaf 2
-    _scan(client, season["farm_key"], season["plant_id"], tmp_path / "w5", "2026-03-30T08:00:00Z", (1.0, 1.35))
+    _scan(
+        client, season["farm_key"], season["plant_id"], tmp_path / "w5", "2026-03-30T08:00:00Z", (1.0, 1.35)
+    )
     counts = {lf["leaf_id"]: len(lf["observations"]) for lf in _curve(client, season)["leaves"]}
     assert counts == {leaf1: 5, leaf2: 2, part2: 3}
 
@@ -291,7 +295,9 @@ def test_a_farm_that_asks_for_confirmation_gets_the_shrink_alert_one_scan_later(
     plant_id = client.post("/api/v1/plants", json={"code": "G4"}, headers=h).json()["id"]
     scans = []
     # leaf 1 stays small (and narrow) after its drop
-    for week, (scales, widths) in enumerate(zip([*SCALES, (0.96, 1.35)], [*WIDTH_SCALES, (0.8, 1.0)], strict=True)):
+    for week, (scales, widths) in enumerate(
+        zip([*SCALES, (0.96, 1.35)], [*WIDTH_SCALES, (0.8, 1.0)], strict=True)
+    ):
         at = f"2026-03-{2 + 7 * week:02d}T08:00:00Z"
         scans.append(_scan(client, farm_key, plant_id, tmp_path / f"w{week}", at, scales, width_scale=widths))
         shrinks = [
@@ -420,3 +426,42 @@ def test_leaflets_the_droop_pass_linked_raise_one_wilting_alert_and_no_shrink(
     assert all("drooped" in o["flags"] for o in obs) and len(obs) == 2
     only = client.get("/api/v1/alerts", params={"plant_id": plant_id, "kind": "leaf_wilting"}, headers=h)
     assert only.status_code == 200 and len(only.json()["items"]) == 1
+
+
+@pytest.mark.parametrize("visit_minutes", [None, 60])
+def test_views_of_one_visit_are_compared_only_when_the_farm_says_they_are_one_visit(
+    client, farm_key, tmp_path: Path, visit_minutes
+):
+    """A robot that shoots three views of a plant in one round, 10 minutes apart: the second view measures
+    leaf 1 a fifth shorter and narrower than the first (still longer than last week) and leaf 2 is hidden
+    in the second and third. Taken as three scans (the default) that is a shrink and a leaf gone for two
+    scans; with ``visit_minutes`` 60 the views are one visit: no shrink (the visit's size is compared with
+    last week's), nothing missed, and leaf 2 stays active."""
+    h = auth(farm_key)
+    if visit_minutes is not None:
+        r = client.put("/api/v1/farm/alert-rules", json={"visit_minutes": visit_minutes}, headers=h)
+        assert r.status_code == 200 and r.json()["visit_minutes"] == visit_minutes
+    plant_id = client.post("/api/v1/plants", json={"code": "G7"}, headers=h).json()["id"]
+    views = [
+        ("2026-03-02T08:00:00Z", (1.0, 1.0), (1.0, 1.0)),
+        ("2026-03-09T08:00:00Z", (1.3, 1.1), (1.0, 1.0)),
+        ("2026-03-09T08:10:00Z", (1.05, 0), (0.8, 1.0)),
+        ("2026-03-09T08:20:00Z", (1.3, 0), (1.0, 1.0)),
+    ]
+    for k, (at, scales, widths) in enumerate(views):
+        _scan(client, farm_key, plant_id, tmp_path / f"v{k}", at, scales, width_scale=widths)
+    kinds = sorted(
+        a["kind"]
+        for a in client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
+    )
+    leaves = client.get(f"/api/v1/plants/{plant_id}/leaves", headers=h).json()["items"]
+    assert len(leaves) == 2  # every view's leaf 1 is one track
+    status = sorted(lf["status"] for lf in leaves)
+    if visit_minutes is None:
+        assert kinds == ["leaf_disappeared", "leaf_shrink"]
+        assert status == ["active", "inactive"]
+    else:
+        assert kinds == []
+        assert status == ["active", "active"]
+    r = client.put("/api/v1/farm/alert-rules", json={"visit_minutes": -5}, headers=h)
+    assert r.status_code == 422 and "visit_minutes" in r.text

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
@@ -16,7 +17,10 @@ from service.core.alerts import (
     evaluate_height,
     evaluate_leaf,
     evaluate_overdue,
+    one_per_visit,
     valid_values,
+    visit_index,
+    visit_representative,
 )
 from service.core.growth import logistic
 
@@ -158,6 +162,35 @@ def test_trust_end_filled_lets_the_shrink_rule_take_such_lengths() -> None:
     assert AlertRules.from_dict({"trust_end_filled": True}).trust_end_filled
     with pytest.raises(ValueError):
         AlertRules.from_dict({"trust_end_filled": "yes"})
+
+
+def test_views_of_one_visit_count_as_one_size_when_the_farm_says_so() -> None:
+    # a visit starts at the first scan more than visit_minutes after the previous visit's start
+    at = [T0, T0 + timedelta(minutes=10), T0 + timedelta(minutes=25), T0 + timedelta(minutes=31), T0]
+    assert visit_index(at[:4], 30) == [0, 0, 0, 1]
+    assert visit_index([T0, T0, at[1]], 0) == [0, 0, 1]  # 0: only scans at the same instant share one
+    # week 1's three views: 100 mm, a 78 mm view (a mask error) and one hidden behind a nearer leaf
+    week = [
+        SeriesPoint("a", T0, 60.0, 1.0),
+        SeriesPoint("b0", T0 + timedelta(days=7), 100.0, 1.2),
+        SeriesPoint("b1", T0 + timedelta(days=7, minutes=10), 78.0, 1.5),
+        SeriesPoint("b2", T0 + timedelta(days=7, minutes=20), 50.0, 0.8, ("occluded",)),
+    ]
+    (a,) = evaluate_leaf(week, newest_only=False)  # scan by scan: b1 is a shrink against b0
+    assert a.scan_id == "b1" and a.evidence["previous"]["scan_id"] == "b0"
+    rules = AlertRules(visit_minutes=60)
+    assert [p.scan_id for p in one_per_visit(week, rules)] == ["a", "b0"]  # the trusted one, smallest sigma
+    assert evaluate_leaf(week, rules, newest_only=False) == []
+    # the visit is judged against the last one: a shrink the next week is still raised, about its scan
+    nxt = [*week, SeriesPoint("c0", T0 + timedelta(days=14), 70.0, 1.0)]
+    (a,) = evaluate_leaf(nxt, rules)
+    assert a.scan_id == "c0" and a.evidence["previous"]["scan_id"] == "b0"
+    # no trusted view: the newest one stands for the visit (it raises nothing)
+    hidden = [replace(p, flags=("occluded",)) for p in week[1:]]
+    assert visit_representative(hidden, rules).scan_id == "b2"
+    assert AlertRules.from_dict({"visit_minutes": 60}).visit_minutes == 60
+    with pytest.raises(ValueError):
+        AlertRules(visit_minutes=-1)
 
 
 def test_ambiguous_link_raises_no_shrink_but_stays_a_valid_size() -> None:

@@ -149,11 +149,13 @@ def _refresh_track(p: Admin, leaf: Leaf) -> None:
     leaf.length_mm, leaf.width_mm = sized.length_mm, sized.width_mm
     with_axis = [o for o in reliable if o.axis and all(a is not None for a in o.axis)]
     leaf.axis = list(with_axis[-1].axis) if with_axis else None
+    from service.core.alerts import AlertRules
     from service.core.tracking import TrackingParams
-    from service.usecases.process_scan import plant_scan_index
+    from service.usecases.process_scan import latest_scan_index, plant_scan_index
 
-    leaf.last_seen_scan_index = plant_scan_index(p.session, leaf.plant_id, last.captured_at)
-    newest = plant_scan_index(p.session, leaf.plant_id, utcnow()) - 1  # the plant's latest scan
+    visit = AlertRules.from_dict(p.farm.alert_rules or {}).visit_minutes
+    leaf.last_seen_scan_index = plant_scan_index(p.session, leaf.plant_id, last.captured_at, visit)
+    newest = latest_scan_index(p.session, leaf.plant_id, visit)  # the plant's latest scan
     unseen = newest - leaf.last_seen_scan_index
     leaf.status = "active" if unseen < TrackingParams().inactive_after_scans else "inactive"
 
