@@ -261,9 +261,7 @@ def plant_scan_index(s: Session, plant_id: str, captured_at: Any, visit_minutes:
         )
     from service.core.alerts import visit_index
 
-    times = list(s.scalars(select(Scan.captured_at).where(Scan.plant_id == plant_id, Scan.captured_at < captured_at)
-                           .order_by(Scan.captured_at)))
-    return visit_index([*times, captured_at], visit_minutes)[-1]
+    return visit_index([*_scan_times_before(s, plant_id, captured_at), captured_at], visit_minutes)[-1]
 
 
 def latest_scan_index(s: Session, plant_id: str, visit_minutes: float = 0.0) -> int:
@@ -271,8 +269,15 @@ def latest_scan_index(s: Session, plant_id: str, visit_minutes: float = 0.0) -> 
     not count)."""
     if visit_minutes <= 0:
         return plant_scan_index(s, plant_id, utcnow()) - 1
-    newest = s.scalar(select(func.max(Scan.captured_at)).where(Scan.plant_id == plant_id,
-                                                               Scan.captured_at < utcnow()))
-    return -1 if newest is None else plant_scan_index(s, plant_id, newest, visit_minutes)
+    from service.core.alerts import visit_index
+
+    times = _scan_times_before(s, plant_id, utcnow())
+    return visit_index(times, visit_minutes)[-1] if times else -1
+
+
+def _scan_times_before(s: Session, plant_id: str, before: Any) -> list[Any]:
+    """captured_at of the plant's scans before ``before``, oldest first."""
+    return list(s.scalars(select(Scan.captured_at).where(Scan.plant_id == plant_id, Scan.captured_at < before)
+                          .order_by(Scan.captured_at)))
 
 
