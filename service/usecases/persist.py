@@ -91,7 +91,12 @@ def persist_results(
         s.execute(delete(PlantObservation).where(PlantObservation.scan_id == scan.id))
         s.flush()
 
-        assignments, matched = _track(s, plant, scan, result, rules.visit_minutes)
+        # the scan's place in its plant's sequence (of visits, with visit_minutes): the tracker and the
+        # leaf_disappeared rule both count from it
+        from service.usecases.process_scan import plant_scan_index
+
+        scan_index = plant_scan_index(s, plant.id, scan.captured_at, rules.visit_minutes)
+        assignments, matched = _track(s, plant, scan, result, scan_index)
         for idx, leaf in enumerate(result.leaves):
             track_id, conf = assignments.get(idx, (None, None))
             flags = matched[idx].observation_flags(leaf.flags) if idx in matched else leaf.flags
@@ -108,7 +113,7 @@ def persist_results(
 
         timer.start("alerts")
         drooped_leaves = {assignments[i][0] for i, a in matched.items() if a.drooped}
-        new_alerts = _alerts(s, farm, plant, scan, rules, assignments, sightline, drooped_leaves)
+        new_alerts = _alerts(s, farm, plant, scan, rules, scan_index, assignments, sightline, drooped_leaves)
         for alert in new_alerts:
             for hook in s.scalars(select(Webhook).where(Webhook.farm_id == farm.id, Webhook.active.is_(True))):
                 d = WebhookDelivery(farm_id=farm.id, webhook_id=hook.id, alert_id=alert.id)
@@ -157,13 +162,10 @@ def _observation(scan: Scan, m: LeafMeasurement, leaf_id: str | None, conf: floa
 
 
 def _track(s: Session, plant: Plant, scan: Scan, result: ScanMeasurement,
-           visit_minutes: float = 0.0) -> tuple[dict[int, tuple[str, float]], dict[int, Assignment]]:
+           scan_index: int) -> tuple[dict[int, tuple[str, float]], dict[int, Assignment]]:
     """Assign each valid detection to a leaf track; create new tracks. Returns index -> (leaf id, confidence),
-    and index -> the tracker's assignment. ``visit_minutes``: the farm's ``AlertRules.visit_minutes`` (the
-    tracker counts visits)."""
-    from service.usecases.process_scan import plant_scan_index
-
-    scan_index = plant_scan_index(s, plant.id, scan.captured_at, visit_minutes)
+    and index -> the tracker's assignment. ``scan_index``: the scan's :func:`plant_scan_index` (with the farm's
+    ``AlertRules.visit_minutes`` the tracker counts visits)."""
     leaves = list(s.scalars(select(Leaf).where(Leaf.plant_id == plant.id, Leaf.status != "merged")))
     nan = float("nan")
     tracks = [
@@ -290,11 +292,11 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
-def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
+def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any, scan_index: int,
             assignments: dict[int, tuple[str, float]],
             sightline: Callable[[np.ndarray], list[str]] | None = None,
             drooped_leaves: set[str] | None = None) -> list[Alert]:
-    from service.usecases.process_scan import latest_scan_index, plant_scan_index
+    from service.usecases.process_scan import latest_scan_index
 
     created: list[Alert] = []
     for leaf_id in sorted({tid for tid, _ in assignments.values()}):
@@ -325,8 +327,7 @@ def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
             if a:
                 created.append(a)
     touched = {tid for tid, _ in assignments.values()}
-    current = plant_scan_index(s, plant.id, scan.captured_at, rules.visit_minutes)
-    latest = current >= latest_scan_index(s, plant.id, rules.visit_minutes)
+    latest = scan_index >= latest_scan_index(s, plant.id, rules.visit_minutes)
     if latest:
         seen = dict(s.execute(select(LeafObservation.leaf_id, func.count()).where(
             LeafObservation.plant_id == plant.id, LeafObservation.leaf_id.is_not(None))
@@ -338,13 +339,13 @@ def _alerts(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: Any,
                 Alert.plant_id == plant.id, Alert.kind == "leaf_disappeared").group_by(Alert.leaf_id)).tuples()}
         gone: list[tuple[Leaf, Any]] = []
         for leaf in s.scalars(select(Leaf).where(Leaf.plant_id == plant.id, Leaf.status != "merged")):
-            if leaf.id in touched or current - leaf.last_seen_scan_index > rules.disappear_after_scans + 2:
+            if leaf.id in touched or scan_index - leaf.last_seen_scan_index > rules.disappear_after_scans + 2:
                 continue
             last_report = reported.get(leaf.id)
             if last_report is not None and (leaf.last_seen_at is None or
                                             as_utc(last_report) >= as_utc(leaf.last_seen_at)):
                 continue
-            for cand in alert_rules.evaluate_disappearance(leaf.last_seen_scan_index, current, rules,
+            for cand in alert_rules.evaluate_disappearance(leaf.last_seen_scan_index, scan_index, rules,
                                                            track_id=f"L{leaf.number}", times_seen=seen.get(leaf.id, 0)):
                 gone.append((leaf, cand))
         if gone and sightline is not None:
