@@ -7,7 +7,7 @@ simulated seasons, plus the whole pipeline's leaf-size accuracy with each detect
     git show edc2376:service/core/detection/classical.py > /tmp/classical_before.py
     .venv/bin/python bench/detection.py --no-maskrcnn --baseline /tmp/classical_before.py
     # the classical detector with parameter overrides too (as LEAFGROW_DETECTOR_PARAMS), row "tuned"
-    .venv/bin/python bench/detection.py --no-maskrcnn --detector-params '{"tip_grow_full": true, "stub_cut_full": true}'
+    .venv/bin/python bench/detection.py --no-maskrcnn --detector-params '{"normal_jump_deg": 28}'
     # what causes the length RMSE: the 20 matched leaves with the largest length error
     .venv/bin/python bench/detection.py --no-maskrcnn --worst 20
     # the paper's recipe (GPU): 1920x1200 scans, 6000 iterations, batch 2, 800-1333 px inputs

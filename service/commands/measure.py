@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="random seed of the plane fits")
     parser.add_argument(
         "--detector-params", default=None, metavar="JSON",
-        help='ClassicalParams overrides for the detector (no masks given), e.g. \'{"tip_grow_full": true}\'')
+        help='ClassicalParams overrides for the detector (no masks given), e.g. \'{"normal_jump_deg": 28}\'')
 
 
 def _fail(msg: str) -> int:

@@ -1,50 +1,30 @@
 """Classical leaf instance segmentation: colour + organized 3D cloud, no learned weights.
 
-Pipeline (on a downscaled working image, masks upsampled and refined at full resolution):
+Pipeline (on a downscaled working image; masks upsampled and refined at full resolution):
 
 1. vegetation: excess green ``2g - r - b`` on chromaticity plus an HSV hue/saturation/value gate;
-2. stems and petioles: morphological opening with a disk of about the stem width (exact, via two
-   Euclidean distance transforms) removes thin structures; the leaves' edges are restored by a
+2. stems and petioles: an opening with a disk of about the stem width (exact, via two Euclidean
+   distance transforms) removes thin structures; the leaves' edges and short tips come back by a
    conditional dilation;
-3. 3D boundaries (when the organized cloud is given): neighbouring points farther apart than a depth
-   jump, or whose smoothed surface normals differ by more than an angle, cut the vegetation mask;
-   this separates overlapping leaves at different heights; a pixel without a point is a boundary too
-   when the valid points around it lie on two surfaces (the seam of missing points a depth camera
-   leaves between a stem and the leaf behind it, which the jump test cannot see); where the vegetation
-   is only a few pixels thick, a jump to a pixel on its outline (a flying pixel) is no boundary, so a
-   young leaflet is not eaten away by its own outline;
-4. touching leaves at the same height: marker watershed on the distance transform, one marker per
-   h-maximum whose dynamic is a fraction of the component's thickness; a shallower neck splits too
-   when the bands along the boundary lie on two surfaces (planes >= ``crease_angle_deg`` apart, or
-   brightness differing by ``crease_gray_ratio``): a leaflet lying across another at another angle;
-   two big basins meeting at a clear neck split at a smaller angle (``crease_big_*``);
-5. per instance: an opening scaled to its own half-width strips attached stem stubs; its thin ends
-   come back up to a distance, a longer one in full when it is the leaf's tip (it ends free at the end
-   of the long axis away from the stalk; :func:`_with_free_tips`), and the root of the stalk that the
-   restoration took in is cut; stem pieces are
-   rejected by their 3D shape (robust PCA of the smoothed points: narrower than ``stem_max_width_mm``
-   and elongated), or without a cloud by 2D width/elongation; branched pieces by compactness; small
-   regions (young leaflets) only when they stand alone on at most one stalk, judged by their 2D shape,
-   or, whatever their stalk count, when they are compact, wider than a petiole in 2D (minor extent x
-   pitch >= ``leaflet_min_width_mm``: a foreshortened leaflet can look narrower than its true width,
-   never wider) and not elongated in 3D (a petiole piece is a cylinder segment), or when they touch
-   almost no other region and hang from at most one stalk, judged by their 2D shape alone, narrow young
-   leaflets included (``lone_*``, :func:`_lone_leaflet`);
-   small rejected pieces (a leaf cut at a false boundary) go back to the kept region they touch when
-   they lie on its surface; what sticks out of a kept region's leaf surface (a quadratic height field) by more than
-   ``surface_out_mm`` (an attached stem or petiole piece) is cut off; at full resolution, connected
-   pieces of a mask whose points lie far from the instance (another surface at its boundary) go too,
-   and optionally (off by default) what sticks out of the mask's leaf surface (``surface_out_full``: the
-   petiole stub or stem edge the full-resolution vegetation added at the outline;
-   :func:`_off_surface_cut_full`);
-   boundary/edge pixels and short thin tips go back to the nearest instance; optionally (off by
-   default) each full-resolution mask grows back the pointed tip the downscaled image lost
-   (``tip_grow_full``: vegetation no mask holds that ends free at an end of its long axis, within
-   ``tip_grow_mm``; :func:`_grow_free_tips`, before the far-chunk cut), thin pieces of it that lead
-   into other vegetation (stalk stubs) are cut (``stub_cut_full``), and, with the camera pose, the
-   projector shadow its leaf casts on the leaf behind is cut out (``shadow_cut``: runs without depth
-   obeying the scan's own shadow law, :func:`projector_shadow_model`); everything goes through
-   :func:`service.core.detection.postprocess.postprocess`.
+3. 3D boundaries (with the organized cloud): depth jumps and smoothed-normal jumps between neighbours
+   cut the vegetation mask, which separates overlapping leaves at different heights; a pixel without a
+   point is a boundary when the valid points around it lie on two surfaces (the seam a depth camera
+   leaves between a stem and the leaf behind it); a jump to a flying pixel on a thin region's outline
+   is none, so a young leaflet is not eaten away by its own outline;
+4. touching leaves at the same height: marker watershed on the distance transform, basins joined
+   unless the neck between them is narrow for the smaller one, or shallower but between two surfaces
+   (different planes or brightness along the boundary: a leaflet lying across another); boundary and
+   edge pixels then go to the nearest region;
+5. per region: an opening scaled to its own half-width strips attached stem stubs; its thin ends come
+   back up to a distance, its free pointed tip in full, and the root of its stalk is cut
+   (:func:`_with_free_tips`); stem pieces are rejected by their 3D shape (narrow and elongated) or,
+   without a cloud, by 2D width and elongation; branched pieces by compactness; small regions are kept
+   only as young leaflets (standing alone, compact, wider than a petiole; :func:`_lone_leaflet`);
+   small rejected pieces on a kept region's surface rejoin it; what sticks out of a kept region's leaf
+   surface (a quadratic height field) is cut off;
+6. full resolution: masks upsampled and cut to the full-resolution vegetation; connected pieces whose
+   points lie far from the instance (another surface at its boundary) go;
+   :func:`service.core.detection.postprocess.postprocess` last.
 
 The pixel pitch (mm per working pixel) comes from the camera when the cloud carries one (median
 camera-frame depth x factor / fx), else from 3D distances between pixels 6 apart.
@@ -52,7 +32,6 @@ camera-frame depth x factor / fx), else from 3D distances between pixels 6 apart
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
@@ -104,7 +83,7 @@ class ClassicalParams:
     crease_band_px: float = 3.0  # ... in bands this wide along their common boundary
     # two basins both this thick (working pixels) split at a neck < crease_big_neck_ratio x the smaller
     # peak when their bands' planes differ by crease_big_angle_deg (two big leaflets meeting at a clear
-    # neck; the necks inside one leaf were all shallower on the tuning seasons)
+    # neck; the necks inside one leaf are shallower)
     crease_big_peak_px: float = 8.0
     crease_big_neck_ratio: float = 0.85
     crease_big_angle_deg: float = 10.0
@@ -122,7 +101,7 @@ class ClassicalParams:
     # of its outer ring and hangs from at most lone_max_stalks thin attachments is a young leaflet when it
     # is at most lone_max_elongation x as long as wide in 2D, at least lone_min_width_mm across and fills
     # lone_min_fill of its inertia ellipse, whatever its 3D shape (a few noisy depth rows) and its stem
-    # core; the stem pieces standing that alone on the tuning seasons were longer or narrower (0: off)
+    # core (a stem piece standing that alone is longer or narrower); lone_max_contact 0: off
     lone_max_contact: float = 0.1
     lone_max_stalks: int = 1
     lone_max_elongation: float = 4.0
@@ -136,7 +115,7 @@ class ClassicalParams:
     )
     # ... but a region whose widest inscribed disk is this wide (mm) and that is at most this elongated in
     # 2D is a leaf, whatever its 3D shape (a young or tilted leaflet whose few depth rows look narrow and
-    # long in 3D); the simulator's stems and petioles are at most 8.4 mm thick (tuning seasons)
+    # long in 3D); wider than the simulator's thickest stems and petioles (8.4 mm)
     leaf_min_disk_mm: float = 9.0
     leaf_disk_max_elongation: float = 3.0
     # ... and a narrow 2D band is a lanceolate leaf tilted about its long axis (foreshortened across in
@@ -165,60 +144,13 @@ class ClassicalParams:
     tip_max_reach: float = 1.0  # ... and reaches at most this share of the half-length beyond the core
     # what the restoration took in beyond the leaf's outline and touches the stalk (its root) is cut
     stub_cut: bool = True
-    # at full resolution (with a cloud, for the pitch), thin pieces of a mask (an opening with a disk of
-    # stub_radius_mm removes them) that touch vegetation outside it which goes on (a connected part of
-    # at least stub_stalk_min_mm2 within stub_context_mm of the mask's box) are cut: stalk stubs. Off by
-    # default: widths improve on every season measured, lengths on four of six, but the held-out 202's
-    # length and the shrink alerts' precision get worse (README, Results)
-    stub_cut_full: bool = False
-    stub_radius_mm: float = 2.2
-    stub_stalk_min_mm2: float = 25.0
-    stub_context_mm: float = 4.0
-    stub_max_share: float = 0.1  # ... holding at most this share of the mask (a long tip stays)
-    # at full resolution each mask grows into the vegetation no mask holds, up to tip_grow_mm
-    # (tip_max_px x the downscale factor without a cloud), where what it grows ends free (reaches no
-    # further vegetation, no other mask, not the image border) at an end of its long axis: the pointed
-    # tip the downscaled image lost (centroid beyond tip_end_ratio of the half-length from the centre,
-    # within tip_grow_axis_ratio of the half-width of the axis); pieces within tip_grow_ring_px of the
-    # mask (its outline's mixed pixels) come only with such a tip, and a piece has tip_grow_min_px to
-    # tip_grow_max_share x the mask's pixels. Off by default: alone it leaves the length about as it
-    # was (better on two tuning seasons, worse on the other two), since a mask that lacked its tip often
-    # carried a stalk stub at its other end; with stub_cut_full it gives the best lengths and widths
-    # measured, but not the shrink alerts' precision that stub_cut_full costs (README, Results)
-    tip_grow_full: bool = False
-    tip_grow_mm: float = 7.0
-    tip_grow_ring_px: float = 2.0
-    tip_grow_min_px: int = 12
-    tip_grow_max_share: float = 0.15
-    tip_grow_axis_ratio: float = 0.6
     min_core_fraction: float = 0.6  # >= this share of a leaf's pixels survive the stem-removing opening
     surface_out_mm: float = 4.5  # with a cloud: region pixels this far off the leaf's surface are cut
     surface_out_rms: float = 4.0  # ... or this many times the fit's RMS if larger
     surface_trim_pct: tuple[float, ...] = (80.0, 80.0, 80.0)  # the fit's successive inlier percentiles
-    # with a cloud: the same cut on each full-resolution mask (what the upsampling took in at the outline:
-    # petiole stubs, a stem's edge, flying pixels); crumbs it leaves under this share of the largest piece
-    # go with it. Off by default: better lengths and widths on 1920 x 1200 scans, but more false shrink
-    # alerts through the whole pipeline (README, Results)
-    surface_out_full: bool = False
-    surface_full_crumb_share: float = 0.1
     far_chunk_ratio: float = 3.0  # with a cloud: pieces of a mask farther than this x its median ...
     far_chunk_min_mm: float = 40.0  # ... (and this) from its median point ...
     far_chunk_min_px: int = 20  # ... of at least this many full-resolution pixels are cut
-    # with a camera pose: a projector shadow (a run without depth that a nearer leaf's edge leaves on
-    # the leaf behind, see projector_shadow_model) is cut out of the nearer leaf's mask (off by default:
-    # slightly better lengths on the tuning seasons, none on the held-out ones, and 4 more false shrink
-    # alerts in nine seasons through the pipeline; README) ...
-    shadow_cut: bool = False
-    shadow_min_step_mm: float = 10.0  # ... where the farther surface lies at least this much farther ...
-    shadow_min_runs: int = 30  # ... once the scan shows this many such runs of one width law ...
-    shadow_width_lo: float = 0.6  # ... and the run is this share ...
-    shadow_width_hi: float = 1.5  # ... to this share of the law's width ...
-    shadow_edge_px: int = 3  # ... (depths from this many points past each end of the run) ...
-    shadow_min_rows: int = 3  # ... in a band of at least this many rows; ...
-    # ... with the farther surface's other pixels that came along: a piece without depth connected to
-    # the shadow, holding at least this many of its points ...
-    shadow_far_min_points: int = 20
-    shadow_far_max_share: float = 0.3  # ... that make at most this share of the piece (not a whole leaf)
     rejoin_max_area_px: int = 80  # with a cloud: a rejected piece smaller than this (working px) ...
     rejoin_min_area_px: int = 3  # ... and at least this large ...
     rejoin_max_elongation: float = 3.5  # ... not a stem segment (2D major / minor axis) ...
@@ -662,32 +594,12 @@ class ClassicalDetector:
         # upsample to full resolution and refine with the full-resolution vegetation mask
         veg_full = vegetation_mask(image, p)
         masks = _upsample_instances(lab, keep_ids, f, H, W, veg_full)
-        if p.tip_grow_full:  # before the far-chunk cut, which takes off what it grew into elsewhere
-            if np.isfinite(pitch) and pitch > 0:
-                grow_px = int(np.ceil(p.tip_grow_mm * f / pitch))
-            else:
-                grow_px = int(np.ceil(p.tip_max_px * f))
-            _grow_free_tips(masks, veg_full, grow_px, p)
-        far_cut = cloud is not None and p.far_chunk_ratio > 0
-        # what the upsampling took in (at f = 1 the regions were cut at this resolution already)
-        surface_cut = cloud is not None and p.surface_out_full and p.surface_out_mm > 0 and f > 1
-        if cloud is not None and (far_cut or surface_cut):
+        if cloud is not None and p.far_chunk_ratio > 0:
+            # a piece of another surface taken in at the boundary (where the working cloud had no
+            # smoothed points) would stretch the leaf's measured size
             for i, (x0, y0, x1, y1) in enumerate(masks_to_boxes(masks).astype(int)):
                 crop, crop_xyz = masks[i, y0:y1, x0:x1], cloud.xyz[y0:y1, x0:x1]
-                if far_cut:
-                    # a piece of another surface taken in at the boundary (where the working cloud had
-                    # no smoothed points) would stretch the leaf's measured size
-                    crop = _without_far_chunks(crop, crop_xyz, p)
-                if surface_cut:
-                    # after the far-chunk cut (which takes whole far pieces), before the shadow and stub
-                    # cuts, which judge the mask's outline
-                    crop = _off_surface_cut_full(crop, crop_xyz, p)
-                masks[i, y0:y1, x0:x1] = crop
-        if cloud is not None and cloud.camera is not None and p.shadow_cut:
-            # after the far-chunk cut: a shadow's few points on the leaf behind are too scattered for it
-            _cut_projector_shadows(masks, _camera_depth(cloud.xyz, cloud.camera), cloud.xyz, veg_full, p)
-        if cloud is not None and p.stub_cut_full and np.isfinite(pitch) and pitch > 0:
-            _cut_stalk_stubs(masks, veg_full, pitch / f, p)
+                masks[i, y0:y1, x0:x1] = _without_far_chunks(crop, crop_xyz, p)
         det = Detections(
             masks=masks,
             boxes=np.zeros((len(keep_ids), 4)),  # postprocess computes the tight boxes
@@ -1043,165 +955,6 @@ def _rejoin_fragments(
     return out
 
 
-def _camera_depth(xyz: np.ndarray, camera: CameraModel) -> np.ndarray:
-    """(H, W) camera-frame depth z (mm) of an organized cloud, NaN where it has no point."""
-    pose = np.asarray(camera.pose, dtype=np.float64)
-    z = (xyz.reshape(-1, 3).astype(np.float64) - pose[:3, 3]) @ pose[:3, 2]
-    z = z.reshape(xyz.shape[:2])
-    z[~(z > 0)] = np.nan
-    return z
-
-
-def _row_runs(z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Runs of pixels without depth along the rows of ``z`` (H, W), bounded by points on both sides:
-    (row, first column, last column) of each."""
-    valid = np.isfinite(z)
-    hole = ~valid
-    start = hole.copy()
-    start[:, 1:] &= valid[:, :-1]
-    start[:, 0] = False  # a run must have a point on its left
-    end = hole.copy()
-    end[:, :-1] &= valid[:, 1:]
-    end[:, -1] = False
-    rs, cs = np.nonzero(start)
-    re, ce = np.nonzero(end)
-    # pair each start with the first end at or after it on its row (runs touching the border drop out)
-    key_s = rs.astype(np.int64) * (z.shape[1] + 1) + cs
-    key_e = re.astype(np.int64) * (z.shape[1] + 1) + ce
-    j = np.searchsorted(key_e, key_s)
-    ok = j < key_e.size
-    j = np.minimum(j, max(key_e.size - 1, 0))
-    ok &= (re[j] == rs) if key_e.size else np.zeros(key_s.size, bool)
-    return rs[ok], cs[ok], ce[j[ok]]
-
-
-def projector_shadow_model(
-    z: np.ndarray, p: ClassicalParams, runs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-) -> tuple[int, float] | None:
-    """(side, k) of the structured-light projector's shadows in a scan, from its own holes; None when
-    the scan shows no consistent ones.
-
-    A projector beside the camera (epipolar lines along the rows) cannot light a far surface just
-    beside a nearer one's edge, on the side away from the projector: the camera sees it without depth, a
-    run of ``k (1 / z_near - 1 / z_far)`` pixels along the row (``k`` = fx x baseline). side +1: the
-    nearer surface bounds such runs on their right (projector to the camera's right), -1 on their left.
-    Estimated as the most common run width per inverse-depth step among the runs between two depths
-    at least ``shadow_min_step_mm`` apart. ``runs``: ``_row_runs(z)`` when the caller has it.
-    """
-    r, c0, c1 = _row_runs(z) if runs is None else runs
-    if r.size == 0:
-        return None
-    z_l, z_r = z[r, c0 - 1], z[r, c1 + 1]
-    width = (c1 - c0 + 1).astype(np.float64)
-    step = np.abs(z_l - z_r) >= p.shadow_min_step_mm
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q = width / (1.0 / z_r - 1.0 / z_l)  # > 0: the nearer side on the right
-    q = q[step & np.isfinite(q) & (width >= 2)]
-    best: tuple[int, float, int] | None = None
-    for side in (1, -1):
-        qs = np.log(q[side * q > 0] * side)
-        if qs.size < p.shadow_min_runs:
-            continue
-        hist, edges = np.histogram(qs, bins=np.arange(qs.min(), qs.max() + 0.2, 0.1))
-        i = int(np.argmax(hist))
-        centre = 0.5 * (edges[i] + edges[i + 1])
-        near = np.abs(qs - centre) <= 0.25
-        n = int(near.sum())
-        if best is None or n > best[2]:
-            best = (side, float(np.exp(np.median(qs[near]))), n)
-    if best is None or best[2] < p.shadow_min_runs:
-        return None
-    return best[0], best[1]
-
-
-def _shadow_runs(
-    z: np.ndarray,
-    model: tuple[int, float],
-    p: ClassicalParams,
-    runs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-) -> tuple[np.ndarray, ...]:
-    """The runs of ``_row_runs(z)`` (``runs`` when the caller has them) that are projector shadows under ``model`` (side, k): the nearer
-    surface on the model's side, at least ``shadow_min_step_mm`` nearer, and a width within
-    [``shadow_width_lo``, ``shadow_width_hi``] x k (1 / z_near - 1 / z_far). Returns (row, first column,
-    last column, column of the nearer bounding point, column of the farther one) of each."""
-    side, k = model
-    r, c0, c1 = _row_runs(z) if runs is None else runs
-    near_c = c1 + 1 if side > 0 else c0 - 1
-    far_c = c0 - 1 if side > 0 else c1 + 1
-    w = z.shape[1]
-    # the nearer surface's depth from its first points past the run (its edge pixel may be a flying
-    # pixel, its depth mixed with the far one), the farther one's from its last points
-    z_n = np.stack([z[r, np.clip(near_c + side * j, 0, w - 1)] for j in range(p.shadow_edge_px)])
-    z_f = np.stack([z[r, np.clip(far_c - side * j, 0, w - 1)] for j in range(p.shadow_edge_px)])
-    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: no depth, no shadow
-        zn, zf = np.nanmin(z_n, axis=0), np.nanmedian(z_f, axis=0)
-        pred = k * (1.0 / zn - 1.0 / zf)
-        width = (c1 - c0 + 1).astype(np.float64)
-        ok = (zf - zn >= p.shadow_min_step_mm) & (width >= p.shadow_width_lo * pred)
-        ok &= width <= p.shadow_width_hi * pred
-    return r[ok], c0[ok], c1[ok], near_c[ok], far_c[ok]
-
-
-def _cut_projector_shadows(
-    masks: np.ndarray, z: np.ndarray, xyz: np.ndarray, veg: np.ndarray, p: ClassicalParams
-) -> None:
-    """Take out of each mask (N, H, W), in place, the projector shadows its leaf casts on the leaf
-    behind (see ``projector_shadow_model``; ``z`` (H, W) camera depth, ``xyz`` the cloud, ``veg`` the
-    vegetation mask). Green and without points, such a shadow joins the nearer leaf's mask where the
-    working cloud could not tell the two apart, and stretches the nearer leaf's measured size. Only runs
-    whose nearer bounding point is in the mask and whose farther one is vegetation outside it are cut (a
-    shadow a stem casts on the mask's own leaf stays), in bands of ``shadow_min_rows`` rows, together
-    with the rest of the leaf behind that came along: pixels without depth connected to the shadow and
-    its few points far from the mask's (as ``_without_far_chunks``).
-    """
-    if masks.shape[0] == 0:
-        return
-    runs = _row_runs(z)
-    model = projector_shadow_model(z, p, runs)
-    if model is None:
-        return
-    r, c0, c1, near_c, far_c = _shadow_runs(z, model, p, runs)
-    on_veg = veg[r, far_c]
-    r, c0, c1, near_c, far_c = r[on_veg], c0[on_veg], c1[on_veg], near_c[on_veg], far_c[on_veg]
-    if r.size == 0:
-        return
-    mid = (c0 + c1) // 2
-    for i, (x0, y0, x1, y1) in enumerate(masks_to_boxes(masks).astype(int)):
-        m = masks[i]
-        sel = m[r, near_c] & ~m[r, far_c] & m[r, mid]
-        if not sel.any():
-            continue
-        crop = m[y0:y1, x0:x1]
-        shadow = np.zeros_like(crop)
-        for rr, a, b in zip(r[sel], c0[sel], c1[sel], strict=True):
-            shadow[rr - y0, max(a, x0) - x0 : min(b + 1, x1) - x0] = True
-        shadow &= crop
-        # a projector shadow is a band along the nearer leaf's edge: runs on several rows of one piece
-        bands, n_b = ndi.label(shadow, structure=np.ones((3, 3)))
-        rows_b, cols_b = np.nonzero(bands)
-        pairs = np.unique(bands[rows_b, cols_b] * (crop.shape[0] + 1) + rows_b)
-        n_rows = np.bincount(pairs // (crop.shape[0] + 1), minlength=n_b + 1)
-        n_rows[0] = 0
-        shadow = (n_rows >= p.shadow_min_rows)[bands]
-        if not shadow.any():
-            continue
-        far = _far_pixels(crop, xyz[y0:y1, x0:x1], p)
-        if far is not None:
-            valid = np.isfinite(z[y0:y1, x0:x1])
-            pieces, n = ndi.label(crop & (~valid | far), structure=np.ones((3, 3)))
-            n_far = np.bincount(pieces[far], minlength=n + 1)
-            size = np.bincount(pieces.ravel(), minlength=n + 1)
-            hit = np.zeros(n + 1, bool)
-            hit[pieces[shadow]] = True
-            # mostly without depth, a few points of the farther surface: the leaf behind in the shadow
-            # (not a whole leaf behind, mostly points, which is another question)
-            hit &= (n_far >= p.shadow_far_min_points) & (n_far <= p.shadow_far_max_share * size)
-            hit[0] = False
-            shadow |= hit[pieces]
-        crop &= ~shadow
-
-
 def _far_pixels(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> np.ndarray | None:
     """(h, w) bool: the pixels of ``m`` whose 3D points lie farther than max(``far_chunk_min_mm``,
     ``far_chunk_ratio`` x the median distance) from the mask's median point; None with fewer than 30
@@ -1293,166 +1046,6 @@ def _off_surface_trimmed(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> 
     if keep.sum() < 0.5 * m.sum():
         return m
     return keep
-
-
-def _off_surface_cut_full(m: np.ndarray, xyz: np.ndarray, p: ClassicalParams) -> np.ndarray:
-    """The full-resolution mask ``m`` without what sticks out of its leaf surface
-    (:func:`_off_surface_pixels`): the petiole stub or stem edge that the upsampling to the full-resolution
-    vegetation took in at the mask's outline, a few pixels in 2D but tens of mm off the leaf in 3D, which
-    the projection on the leaf's plane turns into millimetres of length. The crumbs the cut leaves (pieces
-    smaller than ``surface_full_crumb_share`` x the largest that touch a cut pixel, the pixels without
-    depth around a cut stub included) go too; a piece the mask already had apart (a leaf a stem crosses)
-    stays. The outline's flying pixels (their depth mixed with what lies behind) go as well: they are
-    leaf pixels, so the masks overlap the true ones a little less (AP), but they too stretched the
-    measured length. Nothing changes when the cut would take half the mask. m : (H, W) bool; xyz :
-    (H, W, 3) mm.
-    """
-    off = _off_surface_pixels(m, xyz, p)
-    if off is None or not off.any():
-        return m
-    eight = np.ones((3, 3), bool)
-    keep = m & ~off
-    lab, n = ndi.label(keep, structure=eight)
-    if n > 1:
-        sizes = np.bincount(lab.ravel())
-        sizes[0] = 0
-        touch = np.zeros(n + 1, bool)
-        touch[np.unique(lab[ndi.binary_dilation(off, eight) & keep])] = True
-        crumb = touch & (sizes < p.surface_full_crumb_share * sizes.max())
-        crumb[0] = False
-        keep &= ~crumb[lab]
-    if keep.sum() < 0.5 * m.sum():
-        return m
-    return keep
-
-
-def _grow_free_tips(masks: np.ndarray, veg_full: np.ndarray, reach_px: int, p: ClassicalParams) -> None:
-    """Grow, in place, each full-resolution mask by the pointed tip the working resolution lost.
-
-    The working image is downscaled, so a tip narrower than a working pixel or two fades out of the
-    vegetation mask or goes with the stem-removing opening, and the upsampled mask stops short of it
-    (a too-short leaf, several mm on a pointed leaflet). Each mask grows into the vegetation no mask
-    holds by at most ``reach_px`` 8-connected steps. The grown pixels farther than ``tip_grow_ring_px``
-    from the mask form pieces; a piece is the leaf's tip, and joins the mask, when it ends free (it
-    reaches no further vegetation within the crop, no other mask, not the crop's frame), has
-    ``tip_grow_min_px`` to ``tip_grow_max_share`` x the mask's pixels and lies at an end of the mask's
-    long axis (centroid beyond ``tip_end_ratio`` of the half-length from the centre, within
-    ``tip_grow_axis_ratio`` of the half-width of the axis). A stalk or stem runs on into other
-    vegetation or another mask, a neighbour's undetected part lies along a side; the ring of grown
-    pixels next to the mask (its outline's mixed pixels, whose depth is not the leaf's) joins only
-    with a tip it leads to. Masks grow one after the other; what one took is no longer free.
-    masks : (N, H, W) bool; veg_full : (H, W) bool.
-    """
-    if reach_px < 1 or not masks.any():
-        return
-    H, W = veg_full.shape
-    eight = np.ones((3, 3), bool)
-    claimed: np.ndarray = np.any(masks, axis=0)
-    pad = reach_px + 2
-    for i, (x0, y0, x1, y1) in enumerate(masks_to_boxes(masks).astype(int)):
-        sl = (slice(max(y0 - pad, 0), min(y1 + pad + 1, H)), slice(max(x0 - pad, 0), min(x1 + pad + 1, W)))
-        m = masks[i][sl]
-        area = int(np.count_nonzero(m))
-        if area < 30:
-            continue
-        room = (veg_full[sl] & ~claimed[sl]) | m
-        grown = ndi.binary_dilation(m, eight, iterations=reach_px, mask=room) & ~m
-        if not grown.any():
-            continue
-        # what one more step would reach: a piece next to it goes on beyond the reach
-        beyond = ndi.binary_dilation(grown | m, eight, mask=room) & ~(grown | m)
-        dist = ndi.distance_transform_edt(~m)
-        pl, n = ndi.label(grown & (dist > p.tip_grow_ring_px), structure=eight)
-        if n == 0:
-            continue
-        goes_on = beyond | (claimed[sl] & ~m)
-        goes_on[[0, -1], :] = True
-        goes_on[:, [0, -1]] = True
-        open_ids = np.bincount(pl[ndi.binary_dilation(goes_on, eight) & (pl > 0)], minlength=n + 1) > 0
-        sizes = np.bincount(pl.ravel(), minlength=n + 1)
-        ok = ~open_ids & (sizes >= p.tip_grow_min_px) & (sizes <= p.tip_grow_max_share * area)
-        ok[0] = False
-        if not ok.any():
-            continue
-        centre, axis, across, half, half_w = _axis_frame(np.argwhere(m).astype(np.float64))
-        add = np.zeros_like(m)
-        ring = grown & (dist <= p.tip_grow_ring_px)
-        for k in np.flatnonzero(ok):
-            piece = pl == k
-            pc = np.argwhere(piece).mean(axis=0) - centre
-            t, u = float(pc @ axis), float(pc @ across)
-            if abs(t) < p.tip_end_ratio * half or abs(u) > p.tip_grow_axis_ratio * half_w:
-                continue
-            add |= piece | (ndi.binary_dilation(piece, eight, iterations=int(p.tip_grow_ring_px) + 1) & ring)
-        if add.any():
-            masks[i][sl] |= add
-            claimed[sl] |= add
-
-
-def _cut_stalk_stubs(masks: np.ndarray, veg_full: np.ndarray, pitch_full: float, p: ClassicalParams) -> None:
-    """Cut, in place, the thin pieces of each full-resolution mask that lead into other vegetation.
-
-    A piece of a mask that an opening with a disk of ``stub_radius_mm`` removes (thinner than a stem)
-    is cut when it touches, on at least 3 pixels, vegetation outside the mask that goes on: a connected
-    part of at least ``stub_stalk_min_mm2`` within ``stub_context_mm`` of the mask's box (its stalk, or
-    a stem it lies across; a few pixels of the leaf's own tip that the mask missed are no such part).
-    A thin piece that ends free (a pointed tip) stays; one lying on other vegetation goes too, which
-    costs some tips (the README has the measured trade-off; off by default). Parts of the mask left
-    smaller than the disk go with the cut pieces; a leaf cut in two by a stem keeps both parts.
-    masks : (N, H, W) bool; veg_full : (H, W) bool; pitch_full : mm per full-resolution pixel.
-    """
-    r = p.stub_radius_mm / pitch_full
-    if r < 1.0 or not masks.any():
-        return
-    pad = int(np.ceil(p.stub_context_mm / pitch_full)) + 2
-    H, W = veg_full.shape
-    eight = np.ones((3, 3), bool)
-    for i, (x0, y0, x1, y1) in enumerate(masks_to_boxes(masks).astype(int)):
-        sl = (slice(max(y0 - pad, 0), min(y1 + pad + 1, H)), slice(max(x0 - pad, 0), min(x1 + pad + 1, W)))
-        m = masks[i][sl]
-        if not m.any():
-            continue
-        core = ndi.distance_transform_edt(m) > r
-        if not core.any():
-            continue
-        thin = m & (ndi.distance_transform_edt(~core) > r + 1.0)
-        if not thin.any():
-            continue
-        outside = veg_full[sl] & ~m
-        out_lab = ndi.label(outside, structure=eight)[0]
-        goes_on = np.bincount(out_lab.ravel()) * pitch_full**2 >= p.stub_stalk_min_mm2
-        goes_on[0] = False
-        beyond = goes_on[out_lab]
-        if not beyond.any():
-            continue
-        tl, n = ndi.label(thin, structure=eight)
-        # candidates: the thin pieces with a pixel within 2 (4-connected) steps of such vegetation; each
-        # is then asked for at least 3 such pixels around it
-        touch = ndi.binary_dilation(beyond, iterations=2) & thin
-        cut_ids = np.bincount(tl[touch], minlength=n + 1) > 0
-        cut_ids[0] = False
-        if not cut_ids.any():
-            continue
-        cut = np.zeros_like(m)
-        max_px = p.stub_max_share * np.count_nonzero(m)
-        for k in np.nonzero(cut_ids)[0]:
-            piece = tl == k
-            if np.count_nonzero(piece) > max_px:
-                continue  # a stub is small beside its leaf; a long tip lying on something is not
-            if np.count_nonzero(ndi.binary_dilation(piece, iterations=2) & beyond) >= 3:
-                cut |= piece
-        if cut.any():
-            # a leaf a stem piece was cut out of may fall in two: both parts stay, only crumbs go
-            keep = m & ~cut
-            lab, nl = ndi.label(keep, structure=eight)
-            if nl > 1:
-                ksz = np.bincount(lab.ravel())
-                ksz[0] = 0
-                big = ksz >= np.pi * r * r
-                big[int(np.argmax(ksz))] = True  # the largest part stays whatever its size
-                keep = big[lab]
-            if keep.sum() >= 0.8 * m.sum():
-                masks[i][sl] = keep
 
 
 def _upsample_instances(

@@ -46,9 +46,7 @@ def test_recall_and_precision_on_simulated_season(scans) -> None:  # type: ignor
         fp += rp.false_positives
     assert n_truth > 60
     recall, precision = tp / n_truth, 1 - fp / n_det
-    # measured 0.940 / 0.914 on this season with classical 1.6.0, 1.7.0 and 1.8.0 (1.4.0 and 1.5.0: 0.940 / 0.918; 1.3.0: 0.940 / 0.929, 1.2.0: 0.940 /
-    # 0.934; 1.4.0's leaf-like-disk rule also keeps two pieces of leaves at this low resolution, while on
-    # the full-size scans of the bench it gains recall at the same precision)
+    # thresholds a little under what the default detector gives on this season
     assert recall >= 0.9, f"recall {recall:.3f}"
     assert precision >= 0.91, f"precision {precision:.3f}"
 
@@ -57,4 +55,4 @@ def test_colour_only_still_finds_most_leaves(scans) -> None:  # type: ignore[no-
     scan = scans[-1]
     d = ClassicalDetector().detect(scan.image, None)
     rp = recall_precision(d, scan.labels.astype(np.int64), evaluate_labels=_evaluated(scan))
-    assert rp.recall >= 0.8 and rp.precision >= 0.85  # measured 0.86 / 0.91
+    assert rp.recall >= 0.8 and rp.precision >= 0.85
