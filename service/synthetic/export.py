@@ -16,6 +16,7 @@ Per scan (``<out>/<plant_id>/week_<ww>/``):
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +28,17 @@ from .render import SimScan
 PLY_DTYPE = np.dtype(
     [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")]
 )
+# numpy dtype (without byte order) -> PLY scalar type, for ``write_ply(extra=...)``
+_PLY_SCALAR = {
+    "i1": "char",
+    "u1": "uchar",
+    "i2": "short",
+    "u2": "ushort",
+    "i4": "int",
+    "u4": "uint",
+    "f4": "float",
+    "f8": "double",
+}
 
 
 def _json_dump(obj: Any, path: Path) -> None:
@@ -40,17 +52,38 @@ def write_ply(
     *,
     organized: bool,
     comments: tuple[str, ...] = (),
+    extra: Mapping[str, np.ndarray] | None = None,
 ) -> None:
-    """Binary little-endian PLY. Organized: xyz (H, W, 3) with NaN kept; else (N, 3) points."""
+    """Binary little-endian PLY. Organized: xyz (H, W, 3) with NaN kept; else (N, 3) points.
+
+    extra : optional further vertex properties written after red/green/blue, in the mapping's order,
+    name -> (N,) array (or (H, W) when organized) of one of the dtypes in ``_PLY_SCALAR`` (e.g. int32
+    ``label`` -> ``property int label``). Without it the bytes are exactly those of the plain writer.
+    """
     xyz = np.asarray(xyz, dtype=np.float32)
     if organized:
         h, w = xyz.shape[:2]
         comments = (f"width {w}", f"height {h}", *comments)
     pts = xyz.reshape(-1, 3)
     cols = np.zeros((len(pts), 3), np.uint8) if rgb is None else np.asarray(rgb, np.uint8).reshape(-1, 3)
-    arr = np.empty(len(pts), dtype=PLY_DTYPE)
+    extra_cols: list[tuple[str, np.ndarray, str]] = []
+    for name, values in (extra or {}).items():
+        a = np.asarray(values)
+        kind = _PLY_SCALAR.get(a.dtype.newbyteorder("<").str[1:])
+        if kind is None or not name.isidentifier() or name in PLY_DTYPE.names:
+            raise ValueError(f"cannot write extra PLY property {name!r} of dtype {a.dtype}")
+        a = a.reshape(-1)
+        if len(a) != len(pts):
+            raise ValueError(f"extra PLY property {name!r} has {len(a)} values for {len(pts)} points")
+        extra_cols.append((name, a, kind))
+    dtype = np.dtype(
+        PLY_DTYPE.descr + [(n, "<" + a.dtype.newbyteorder("<").str[1:]) for n, a, _ in extra_cols]
+    )
+    arr = np.empty(len(pts), dtype=dtype)
     arr["x"], arr["y"], arr["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     arr["red"], arr["green"], arr["blue"] = cols[:, 0], cols[:, 1], cols[:, 2]
+    for name, a, _ in extra_cols:
+        arr[name] = a
     header = ["ply", "format binary_little_endian 1.0"]
     header += [f"comment {c}" for c in comments]
     header += [
@@ -61,6 +94,7 @@ def write_ply(
         "property uchar red",
         "property uchar green",
         "property uchar blue",
+        *(f"property {kind} {name}" for name, _, kind in extra_cols),
         "end_header",
     ]
     with open(path, "wb") as fh:

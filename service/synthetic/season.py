@@ -74,14 +74,21 @@ def write_season(
     config: SimConfig | None = None,
     progress: bool = True,
     start: datetime = DEFAULT_START,
+    unorganized: bool = False,
 ) -> Path:
-    """Write every scan of a season plus ``manifest.json``; returns the manifest path."""
+    """Write every scan of a season plus ``manifest.json``; returns the manifest path.
+
+    unorganized : also write each scan's labelled unorganized clouds and their truth
+    (:func:`service.synthetic.unorganized.write_unorganized`), listed in the scan's manifest files.
+    """
     from .export import write_scan
+    from .unorganized import write_unorganized
 
     cfg = config or SimConfig()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     plants = make_plants(n_plants, n_weeks, seed=seed, config=cfg, start=start)
+    by_id = {p.plant_id: p for p in plants}
     scans = []
     it = simulate_season(n_plants, n_weeks, seed=seed, config=cfg, start=start)
     bar = None
@@ -91,6 +98,9 @@ def write_season(
         bar = tqdm(total=n_plants * n_weeks, desc="simulate", unit="scan")
     for scan in it:
         files = write_scan(scan, out)
+        if unorganized:
+            state = by_id[scan.plant_id].state(scan.week)
+            files.update(write_unorganized(scan, out, state=state))
         scans.append(
             {
                 "plant_id": scan.plant_id,
