@@ -70,7 +70,7 @@ def write_ply(
     for name, values in (extra or {}).items():
         a = np.asarray(values)
         kind = _PLY_SCALAR.get(a.dtype.newbyteorder("<").str[1:])
-        if kind is None or not name.isidentifier() or name in PLY_DTYPE.names:
+        if kind is None or not name.isidentifier() or name in (PLY_DTYPE.names or ()):
             raise ValueError(f"cannot write extra PLY property {name!r} of dtype {a.dtype}")
         a = a.reshape(-1)
         if len(a) != len(pts):

@@ -271,7 +271,7 @@ LEAF_RGB = np.array([62, 128, 40], dtype=np.float64)
 STEM_RGB = np.array([150, 160, 70], dtype=np.uint8)
 
 
-def stem_radius(z: np.ndarray, r0: float, height: float) -> np.ndarray:
+def stem_radius(z: np.ndarray | float, r0: float, height: float) -> np.ndarray:
     """Stem radius (mm) at height z: r0 at the soil, tapering linearly to 0.6 r0 at the top."""
     return r0 * (1.0 - 0.4 * np.clip(np.asarray(z, dtype=float) / height, 0, 1))
 
@@ -367,19 +367,17 @@ def maize_plant(
         )
         t["n_points"] = len(p)
         truth[i + 1] = t
-    # stem: uniform samples of the tapering cylinder's side
+    # stem: the tapering cylinder's side, a jittered grid of rings (one point per cell, random in it)
     n_z = int(np.ceil(stem_h / spacing_mm))
-    zc = (np.arange(n_z) + rng.random(n_z)) * spacing_mm
-    zc = zc[zc < stem_h]
-    rr = stem_radius(zc, r0, stem_h)
-    n_a = np.maximum(np.round(2 * np.pi * rr / spacing_mm).astype(int), 6)
-    zz = np.repeat(zc, n_a)
-    ang = (
-        (np.concatenate([np.arange(k) / k for k in n_a]) + rng.random(len(zz)) / np.repeat(n_a, n_a))
-        * 2
-        * np.pi
-    )
-    rad = np.repeat(rr, n_a) + rng.normal(0, noise_mm, len(zz))
+    ring = np.arange(n_z)
+    n_a = np.maximum(np.round(2 * np.pi * stem_radius((ring + 0.5) * spacing_mm, r0, stem_h) / spacing_mm), 6)
+    n_a = n_a.astype(int)
+    cell = np.concatenate([np.arange(k) for k in n_a])
+    zz = (np.repeat(ring, n_a) + rng.random(len(cell))) * spacing_mm
+    ang = (cell + rng.random(len(cell))) / np.repeat(n_a, n_a) * 2 * np.pi
+    keep = zz < stem_h
+    zz, ang = zz[keep], ang[keep]
+    rad = stem_radius(zz, r0, stem_h) + rng.normal(0, noise_mm, len(zz))
     pts.append(np.stack([rad * np.cos(ang), rad * np.sin(ang), zz], 1))
     labs.append(np.zeros(len(zz), dtype=np.int32))
     return np.concatenate(pts), np.concatenate(labs), truth
