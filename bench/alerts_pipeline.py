@@ -75,7 +75,6 @@ from service.core.alerts import (  # noqa: E402
     SeriesPoint,
     evaluate_leaf,
     evaluate_wilting,
-    usable_for_shrink,
     visit_representative,
 )
 from service.core.tracking import LeafDetection, TrackingParams, TrackState, track_scan, updated_tracks  # noqa: E402
@@ -382,8 +381,8 @@ def score(
 ) -> Result:
     res = Result()
 
-    def ok(sp: SeriesPoint) -> bool:  # a size the shrink rule takes (valid, or as the rules allow)
-        return usable_for_shrink(sp, rules)
+    def ok(sp: SeriesPoint) -> bool:  # a size the shrink rule takes
+        return sp.valid
 
     true_len: dict[tuple[str, int], float] = {
         (lid, r.week): v for recs in season.plants.values() for r in recs for lid, v in r.true_length.items()

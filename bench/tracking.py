@@ -248,18 +248,6 @@ def _cause(
 
 NAIVE = TrackingParams(estimate_transform=False)
 
-# The TrackingParams defaults this tracker had before its latest change of defaults (the settings that
-# changed, with their previous values): ``--before`` scores them as an extra peer, the "before" column
-# of the README's tracking table. The latest change (TRACKER_VERSION 3, issue #6 round 2) re-tuned seven
-# settings with the droop pass on, by a seeded hill climb on 8 x 10 training seeds 1, 3, 4, 20-25 (and
-# checked on fresh training seeds 26-31); these are the version-2 values (commit c76c26b; these plus
-# ``droop_motion`` False give version 1, commit dab5dc1). The other options added for issue #6, new_size_weight and up_young_per_mm, are off by
-# default; score them with ``--params``.
-PREVIOUS_DEFAULTS: dict[str, Any] = {
-    "droop_weak_cost": 12.0, "droop_inlier_mm": 30.0, "droop_tries": 20, "droop_max_groups": 4,
-    "droop_penalty": 2.0, "pair_weight": 8.0, "gap_sigma_exponent": 0.03,
-}  # fmt: skip
-
 
 # ----------------------------------------------------------------------------------------------------
 # simulator truth -> noisy detections
@@ -468,13 +456,12 @@ SEARCH_SPACE: dict[str, tuple[float, float]] = {
     "sigma_log_size": (0.1, 0.5), "sigma_log_size_young": (0.05, 0.6), "min_size_ratio": (0.3, 0.7),
     "max_size_ratio": (4, 12), "new_track_cost": (10, 40), "radial_per_mm": (0.5, 2.5),
     "up_per_mm": (-0.2, 1.2), "growth_sigma_radial": (0.1, 1.2), "growth_sigma_tangential": (0.1, 1.2),
-    "growth_sigma_vertical": (0.1, 1.2), "growth_norm_weight": (0, 2), "up_young_mm": (-10, 30),
+    "growth_sigma_vertical": (0.1, 1.2),
     "local_radius_mm": (10, 80), "local_size_log_sigma": (0.2, 2.0), "local_prior_weight": (0.05, 3),
     "local_max_cost": (4, 25), "local_sigma_shrink": (0, 0.95), "axis_unreliable_weight": (0, 1),
-    "pair_weight": (0, 20), "pair_radius_mm": (10, 60), "sigma_young_mm": (0, 40),
-    "pair_unreliable_factor": (0.5, 8), "gap_carry_motion": (0, 1), "gap_sigma_exponent": (0, 0.6),
+    "pair_weight": (0, 20), "pair_radius_mm": (10, 60),
+    "pair_unreliable_factor": (0.5, 8), "gap_carry_motion": (0, 1),
     "unreliable_sigma_per_length": (0, 0.3), "local_base_shrink": (0, 0.3),
-    "up_young_per_mm": (-1, 3), "new_size_weight": (0, 40), "new_size_mm": (10, 50),
 }  # fmt: skip
 
 
@@ -707,9 +694,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--no-axis", action="store_true", help="also score simulated detections without the leaf's long axis"
     )
     ap.add_argument("--params", default="", help="JSON object of TrackingParams overrides for leafgrow")
-    ap.add_argument(
-        "--before", action="store_true", help="also score the previous defaults (PREVIOUS_DEFAULTS)"
-    )
     ap.add_argument("--search", type=int, default=0, help="parameter search steps on the training seeds")
     ap.add_argument("--train-seeds", default="1:8x10,3,4", help="simulated training seasons of --search")
     ap.add_argument("--train-measured", default="1,3", help="measured training seasons of --search")
@@ -727,8 +711,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("leafgrow", params),
         ("naive (no pose correction)", replace(params, estimate_transform=False)),
     ]
-    if args.before:
-        args.peers.append(("before (previous defaults)", replace(TrackingParams(), **PREVIOUS_DEFAULTS)))
     if args.search:
         if args.seed in _seeds(args.train_seeds) + _seeds(args.train_measured):
             ap.error("--seed (the held-out season) must not be a training seed")

@@ -33,12 +33,6 @@ Rules (thresholds in :class:`AlertRules`, stored per farm as ``to_dict()`` JSON)
     detector (precision 0.49 -> 0.64, recall 0.43 -> 0.41) and from 3.7 to 1.1 with true masks
     (precision 0.91 -> 0.97, recall unchanged). It misses a leaf that only loses its tip (a broken or
     eaten tip keeps the width): a farm that wants those sets ``width_drop_ratio`` 0 (length alone).
-    With ``soft_end_sigma_mm`` > 0 (off by default) an observation flagged ``soft_end`` (at an end its
-    mask stops inside a continuous surface, not at a depth edge) has that much more sigma, in quadrature.
-    With ``trust_end_filled`` (off by default) the shrink rule also takes a length flagged ``end_filled``
-    (a curling leaf's tip turned edge-on and lost its depth) when that is its only untrusting flag and it
-    carries no ``soft_end``: with the simulator's true masks more shrinks are found at the same precision,
-    with the classical detector's masks precision falls (README, Results).
     With ``confirm_scans`` = N > 0 (off by default) a drop is raised only at the N-th valid scan after
     it, when those scans stay below the previous value by the rule's margin too: a one-scan dip (a mask
     error, a wilting leaf that recovers) then raises nothing, at the cost of a week's delay and of the
@@ -70,10 +64,9 @@ is open only updates its evidence, closing when the condition clears -- belongs 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from datetime import datetime
-from functools import partial
 from typing import Any, Literal
 
 import numpy as np
@@ -118,14 +111,6 @@ class AlertRules:
     # leaf fits it better by position and orientation, the link rests on its size) raises no leaf_shrink;
     # False: it does
     ignore_ambiguous: bool = True
-    # an observation flagged soft_end (its mask stops inside a continuous surface at an end: where the leaf
-    # ends there is the detector's guess) has this much more length sigma, in quadrature. 0 (the default):
-    # none. 2 mm: fewer false shrink alerts for some true ones through the whole pipeline (README)
-    soft_end_sigma_mm: float = 0.0
-    # the shrink rule also trusts a length flagged end_filled (an end the fill placed where the camera saw
-    # no depth: a curling leaf's tip turned edge-on) when no other flag keeps it out and its mask ends at a
-    # depth edge (no soft_end). Growth models still leave such sizes out. False (the default): not trusted
-    trust_end_filled: bool = False
     # a robot that shoots several views of a plant per round: scans of a plant at most this many minutes
     # after the first scan of a visit belong to that visit. The shrink rule then takes one size per leaf and
     # visit (``visit_representative``) and the tracker counts visits, not scans (its unseen-scan counts,
@@ -135,12 +120,7 @@ class AlertRules:
     def __post_init__(self) -> None:
         if not (0.0 <= self.min_drop_fraction < 1.0 and 0.0 <= self.height_drop_fraction < 1.0):
             raise ValueError("drop fractions must be in [0, 1)")
-        if (
-            self.sigma_factor < 0
-            or self.band_min_drop_sigmas < 0
-            or self.min_sigma_mm < 0
-            or self.soft_end_sigma_mm < 0
-        ):
+        if self.sigma_factor < 0 or self.band_min_drop_sigmas < 0 or self.min_sigma_mm < 0:
             raise ValueError("sigma factors must be >= 0")
         if self.disappear_min_observations < 1:
             raise ValueError("disappear_min_observations >= 1 required")
@@ -228,10 +208,7 @@ class AlertCandidate:
 
 def _sigma(p: SeriesPoint, rules: AlertRules) -> float:
     s = p.sigma_mm
-    s = max(s, rules.min_sigma_mm) if math.isfinite(s) else rules.min_sigma_mm
-    if rules.soft_end_sigma_mm > 0 and "soft_end" in p.flags:
-        s = math.hypot(s, rules.soft_end_sigma_mm)
-    return s
+    return max(s, rules.min_sigma_mm) if math.isfinite(s) else rules.min_sigma_mm
 
 
 def _sorted(points: Sequence[SeriesPoint]) -> list[SeriesPoint]:
@@ -254,9 +231,9 @@ def visit_index(times: Sequence[datetime], minutes: float) -> list[int]:
 
 
 def visit_representative(points: Sequence[SeriesPoint], rules: AlertRules) -> SeriesPoint:
-    """The one size of a visit's views (``points``, at least one) that the shrink rule judges: of those it
-    takes (``usable_for_shrink``), the one with the smallest sigma; the newest when it takes none."""
-    usable = [p for p in points if usable_for_shrink(p, rules)]
+    """The one size of a visit's views (``points``, at least one) that the shrink rule judges: of the valid
+    ones, the one with the smallest sigma; the newest when none is valid."""
+    usable = [p for p in points if p.valid]
     if not usable:
         return _sorted(points)[-1]
     return min(usable, key=lambda p: p.sigma_mm if math.isfinite(p.sigma_mm) else math.inf)
@@ -331,30 +308,15 @@ def _iter_targets(pts: list[SeriesPoint], newest_only: bool) -> range:
     return range(len(pts) - 1, len(pts)) if newest_only else range(len(pts))
 
 
-def usable_for_shrink(p: SeriesPoint, rules: AlertRules) -> bool:
-    """Whether the shrink rule takes ``p``'s length: a valid point, or with ``rules.trust_end_filled`` one
-    whose only untrusting flag is ``end_filled`` and whose mask ends at a depth edge (no ``soft_end``)."""
-    if p.valid:
-        return True
-    return (
-        rules.trust_end_filled
-        and math.isfinite(p.value_mm)
-        and UNTRUSTED_SIZE_FLAGS.intersection(p.flags) == {"end_filled"}
-        and "soft_end" not in p.flags
-    )
-
-
 def _judged(
-    pts: list[SeriesPoint], newest_only: bool, usable: Callable[[SeriesPoint], bool] | None = None
+    pts: list[SeriesPoint], newest_only: bool
 ) -> Iterator[tuple[int, SeriesPoint, list[SeriesPoint]]]:
-    """(index, point, earlier usable points) for each usable point to judge that has a usable predecessor
-    (usable: ``usable(p)``, by default ``p.valid``)."""
-    ok = usable or (lambda p: p.valid)
+    """(index, point, earlier valid points) for each valid point to judge that has a valid predecessor."""
     for i in _iter_targets(pts, newest_only):
         cur = pts[i]
-        if not ok(cur):
+        if not cur.valid:
             continue
-        earlier = [p for p in pts[:i] if ok(p)]
+        earlier = [p for p in pts[:i] if p.valid]
         if earlier:
             yield i, cur, earlier
 
@@ -378,12 +340,9 @@ def evaluate_leaf(
     """
     r = rules or AlertRules()
     pts = one_per_visit(points, r)  # sorted; several views of one visit: one size
-    usable = partial(usable_for_shrink, rules=r)
     if r.confirm_scans == 0:
-        return [
-            c for i, _cur, earlier in _judged(pts, newest_only, usable) if (c := _judge(pts, i, earlier, r))
-        ]
-    valid = [i for i, p in enumerate(pts) if usable(p)]
+        return [c for i, _cur, earlier in _judged(pts, newest_only) if (c := _judge(pts, i, earlier, r))]
+    valid = [i for i, p in enumerate(pts) if p.valid]
     rank = {i: k for k, i in enumerate(valid)}
     out: list[AlertCandidate] = []
     for i in _iter_targets(pts, newest_only):
@@ -423,11 +382,7 @@ def _judge(
     width_ok, w_drop = _width_check(prev, cur, drop / prev.value_mm if prev.value_mm > 0 else 0.0, r)
     if not width_ok:
         return None  # shorter but not narrower: a measurement (mask) change more likely than a shrink
-    skipped = [
-        p.scan_id
-        for p in pts[:i]
-        if not usable_for_shrink(p, r) and as_utc(p.captured_at) > as_utc(prev.captured_at)
-    ]
+    skipped = [p.scan_id for p in pts[:i] if not p.valid and as_utc(p.captured_at) > as_utc(prev.captured_at)]
     base: dict[str, Any] = {
         "previous": _point_ev(prev, r),
         "current": _point_ev(cur, r),

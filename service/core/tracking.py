@@ -5,119 +5,29 @@ One call per processed scan of one plant::
     result = track_scan(tracks, detections, scan_index=k)
     tracks = updated_tracks(tracks, detections, result, new_id=allocate_id)  # allocate_id(detection_index)
 
-Mask labels and detection order carry no identity; a detection is matched on its 3D centroid, its leaf
-plane's normal and its size. Because the robot's pose jitters between scans (a small rigid motion, up
-to ~15 mm and ~3 degrees) and the plant grows (leaves move a few mm outward/upward and get larger), the
-previous->current rigid transform is estimated first, robustly:
+Mask labels and detection order carry no identity: a detection is matched on its 3D centroid, its leaf
+plane's normal, its long axis and its size. Per scan:
 
-1. hypotheses: identity, the pure translation implied by every size-compatible (track, detection)
-   pair within ``max_shift_mm``, and RANSAC rigid motions from 3 such pairs (Kabsch);
-2. each hypothesis is scored with a truncated quadratic (MSAC) on the nearest-neighbour distances of
-   the transformed track centroids; the best is refined by a few rounds of one-to-one assignment plus
-   Huber-weighted Kabsch (translation only when the matched centroids are nearly collinear or the
-   rotation is implausibly large).
+1. pose: the robot's pose jitters between scans, so the previous->current rigid motion is estimated
+   first, without correspondences (:func:`estimate_rigid_transform`);
+2. costs: every (detection, track) pair gets a chi-square-like cost against the track's prediction (a
+   growing leaflet moves outward and up), in the plant's cylindrical directions, plus orientation and
+   size-prior terms, with gates (:func:`cost_matrix`);
+3. matching: a one-to-one assignment with a private "new track" alternative per detection, refined by
+   the neighbours' motion consensus (:func:`local_motion`) and a pairwise order term (a left/right
+   leaflet pair keeps its order);
+4. droop: the leaflets of a wilting compound leaf swing down (or back up) together about the stem,
+   which the first pass cannot follow: the tracks it leaves over are registered in groups by a rotation
+   about a horizontal axis and compete again for the left-over detections;
+5. a track missed in the scan is carried along with its matched neighbours' motion.
 
-Then the tracks are moved into the current frame and assigned with ``scipy.optimize.linear_sum_assignment``
-on a chi-square-like cost, with gates and a private "new track" alternative for every detection:
-
-* position: the residual to a *predicted* position, split into the plant's cylindrical directions
-  around its vertical axis (``up``; axis through ``plant_axis_xy`` or the median leaf centroid):
-  radial, tangential, vertical, each with its own sigma. Growing leaflets move outward (and up) in
-  proportion to their growth (on the simulator ~1.5 mm out per mm of length growth), so the prediction
-  is ``centroid + dL * (radial_per_mm * outward + (up_per_mm + up_young_per_mm * youngness) * up)``
-  with ``dL`` the pair's length growth and youngness (0..1) the track's expected growth next scan
-  against the size prior's maximum (a young leaflet sits just below the apex, where the stem
-  elongates fastest, and rises more per mm of its own growth: on the simulator's training seasons
-  ~1.2 mm per mm below 15 mm long, ~0.5 at 15-30 mm, ~0 beyond; ``up_young_per_mm`` is 0 by
-  default, see its comment), and the sigmas widen with ``dL``
-  (optionally plus the Gaussian normalisation,
-  ``growth_norm_weight``, so that explaining a pair by a lot of growth costs something; off by
-  default since the search that also fitted the cut-off/gap settings below);
-* size: log length ratio against a size-dependent growth prior (young leaves grow fast, mature ones
-  not at all; shrinking is gated unless the detection is flagged ``border``/``occluded``);
-* orientation: the sign-less angle between plane normals, and between leaf long axes when both sides
-  carry one (``axis``, measured: ``LeafMeasurement.axis``); a cut-off/hidden detection's axis is that
-  of its visible part, so it is down-weighted (``axis_unreliable_weight``), never gates and does not
-  replace the track's axis;
-* local motion consensus (``local_motion``, on): leaflets of one compound leaf move together (the
-  rachis grows, turns, rises), so after a first assignment each track's prediction is shifted by the
-  leave-one-out weighted mean residual of its matched neighbours (near in space and size) and the
-  position sigmas shrink where neighbours back the shift; the assignment is solved again (twice);
-* second-order refinement (``pair_weight``, on): a local search over swaps/moves of the assignment on
-  cost + a pairwise term that penalises neighbouring tracks whose detections lie in a different
-  direction from each other than the tracks did (a left/right leaflet pair keeps its order);
-* cut-off/hidden detections (``border``/``occluded``): their centroid is the visible part's, so it
-  gets an extra position sigma (``unreliable_sigma_per_length`` x the track's length) and their pair
-  terms count ``pair_unreliable_factor`` times (an occluded leaflet otherwise takes the place of a
-  hidden sibling while its own track goes unmatched);
-* a track missed in a scan is carried along by ``gap_carry_motion`` x its matched neighbours' motion
-  consensus (:attr:`TrackingResult.carried_mm`, applied by :func:`updated_tracks`), and its
-  position sigmas grow only slowly with the scans since it was seen (``gap_sigma_exponent``; 0, not
-  at all, since version 3: the carried motion already says where it went);
-* optional birth model (``new_size_weight``, ``new_size_mm``; off by default: it helps on the
-  training seasons and loses on the held-out ones): leaves emerge small, so the cost of starting a
-  new track grows with the detection's length beyond ``new_size_mm`` (:func:`new_track_costs`); a
-  fast-growing young leaflet that moved further than predicted is then linked rather than restarted,
-  while an emerging leaflet's new track stays as cheap as before;
-* droop pass (``droop_motion``, on): a wilting compound leaf swings its leaflets down (and back up
-  when it recovers) together, 40-130 mm and 35-60 degrees in a week, about a horizontal axis near its
-  attachment at the stem; its leaflets also pitch and bend on their own, so their normals and long
-  axes change by 40-90 degrees and the first pass leaves them all unmatched (new tracks). Tracks left
-  unmatched or matched poorly (cost > ``droop_weak_cost``) and the detections left over are registered
-  in groups: seed motions from two tentative pairs of mature, size-compatible leaflets (a rotation
-  about the horizontal axis across the pair's outward direction, plus a translation,
-  :func:`fit_axis_rotation`), scored by their one-to-one inliers within ``droop_inlier_mm``, refit on
-  them and kept only if the motion is a plausible droop (its axis passes near the stem, at about the
-  group's height, with little sideways motion); the group's tracks then compete, with the moved
-  prediction and no orientation terms (plus ``droop_penalty``), for the left-over detections only;
-* optional pass (``group_motion``, off): tracks left unmatched or matched poorly are registered as
-  groups (leaflets of one compound leaf that drooped or recovered) with a large-rotation RANSAC.
-
-The defaults come from a seeded hill climb (``bench/tracking.py --search``) on simulated training
-seasons (seeds 1, 3, 4) and measured ones (seeds 1, 3); seeds 0 and 2 are held out. The five
-cut-off/gap settings above came from a further search over those settings alone on simulated seeds
-1 (8 plants x 10 weeks), 3 and 4, then a search over all settings on the same seeds (its young-leaf
-size prior, sigma_log_size_young 0.095, was left out: it unlinks the real TomatoPGT pair).
-
-The match confidence is the assignment's likelihood share against every competing explanation of the
-same detection and track (other tracks, other detections, a new track); it is 0..1 and falls when two
-leaves are close together. It includes the size terms, so a link the size gate alone decides can have
-full confidence; ``Assignment.ambiguous`` says when position and orientation alone would pair the
-detection or the track otherwise (``TrackingParams.ambiguous_margin``): the service stores it as the
-observation flag ``ambiguous``, and such an observation raises no shrink alert (its size change is
-what made the link).
-
-Measured on the simulator (bench/tracking.py): the pose correction itself works (naive matching without
-it loses 10-25 points of accuracy under the default jitter), but week-to-week motion of young, fast
-growing leaflets (40-75 mm a week, 2-5x longer) and of wilting compound leaves (50-90 mm down and
-back) remains the main error source: see the bench's breakdown by cause for the current figures. The
-droop pass cuts the wrong links of wilting leaves from 282 to 163 (all wrong links 1173 -> 1080 of
-21458) on the training seasons (simulated seeds 1, 3, 4, 20-25, 8 plants x 10 weeks), on which alone
-its settings were chosen (the plausibility limits from the geometry of their true wilting groups).
-Version 3 re-tuned seven settings with the droop pass on (a seeded hill climb on the same training
-seasons; ``bench/tracking.py`` PREVIOUS_DEFAULTS lists the old values): more first-pass matches open
-to the droop pass (``droop_weak_cost`` 12 -> 9), a looser inlier residual for curling rachises (30 ->
-38 mm), more groups and seed motions tried, a smaller droop penalty (2 -> 0.5), a stronger pairwise
-order term (``pair_weight`` 8 -> 11) and no position-sigma growth over a gap: wrong links 1080 -> 989
-(wilting 163 -> 116), and 720 -> 690 on fresh training seeds 26-31. README "Results" has the held-out
-figures.
-
-Tracks unseen for ``inactive_after_scans`` scans become ``"inactive"``; they are still candidates (with
-a wider position gate and a small cost penalty) and come back to ``"active"`` when seen again.
-
-Persistence: every type here is a plain frozen dataclass of floats/strings/tuples with ``to_dict`` /
-``from_dict``. The tracker keeps all track states in the frame of the latest scan: unmatched tracks are
-moved by the estimated transform in :func:`updated_tracks`.
-
-After a manual correction in the database (merge, split, relink of observations), rebuild the affected
-:class:`TrackState` from the track's **latest** observation: ``centroid_mm`` and ``normal`` from that
-observation (they are in that scan's frame, which is the frame the next scan is compared against when
-that scan is the plant's latest; otherwise use the latest scan's observation or move it with the stored
-transforms), ``length_mm``/``width_mm`` from the latest observation that was valid and neither
-``border`` nor ``occluded``, ``axis`` from the latest such observation that has one (else NaN),
-``last_seen_scan`` = that observation's scan index, and ``status`` = ``"active"`` if
-``latest_scan_index - last_seen_scan < inactive_after_scans`` else ``"inactive"``. No other history is
-kept in a track state, so a rebuilt state is exactly what the tracker would have produced.
+Each match has a confidence (its likelihood share against every competing explanation of the same
+detection and track), says whether the droop pass made it (``drooped``) and whether position and
+orientation alone would pair it otherwise (``ambiguous``: the link rests on the size, so its size
+change is no evidence of a shrink). Tracks unseen for ``inactive_after_scans`` scans become
+``"inactive"``; they stay candidates and come back when seen again. Track states are plain frozen
+dataclasses in the frame of the plant's latest scan (see :class:`TrackState` for rebuilding one after a
+manual correction).
 """
 
 from __future__ import annotations
@@ -136,18 +46,13 @@ Vec3 = tuple[float, float, float]
 TrackStatus = Literal["active", "inactive"]
 
 # recorded with stored tracking results so that they say which tracker made them; bumped on every
-# change of behaviour (2: the droop pass for wilting compound leaves, on by default; 3: settings re-tuned
-# on long training seasons with the droop pass on; 3.1: the same links, and each match says whether the
-# droop pass made it, ``Assignment.drooped``, which the service stores as the observation flag "drooped";
-# 3.2: the same links, and each match says whether its identity is ambiguous by geometry,
-# ``Assignment.ambiguous``, stored as the observation flag "ambiguous")
+# change of behaviour or of what a result says
 TRACKER_VERSION = "3.2"
 _BIG = 1e9
 _NAN3: tuple[float, float, float] = (math.nan, math.nan, math.nan)
-# Flags under which a detection's size is not trusted (cut off at the border or partly hidden). An
-# ``end_filled`` size (usually short) still counts here: treating it as untrusted too moved the measured
-# benches by 0 / +3 / -6 links (3 x 6 seeds 0 / 2, 8 x 10 seed 0), no gain.
-# ``drooped`` is the tracker's own verdict on a match (Assignment.drooped), not a measurement flag.
+# Flags under which a detection's size is not trusted for matching (cut off at the border or partly
+# hidden). An ``end_filled`` size still counts here (unlike in the alert rules); ``drooped`` is the
+# tracker's own verdict on a match (Assignment.drooped), not a measurement flag.
 TRACKER_UNRELIABLE_FLAGS = UNTRUSTED_SIZE_FLAGS - {"end_filled", "drooped"}
 
 
@@ -163,6 +68,18 @@ class TrackState:
     centroid_mm : (3,) mm; normal : (3,) unit vector (sign is not meaningful);
     length_mm, width_mm : latest reliable size, mm (NaN when never measured);
     last_seen_scan : index (in the plant's scan sequence) of the last scan the leaf was seen in.
+
+    The tracker keeps every track state in the frame of the plant's latest scan (:func:`updated_tracks`
+    moves unmatched tracks by the estimated transform). After a manual correction in the database
+    (merge, split, relink of observations), rebuild the state from the track's **latest** observation:
+    ``centroid_mm`` and ``normal`` from that observation (in that scan's frame, the frame the next scan
+    is compared against when that scan is the plant's latest; otherwise use the latest scan's
+    observation or move it with the stored transforms), ``length_mm``/``width_mm`` from the latest
+    observation that was valid and has none of ``TRACKER_UNRELIABLE_FLAGS``, ``axis`` from the latest
+    such observation that has one (else NaN), ``last_seen_scan`` = that observation's scan index, and
+    ``status`` = ``"active"`` if ``latest_scan_index - last_seen_scan < inactive_after_scans`` else
+    ``"inactive"``. No other history is kept in a track state, so a rebuilt state is exactly what the
+    tracker would have produced.
     """
 
     track_id: str
@@ -263,8 +180,6 @@ class TrackingParams:
     # a cut-off / hidden detection's axis is that of its visible part: its axis term is weighted by
     # this and never gates (and it does not replace the track's axis)
     axis_unreliable_weight: float = 0.3
-    axis_unreliable_gate: bool = False
-    axis_from_unreliable: bool = False
     # size prior: expected log(length_new / length_old) per scan falls with the leaf's length L,
     # growth_max_log / (1 + exp((L - growth_mid_mm) / growth_width_mm)): young leaves grow fast, mature
     # ones not at all (defaults fitted to the simulator's tomato leaflets, weekly scans)
@@ -276,16 +191,6 @@ class TrackingParams:
     min_size_ratio: float = 0.44  # gate: size_new >= ratio * size_old (skipped for unreliable sizes)
     max_size_ratio: float = 10.8  # gate: size_new <= ratio * size_old
     new_track_cost: float = 22.3  # cost of explaining a detection by a new track (~4.7 sigma)
-    # birth model: leaves emerge small (weekly scans of a tomato: a leaflet first seen >= 40 mm long
-    # is ~1 % of those, against ~100 % below 20 mm on the simulator's training seasons), so a
-    # detection of length L pays new_size_weight x max(0, ln(L / new_size_mm)) on top of
-    # new_track_cost to start a new track (for a cut-off/hidden one L is a lower bound, so the
-    # extra is too); 0: a size-independent new-track cost. new_size_weight 12 with new_size_mm 25
-    # is -2 x the log odds of "new" against length on the training seasons; it cuts the wrong links
-    # of training seeds 1, 3, 4 (8 x 10) by 7 %, but LOSES 0.3-1.1 points on the held-out seasons
-    # (seeds 0 and 2, bench/tracking.py), so it is off by default
-    new_size_weight: float = 0.0  # off: see the comment above
-    new_size_mm: float = 25.0
     reactivation_penalty: float = 2.0  # extra cost for matching an inactive track
     inactive_after_scans: int = 2  # unseen for this many scans -> "inactive"
     max_gap_scans: int = 4  # position/size uncertainty grows with sqrt(scans since seen), up to this
@@ -297,16 +202,6 @@ class TrackingParams:
     growth_sigma_radial: float = 1.2  # extra sigma per mm of growth
     growth_sigma_tangential: float = 0.64
     growth_sigma_vertical: float = 0.45
-    growth_norm_weight: float = 0.0  # weight of the Gaussian normalisation term of wide (growth) sigmas
-    # group motion: a second pass moves groups of unmatched tracks (leaflets of one compound leaf that
-    # drooped, wilted or grew together) by their own robust rigid motion onto unmatched detections
-    group_motion: bool = False  # off by default: helps wilting, slightly hurts elsewhere (bench)
-    group_inlier_mm: float = 12.0
-    group_min_inliers: int = 3
-    group_max_rotation_deg: float = 45.0
-    max_group_shift_mm: float = 120.0
-    max_groups: int = 3
-    group_weak_cost: float = 9.0  # first-pass matches costlier than this may join a group
     # droop pass: a wilting (or recovering) compound leaf swings its leaflets down (up) TOGETHER about
     # a horizontal axis near its attachment, 40-130 mm and 35-60 degrees in a week on the simulator,
     # turning their normals and long axes with it, so the first pass leaves them all unmatched. Tracks
@@ -322,18 +217,15 @@ class TrackingParams:
     droop_max_shift_mm: float = 160.0  # largest displacement of a tentative pair
     droop_max_deg: float = 80.0  # largest rotation
     droop_inlier_mm: float = 38.0  # rigid residual of an inlier (the rachis also curls) ...
-    droop_inlier_per_mm: float = 0.0  # ... plus this x the inlier's displacement by the motion
     # normal and axis agreement of an inlier after the rotation: 90 = none (a wilting leaflet also
     # pitches and bends on its own: after the group rotation its normal is still off by 30-80 degrees
     # and its axis by 40-90 on the training seasons, so orientation tells nothing here)
     droop_angle_gate_deg: float = 90.0
     droop_min_inliers: int = 2
-    droop_check_seeds: bool = False  # also check the plausibility of each 2-pair seed motion
     droop_tries: int = 60  # best-scoring seed motions tried per group
     droop_max_sideways_mm: float = 30.0  # largest translation along the rotation axis
     droop_pivot_radius_mm: float = 60.0  # the rotation axis passes this close to the plant axis
     droop_pivot_height_mm: float = 40.0  # ... within this height of the group's mean (before and after)
-    droop_keep_orientation: bool = False  # moved tracks keep their (rotated) normal and axis terms
     droop_seed_size_z: float = 2.0  # ... and sizes within this many sigmas of the size prior
     droop_seed_min_ratio: float = 0.5  # a cut-off/hidden seed (one of two) measures >= this x the track
     droop_min_length_mm: float = 25.0  # the two seed tracks of a group are at least this long
@@ -341,16 +233,6 @@ class TrackingParams:
     droop_max_groups: int = 6
     droop_pairs_per_track: int = 6  # tentative pairs per track that seed motions
     droop_penalty: float = 0.5  # extra cost of a match explained by a droop motion
-    sigma_young_mm: float = 0.0  # extra position sigma of a young track (x its youngness 0..1)
-    up_young_mm: float = 0.0  # extra rise of a young leaf (x its youngness 0..1 from the size prior)
-    # growth-aware rise: a young leaflet sits on a young compound leaf just below the apex, where the
-    # stem elongates fastest, so it rises far more per mm of its own growth than an older one does:
-    # the vertical growth motion per mm is up_per_mm + up_young_per_mm x youngness (0..1, see
-    # expected_log_growth); 0 keeps the size-independent rise. On the simulator's training truth a
-    # least-squares fit gives ~-0.56 + 2.27 x youngness, but in the tracker (with the neighbours'
-    # motion consensus on top) that loses; up_per_mm 0.45 + 0.5 x youngness gains a little on the
-    # training seeds (+0.15 points, 8 x 10 seasons) and nothing on held-out ones, so it is off
-    up_young_per_mm: float = 0.0  # off: see the comment above
     # local motion consensus: after a first assignment, each track's prediction is shifted by the
     # (leave-one-out) weighted mean residual of its matched neighbours (near in space and in size:
     # leaflets of one compound leaf move together), and the assignment is solved again
@@ -374,7 +256,6 @@ class TrackingParams:
     # a track missed in this scan is carried along by this share of its matched neighbours' motion
     # consensus (:func:`local_motion`), so that it is where its compound leaf went when seen again
     gap_carry_motion: float = 0.835
-    gap_sigma_exponent: float = 0.0  # position sigmas grow as (scans since seen) ** this
     unreliable_sigma_per_length: float = 0.203  # extra position sigma of a cut-off/hidden detection, x L
     up: tuple[float, float, float] = (0.0, 0.0, 1.0)  # world "up" of the scan frame
     plant_axis_xy: tuple[float, float] | None = None  # stem position (frame x, y); None: estimated
@@ -446,7 +327,6 @@ class TrackingResult:
     skipped_detections: list[int] = field(default_factory=list)
     n_transform_inliers: int = 0
     inactive_after_scans: int = 2
-    axis_from_unreliable: bool = False  # TrackingParams.axis_from_unreliable, for updated_tracks
     # unmatched track id -> (3,) mm extra displacement (current frame) from its neighbours' motion
     # (``TrackingParams.gap_carry_motion``), applied by :func:`updated_tracks`
     carried_mm: dict[str, Vec3] = field(default_factory=dict)
@@ -466,7 +346,6 @@ class TrackingResult:
             "skipped_detections": list(self.skipped_detections),
             "n_transform_inliers": int(self.n_transform_inliers),
             "inactive_after_scans": int(self.inactive_after_scans),
-            "axis_from_unreliable": bool(self.axis_from_unreliable),
             "carried_mm": {k: list(v) for k, v in self.carried_mm.items()},
         }
 
@@ -674,23 +553,22 @@ def cost_matrix(
     scan_index: int,
     transform: np.ndarray | None = None,
     params: TrackingParams | None = None,
-    offsets: np.ndarray | None = None,
+    moved: bool = False,
     shift: np.ndarray | None = None,
     support: np.ndarray | None = None,
 ) -> np.ndarray:
     """(M detections, N tracks) chi-square-like matching costs after moving the tracks by ``transform``;
     ``inf`` where a gate fails.
 
-    offsets : (N, 3) mm, a predicted displacement per track (NaN rows: none), from the local group
-    motion of :func:`track_scan`'s second pass; where given it replaces the growth-motion displacement
-    (growth then only widens the position sigmas) and the track is not charged the inactive penalty.
+    moved : the tracks' positions are already predictions (the droop pass moved them): no growth-motion
+    displacement (growth then only widens the position sigmas) and no reactivation penalty.
     shift : (N, 3) mm, an extra displacement per track added to the prediction (the local motion
     consensus of the neighbouring tracks, see :func:`local_motion`); support : (N,) in [0, 1], how much
     of that shift is backed by neighbours: the growth part of the position sigmas shrinks by
     ``1 - local_sigma_shrink * support``."""
     return _cost_terms(
         tracks, detections, scan_index=scan_index, transform=transform, params=params,
-        offsets=offsets, shift=shift, support=support,
+        moved=moved, shift=shift, support=support,
     )[0]  # fmt: skip
 
 
@@ -701,7 +579,7 @@ def _cost_terms(
     scan_index: int,
     transform: np.ndarray | None = None,
     params: TrackingParams | None = None,
-    offsets: np.ndarray | None = None,
+    moved: bool = False,
     shift: np.ndarray | None = None,
     support: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -721,7 +599,6 @@ def _cost_terms(
     # scans since last seen: position and size uncertainty grow with the gap (random-walk growth)
     gap = np.array([max(1, scan_index - t.last_seen_scan) for t in tracks], dtype=float)[None, :]
     gap = np.minimum(gap, p.max_gap_scans)
-    sq = gap**p.gap_sigma_exponent  # (1, n)
     tl = np.array([t.length_mm for t in tracks], dtype=float)[None, :]
     dl_len = np.array([d.length_mm for d in detections], dtype=float)
     # mm of length growth; for a cut-off/hidden detection its (too small) length is a lower bound
@@ -736,20 +613,9 @@ def _cost_terms(
     u = np.where(rn > 1e-6, rad / np.maximum(rn, 1e-6), any_h / np.linalg.norm(any_h))  # (n, 3) outward
     tang = np.cross(up[None, :], u)  # (n, 3)
     pred = np.broadcast_to(tc[None, :, :], (m, n, 3)).copy()
-    has_off = np.zeros(n, dtype=bool)
-    if offsets is not None:
-        off = np.asarray(offsets, dtype=float).reshape(n, 3)
-        has_off = np.isfinite(off).all(axis=1)
-        pred = pred + np.where(has_off[:, None], off, 0.0)[None, :, :]
-    # youngness 0..1 of each track (its expected growth next scan against the maximum)
-    young = expected_log_growth(tl[0], np.ones(n), params=p)[0] / max(p.growth_max_log, 1e-9)
-    if p.growth_motion:
-        # growing leaflets move outward from the stem (and up) roughly in proportion to their growth;
-        # young ones near the apex also rise with the elongating stem (up_young_mm x youngness)
-        up_mm = (p.up_per_mm + p.up_young_per_mm * young)[None, :, None]  # (1, n, 1) rise per mm
-        gm = grow[:, :, None] * (p.radial_per_mm * u[None, :, :] + up_mm * up[None, None, :])
-        gm = gm + (p.up_young_mm * young)[None, :, None] * up[None, None, :]
-        pred = pred + np.where(has_off[None, :, None], 0.0, gm)
+    if p.growth_motion and not moved:
+        # growing leaflets move outward from the stem (and up) roughly in proportion to their growth
+        pred = pred + grow[:, :, None] * (p.radial_per_mm * u[None, :, :] + p.up_per_mm * up[None, None, :])
     if not p.growth_motion:
         grow = np.zeros_like(grow)
     res0 = dc[:, None, :] - pred  # (m, n, 3)
@@ -764,14 +630,14 @@ def _cost_terms(
     r_rad = np.einsum("mnk,nk->mn", res, u)
     r_tan = np.einsum("mnk,nk->mn", res, tang)
     r_up = res @ up
-    yv = ((p.sigma_young_mm * young) ** 2)[None, :]  # young tracks move more, whatever they grew
+    yv = np.zeros((1, n))
     if p.unreliable_sigma_per_length > 0:
         # a cut-off/hidden detection's centroid is its visible part's: off by up to half a leaf
         unrel_d = np.array([not d.size_reliable for d in detections])[:, None]
         yv = yv + np.where(unrel_d, np.nan_to_num(p.unreliable_sigma_per_length * tl) ** 2, 0.0)
-    s_rad = np.sqrt(p.sigma_radial_mm**2 + yv + (p.growth_sigma_radial * gs) ** 2) * sq
-    s_tan = np.sqrt(p.sigma_tangential_mm**2 + yv + (p.growth_sigma_tangential * gs) ** 2) * sq
-    s_up = np.sqrt(p.sigma_vertical_mm**2 + yv + (p.growth_sigma_vertical * gs) ** 2) * sq
+    s_rad = np.sqrt(p.sigma_radial_mm**2 + yv + (p.growth_sigma_radial * gs) ** 2)
+    s_tan = np.sqrt(p.sigma_tangential_mm**2 + yv + (p.growth_sigma_tangential * gs) ** 2)
+    s_up = np.sqrt(p.sigma_vertical_mm**2 + yv + (p.growth_sigma_vertical * gs) ** 2)
     maha2 = (r_rad / s_rad) ** 2 + (r_tan / s_tan) ** 2 + (r_up / s_up) ** 2
     maha2_cost = maha2
     if support is not None and p.local_base_shrink > 0:
@@ -779,16 +645,9 @@ def _cost_terms(
         # known better: the cost's sigmas shrink by 1 - local_base_shrink x support (not the gate's)
         f = (1.0 - p.local_base_shrink * sup)[None, :]
         maha2_cost = maha2 / f**2
-    # normalisation: explaining a pair by a lot of growth (wide sigmas) is less likely
-    lognorm = (
-        2.0
-        * p.growth_norm_weight
-        * np.log(
-            (s_rad * s_tan * s_up) / (p.sigma_radial_mm * p.sigma_tangential_mm * p.sigma_vertical_mm * sq**3)
-        )
-    )
     gate = np.where(inactive, p.reactivate_gate_sigmas, p.gate_sigmas)[None, :]
-    cost = maha2_cost + lognorm + np.where(inactive & ~has_off, p.reactivation_penalty, 0.0)[None, :]
+    penalty = 0.0 if moved else np.where(inactive, p.reactivation_penalty, 0.0)[None, :]
+    cost = maha2_cost + penalty
     ok = (maha2 <= gate**2) & (np.linalg.norm(res, axis=2) <= p.max_residual_mm * np.sqrt(gap))
     # normals (sign-insensitive)
     cosang = np.abs(dn @ tn.T)
@@ -804,8 +663,7 @@ def _cost_terms(
     rel_d = np.array([d.size_reliable for d in detections])[:, None]
     aw = np.where(rel_d, 1.0, p.axis_unreliable_weight)
     cost = cost + np.where(aok, aw * (np.nan_to_num(aang) / p.sigma_axis_deg) ** 2, 0.0)
-    gated = aok if p.axis_unreliable_gate else aok & rel_d
-    ok &= ~gated | (aang <= p.gate_axis_deg)
+    ok &= ~(aok & rel_d) | (aang <= p.gate_axis_deg)
     geo = np.where(ok, cost, np.inf)
     # sizes: log growth against the size prior of the track's length
     ts = np.array([_size(t.length_mm, t.width_mm) for t in tracks])[None, :]
@@ -856,93 +714,6 @@ def _solve(C: np.ndarray, new_track_cost: float | np.ndarray) -> tuple[np.ndarra
     np.fill_diagonal(dummy, np.broadcast_to(np.asarray(new_track_cost, dtype=float), (m,)))
     r, c = linear_sum_assignment(np.hstack([big, dummy]))
     return r, c
-
-
-def new_track_costs(
-    detections: Sequence[LeafDetection], *, params: TrackingParams | None = None
-) -> np.ndarray:
-    """(M,) cost of explaining each detection by a new track: ``new_track_cost`` plus the birth-model
-    extra ``new_size_weight * max(0, ln(L / new_size_mm))`` (leaves emerge small; L unknown: none)."""
-    p = params or TrackingParams()
-    L = np.array([d.length_mm for d in detections], dtype=float)
-    extra = np.zeros(len(L))
-    if p.new_size_weight > 0 and len(L):
-        ok = np.isfinite(L) & (L > 0)
-        extra[ok] = p.new_size_weight * np.maximum(0.0, np.log(L[ok] / p.new_size_mm))
-    return p.new_track_cost + extra
-
-
-def _local_offsets(
-    tracks: Sequence[TrackState],
-    dets: Sequence[LeafDetection],
-    C: np.ndarray,
-    r: np.ndarray,
-    c: np.ndarray,
-    T: np.ndarray,
-    p: TrackingParams,
-) -> np.ndarray | None:
-    """(N, 3) displacement per unmatched track (NaN: none) from group motion, or None.
-
-    Leaflets of one compound leaf move together (wilting, drooping and recovering, a growing rachis):
-    the recently seen tracks left unmatched (or matched poorly) by the first pass are registered onto
-    the remaining detections with the same robust rigid estimator as the whole plant, but allowing large rotations
-    (``group_max_rotation_deg``; a drooping leaf turns about its base); a motion supported by at least
-    ``group_min_inliers`` size-compatible tracks gives those tracks their displacement; repeated for
-    up to ``max_groups`` groups.
-    """
-    n = C.shape[1]
-    pairs = [
-        (int(i), int(j))
-        for i, j in zip(r.tolist(), c.tolist(), strict=True)
-        if j < n and np.isfinite(C[i, j])
-    ]
-    # weakly matched pairs (cost above group_weak_cost) are open to re-explanation as well
-    strong = [(i, j) for i, j in pairs if C[i, j] <= p.group_weak_cost]
-    matched_t = {j for _, j in strong}
-    matched_d = {i for i, _ in strong}
-    pool_t = [j for j in range(n) if j not in matched_t and tracks[j].status == "active"]
-    pool_d = [i for i in range(len(dets)) if i not in matched_d]
-    tc_all = _apply(T, np.array([t.centroid_mm for t in tracks], dtype=float))
-    dc_all = np.array([d.centroid_mm for d in dets], dtype=float)
-    gp = replace(
-        p,
-        max_rotation_deg=p.group_max_rotation_deg,
-        inlier_mm=p.group_inlier_mm,
-        max_shift_mm=p.max_group_shift_mm,
-        refine_iterations=3,
-    )
-    out = np.full((n, 3), np.nan)
-    found = False
-    for _ in range(p.max_groups):
-        if len(pool_t) < p.group_min_inliers or len(pool_d) < p.group_min_inliers:
-            break
-        ut = np.array(pool_t)
-        ud = np.array(pool_d)
-        tl = np.array([tracks[j].length_mm for j in pool_t], dtype=float)
-        dl = np.array([dets[i].length_mm if dets[i].size_reliable else math.nan for i in pool_d], dtype=float)
-        e_lr, sd_lr = expected_log_growth(tl, np.ones(len(ut)), params=p)
-        # sizes as "expected size next scan" so that the estimator's ratio gate is centred on growth
-        Tg, _ = estimate_rigid_transform(
-            tc_all[ut], dc_all[ud], src_size=tl * np.exp(e_lr), dst_size=dl, params=gp
-        )
-        moved = _apply(Tg, tc_all[ut])
-        with np.errstate(invalid="ignore", divide="ignore"):
-            z = (np.log(dl[None, :] / tl[:, None]) - e_lr[:, None]) / sd_lr[:, None]
-        compat = ~np.isfinite(z) | (np.abs(z) <= 3.0)
-        d = np.linalg.norm(moved[:, None, :] - dc_all[ud][None, :, :], axis=2)
-        d = np.where(compat, d, np.inf)
-        rr, cc = linear_sum_assignment(np.where(np.isfinite(d), d, _BIG))
-        inl = [(a, b) for a, b in zip(rr.tolist(), cc.tolist(), strict=True) if d[a, b] <= p.group_inlier_mm]
-        if len(inl) < p.group_min_inliers or np.abs(Tg - np.eye(4)).max() < 1e-9:
-            break
-        for a, _b in inl:
-            out[ut[a]] = moved[a] - tc_all[ut[a]]
-        found = True
-        gone_t = {int(ut[a]) for a, _ in inl}
-        gone_d = {int(ud[b]) for _, b in inl}
-        pool_t = [j for j in pool_t if j not in gone_t]
-        pool_d = [i for i in pool_d if i not in gone_d]
-    return out if found else None
 
 
 def _axis_rotation(a: np.ndarray, theta: float) -> np.ndarray:
@@ -1047,9 +818,7 @@ def _droop_moves(
         with np.errstate(invalid="ignore"):
             cn = np.abs(rn @ dn.T)
             ca = np.abs(ra @ da.T)
-        # the rachis also curls: the further a leaflet swings, the further it may land off the rigid turn
-        tol = tau + p.droop_inlier_per_mm * np.linalg.norm(mt - tc[members], axis=1)
-        ok = (d <= tol[:, None]) & size_ok[members] & free_d[None, :]
+        ok = (d <= tau) & size_ok[members] & free_d[None, :]
         ok &= ~np.isfinite(cn) | (cn >= cos_gate)
         ok &= ~np.isfinite(ca) | (ca >= cos_gate)
         got: list[tuple[int, int]] = []
@@ -1059,7 +828,7 @@ def _droop_moves(
             for a_, b_ in zip(rr.tolist(), cc.tolist(), strict=True):
                 if ok[a_, b_]:
                     got.append((int(members[a_]), int(b_)))
-                    score += 1.0 - (d[a_, b_] / tol[a_]) ** 2
+                    score += 1.0 - (d[a_, b_] / tau) ** 2
         return got, score
 
     for _ in range(p.droop_max_groups):
@@ -1079,7 +848,7 @@ def _droop_moves(
                     or not (seed_rel[j1, i1] or seed_rel[j2, i2])
                 ):
                     continue
-                Tg = _group_motion_fit(tc[[j1, j2]], dc[[i1, i2]], axis_pt, up, p, check=p.droop_check_seeds)
+                Tg = _group_motion_fit(tc[[j1, j2]], dc[[i1, i2]], axis_pt, up, p)
                 if Tg is None:
                     continue
                 near = np.minimum(dtt[j1], dtt[j2]) <= p.droop_group_radius_mm
@@ -1127,29 +896,25 @@ def _with_droop(
     p: TrackingParams,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Costs with the droop pass's groups: each moved track's column is the cheaper of its own and that
-    of its prediction moved by its group's motion (position, normal, axis; no growth motion) plus
+    of its prediction moved by its group's motion (position only: no orientation terms, no growth motion) plus
     ``droop_penalty``, for the detections ``open_d`` only (a moved track takes no detection that the
     first pass matched well). Returns (costs (M, N), track positions (N, 3) mm in the current frame, the
     moved ones where moved, (M, N) bool: the pairs whose cost is the moved one)."""
     Ti = np.linalg.inv(T)
     js = sorted(moves)
-    moved: list[TrackState] = []
+    shifted: list[TrackState] = []
     for j in js:
         t = tracks[j]
         Tm = Ti @ moves[j] @ T  # previous frame -> previous frame, so that cost_matrix's T applies
-        moved.append(
+        shifted.append(
             replace(
                 t,
                 centroid_mm=_vec3(_apply(Tm, np.array(t.centroid_mm, dtype=float))),
-                normal=_vec3(Tm[:3, :3] @ np.array(t.normal, dtype=float))
-                if p.droop_keep_orientation
-                else _NAN3,
-                axis=_vec3(Tm[:3, :3] @ np.array(t.axis, dtype=float)) if p.droop_keep_orientation else _NAN3,
+                normal=_NAN3,  # a wilting leaflet also pitches and bends on its own: no orientation terms
+                axis=_NAN3,
             )
         )
-    Cm = cost_matrix(
-        moved, dets, scan_index=scan_index, transform=T, params=p, offsets=np.zeros((len(js), 3))
-    )
+    Cm = cost_matrix(shifted, dets, scan_index=scan_index, transform=T, params=p, moved=True)
     out = C.copy()
     rows, cols = np.asarray(open_d, dtype=int), np.asarray(js, dtype=int)
     own, by_droop = C[np.ix_(rows, cols)], Cm[rows] + p.droop_penalty
@@ -1157,7 +922,7 @@ def _with_droop(
     via = np.zeros(C.shape, dtype=bool)
     via[np.ix_(rows, cols)] = by_droop < own
     tc = _apply(T, np.array([t.centroid_mm for t in tracks], dtype=float))
-    tc[js] = _apply(T, np.array([t.centroid_mm for t in moved], dtype=float))
+    tc[js] = _apply(T, np.array([t.centroid_mm for t in shifted], dtype=float))
     return out, tc, via
 
 
@@ -1180,18 +945,15 @@ def _group_motion_fit(
     axis_pt: np.ndarray,
     up: np.ndarray,
     p: TrackingParams,
-    *,
-    check: bool = False,
 ) -> np.ndarray | None:
     """Droop motion (4, 4) of paired track/detection positions (K, 3) mm: a rotation about the
     horizontal axis across the tracks' mean outward direction plus a translation; None when the
-    rotation exceeds ``droop_max_deg``, the outward direction is undefined or (``check``) the motion
-    is not a plausible droop (:func:`_droop_plausible`)."""
+    rotation exceeds ``droop_max_deg`` or the outward direction is undefined."""
     ax = _droop_axis(src, axis_pt, up)
     if ax is None:
         return None
     Tg, deg = fit_axis_rotation(src, dst, ax[0])
-    if abs(deg) > p.droop_max_deg or (check and not _droop_plausible(Tg, src, dst, axis_pt, up, p)):
+    if abs(deg) > p.droop_max_deg:
         return None
     return Tg
 
@@ -1422,7 +1184,7 @@ def track_scan(
     matched_tracks: set[int] = set()
     carry: dict[str, Vec3] = {}
     if m:
-        new_cost = new_track_costs(locatable, params=p)
+        new_cost = np.full(m, p.new_track_cost)
         r, c = _solve(C, new_cost)
         lengths = np.array([t.length_mm for t in tracks], dtype=float)
         if p.local_motion and n >= 2:
@@ -1448,12 +1210,6 @@ def track_scan(
                     dc = np.array([d.centroid_mm for d in locatable], dtype=float)
                     unrel = np.array([not d.size_reliable for d in locatable])
                     r, c = _pair_refine(C, moved_tc, dc, r, c, p, unrel, new_cost)
-        if p.group_motion and n >= 2:
-            off = _local_offsets(tracks, locatable, C, r, c, T, p)
-            if off is not None:
-                C = cost_matrix(tracks, locatable, scan_index=scan_index, transform=T, params=p, offsets=off)
-                r, c = _solve(C, new_cost)
-                via_droop = None
         if p.gap_carry_motion > 0 and n >= 2:
             # unmatched tracks follow their matched neighbours' unexplained motion
             sh, _ = local_motion(C, terms[1], terms[2], lengths, r, c, params=p)
@@ -1495,7 +1251,6 @@ def track_scan(
         skipped_detections=sorted(skipped),
         n_transform_inliers=n_in,
         inactive_after_scans=p.inactive_after_scans,
-        axis_from_unreliable=p.axis_from_unreliable,
         carried_mm=carry,
     )
 
@@ -1532,7 +1287,7 @@ def updated_tracks(
                     last_seen_scan=k,
                     status="active",
                     axis=d.axis
-                    if np.isfinite(d.axis).all() and (reliable or result.axis_from_unreliable)
+                    if np.isfinite(d.axis).all() and reliable
                     else _vec3(T[:3, :3] @ np.array(t.axis, dtype=float)),
                 )
             )

@@ -314,14 +314,27 @@ def test_a_farm_that_asks_for_confirmation_gets_the_shrink_alert_one_scan_later(
     assert r.status_code == 422 and "confirm_scans" in r.text
 
 
-def test_a_farm_can_let_the_shrink_rule_trust_end_filled_lengths(client, farm_key):
+def test_stored_rules_with_removed_switches_still_load_and_putting_them_is_refused(
+    client, farm_key, settings
+):
+    """``trust_end_filled`` and ``soft_end_sigma_mm`` are no longer rules: a farm whose stored rules still
+    hold them keeps working (the keys are ignored), and a PUT naming them is refused like any unknown key."""
+    from sqlalchemy import select
+
+    from service.db.models import Farm
+    from service.db.session import session_scope
+
     h = auth(farm_key)
-    assert client.get("/api/v1/farm/alert-rules", headers=h).json()["trust_end_filled"] is False
-    r = client.put("/api/v1/farm/alert-rules", json={"trust_end_filled": True}, headers=h)
-    assert r.status_code == 200 and r.json()["trust_end_filled"] is True
-    assert client.get("/api/v1/farm/alert-rules", headers=h).json()["trust_end_filled"] is True
-    r = client.put("/api/v1/farm/alert-rules", json={"trust_end_filled": "yes"}, headers=h)
-    assert r.status_code == 422 and "trust_end_filled" in r.text
+    with session_scope(settings.resolved_database_url) as s:
+        farm = s.scalars(select(Farm).where(Farm.name == "Test farm")).one()
+        farm.alert_rules = {"trust_end_filled": True, "soft_end_sigma_mm": 2.0, "confirm_scans": 1}
+    got = client.get("/api/v1/farm/alert-rules", headers=h)
+    assert got.status_code == 200 and got.json()["confirm_scans"] == 1
+    assert "trust_end_filled" not in got.json() and "soft_end_sigma_mm" not in got.json()
+    for body in ({"trust_end_filled": True}, {"soft_end_sigma_mm": 2.0}, {"no_such_rule": 1}):
+        r = client.put("/api/v1/farm/alert-rules", json=body, headers=h)
+        assert r.status_code == 422 and next(iter(body)) in r.text, r.text
+    assert client.get("/api/v1/farm/alert-rules", headers=h).json()["confirm_scans"] == 1  # unchanged
 
 
 @pytest.mark.parametrize("width_drop_ratio", [None, 0.0])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import replace
 from datetime import UTC, datetime, timedelta
 
@@ -120,48 +119,27 @@ def test_occluded_or_border_drop_does_not_raise() -> None:
     assert evaluate_leaf(series([60, 80, 100, float("nan")])) == []
 
 
-def test_soft_end_observation_needs_a_larger_drop() -> None:
-    # 100 -> 85 mm (15 %) with 1 mm sigmas raises; when the newer mask stops inside a surface at an end
-    # ("soft_end"), its sigma grows by soft_end_sigma_mm in quadrature: 3 x hypot(1, hypot(1, 5)) = 15.6 mm
-    pts = series([60, 80, 100, 85], flags={3: ("soft_end",)})
-    assert pts[3].valid
-    assert evaluate_leaf(pts, AlertRules(soft_end_sigma_mm=5.0)) == []
-    (a,) = evaluate_leaf(pts, AlertRules(soft_end_sigma_mm=0.0))
+def test_soft_end_and_end_filled_lengths() -> None:
+    # an observation whose mask stops inside a surface at an end ("soft_end") is a valid size with its
+    # own sigma: 100 -> 85 mm (15 %) with 1 mm sigmas raises
+    (a,) = evaluate_leaf(series([60, 80, 100, 85], flags={3: ("soft_end",)}))
     assert a.scan_id == "s3" and a.evidence["current"]["sigma_mm"] == pytest.approx(1.0)
-    (a,) = evaluate_leaf(series([60, 80, 100, 85]), AlertRules(soft_end_sigma_mm=5.0))  # no flag: raises
-    assert a.scan_id == "s3"
-    (a,) = evaluate_leaf(
-        series([60, 80, 100, 70], flags={3: ("soft_end",)}), AlertRules(soft_end_sigma_mm=5.0)
-    )
-    assert a.evidence["current"]["sigma_mm"] == pytest.approx(math.hypot(1.0, 5.0), abs=1e-3)
-    with pytest.raises(ValueError):
-        AlertRules(soft_end_sigma_mm=-1.0)
-
-
-def test_trust_end_filled_lets_the_shrink_rule_take_such_lengths() -> None:
+    # a length the fill placed at an end ("end_filled") is never taken: neither as the newest value ...
     ef = ("end_filled",)
-    # a curling leaf's tip turns edge-on: 100 -> 70 mm, the newer length placed by the fill
-    pts = series([60, 80, 100, 70], flags={3: ef})
-    assert evaluate_leaf(pts) == []  # the default: end_filled is not trusted
-    (a,) = evaluate_leaf(pts, AlertRules(trust_end_filled=True))
-    assert a.scan_id == "s3" and a.evidence["current"]["flags"] == ["end_filled"]
-    # ... as the previous value too: (end_filled 100) -> 70
-    (a,) = evaluate_leaf(series([60, 80, 100, 70], flags={2: ef}), AlertRules(trust_end_filled=True))
-    assert a.evidence["previous"]["scan_id"] == "s2"
-    # not with another untrusting flag, nor when the mask also stops inside a surface (soft_end)
-    for extra in (("occluded",), ("border",), ("drooped",), ("soft_end",)):
-        pts = series([60, 80, 100, 70], flags={3: ef + extra})
-        assert evaluate_leaf(pts, AlertRules(trust_end_filled=True)) == [], extra
-    # an untrusted point in between is skipped and listed, a trusted end_filled one is not
-    pts = series([60, 80, 100, 99, 70], flags={3: ef})
-    (a,) = evaluate_leaf(pts)
-    assert a.evidence["skipped_invalid_scans"] == ["s3"]
-    (a,) = evaluate_leaf(pts, AlertRules(trust_end_filled=True))
-    assert a.evidence["previous"]["scan_id"] == "s3" and a.evidence["skipped_invalid_scans"] == []
-    # the option round-trips through the farm's stored rules
-    assert AlertRules.from_dict({"trust_end_filled": True}).trust_end_filled
-    with pytest.raises(ValueError):
-        AlertRules.from_dict({"trust_end_filled": "yes"})
+    assert evaluate_leaf(series([60, 80, 100, 70], flags={3: ef})) == []
+    # ... nor as the previous one: it is skipped and listed
+    (a,) = evaluate_leaf(series([60, 80, 100, 99, 70], flags={3: ef}))
+    assert a.evidence["previous"]["scan_id"] == "s2" and a.evidence["skipped_invalid_scans"] == ["s3"]
+
+
+def test_stored_rules_with_keys_of_removed_switches_still_load() -> None:
+    # a farm's stored rules may still hold the keys of switches that no longer exist: they are ignored
+    stored = {"soft_end_sigma_mm": 2.0, "trust_end_filled": True, "confirm_scans": 1}
+    rules = AlertRules.from_dict(stored)
+    assert rules == AlertRules(confirm_scans=1)
+    assert "soft_end_sigma_mm" not in rules.to_dict() and "trust_end_filled" not in rules.to_dict()
+    with pytest.raises(TypeError):
+        AlertRules(trust_end_filled=True)  # type: ignore[call-arg]
 
 
 def test_views_of_one_visit_count_as_one_size_when_the_farm_says_so() -> None:

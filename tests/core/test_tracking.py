@@ -414,18 +414,6 @@ def _droop_scene() -> tuple[list[TrackState], list[LeafDetection], dict[int, str
     return tracks, dets, truth
 
 
-def test_group_motion_follows_a_drooping_compound_leaf() -> None:
-    tracks, dets, truth = _droop_scene()
-    on = track_scan(tracks, dets, scan_index=1, params=TrackingParams(group_motion=True, droop_motion=False))
-    assert {a.detection_index: a.track_id for a in on.assignments} == truth
-    off = track_scan(
-        tracks, dets, scan_index=1, params=TrackingParams(group_motion=False, droop_motion=False)
-    )
-    got = {a.detection_index: a.track_id for a in off.assignments}
-    assert sum(got[i] == truth[i] for i in truth) < len(truth)  # without it the drooped leaflets are lost
-    assert all(got[i] == truth[i] for i in range(6))
-
-
 def test_droop_pass_follows_a_drooping_compound_leaf() -> None:
     # the droop pass (on by default) turns the group about a horizontal axis across its outward
     # direction from the stem; with the stem known it links all four drooped leaflets
@@ -604,16 +592,17 @@ def test_pair_term_counts_more_for_cut_off_or_hidden_detections() -> None:
     # (pair term: 4 x w x (1 - cos 180 deg) / 2 = 4 w > the cost difference 2)
 
 
-def test_position_sigma_grows_with_the_gap_as_its_exponent() -> None:
+def test_position_sigma_does_not_grow_with_the_gap() -> None:
     from service.core.tracking import cost_matrix
 
     t = [TrackState("a", (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), math.nan, math.nan, 0)]
     d = [LeafDetection(0, (0.0, 30.0, 0.0), (0.0, 0.0, 1.0), math.nan, math.nan)]
-    # stem at x = -100: "outward" is +x, so the 30 mm residual is all tangential
+    # stem at x = -100: "outward" is +x, so the 30 mm residual is all tangential; a missed track is
+    # carried along with its neighbours instead, so its position sigmas stay those of one scan
     p = TrackingParams(plant_axis_xy=(-100.0, 0.0), estimate_transform=False)
-    for e, scale in ((0.5, 2.0), (0.25, math.sqrt(2.0)), (0.0, 1.0)):
-        C = cost_matrix(t, d, scan_index=4, params=replace(p, gap_sigma_exponent=e))
-        assert C[0, 0] == pytest.approx((30.0 / (p.sigma_tangential_mm * scale)) ** 2)
+    for scan_index in (1, 4):
+        C = cost_matrix(t, d, scan_index=scan_index, params=p)
+        assert C[0, 0] == pytest.approx((30.0 / p.sigma_tangential_mm) ** 2)
 
 
 def test_missed_track_is_carried_along_with_its_matched_neighbours() -> None:
@@ -631,87 +620,13 @@ def test_missed_track_is_carried_along_with_its_matched_neighbours() -> None:
     res = track_scan(tracks, dets, scan_index=1, params=p)
     assert [a.track_id for a in res.assignments] == ["t0", "t1"]
     moved = {t.track_id: t.centroid_mm for t in updated_tracks(tracks, dets, res, new_id=lambda _i: "n")}
-    # carried by gap_carry_motion (0.32) x the neighbours' shrunk mean shift (< 8 mm)
+    # carried by gap_carry_motion x the neighbours' shrunk mean shift (< 8 mm)
     assert 0.5 < moved["t2"][1] < p.gap_carry_motion * 8.0 + 1e-9
     assert moved["t2"][0] == pytest.approx(20.0, abs=1e-6) and moved["t2"][2] == pytest.approx(0.0, abs=1e-6)
     assert moved["t3"] == pytest.approx((500.0, 0.0, 0.0), abs=1e-3)  # no neighbours: not carried
     res0 = track_scan(tracks, dets, scan_index=1, params=replace(p, gap_carry_motion=0.0))
     moved0 = {t.track_id: t.centroid_mm for t in updated_tracks(tracks, dets, res0, new_id=lambda _i: "n")}
     assert moved0["t2"] == (20.0, 0.0, 0.0)
-
-
-def test_young_leaflet_rises_more_per_mm_of_growth_than_an_old_one() -> None:
-    from service.core.tracking import cost_matrix, expected_log_growth
-
-    # stem at x = -100: "outward" is +x; one young (10 mm) and one older (40 mm) track, both growing
-    # 20 mm; each detection sits exactly where the growth motion predicts it
-    p = TrackingParams(
-        plant_axis_xy=(-100.0, 0.0), estimate_transform=False, up_per_mm=0.2, up_young_per_mm=1.5
-    )
-    lengths = np.array([10.0, 40.0])
-    young = expected_log_growth(lengths, np.ones(2), params=p)[0] / p.growth_max_log
-    assert young[0] > 0.7 > 0.3 > young[1]
-    for L, y in zip(lengths.tolist(), young.tolist(), strict=True):
-        t = [TrackState("a", (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), L, 0.5 * L, 0)]
-        rise = 20.0 * (p.up_per_mm + p.up_young_per_mm * y)
-        at = LeafDetection(
-            0, (20.0 * p.radial_per_mm, 0.0, rise), (0.0, 0.0, 1.0), L + 20.0, 0.5 * (L + 20.0)
-        )
-        flat = replace(at, centroid_mm=(20.0 * p.radial_per_mm, 0.0, 20.0 * p.up_per_mm))
-        c_at = cost_matrix(t, [at], scan_index=1, params=p)[0, 0]
-        c_flat0 = cost_matrix(t, [flat], scan_index=1, params=replace(p, up_young_per_mm=0.0))[0, 0]
-        assert c_at == pytest.approx(c_flat0)  # no position cost at the prediction, with or without
-        c_flat = cost_matrix(t, [flat], scan_index=1, params=p)[0, 0]
-        s_up = math.hypot(p.sigma_vertical_mm, p.growth_sigma_vertical * 20.0)
-        assert c_flat - c_at == pytest.approx((20.0 * p.up_young_per_mm * y / s_up) ** 2)
-    # end to end: a young leaflet triples (10 -> 30 mm), moving outward and rising with its growth;
-    # another young track sits exactly as high above it as the young rise: the detection is where the
-    # first one's prediction is with the young rise, and where the second one's is without it
-    p2 = replace(p, local_motion=False, pair_weight=0.0, gap_carry_motion=0.0)
-    extra = 20.0 * p.up_young_per_mm * young[0]
-    tracks = [
-        TrackState("grown", (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 10.0, 5.0, 0),
-        TrackState("above", (0.0, 0.0, extra), (0.0, 0.0, 1.0), 10.0, 5.0, 0),
-    ]
-    det = LeafDetection(
-        0, (20.0 * p.radial_per_mm, 0.0, 20.0 * p.up_per_mm + extra), (0.0, 0.0, 1.0), 30.0, 15.0
-    )
-    assert extra > 20.0
-    assert track_scan(tracks, [det], scan_index=1, params=p2).assignments[0].track_id == "grown"
-    p0 = replace(p2, up_young_per_mm=0.0)
-    assert track_scan(tracks, [det], scan_index=1, params=p0).assignments[0].track_id == "above"
-
-
-def test_birth_model_makes_a_large_leaf_an_unlikely_new_one() -> None:
-    from service.core.tracking import cost_matrix, new_track_costs
-
-    p = TrackingParams(new_track_cost=20.0, new_size_weight=10.0, new_size_mm=25.0)
-    dets = [
-        LeafDetection(0, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 50.0, 25.0),
-        LeafDetection(1, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 12.0, 6.0),  # emerging size: no extra
-        LeafDetection(2, (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), math.nan, math.nan),  # unknown: no extra
-    ]
-    assert new_track_costs(dets, params=p) == pytest.approx([20.0 + 10.0 * math.log(2.0), 20.0, 20.0])
-    assert new_track_costs(dets, params=replace(p, new_size_weight=0.0)) == pytest.approx([20.0] * 3)
-    # a young leaflet tripled (12 -> 36 mm) and moved 40 mm outward and 30 mm sideways, further than
-    # its growth motion predicts: the match costs a bit more than a size-independent new track ...
-    q = TrackingParams(
-        plant_axis_xy=(-100.0, 0.0), estimate_transform=False, local_motion=False, new_size_weight=0.0
-    )
-    t = [TrackState("young", (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 12.0, 6.0, 0)]
-    rise = 24.0 * (q.up_per_mm + q.up_young_per_mm * 0.8)
-    d = LeafDetection(0, (40.0, 30.0, rise), (0.0, 0.0, 1.0), 36.0, 18.0)
-    c = float(cost_matrix(t, [d], scan_index=1, params=q)[0, 0])
-    assert math.isfinite(c)
-    q = replace(q, new_track_cost=c - 1.0)
-    assert track_scan(t, [d], scan_index=1, params=q).assignments[0].track_id is None
-    # ... but a 36 mm leaf is unlikely to be new: with the birth model it keeps its identity
-    qb = replace(q, new_size_weight=10.0, new_size_mm=20.0)  # extra 10 ln(36 / 20) = 5.9 > 1
-    res = track_scan(t, [d], scan_index=1, params=qb)
-    assert res.assignments[0].track_id == "young"
-    # a 15 mm detection (an emerging size) pays no extra, so its new track stays as cheap
-    small = replace(d, length_mm=15.0, width_mm=7.5)
-    assert new_track_costs([small], params=qb)[0] == pytest.approx(q.new_track_cost)
 
 
 def test_droop_pass_on_odd_inputs_keeps_a_one_to_one_assignment() -> None:
@@ -758,7 +673,7 @@ def test_droop_pass_on_odd_inputs_keeps_a_one_to_one_assignment() -> None:
 
 def test_droop_pass_links_a_leaflet_that_curls_off_the_rigid_turn() -> None:
     # the rachis of a wilting leaf also curls: the outermost leaflet lands 40 mm below the group's rigid
-    # turn; an inlier residual of 38 mm (version 3's default) still links it, version 2's 30 mm did not
+    # turn; the default inlier residual (38 mm) still links it, 30 mm does not
     for dz, linked in ((40.0, True), (90.0, False)):
         tracks, dets, truth = _droop_scene()
         c = np.array(dets[9].centroid_mm) - np.array([0.0, 0.0, dz])
