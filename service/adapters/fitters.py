@@ -10,7 +10,8 @@ Both return ``PlaneFit`` (inliers as reported by the library, rms of the inlier 
 
 ``get_fitters()`` -> {"leafgrow", "pca", "open3d", "pyransac3d"}; ``measure(cloud, labels, method=...)``
 runs ``core.measure.measure_scan`` with them. Method "paper" = pyRANSAC-3D plane for the length and
-Open3D plane for the width, as in Xing et al.
+Open3D plane for the width, as in Xing et al. ``measure_points(xyz, labels, method=...)`` does the same
+for labelled unorganized points (``core.cloud_measure``).
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from service.core.cloud_measure import PointsParams, measure_labelled_points
+from service.core.cloud_measure import core_fitters as points_fitters
 from service.core.measure import MeasureParams, core_fitters, measure_scan
 from service.core.plane import FitFailure, PlaneFit, PlaneFitter
 from service.core.types import ScanCloud, ScanMeasurement
@@ -120,4 +123,28 @@ def measure(
     return measure_scan(
         cloud, labels, method=method, fitters=get_fitters(params), params=params, seed=seed,
         camera_center_mm=camera_center_mm,
+    )
+
+
+POINT_METHODS = ("leafgrow", "open3d", "pyransac3d", "pca")
+
+
+def measure_points(
+    xyz: np.ndarray,
+    labels: np.ndarray,
+    *,
+    method: str = "leafgrow",
+    seed: int = 0,
+    params: PointsParams | None = None,
+    plant_height_mm: float = float("nan"),
+) -> ScanMeasurement:
+    """``measure_labelled_points`` with every fitter available (methods: leafgrow, open3d, pyransac3d,
+    pca; 'paper' combines two fitters on image masks and has no labelled-points form)."""
+    if method not in POINT_METHODS:
+        raise ValueError(f"method {method!r} does not measure labelled points; choose one of {', '.join(POINT_METHODS)}")
+    fitters = dict(points_fitters(params))
+    fitters["open3d"] = open3d_fitter
+    fitters["pyransac3d"] = pyransac3d_fitter
+    return measure_labelled_points(
+        xyz, labels, method=method, fitters=fitters, params=params, seed=seed, plant_height_mm=plant_height_mm
     )

@@ -24,6 +24,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -32,6 +33,9 @@ from service.adapters.camera import backproject_depth, load_camera, organize
 from service.adapters.errors import ScanFormatError
 from service.adapters.ply import PlyHeader, check_body_size, read_header, read_vertices
 from service.core.types import CameraModel, ScanCloud
+
+if TYPE_CHECKING:
+    from service.adapters.points import PointTable
 
 PathLike = str | os.PathLike[str]
 LABEL_PROPERTIES = ("instance", "label", "class")
@@ -51,6 +55,8 @@ class CloudInfo:
 
 
 def _scale(units: str) -> float:
+    if units == "auto":  # camera clouds are in mm (the upload contract); detection is for point tables
+        return 1.0
     if units not in _SCALE:
         raise ValueError(f"units must be 'mm' or 'm', not {units!r}")
     return _SCALE[units]
@@ -150,6 +156,9 @@ def _load_cloud_arrays(
     cloud_path: PathLike, *, image_path: PathLike | None, camera: CameraModel | None, units: str,
     want_labels: str | None = None,
 ) -> tuple[ScanCloud, np.ndarray | None]:  # fmt: skip
+    if cloud_format(cloud_path) != "ply":
+        return _load_table_with_camera(cloud_path, image_path=image_path, camera=camera, units=units,
+                                       want_labels=want_labels)  # fmt: skip
     scale = _scale(units)
     verts = read_vertices(cloud_path)
     assert verts.header is not None
@@ -189,6 +198,61 @@ def _load_cloud_arrays(
     grid, gridded, _index = organize(camera, xyz[finite], *extra)
     rgb = gridded[0] if verts.rgb is not None else None
     lab = gridded[-1] if point_labels is not None else None
+    if image_path is not None:
+        rgb = _rgb_from_image(image_path, camera.width, camera.height)
+    return ScanCloud(xyz=grid, rgb=rgb, camera=camera), lab
+
+
+def cloud_format(path: PathLike) -> str:
+    """'ply', 'pcd' or 'text' from the file's first bytes (ScanFormatError(field='cloud') otherwise)."""
+    from service.adapters.points import sniff_points
+
+    return sniff_points(path)
+
+
+def read_cloud_points(path: PathLike, *, units: str = "auto", options: dict | None = None) -> PointTable:
+    """An unorganized cloud of any format with its per-point leaf labels (``points.read_points``);
+    ``options``: the upload's / CLI's ``columns``, ``label_property`` and ``label_from``."""
+    from service.adapters.points import read_points
+
+    o = options or {}
+    return read_points(
+        path, units=None if units in (None, "auto") else units, columns=o.get("columns"),
+        label_property=o.get("label_property"), label_from=o.get("label_from"),
+    )  # fmt: skip
+
+
+def has_grid(cloud_path: PathLike, *, image_path: PathLike | None = None, camera: CameraModel | None = None) -> bool:
+    """Whether the cloud is organized (a PLY whose width/height comments, image or camera make a W x H
+    grid) or a camera projects it: False means a bare unorganized cloud (measured from its labels)."""
+    if camera is not None:
+        return True
+    if cloud_format(cloud_path) != "ply":
+        return False
+    header = read_header(cloud_path)
+    return _grid_size(header.n_vertices, header, image_path, None) is not None
+
+
+def _load_table_with_camera(
+    cloud_path: PathLike, *, image_path: PathLike | None, camera: CameraModel | None, units: str,
+    want_labels: str | None,
+) -> tuple[ScanCloud, np.ndarray | None]:  # fmt: skip
+    """A PCD or text cloud projected with the camera into its grid (as an unorganized PLY)."""
+    if camera is None:
+        raise ScanFormatError(
+            "camera: a PCD or text cloud has no image grid; give a camera JSON to project it, or per-point "
+            "leaf labels to measure it directly", field="camera",
+        )  # fmt: skip
+    opts = {} if want_labels in (None, "auto") else {"label_property": want_labels}
+    table = read_cloud_points(cloud_path, units=units, options=opts)
+    extra: list[np.ndarray] = []
+    if table.rgb is not None:
+        extra.append(table.rgb)
+    if want_labels is not None and table.labels is not None:
+        extra.append(table.labels.astype(np.int32))
+    grid, gridded, _index = organize(camera, table.xyz.astype(np.float32), *extra)
+    rgb = gridded[0] if table.rgb is not None else None
+    lab = gridded[-1] if want_labels is not None and table.labels is not None else None
     if image_path is not None:
         rgb = _rgb_from_image(image_path, camera.width, camera.height)
     return ScanCloud(xyz=grid, rgb=rgb, camera=camera), lab
@@ -320,5 +384,5 @@ def load_points_text(path: PathLike, *, units: str = "mm", min_columns: int = 3)
 __all__ = [
     "CloudInfo", "load_scan", "load_labels", "validate_cloud", "validate_image", "validate_masks",
     "validate_depth", "validate_camera", "ply_point_labels", "load_scan_with_point_labels", "load_points_text",
-    "check_body_size", "read_header", "Path",
+    "check_body_size", "read_header", "Path", "cloud_format", "read_cloud_points", "has_grid",
 ]  # fmt: skip

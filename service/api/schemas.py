@@ -64,6 +64,10 @@ class ScanOut(BaseModel):
     params: dict[str, Any] | None
     stage_seconds: dict[str, Any] | None
     attempts: int
+    flags: list[str] = Field(default_factory=list, description="scan-level notes, e.g. no_colour (no leaves "
+                             "detected: the scan has no colour; leaves need masks or labels)")
+    units: str | None = Field(None, description="units of the uploaded cloud: mm, m, or auto (detected)")
+    input_options: dict[str, Any] | None = Field(None, description="columns / label_property / label_from")
     files: list[ScanFileOut]
     created_at: datetime
     updated_at: datetime

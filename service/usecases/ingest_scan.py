@@ -15,6 +15,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
@@ -26,6 +27,9 @@ from service.usecases.multipart import ReceivedForm
 log = logging.getLogger("leafgrow.upload")
 
 FILE_FIELDS = {"cloud", "image", "masks", "depth", "camera"}
+OPTION_FIELDS = ("columns", "label_property", "label_from")  # how to read an unorganized cloud
+CLOUD_TYPES = {"ply": ("application/x-ply", "ply"), "pcd": ("application/x-pcd", "pcd"), "text": ("text/plain", "txt")}
+MAX_OPTION_CHARS = 500
 
 
 class UploadError(ValueError):
@@ -56,7 +60,16 @@ def sniff(field: str, path: Path) -> tuple[str, str]:
     if field == "cloud":
         if head.startswith(b"ply"):
             return "application/x-ply", "ply"
-        raise UploadError(415, "cloud: unsupported file type (expected a PLY point cloud)", field=field)
+        from service.adapters.errors import ScanFormatError
+        from service.adapters.points import sniff_points
+
+        try:
+            kind = sniff_points(path)
+        except ScanFormatError as exc:
+            raise UploadError(
+                415, "cloud: unsupported file type (expected a point cloud: PLY, PCD, or x y z text)", field=field
+            ) from exc
+        return CLOUD_TYPES[kind]
     if field in {"image", "masks", "depth"}:
         if head.startswith(b"\x89PNG\r\n\x1a\n"):
             return "image/png", "png"
@@ -74,7 +87,24 @@ def sniff(field: str, path: Path) -> tuple[str, str]:
 @dataclass(frozen=True)
 class ValidatedScan:
     camera: dict | None
-    units: str
+    units: str  # mm | m | auto (not given: camera clouds are mm, point tables are detected)
+    input_options: dict | None = None
+
+
+def read_options(form: ReceivedForm) -> dict[str, str]:
+    """The optional fields that say how to read an unorganized cloud (422 when malformed)."""
+    out: dict[str, str] = {}
+    for name in OPTION_FIELDS:
+        value = (form.fields.get(name) or "").strip()
+        if not value:
+            continue
+        if len(value) > MAX_OPTION_CHARS:
+            raise UploadError(422, f"{name}: at most {MAX_OPTION_CHARS} characters", field=name)
+        out[name] = value
+    if out and "cloud" not in form.files:
+        name = next(iter(out))
+        raise UploadError(422, f"{name}: applies to a point cloud upload (no cloud given)", field=name)
+    return out
 
 
 def validate(form: ReceivedForm) -> ValidatedScan:
@@ -83,11 +113,12 @@ def validate(form: ReceivedForm) -> ValidatedScan:
     from service.adapters.errors import ScanFormatError
 
     files = form.files
-    units = (form.fields.get("units") or "mm").strip()
-    if units not in {"mm", "m"}:
+    units = (form.fields.get("units") or "auto").strip()
+    if units not in {"mm", "m", "auto"}:
         raise UploadError(422, f"units: must be 'mm' or 'm', got {units!r}", field="units")
+    options = read_options(form)
     if "cloud" not in files and "depth" not in files:
-        raise UploadError(422, "cloud: required (a PLY point cloud), or depth + camera + image", field="cloud")
+        raise UploadError(422, "cloud: required (a point cloud), or depth + camera", field="cloud")
     for field, upload in files.items():
         if upload.size_bytes == 0:
             raise UploadError(422, f"{field}: empty file", field=field)
@@ -96,7 +127,18 @@ def validate(form: ReceivedForm) -> ValidatedScan:
         camera = _guard("camera", scan_io.validate_camera, files["camera"].path) if "camera" in files else None
         image_size = _guard("image", scan_io.validate_image, files["image"].path) if "image" in files else None
         masks_size = _guard("masks", scan_io.validate_masks, files["masks"].path) if "masks" in files else None
-        if "cloud" in files:
+        bare = False
+        if "cloud" in files and sniff("cloud", files["cloud"].path)[1] != "ply":
+            # PCD or text: unorganized; a camera projects it, else its labels are measured in 3D
+            grid = None if camera is None else (camera.width, camera.height)
+            bare = camera is None
+            _check_points(files["cloud"].path, units, options, need_labels=bare and masks_size is None, form=form)
+            if image_size is not None and grid is not None and tuple(image_size) != grid:
+                raise UploadError(
+                    422, f"image: size {image_size[0]}x{image_size[1]} does not match the camera {grid[0]}x{grid[1]}",
+                    field="image",
+                )  # fmt: skip
+        elif "cloud" in files:
             info = _guard("cloud", scan_io.validate_cloud, files["cloud"].path)
             if info.fmt == "ascii":
                 # The header check cannot see a bad ASCII body (binary bodies are checked by size); parse
@@ -120,22 +162,17 @@ def validate(form: ReceivedForm) -> ValidatedScan:
             elif camera is not None:
                 grid, organized = (camera.width, camera.height), False
             else:
-                raise UploadError(
-                    422,
-                    f"camera: required for an unorganized point cloud ({n} points without width/height comments "
-                    "or an image of W*H = N pixels): the camera intrinsics project it",
-                    field="camera",
-                )
-            if image_size is None and not info.has_color and camera is None:
-                raise UploadError(422, "image: required when the point cloud has no colour", field="image")
+                # no grid and no camera: the cloud's own per-point leaf labels are measured in 3D
+                grid, organized, bare = None, False, True
+                _check_points(files["cloud"].path, units, options, need_labels=True, form=form, n_points=n)
             what = "the organized cloud" if organized else "the camera"
-            if image_size and tuple(image_size) != grid:
+            if image_size and grid is not None and tuple(image_size) != grid:
                 raise UploadError(
                     422,
                     f"image: size {image_size[0]}x{image_size[1]} does not match {what} {grid[0]}x{grid[1]}",
                     field="image",
                 )
-            if camera is not None and (camera.width, camera.height) != grid:
+            if camera is not None and grid is not None and (camera.width, camera.height) != grid:
                 raise UploadError(
                     422,
                     f"camera: size {camera.width}x{camera.height} does not match the organized cloud "
@@ -143,11 +180,11 @@ def validate(form: ReceivedForm) -> ValidatedScan:
                     field="camera",
                 )
         else:
-            if camera is None or image_size is None:
-                raise UploadError(422, "depth: needs camera (intrinsics JSON) and image as well", field="depth")
+            if camera is None:
+                raise UploadError(422, "depth: needs a camera (intrinsics JSON) to become points", field="depth")
             # 16-bit only, as the pipeline reads it; checked without decoding the pixels
             depth_size = tuple(_guard("depth", scan_io.validate_depth, files["depth"].path))
-            if depth_size != tuple(image_size):
+            if image_size is not None and depth_size != tuple(image_size):
                 raise UploadError(422, "depth: size does not match the image", field="depth")
             if depth_size != (camera.width, camera.height):
                 raise UploadError(
@@ -155,6 +192,11 @@ def validate(form: ReceivedForm) -> ValidatedScan:
                     f"{camera.width}x{camera.height}", field="depth",
                 )  # fmt: skip
             grid = depth_size
+        if masks_size is not None and bare:
+            raise UploadError(
+                422, "masks: an unorganized cloud without a camera has no image grid for masks; give the camera "
+                "JSON, or per-point leaf labels in the cloud", field="masks",
+            )  # fmt: skip
         if masks_size is not None and grid is not None and tuple(masks_size) != tuple(grid):
             raise UploadError(
                 422, f"masks: size {masks_size[0]}x{masks_size[1]} does not match the scan {grid[0]}x{grid[1]}",
@@ -162,7 +204,46 @@ def validate(form: ReceivedForm) -> ValidatedScan:
             )
     except ScanFormatError as exc:
         raise UploadError(422, _hide_paths(str(exc), form), field=exc.field) from exc
-    return ValidatedScan(camera=camera.to_dict() if camera is not None else None, units=units)
+    return ValidatedScan(camera=camera.to_dict() if camera is not None else None, units=units,
+                         input_options=options or None)
+
+
+def _check_points(
+    path: Path, units: str, options: dict[str, str], *, need_labels: bool, form: ReceivedForm,
+    n_points: int | None = None,
+) -> None:  # fmt: skip
+    """Read an unorganized cloud's table as the pipeline will (cheap for binary bodies); with ``need_labels``
+    it must carry leaf labels: nothing else can tell its leaves apart."""
+    from service.adapters.points import validate_points
+
+    def check() -> Any:
+        return validate_points(
+            path, units=None if units == "auto" else units, columns=options.get("columns"),
+            label_property=options.get("label_property"), label_from=options.get("label_from"),
+        )  # fmt: skip
+
+    info = _guard("cloud", check)
+    if info.n_points == 0:
+        raise UploadError(422, "cloud: the point cloud has no points", field="cloud")
+    n_labels = info.n_labels
+    if need_labels and info.has_labels and n_labels is None:  # a binary body: count its labels (one fast read)
+        from service.adapters.points import read_points
+
+        def count() -> int:
+            t = read_points(path, units=None if units == "auto" else units, columns=options.get("columns"),
+                            label_property=options.get("label_property"), label_from=options.get("label_from"))
+            return 0 if t.labels is None else int(np.unique(t.labels[t.labels > 0]).size)
+
+        n_labels = _guard("cloud", count)
+    if need_labels and (not info.has_labels or n_labels == 0):
+        n = info.n_points if n_points is None else n_points
+        raise UploadError(
+            422,
+            f"cloud: an unorganized cloud ({n} points, no image grid) needs per-point leaf labels (a vertex "
+            "property label/instance/leaf/class, or the fields label_property, columns and label_from), or a "
+            "camera JSON that projects it into an image (with an image to detect leaves in, or masks)",
+            field="cloud",
+        )
 
 
 def _guard(field: str, fn: Any, *args: Any) -> Any:
@@ -191,7 +272,7 @@ def content_hash(form: ReceivedForm, captured_at: datetime) -> str:
     for field in sorted(form.files):
         h.update(f"{field}:{form.files[field].sha256};".encode())
     h.update(captured_at.isoformat().encode())
-    h.update(json.dumps({k: form.fields[k] for k in sorted(form.fields) if k == "units"}).encode())
+    h.update(json.dumps({k: form.fields[k] for k in sorted(form.fields) if k in ("units", *OPTION_FIELDS)}).encode())
     return h.hexdigest()
 
 
@@ -231,6 +312,7 @@ def create_scan(
         idempotency_key=idempotency_key or None,
         camera=validated.camera,
         units=validated.units,
+        input_options=validated.input_options,
     )
     session.add(scan)
     session.flush()

@@ -65,6 +65,7 @@ def persist_results(
     timer: Any,
     settings: Settings,
     sightline: Callable[[np.ndarray], list[str]] | None = None,
+    extra_files: Sequence[tuple[str, str, str, int]] = (),
 ) -> str:
     """Write one scan's results in one transaction: observations, tracks, models, alerts, webhook jobs.
 
@@ -121,12 +122,13 @@ def persist_results(
                 s.flush()
                 jobs.add("webhooks.deliver", d.id)
 
-        old = next((f for f in scan.files if f.kind == "labels"), None)
-        if old is None:
-            scan.files.append(ScanFile(kind="labels", storage_key=labels_key, sha256=labels_sha,
-                                       size_bytes=labels_size, content_type="image/png"))
-        else:
-            old.sha256, old.size_bytes = labels_sha, labels_size
+        for kind, key, sha, size in (("labels", labels_key, labels_sha, labels_size), *extra_files):
+            old = next((f for f in scan.files if f.kind == kind), None)
+            if old is None:
+                scan.files.append(ScanFile(kind=kind, storage_key=key, sha256=sha, size_bytes=size,
+                                           content_type="image/png"))
+            else:
+                old.sha256, old.size_bytes = sha, size
         timer.start("done")
         scan.status = "done"
         scan.stage = "done"

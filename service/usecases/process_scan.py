@@ -97,10 +97,16 @@ def run(scan_id: str, force: bool = False, *, settings: Settings) -> str:
         scan.started_at = utcnow()
         files = {f.kind: storage.path(f.storage_key) for f in scan.files}
         units, camera, farm_id = scan.units, scan.camera, scan.farm_id
+        options = dict(scan.input_options or {})
     timer = Timer()
     timer.start("reading")
+    view: np.ndarray | None = None
     try:
-        result, labels, detector_info, sightline = _compute(scan_id, files, units, camera, settings, timer)
+        if _bare_points(files, camera):
+            result, labels, view, detector_info = _compute_points(scan_id, files, units, options, settings, timer)
+            sightline = None
+        else:
+            result, labels, detector_info, sightline = _compute(scan_id, files, units, camera, settings, timer)
     except BadScan as exc:
         _fail(url, scan_id, str(exc), storage_root=str(storage.root))
         _observe("failed", timer.seconds)
@@ -114,12 +120,18 @@ def run(scan_id: str, force: bool = False, *, settings: Settings) -> str:
     _set_stage(url, scan_id, "tracking")
     labels_key = f"{farm_id}/{scan_id}/labels.png"
     storage.put_bytes(labels_key, _png16(labels))
+    extra_files = []
+    if view is not None:  # the picture of a cloud without a colour image (dashboard, overlay)
+        view_key = f"{farm_id}/{scan_id}/view.png"
+        storage.put_bytes(view_key, _png_rgb(view))
+        vp = storage.path(view_key)
+        extra_files.append(("view", view_key, _sha(vp), vp.stat().st_size))
     from service.usecases.persist import persist_results
 
     status = persist_results(
         url, scan_id, result, detector_info=detector_info, labels_key=labels_key,
         labels_sha=_sha(storage.path(labels_key)), labels_size=storage.path(labels_key).stat().st_size,
-        timer=timer, settings=settings, sightline=sightline,
+        timer=timer, settings=settings, sightline=sightline, extra_files=extra_files,
     )
     _observe(status, timer.seconds)
     return status
@@ -188,9 +200,64 @@ def _compute(
     return result, labels, detector_info, sightline
 
 
+NO_COLOUR = "no_colour"
+"""Scan flag: no colour image and no colour in the cloud, so no leaves were detected (they need masks or
+per-point labels); the scan is done with its plant height."""
+
+
+def _bare_points(files: dict[str, Any], camera: dict[str, Any] | None) -> bool:
+    """An unorganized cloud with no camera and no masks: measured from its per-point labels."""
+    from service.adapters import scan_io
+    from service.adapters.errors import ScanFormatError
+
+    if files.get("cloud") is None or camera is not None or "masks" in files:
+        return False
+    try:
+        return not scan_io.has_grid(files["cloud"], image_path=files.get("image"))
+    except ScanFormatError as exc:
+        raise BadScan(str(exc)) from exc
+    except FileNotFoundError as exc:
+        raise StorageError(f"storage: scan file missing: {exc}") from exc
+
+
+def _compute_points(
+    scan_id: str, files: dict[str, Any], units: str, options: dict[str, Any], settings: Settings, timer: Timer
+) -> tuple[ScanMeasurement, np.ndarray, np.ndarray, dict[str, Any]]:
+    """A labelled unorganized cloud: each label measured in 3D; the view replaces the camera image."""
+    from service.adapters import scan_io
+    from service.adapters.errors import ScanFormatError
+    from service.core.points_view import render_view
+
+    url = settings.resolved_database_url
+    try:
+        table = scan_io.read_cloud_points(files["cloud"], units=units, options=options)
+    except ScanFormatError as exc:
+        raise BadScan(str(exc)) from exc
+    except FileNotFoundError as exc:
+        raise StorageError(f"storage: scan file missing: {exc}") from exc
+    if table.labels is None or not (table.labels > 0).any():
+        raise BadScan("cloud: an unorganized cloud without a camera needs per-point leaf labels (none found)")
+    timer.start("measuring")
+    _set_stage(url, scan_id, "measuring")
+    from service.adapters.fitters import measure_points
+
+    method = settings.method if settings.method != "paper" else "leafgrow"
+    result = measure_points(table.xyz, table.labels, method=method, seed=settings.seed)
+    params = {**result.params, "units": table.units + (" (detected)" if table.units_detected else ""),
+              "label_source": table.label_source, "format": table.fmt}  # fmt: skip
+    result = ScanMeasurement(leaves=result.leaves, plant_height_mm=result.plant_height_mm, method=result.method,
+                             version=result.version, params=params)  # fmt: skip
+    labels, view = render_view(table.xyz, table.labels, table.rgb)
+    info = {"name": "point-labels", "version": None, "weights_sha256": None, "source": table.label_source}
+    return result, labels, view, info
+
+
 def _detect(cloud: Any, settings: Settings) -> tuple[np.ndarray, dict[str, Any]]:
     if cloud.rgb is None:
-        raise BadScan("image: no colour image and no colour in the cloud: cannot detect leaves")
+        # depth only: nothing to detect leaves in; the scan still gets its plant height
+        info = {"name": "none", "version": None, "weights_sha256": None, "flags": [NO_COLOUR],
+                "note": "no_colour: leaves need masks or labels"}  # fmt: skip
+        return np.zeros((cloud.height, cloud.width), np.int32), info
     detector = _cached_detector(settings.detector, str(settings.detector_weights or ""), settings.detector_params)
     detections = detector.detect(cloud.rgb, cloud)
     info = detections.info()
@@ -231,6 +298,14 @@ def _png16(labels: np.ndarray) -> bytes:
 
     buf = io.BytesIO()
     Image.fromarray(np.asarray(labels).astype(np.uint16)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _png_rgb(rgb: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(rgb, dtype=np.uint8)).save(buf, format="PNG")
     return buf.getvalue()
 
 

@@ -67,7 +67,7 @@ def leaf_colour(number: int | None, label: int) -> tuple[int, int, int]:
         200: {
             "content": {"image/png": {}},
             "description": "colour image with the measured leaf masks; header "
-            "X-Leafgrow-Background is 'image' or 'none' (no colour image was uploaded)",
+            "X-Leafgrow-Background is 'image', 'view' (a labelled cloud's rendered view) or 'none'",
         },
         404: {"description": "scan not found, or not measured yet (no label image)"},
     },
@@ -89,16 +89,19 @@ async def scan_overlay(scan_id: str, p: ReadKey) -> Response:
     for label, number in rows:
         names[int(label)] = (f"L{number}" if number is not None else f"#{label}", number)
     image_path: Path | None = None
-    img_file = files.get("image")
-    if img_file is not None and storage.path(img_file.storage_key).is_file():
-        image_path = storage.path(img_file.storage_key)
+    background = "none"
+    for kind in ("image", "view"):  # a labelled cloud without a camera image has its rendered view
+        f = files.get(kind)
+        if f is not None and storage.path(f.storage_key).is_file():
+            image_path, background = storage.path(f.storage_key), kind
+            break
     png = await run_in_threadpool(render_overlay, storage.path(lab_file.storage_key), image_path, names)
     return Response(
         png,
         media_type="image/png",
         headers={
             "Cache-Control": "private, max-age=60",
-            "X-Leafgrow-Background": "image" if image_path is not None else "none",
+            "X-Leafgrow-Background": background,
         },
     )
 

@@ -106,7 +106,7 @@ def test_cli_measure_json_without_torch(tmp_path, small_scan):
     direct = measure(cloud, labels, seed=1)
     assert abs(d["leaves"][0]["length_mm"] - direct.leaves[0].length_mm) < 1e-3
     r = _run_cli(["measure", str(ply), "--masks", str(tmp_path / "m.png"), "--format", "csv"], tmp_path)
-    assert r.returncode == 0 and r.stdout.splitlines()[0].startswith("label,length_mm")
+    assert r.returncode == 0 and r.stdout.splitlines()[0].startswith("file,label,length_mm")
     assert len(r.stdout.splitlines()) == 5
 
 
@@ -127,7 +127,7 @@ def test_cli_bad_input_exit_2_without_traceback(tmp_path, small_scan):
         (["measure", str(ply), "--detector-params", "{tip"], "--detector-params: not JSON"),
         (["measure", str(ply), "--detector-params", "[1]"], "give a JSON object"),
         (["measure", str(ply), "--detector-params", '{"tip_grow": true}'], "unknown classical detector parameter 'tip_grow'"),
-        (["measure", str(ply), "--detector-params", '{"tip_grow_full": 1}'], "must be true or false"),
+        (["measure", str(ply), "--detector-params", '{"normal_jump_deg": "x"}'], "must be a number"),
         (["measure", str(ply), "--masks", str(tmp_path / "m.png"), "--detector-params", "{}"], "not with --masks"),
     ]
     for args, msg in cases:

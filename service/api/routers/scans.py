@@ -21,13 +21,19 @@ from service.usecases.multipart import receive_form
 router = APIRouter(tags=["scans"])
 
 _UPLOAD_FIELDS = {
-    "cloud": {"type": "string", "format": "binary", "description": "PLY point cloud (organized or not), mm"},
+    "cloud": {"type": "string", "format": "binary",
+              "description": "point cloud: PLY (organized or not), PCD, or x y z text; a cloud with no image grid "
+              "and no camera needs per-point leaf labels"},
     "image": {"type": "string", "format": "binary", "description": "colour image, PNG or JPEG"},
     "masks": {"type": "string", "format": "binary", "description": "16-bit instance PNG (0 = background)"},
     "depth": {"type": "string", "format": "binary", "description": "16-bit depth PNG in mm (with camera)"},
     "camera": {"type": "string", "format": "binary", "description": "camera JSON: fx fy cx cy width height pose"},
     "captured_at": {"type": "string", "format": "date-time", "description": "ISO 8601, UTC if no offset"},
-    "units": {"type": "string", "enum": ["mm", "m"], "default": "mm"},
+    "units": {"type": "string", "enum": ["mm", "m"],
+              "description": "cloud units; not given: mm for camera clouds, detected for point tables"},
+    "columns": {"type": "string", "description": "text clouds: column names, e.g. x,y,z,r,g,b,class,instance"},
+    "label_property": {"type": "string", "description": "the per-point leaf label property or column"},
+    "label_from": {"type": "string", "description": "leaf rule, e.g. class=3:instance (class 3, one leaf per instance)"},
 }
 _UPLOAD_RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {"description": "identical re-upload or repeated Idempotency-Key: the existing scan", "model": ScanAccepted},
@@ -52,7 +58,8 @@ def scan_out(scan: Scan, plant_code: str | None = None) -> ScanOut:
         status=scan.status, stage=scan.stage, progress=round(scan.progress, 1), error=scan.error,
         leaf_count=scan.leaf_count, plant_height_mm=scan.plant_height_mm, pipeline_version=scan.pipeline_version,
         method=scan.method, detector=scan.detector, params=scan.params, stage_seconds=scan.stage_seconds,
-        attempts=scan.attempts,
+        attempts=scan.attempts, flags=list((scan.detector or {}).get("flags") or []), units=scan.units,
+        input_options=scan.input_options,
         files=[ScanFileOut(kind=f.kind, sha256=f.sha256, size_bytes=f.size_bytes, content_type=f.content_type)
                for f in scan.files if f.kind in ingest_scan.FILE_FIELDS],
         created_at=scan.created_at, updated_at=scan.updated_at, finished_at=scan.finished_at,
