@@ -3,7 +3,10 @@ simulated seasons, plus the whole pipeline's leaf-size accuracy with each detect
 
     .venv/bin/python bench/detection.py --quick          # 480x300, tiny Mask R-CNN (a few minutes, CPU)
     .venv/bin/python bench/detection.py --no-maskrcnn    # classical only, full 1920x1200 scans
-    # against an earlier classical detector, same scans and measurement
+    # against an earlier classical detector, same scans and measurement: a package (since the split) ...
+    mkdir -p /tmp/before && git archive COMMIT service/core/detection/classical | tar -x -C /tmp/before
+    .venv/bin/python bench/detection.py --no-maskrcnn --baseline /tmp/before/service/core/detection/classical
+    # ... or a single file (before the split)
     git show edc2376:service/core/detection/classical.py > /tmp/classical_before.py
     .venv/bin/python bench/detection.py --no-maskrcnn --baseline /tmp/classical_before.py
     # the classical detector with parameter overrides too (as LEAFGROW_DETECTOR_PARAMS), row "tuned"
@@ -205,10 +208,17 @@ def organ_map(scan: Any, state: Any, image_mask: np.ndarray) -> np.ndarray:
 
 
 def _load_baseline(path: str) -> Any:
-    """``ClassicalDetector()`` from a Python file (an earlier version of the classical detector)."""
+    """``ClassicalDetector()`` from a Python file or package folder (an earlier version of the classical
+    detector; a package's modules import each other relatively)."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("leafgrow_baseline_classical", path)
+    folder = Path(path)
+    if folder.is_dir():
+        spec = importlib.util.spec_from_file_location(
+            "leafgrow_baseline_classical", folder / "__init__.py", submodule_search_locations=[str(folder)]
+        )
+    else:
+        spec = importlib.util.spec_from_file_location("leafgrow_baseline_classical", path)
     if spec is None or spec.loader is None:
         raise SystemExit(f"cannot load {path}")
     mod = importlib.util.module_from_spec(spec)

@@ -13,7 +13,19 @@ from service.core.detection import (
     match_detections,
     recall_precision,
 )
-from service.core.detection.classical import _axes_2d, _end_taper
+from service.core.detection.classical import (
+    BoundaryParams,
+    RejoinParams,
+    SplitParams,
+    StemPieceParams,
+    SurfaceParams,
+    vegetation_mask,
+)
+from service.core.detection.classical.boundaries import surface_edges
+from service.core.detection.classical.regions import rejoin_fragments
+from service.core.detection.classical.shape import axes_2d, end_taper
+from service.core.detection.classical.split import split_touching
+from service.core.detection.classical.surface import off_surface_trimmed, without_far_chunks
 from service.core.detection.matching import MatchResult
 from service.core.types import ScanCloud
 
@@ -139,7 +151,6 @@ def test_bad_inputs() -> None:
 
 
 def test_piece_off_the_leaf_surface_is_cut() -> None:
-    from service.core.detection.classical import ClassicalParams, _off_surface_trimmed
 
     rng = np.random.default_rng(0)
     h, w = 60, 80
@@ -152,16 +163,15 @@ def test_piece_off_the_leaf_surface_is_cut() -> None:
     z = z0.copy()
     z[stub] += 15.0 + (cc[stub] - 62) * 1.0
     xyz = np.stack([cc, rr, z], axis=-1)
-    out = _off_surface_trimmed(m, xyz, ClassicalParams())
+    out = off_surface_trimmed(m, xyz, SurfaceParams())
     assert out[leaf & ~stub].mean() > 0.99  # the bent leaf is kept whole
     assert out[stub].mean() < 0.05  # the stub is cut
     # nothing off the surface: unchanged
     flat = np.stack([cc, rr, z0], axis=-1)
-    np.testing.assert_array_equal(_off_surface_trimmed(leaf, flat, ClassicalParams()), leaf)
+    np.testing.assert_array_equal(off_surface_trimmed(leaf, flat, SurfaceParams()), leaf)
 
 
 def test_far_chunk_of_another_surface_is_cut_scattered_flying_pixels_stay() -> None:
-    from service.core.detection.classical import ClassicalParams, _without_far_chunks
 
     rng = np.random.default_rng(1)
     h, w = 80, 100
@@ -175,7 +185,7 @@ def test_far_chunk_of_another_surface_is_cut_scattered_flying_pixels_stay() -> N
     fly[[20, 30, 50, 60], [30, 50, 40, 60]] = True  # single flying pixels halfway to the background
     z[fly] += 60.0
     xyz = np.stack([cc * 0.5, rr * 0.5, z], axis=-1)
-    out = _without_far_chunks(m, xyz, ClassicalParams())
+    out = without_far_chunks(m, xyz, SurfaceParams())
     assert not out[chunk].any()
     assert out[fly].all() and np.array_equal(out, m & ~chunk)
 
@@ -204,7 +214,7 @@ def test_narrow_young_leaflet_standing_alone_is_found_a_stem_piece_is_not() -> N
         assert np.count_nonzero(sc.labels == 2) < 200
         assert len(det) == 2 and sorted(m.pairs[:, 1].tolist()) == [1, 2], (length, width)
         assert m.ious.min() > 0.8
-        _, _, off = _beside_a_big_leaf(small, params=ClassicalParams(lone_max_contact=0.0))
+        _, _, off = _beside_a_big_leaf(small, params=ClassicalParams().with_overrides(lone_max_contact=0.0))
         assert sorted(off.pairs[:, 1].tolist()) == [1], (length, width)
     sc = render(
         [Leaf(150, 150, 120, 50, 0.0, 350.0)], [Stem(320, 120, 350, 125, 5, 350.0)], h=300, w=480, seed=7
@@ -235,7 +245,6 @@ def test_side_by_side_leaves_at_different_angles_are_split() -> None:
 
 
 def test_two_surfaces_test_is_local_to_the_boundary() -> None:
-    from service.core.detection.classical import ClassicalParams, _split_touching
 
     # a peanut: two discs joined by a shallow neck (~0.84 of their radius)
     h, w = 80, 120
@@ -243,25 +252,24 @@ def test_two_surfaces_test_is_local_to_the_boundary() -> None:
     core = ((rr - 40) ** 2 + (cc - 40) ** 2 < 26**2) | ((rr - 40) ** 2 + (cc - 68) ** 2 < 26**2)
     neck = 0.5 * np.count_nonzero(core[:, 54])
     assert 0.7 * 26 < neck < 0.95 * 26
-    p = ClassicalParams()
+    p = SplitParams()
     flat = np.stack([cc, rr, np.zeros_like(cc)], axis=-1)
     # one plane: one region; a fold of 30 degrees at the neck: two; a gentle bend (the same total
     # angle spread over the whole length): one
-    assert _split_touching(core, p, flat).max() == 1
+    assert split_touching(core, p, flat).max() == 1
     fold = flat.copy()
     fold[..., 2] = np.where(cc > 54, (cc - 54) * np.tan(np.deg2rad(30)), 0.0)
-    split = _split_touching(core, p, fold)
+    split = split_touching(core, p, fold)
     assert len(np.unique(split[core])) == 2
     assert len(np.unique(split[core & (cc < 50)])) == 1 and len(np.unique(split[core & (cc > 58)])) == 1
     bend = flat.copy()
     bend[..., 2] = 0.5 * np.deg2rad(30) / 80 * (cc - 14) ** 2
-    assert _split_touching(core, p, bend).max() == 1
+    assert split_touching(core, p, bend).max() == 1
     # without a cloud or a brightness image the neck alone decides: one region
-    assert _split_touching(core, p).max() == 1
+    assert split_touching(core, p).max() == 1
 
 
 def test_two_big_leaves_at_a_clear_neck_and_a_small_angle_are_split() -> None:
-    from service.core.detection.classical import ClassicalParams, _split_touching
 
     # two big leaflets meeting at a clear neck (0.84 of their half-width) whose planes differ by 14
     # degrees, less than a crease needs: two leaves; at 6 degrees, or at a shallower neck (0.91), or when
@@ -279,34 +287,32 @@ def test_two_big_leaves_at_a_clear_neck_and_a_small_angle_are_split() -> None:
         z = np.where(cc > 0, cc * np.tan(np.deg2rad(deg)), 0.0)
         return np.stack([cc, rr, z], axis=-1)
 
-    p = ClassicalParams()
+    p = SplitParams()
     core, rr, cc = peanut(26, 28)
-    assert _split_touching(core, p, folded(rr, cc, 0.0)).max() == 1
-    split = _split_touching(core, p, folded(rr, cc, 14.0))
+    assert split_touching(core, p, folded(rr, cc, 0.0)).max() == 1
+    split = split_touching(core, p, folded(rr, cc, 14.0))
     assert len(np.unique(split[core])) == 2
     assert len(np.unique(split[core & (cc < -4)])) == 1 and len(np.unique(split[core & (cc > 4)])) == 1
-    assert _split_touching(core, p, folded(rr, cc, 6.0)).max() == 1
+    assert split_touching(core, p, folded(rr, cc, 6.0)).max() == 1
     core, rr, cc = peanut(26, 22)  # neck 0.91
-    assert _split_touching(core, p, folded(rr, cc, 14.0)).max() == 1
+    assert split_touching(core, p, folded(rr, cc, 14.0)).max() == 1
     core, rr, cc = peanut(7, 7.5)  # narrow leaflets, neck ~0.84
-    assert _split_touching(core, p, folded(rr, cc, 14.0)).max() == 1
+    assert split_touching(core, p, folded(rr, cc, 14.0)).max() == 1
 
 
 def test_two_surfaces_by_brightness() -> None:
-    from service.core.detection.classical import ClassicalParams, _split_touching
 
     h, w = 80, 120
     rr, cc = np.mgrid[0:h, 0:w].astype(np.float64)
     core = ((rr - 40) ** 2 + (cc - 40) ** 2 < 26**2) | ((rr - 40) ** 2 + (cc - 68) ** 2 < 26**2)
-    p = ClassicalParams()
+    p = SplitParams()
     lit = np.where(cc > 54, 100.0, 130.0)  # a leaf in shade lying against a lit one: 23 % darker
-    assert len(np.unique(_split_touching(core, p, None, lit)[core])) == 2
+    assert len(np.unique(split_touching(core, p, None, lit)[core])) == 2
     shaded = np.where(cc > 54, 120.0, 130.0)  # 8 %: one leaf
-    assert _split_touching(core, p, None, shaded).max() == 1
+    assert split_touching(core, p, None, shaded).max() == 1
 
 
 def test_seam_of_missing_points_between_two_surfaces_is_a_boundary() -> None:
-    from service.core.detection.classical import ClassicalParams, _surface_edges
 
     # a leaf at 800 mm and a stem lying 60 mm in front of it, 1 mm per pixel, with a seam of missing
     # points between them (as a depth camera leaves along an occluding edge)
@@ -315,16 +321,16 @@ def test_seam_of_missing_points_between_two_surfaces_is_a_boundary() -> None:
     z = np.full((h, w), 800.0) + 0.2 * cc  # a slightly tilted leaf
     z[(rr >= 10) & (rr < 16)] = 740.0
     mask = np.ones((h, w), bool)
-    for seam_px, params in [(1, ClassicalParams()), (2, ClassicalParams(nan_edge_px=2))]:
+    for seam_px, params in [(1, BoundaryParams()), (2, BoundaryParams(nan_edge_px=2))]:
         xyz = np.stack([cc, rr, z], axis=-1).astype(np.float32)
         seam = (rr >= 16) & (rr < 16 + seam_px)
         xyz[seam] = np.nan
         holes = (rr >= 28) & (rr < 28 + seam_px) & (cc >= 20) & (cc < 40)  # inside the leaf itself
         xyz[holes] = np.nan
-        edges, _ = _surface_edges(xyz, mask, params)
+        edges, _ = surface_edges(xyz, mask, params)
         assert edges[seam].mean() > 0.9, seam_px  # the seam separates the stem from the leaf
         assert not edges[holes].any(), seam_px  # holes on one surface cut nothing
-        edges_off, _ = _surface_edges(xyz, mask, ClassicalParams(nan_edge_px=0))
+        edges_off, _ = surface_edges(xyz, mask, BoundaryParams(nan_edge_px=0))
         assert not edges_off[seam].any()  # (what the jump test alone sees: nothing)
     # where thin stems meet (vegetation a few pixels wide) a seam is no boundary: a junction cut off
     # its stalks would pass for a young leaflet
@@ -332,14 +338,13 @@ def test_seam_of_missing_points_between_two_surfaces_is_a_boundary() -> None:
     seam = rr == 16
     xyz[seam] = np.nan
     band = (rr >= 15) & (rr < 18)  # stem row, seam, leaf row: the seam is 2 pixels deep inside
-    assert _surface_edges(xyz, band, ClassicalParams())[0][seam].mean() > 0.9
-    deep3 = ClassicalParams(nan_edge_min_depth_px=3.0)
-    assert not _surface_edges(xyz, band, deep3)[0][seam].any()
-    assert _surface_edges(xyz, (rr >= 13) & (rr < 20), deep3)[0][seam].mean() > 0.9
+    assert surface_edges(xyz, band, BoundaryParams())[0][seam].mean() > 0.9
+    deep3 = BoundaryParams(nan_edge_min_depth_px=3.0)
+    assert not surface_edges(xyz, band, deep3)[0][seam].any()
+    assert surface_edges(xyz, (rr >= 13) & (rr < 20), deep3)[0][seam].mean() > 0.9
 
 
 def test_small_rejected_piece_on_the_leaf_surface_rejoins_it() -> None:
-    from service.core.detection.classical import ClassicalParams, _rejoin_fragments
 
     rng = np.random.default_rng(2)
     h, w = 60, 90
@@ -357,15 +362,15 @@ def test_small_rejected_piece_on_the_leaf_surface_rejoins_it() -> None:
     z = 800.0 + 0.1 * cc + rng.normal(0, 0.3, (h, w))
     z[other] += 10.0
     xyz = np.stack([cc, rr, z], axis=-1)
-    out = _rejoin_fragments(lab_all, lab, [1], xyz, ClassicalParams())
+    out = rejoin_fragments(lab_all, lab, [1], xyz, RejoinParams())
     assert (out[tip] == 1).all()  # the tip is the leaf's again
     assert (out[other] == 0).all()  # another surface is not
     assert (out[stem] == 0).all()  # nor an elongated stem piece (touching or not)
     assert (out[leaf & ~tip] == 1).all()
-    assert other.sum() >= 20 and 20 <= stem.sum() < ClassicalParams().rejoin_max_area_px
+    assert other.sum() >= 20 and 20 <= stem.sum() < RejoinParams().rejoin_max_area_px
     # the same piece on the leaf's own surface would have rejoined it
     z[other] -= 10.0
-    out2 = _rejoin_fragments(lab_all, lab, [1], np.stack([cc, rr, z], axis=-1), ClassicalParams())
+    out2 = rejoin_fragments(lab_all, lab, [1], np.stack([cc, rr, z], axis=-1), RejoinParams())
     assert (out2[other] == 1).all() and (out2[stem] == 0).all()
 
 
@@ -380,14 +385,15 @@ def test_leaflet_steeply_tilted_along_its_axis_is_a_leaf() -> None:
         assert len(det) == 1 and len(m.pairs) == 1, (length, width, tilt)
         assert m.ious.min() > 0.9
         # without the disk rule (its width threshold out of reach) it is taken for a stem
-        wide = ClassicalDetector(ClassicalParams(leaf_min_disk_mm=1e3)).detect(sc.image, sc.cloud)
+        no_disk = ClassicalParams(stem_pieces=StemPieceParams(leaf_min_disk_mm=1e3))
+        wide = ClassicalDetector(no_disk).detect(sc.image, sc.cloud)
         assert len(wide) == 0
 
 
 def test_end_taper_tells_a_leaf_from_a_stem_piece() -> None:
     lance = leaf_mask(Leaf(100, 60, 120, 14, 0.3, 800.0), 120, 200)
     band = stem_mask(Stem(30, 30, 170, 90, 8, 800.0), 120, 200)
-    assert _end_taper(lance, _axes_2d(lance)[2]) < 0.45 < 0.55 < _end_taper(band, _axes_2d(band)[2])
+    assert end_taper(lance, axes_2d(lance)[2]) < 0.45 < 0.55 < end_taper(band, axes_2d(band)[2])
 
 
 def _acuminate_leaf_scene(tip_length: float) -> tuple[np.ndarray, ScanCloud, np.ndarray]:
@@ -417,7 +423,8 @@ def test_long_pointed_tip_is_kept_whole() -> None:
     assert len(det) == 1
     assert np.nonzero(det.masks[0].any(axis=0))[0].max() >= right - 2
     assert match_detections(det, truth.astype(np.int32)).ious.min() > 0.9
-    old = ClassicalDetector(ClassicalParams(free_tips=False, stub_cut=False)).detect(image, cloud)
+    no_free_tips = ClassicalParams().with_overrides(tips={"free_tips": False, "stub_cut": False})
+    old = ClassicalDetector(no_free_tips).detect(image, cloud)
     assert len(old) == 1
     assert np.nonzero(old.masks[0].any(axis=0))[0].max() < right - 20  # the tip's last 20+ px were lost
 
@@ -444,7 +451,6 @@ def test_flying_pixels_on_a_young_leaflets_outline_cut_nothing() -> None:
     # they are no boundary, while the big leaf's outline keeps its jumps (its cut border grows back)
     from scipy import ndimage as ndi
 
-    from service.core.detection.classical import _surface_edges, vegetation_mask
 
     sc = render(
         [Leaf(150, 150, 120, 50, 0.0, 350.0), Leaf(330, 120, 16, 6, 0.4, 350.0)], h=300, w=480, seed=7
@@ -459,8 +465,8 @@ def test_flying_pixels_on_a_young_leaflets_outline_cut_nothing() -> None:
     veg = vegetation_mask(sc.image, ClassicalParams())
     big, leaflet = sc.labels == 1, sc.labels == 2
     ring = big & ~ndi.binary_erosion(big)
-    edges, _ = _surface_edges(xyz, veg, ClassicalParams())
+    edges, _ = surface_edges(xyz, veg, BoundaryParams())
     assert np.count_nonzero(edges & leaflet) == 0
     assert np.count_nonzero(edges & ring) > 0.7 * np.count_nonzero(ring)
-    edges_before, _ = _surface_edges(xyz, veg, ClassicalParams(outline_jump_px=0))
+    edges_before, _ = surface_edges(xyz, veg, BoundaryParams(outline_jump_px=0))
     assert np.count_nonzero(ndi.binary_dilation(edges_before) & leaflet) > 0.7 * np.count_nonzero(leaflet)
