@@ -57,6 +57,7 @@ class PointsParams:
     outlier_std_ratio: float = 2.5
     cluster_radius_factor: float = 3.0  # cleaning: radius graph = factor x median NN distance
     min_component_fraction: float = 0.2
+    max_gap: float = 8.0  # parts farther than this many spacings from the leaf's largest part are not the leaf
     # local surface: planes over the means of a max(spacing, merge_mm) grid (double surfaces of stitched
     # views, a few mm apart, merge), within smooth_radius cells
     smooth_radius: float = 2.5
@@ -119,6 +120,30 @@ def thin(points: np.ndarray, max_points: int) -> np.ndarray:
         voxel *= float(np.sqrt(out.shape[0] / max_points))
         out = voxel_means(points, voxel)
     return out
+
+
+def _near_main(p: np.ndarray, radius_factor: float, max_gap: float) -> np.ndarray:
+    """The points of the largest connected part (radius graph of ``radius_factor`` x the median neighbour
+    distance) and of the parts within ``max_gap`` x that distance of it: one leaf is one surface, and a
+    far cluster with its label (pixels flying to the background, a stray voxel trail) is not part of it."""
+    if p.shape[0] < 3:
+        return p
+    tree = cKDTree(p)
+    d = _spacing(tree, p)
+    pairs = tree.query_pairs(radius_factor * d, output_type="ndarray")
+    from scipy.sparse.csgraph import connected_components
+
+    g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(p.shape[0],) * 2)
+    n_comp, comp = connected_components(g, directed=False)
+    if n_comp == 1:
+        return p
+    sizes = np.bincount(comp)
+    main = comp == int(np.argmax(sizes))
+    keep = main.copy()
+    gap, _ = cKDTree(p[main]).query(p[~main], distance_upper_bound=max_gap * d)
+    near_parts = np.unique(comp[~main][np.isfinite(gap)])
+    keep |= np.isin(comp, near_parts)
+    return p[keep]
 
 
 def _spacing(tree: cKDTree, p: np.ndarray) -> float:
@@ -328,7 +353,7 @@ def measure_leaf_points(
         pts, k=params.outlier_k, std_ratio=params.outlier_std_ratio, radius_factor=params.cluster_radius_factor,
         min_fraction=params.min_component_fraction,
     )  # fmt: skip
-    p = pts[keep]
+    p = _near_main(pts[keep], params.cluster_radius_factor, params.max_gap)
     n = p.shape[0]
     if n < params.min_points:
         return _nan_leaf(label, n, "too_few_points")
