@@ -73,6 +73,7 @@ METRE_DIAGONAL = 10.0  # a finite bounding-box diagonal below this many file uni
 _SCALE = {"mm": 1.0, "m": 1000.0}
 _HEAD_BYTES = 1 << 18
 _NA = ["nan", "NaN", "NAN", "-nan", "-NaN", "+nan", "NA", "NULL", "null"]
+_NAME = re.compile(r"^/*[A-Za-z_][\w.\-:]*$")  # a column name in a header line
 _ALIASES = {"red": "r", "green": "g", "blue": "b"}
 _RGB_TRIOS = (("red", "green", "blue"), ("r", "g", "b"), ("diffuse_red", "diffuse_green", "diffuse_blue"))
 _MAGIC = (
@@ -306,13 +307,13 @@ def _int_values(a: np.ndarray, what: str, fname: str, field: str) -> np.ndarray:
     if fin.all():
         bad = a != np.round(a)
         if bad.any():
-            raise _fail(f"{what} of {fname} holds non-integer values (e.g. {a[bad][0]!r})", field)
+            raise _fail(f"{what} of {fname} holds non-integer values (e.g. {float(a[bad][0]):g})", field)
         return a.astype(np.int64)
     out = np.zeros(a.shape, dtype=np.int64)
     v = a[fin]
     bad = v != np.round(v)
     if bad.any():
-        raise _fail(f"{what} of {fname} holds non-integer values (e.g. {v[bad][0]!r})", field)
+        raise _fail(f"{what} of {fname} holds non-integer values (e.g. {float(v[bad][0]):g})", field)
     out[fin] = v.astype(np.int64)
     return out
 
@@ -374,7 +375,7 @@ def _is_pcd_head(head: bytes) -> bool:
 
 
 def sniff_points(path: PathLike) -> str:
-    """"ply", "pcd" or "text" from the first bytes of the file; ScanFormatError(field="cloud") for
+    """ "ply", "pcd" or "text" from the first bytes of the file; ScanFormatError(field="cloud") for
     anything else (empty, binary junk, images, archives)."""
     name = Path(path).name
     head = _head(path, name)
@@ -459,8 +460,8 @@ def _text_layout(head: bytes, name: str, *, complete: bool) -> _TextLayout | Non
     toks0 = _tokens(first, sep0)
     dec0 = "," if sep0 == ";" and any("," in t for t in toks0) else "."
     if not all(_num(t, dec0) for t in toks0):
-        if len(toks0) < 2 and not re.search(r"[xyzXYZ]", first):
-            return None
+        if not all(_NAME.match(t.strip("\"'")) for t in toks0):
+            return None  # neither numbers nor column names
         k = 1
     elif (
         len(toks0) == 1 and len(meaningful) > 1 and re.fullmatch(r"\d+", toks0[0])
@@ -500,6 +501,8 @@ def _diagnose_text(path: PathLike, lay: _TextLayout, name: str, exc: Exception) 
                         f"{lay.n_cols} (every row needs the same number of columns)"
                     )
                 for j, t in enumerate(toks, start=1):
+                    if t == "":
+                        return _fail(f"{name} line {lineno}, column {j} is empty")
                     if not _num(t, lay.decimal):
                         return _fail(f"{name} line {lineno}, column {j}: non-numeric value {t[:40]!r}")
     except OSError:
@@ -614,15 +617,24 @@ class _PcdHeader:
     offset: int  # bytes before the body
 
     def row_bytes(self, *, compressed: bool = False) -> int:
-        return sum(
-            np.dtype(f.dtype).itemsize * f.count for f in self.fields if not (compressed and f.pad)
-        )
+        return sum(np.dtype(f.dtype).itemsize * f.count for f in self.fields if not (compressed and f.pad))
 
     def names(self) -> list[str]:
         return [f.name for f in self.fields if f.count == 1 and not f.pad]
 
 
-_PCD_KEYS = ("VERSION", "FIELDS", "COLUMNS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS")
+_PCD_KEYS = (
+    "VERSION",
+    "FIELDS",
+    "COLUMNS",
+    "SIZE",
+    "TYPE",
+    "COUNT",
+    "WIDTH",
+    "HEIGHT",
+    "VIEWPOINT",
+    "POINTS",
+)
 
 
 def _pcd_header(path: PathLike, name: str) -> _PcdHeader:
@@ -765,7 +777,9 @@ def _read_pcd(path: PathLike, name: str) -> _Raw:
     xyz: np.ndarray | None = None
     owned = False
     if h.data == "binary":
-        dt = np.dtype([(f.name, f.dtype) if f.count == 1 else (f.name, f.dtype, (f.count,)) for f in h.fields])
+        dt = np.dtype(
+            [(f.name, f.dtype) if f.count == 1 else (f.name, f.dtype, (f.count,)) for f in h.fields]
+        )
         rec = np.fromfile(path, dtype=dt, count=n, offset=h.offset)
         if rec.shape[0] != n:
             raise _fail(f"{name}: PCD header declares {n} points but the body has {rec.shape[0]}")
@@ -833,9 +847,13 @@ def _read_pcd_ascii(path: PathLike, h: _PcdHeader, name: str) -> dict[str, np.nd
             raise _fail(f"{name}: PCD ascii body cannot be parsed: {str(exc)[:200]}") from exc
     table = df.to_numpy(dtype=np.float64, copy=False)
     if table.shape[1] != len(flat):
-        raise _fail(f"{name}: PCD ascii rows have {table.shape[1]} values but FIELDS/COUNT declare {len(flat)}")
+        raise _fail(
+            f"{name}: PCD ascii rows have {table.shape[1]} values but FIELDS/COUNT declare {len(flat)}"
+        )
     if table.shape[0] < h.points:
-        raise _fail(f"{name}: PCD header declares {h.points} points but the ascii body has {table.shape[0]} rows")
+        raise _fail(
+            f"{name}: PCD header declares {h.points} points but the ascii body has {table.shape[0]} rows"
+        )
     cols: dict[str, np.ndarray] = {}
     j = 0
     for f in h.fields:
@@ -956,7 +974,8 @@ def _finish(raw: _Raw, name: str, units: str | None, plan: _LabelPlan | None) ->
         if k == 0:
             raise _fail(f"{name} has {n} points but none with finite coordinates (all NaN/inf)")
         out = np.empty((k, 3), dtype=np.float64)
-        np.compress(finite, xyz, axis=0, out=out)
+        for j in range(3):  # column by column: one full copy plus a temporary column
+            out[:, j] = xyz[:, j][finite]
         rgb = rgb[finite] if rgb is not None else None
         labels = labels[finite] if labels is not None else None
     detected = units is None
