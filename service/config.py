@@ -33,7 +33,7 @@ class Settings(BaseSettings):
     detector_params: dict[str, Any] = Field(
         default_factory=dict,
         description="JSON object of ClassicalParams overrides for detector=classical, "
-        'e.g. {"tip_grow_full": true, "stub_cut_full": true}')
+        'e.g. {"normal_jump_deg": 30, "free_tips": false}')
     method: str = Field("leafgrow", description="plane fitting method used by the pipeline")
     seed: int = Field(0, description="seed for every random choice of the pipeline")
 

@@ -234,18 +234,18 @@ def test_classical_parameters_by_name_with_clear_errors() -> None:
     from service.config import Settings
     from service.core.detection import ClassicalParams
 
-    det = get_detector("classical", params={"tip_grow_full": True, "tip_grow_mm": 5, "surface_trim_pct": [70, 80]})
+    det = get_detector("classical", params={"free_tips": False, "tip_min_px": 9, "surface_trim_pct": [70, 80]})
     assert isinstance(det, ClassicalDetector)
-    assert det.params.tip_grow_full is True and det.params.tip_grow_mm == 5.0
-    assert det.params.surface_trim_pct == (70.0, 80.0)
-    assert det.params.stub_cut_full is False  # the rest stay at their defaults
+    assert det.params.tips.free_tips is False and det.params.tips.tip_min_px == 9
+    assert det.params.surface.surface_trim_pct == (70.0, 80.0)
+    assert det.params.tips.stub_cut is True  # the rest stay at their defaults
     assert get_detector("classical", params={}).params == ClassicalParams()
     for bad, match in (
         ({"tip_grow": True}, "unknown classical detector parameter 'tip_grow'"),
-        ({"tip_grow_full": 1}, "'tip_grow_full' must be true or false"),
-        ({"tip_grow_min_px": 12.5}, "'tip_grow_min_px' must be an integer"),
-        ({"tip_grow_mm": "7"}, "'tip_grow_mm' must be a number"),
-        ({"tip_grow_mm": float("nan")}, "'tip_grow_mm' must be a number"),
+        ({"free_tips": 1}, "'free_tips' must be true or false"),
+        ({"tip_min_px": 12.5}, "'tip_min_px' must be an integer"),
+        ({"normal_jump_deg": "7"}, "'normal_jump_deg' must be a number"),
+        ({"normal_jump_deg": float("nan")}, "'normal_jump_deg' must be a number"),
         ({"surface_trim_pct": []}, "'surface_trim_pct' must be a list of numbers"),
     ):
         with pytest.raises(ValueError, match=match):
@@ -253,10 +253,10 @@ def test_classical_parameters_by_name_with_clear_errors() -> None:
         with pytest.raises(ValidationError, match=match):  # a typo in the setting stops the service at start
             Settings(detector_params=bad)
     with pytest.raises(ValueError, match="classical detector only"):
-        get_detector("maskrcnn", weights="x.pt", params={"tip_grow_full": True})
+        get_detector("maskrcnn", weights="x.pt", params={"free_tips": False})
     with pytest.raises(ValidationError, match="detector=classical only"):
-        Settings(detector="maskrcnn", detector_params={"tip_grow_full": True})
-    assert Settings(detector_params={"tip_grow_full": True}).detector_params == {"tip_grow_full": True}
+        Settings(detector="maskrcnn", detector_params={"free_tips": False})
+    assert Settings(detector_params={"free_tips": False}).detector_params == {"free_tips": False}
 
 
 def test_cli_measure_detects_with_detector_params(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
@@ -269,7 +269,7 @@ def test_cli_measure_detects_with_detector_params(tmp_path: Path, capsys) -> Non
             "--format", "json"]  # fmt: skip
     assert main(args) == 0
     plain = json.loads(capsys.readouterr().out)
-    assert main([*args, "--detector-params", '{"tip_grow_full": true, "stub_cut_full": true}']) == 0
+    assert main([*args, "--detector-params", '{"free_tips": false, "stub_cut": false}']) == 0
     tuned = json.loads(capsys.readouterr().out)
     assert len(plain["leaves"]) == len(tuned["leaves"]) == 2  # two leaves on bare soil: the same
     for a, b in zip(plain["leaves"], tuned["leaves"], strict=True):

@@ -104,7 +104,7 @@ def test_detector_params_setting_is_used_and_recorded(db_url, tmp_path: Path):
     from service.config import Settings
     from tests.conftest import new_farm_key
 
-    params = {"tip_grow_full": True, "stub_cut_full": True}
+    params = {"free_tips": False, "stub_cut": False}
     settings = Settings(data_dir=tmp_path / "data", database_url=db_url, storage_dir=tmp_path / "scans",
                         upload_rate_per_minute=1000, detector_params=params)
     with TestClient(create_app(settings)) as client:
@@ -120,5 +120,5 @@ def test_detector_params_setting_is_used_and_recorded(db_url, tmp_path: Path):
     assert done["leaf_count"] == 2
     assert done["detector"]["name"] == "classical"
     recorded = done["detector"]["params"]
-    assert recorded["tip_grow_full"] is True and recorded["stub_cut_full"] is True
-    assert recorded["tip_grow_mm"] == 7.0  # the rest at their defaults, recorded too
+    assert recorded["tips"]["free_tips"] is False and recorded["tips"]["stub_cut"] is False
+    assert recorded["boundaries"]["normal_jump_deg"] > 0  # the rest at their defaults, recorded too
