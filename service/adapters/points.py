@@ -49,8 +49,9 @@ Every malformed input raises ``ScanFormatError`` naming the file's base name (ne
 ``field="cloud"``, or ``"columns"`` / ``"label_property"`` / ``"label_from"`` / ``"units"`` when that
 argument is at fault (those four are not in ``errors.FIELDS``; see ``PointsArgumentError``).
 
-Speed (2-core dev box, 3 M points with rgb + label): binary PLY and binary PCD are one ``np.fromfile``
-plus one float64 conversion of xyz; see the module's report for measured times.
+Speed, 3 M points with rgb + label, measured on the shared 2-core dev box under load (best of 3):
+binary PLY 0.07 s and binary PCD 0.09 s (one ``np.fromfile`` into records, then one float64 copy of
+xyz; peak ~2.7x the file), PCD binary_compressed 4.0 s (the LZF loop), text 4.5 s (pandas).
 """
 
 from __future__ import annotations
@@ -546,7 +547,7 @@ def _read_text(path: PathLike, name: str, columns: str | Sequence[str] | None) -
             df = pd.read_csv(
                 path, sep=lay.sep, header=None, skiprows=lay.skiprows, comment="#", engine="c",
                 dtype=np.float64, keep_default_na=False, na_values=_NA, decimal=lay.decimal,
-                skip_blank_lines=True, encoding="utf-8", **kw,
+                skip_blank_lines=True, encoding="utf-8-sig", **kw,
             )  # fmt: skip
         except (ValueError, pd.errors.ParserError, UnicodeDecodeError) as exc:
             raise _diagnose_text(path, lay, name, exc) from exc

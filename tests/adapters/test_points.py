@@ -431,6 +431,14 @@ def test_ply_labels(tmp_path, binary, big):
         read_points(p, columns="x,y,z")
 
 
+def test_ply_cloudcompare_scalar_label(tmp_path):
+    xyz, rgb, lab = cloud(20)
+    p = write_ply(tmp_path / "cc.ply", xyz, extra_props={"scalar_Label": lab.astype(np.float32)})
+    t = read_points(p)
+    assert t.label_source == "property 'scalar_Label'" and t.labels.dtype == np.int64
+    assert np.array_equal(t.labels, lab) and t.rgb is None
+
+
 def test_ply_organized_comments_and_nan_rows(tmp_path):
     xyz, rgb, lab = cloud(6)
     xyz[4] = np.nan
@@ -488,6 +496,7 @@ def test_text_header_csv_and_aliases(tmp_path):
         ("cc.txt", "//X,Y,Z\n1.5,2,3\n4,5.25,6\n"),  # CloudCompare header
         ("trail.csv", "1.5,2,3,\n4,5.25,6,\n"),  # trailing separators
         ("count.pts", "2\n1.5 2 3\n4 5.25 6\n"),  # Leica PTS point count
+        ("crlf.txt", "\ufeff1.5 2 3\r\n4 5.25 6\r\n"),  # BOM and Windows line ends
     ],
 )
 def test_text_dialects(tmp_path, name, content):
