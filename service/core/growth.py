@@ -13,7 +13,7 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import numpy as np
@@ -372,9 +372,32 @@ def _theil_sen_slope(t: np.ndarray, y: np.ndarray) -> float:
     return float(np.median((y[:, None] - y)[pos] / dt[pos]))
 
 
+UTC_MIN = datetime.min.replace(tzinfo=UTC)
+UTC_MAX = datetime.max.replace(tzinfo=UTC)
+
+
 def as_utc(ts: datetime) -> datetime:
-    """Timezone-aware UTC datetime (naive ones are taken as UTC)."""
-    return ts.replace(tzinfo=UTC) if ts.tzinfo is None else ts.astimezone(UTC)
+    """Timezone-aware UTC datetime (naive ones are taken as UTC). An instant outside ``datetime``'s range in
+    UTC (e.g. 0001-01-01T00:00+14:00, 9999-12-31T23:00-05:00) is clamped to :data:`UTC_MIN` / :data:`UTC_MAX`
+    instead of raising OverflowError."""
+    if ts.tzinfo is None:
+        return ts.replace(tzinfo=UTC)
+    try:
+        return ts.astimezone(UTC)
+    except OverflowError:  # only within a day of either end: the offset pushes it past the range
+        return UTC_MIN if ts.year == datetime.min.year else UTC_MAX
+
+
+def add_days(origin: datetime, days: float) -> datetime | None:
+    """``origin`` (UTC, see :func:`as_utc`) plus ``days`` (e.g. a model's ``inflection_day`` on the
+    :func:`days_since` axis), or None when ``days`` is not finite or the result is outside ``datetime``'s
+    range (a model fitted to far-apart times may put its inflection centuries away)."""
+    if not math.isfinite(days):
+        return None
+    try:
+        return as_utc(origin) + timedelta(days=days)
+    except OverflowError:
+        return None
 
 
 def days_since(times: Sequence[datetime], origin: datetime | None = None) -> np.ndarray:

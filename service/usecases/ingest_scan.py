@@ -11,7 +11,7 @@ import hashlib
 import json
 import logging
 from dataclasses import dataclass
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -41,16 +41,37 @@ class UploadError(ValueError):
         self.field = field
 
 
-def parse_captured_at(value: str | None) -> datetime:
+CAPTURED_AT_MIN = datetime(2000, 1, 1, tzinfo=UTC)
+CAPTURED_AT_MAX_AHEAD = timedelta(minutes=10)  # robot clocks run a little fast
+
+
+def parse_captured_at(value: str | None, *, now: datetime | None = None) -> datetime:
+    """The scan's capture time in UTC from an ISO 8601 text (naive times are UTC). 422 naming the field when
+    it is missing, not a date-time, or outside [2000-01-01T00:00:00Z, ``now`` + 10 min] (``now``: the
+    server's clock): a year-1 or far-future date is a client's clock error, and the growth models cannot
+    place it on a time axis."""
     if not value:
         raise UploadError(422, "captured_at: required (ISO 8601, e.g. 2026-03-02T08:00:00Z)", field="captured_at")
+    shown = value if len(value) <= 80 else value[:80] + "..."
     try:
         dt = datetime.fromisoformat(value.strip().replace("Z", "+00:00").replace("z", "+00:00"))
     except ValueError as exc:
-        raise UploadError(422, f"captured_at: not an ISO 8601 date-time: {value!r}", field="captured_at") from exc
-    if dt.tzinfo is None:
-        dt = dt.replace(tzinfo=UTC)  # documented: naive times are UTC
-    return dt.astimezone(UTC)
+        raise UploadError(422, f"captured_at: not an ISO 8601 date-time: {shown!r}", field="captured_at") from exc
+    latest = (now or datetime.now(UTC)).astimezone(UTC) + CAPTURED_AT_MAX_AHEAD
+    # The wall-clock value is checked first, with a day's margin (a UTC offset is less than a day): converting
+    # e.g. 0001-01-01T00:00+14:00 or 9999-12-31T23:00-05:00 to UTC would overflow.
+    wall = dt.replace(tzinfo=None)
+    day = timedelta(days=1)
+    in_range = CAPTURED_AT_MIN.replace(tzinfo=None) - day <= wall <= latest.replace(tzinfo=None) + day
+    if in_range:
+        dt = dt.replace(tzinfo=UTC) if dt.tzinfo is None else dt.astimezone(UTC)
+        in_range = CAPTURED_AT_MIN <= dt <= latest
+    if not in_range:
+        raise UploadError(
+            422, f"captured_at: {shown!r} is out of range: it must lie between 2000-01-01T00:00:00Z and 10 "
+            f"minutes after the server's clock ({latest.strftime('%Y-%m-%dT%H:%M:%SZ')})", field="captured_at",
+        )  # fmt: skip
+    return dt
 
 
 def sniff(field: str, path: Path) -> tuple[str, str]:
