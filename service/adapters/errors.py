@@ -8,7 +8,7 @@ The message names the file part and the problem, e.g.
 
 from __future__ import annotations
 
-FIELDS = ("cloud", "image", "masks", "depth", "camera", "coco")
+FIELDS = ("cloud", "image", "masks", "depth", "camera", "coco", "units", "columns", "label_property", "label_from")
 
 
 class ScanFormatError(ValueError):

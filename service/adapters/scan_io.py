@@ -212,14 +212,21 @@ def cloud_format(path: PathLike) -> str:
 
 def read_cloud_points(path: PathLike, *, units: str = "auto", options: dict | None = None) -> PointTable:
     """An unorganized cloud of any format with its per-point leaf labels (``points.read_points``);
-    ``options``: the upload's / CLI's ``columns``, ``label_property`` and ``label_from``."""
+    ``options``: the upload's / CLI's ``columns``, ``label_property`` and ``label_from`` (``"all"``: the
+    whole file is one leaf, as single-leaf data sets store them)."""
     from service.adapters.points import read_points
 
     o = options or {}
-    return read_points(
+    whole = (o.get("label_from") or "").strip().lower() == "all"  # a file holding one segmented leaf
+    table = read_points(
         path, units=None if units in (None, "auto") else units, columns=o.get("columns"),
-        label_property=o.get("label_property"), label_from=o.get("label_from"),
+        label_property=None if whole else o.get("label_property"), label_from=None if whole else o.get("label_from"),
     )  # fmt: skip
+    if whole:
+        from dataclasses import replace
+
+        table = replace(table, labels=np.ones(table.xyz.shape[0], np.int64), label_source="every point (label_from all)")
+    return table
 
 
 def has_grid(cloud_path: PathLike, *, image_path: PathLike | None = None, camera: CameraModel | None = None) -> bool:

@@ -45,7 +45,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--columns", help="text clouds: the column names, e.g. x,y,z,r,g,b,class,instance")
     parser.add_argument("--label-property", help="the per-point leaf label property / column")
     parser.add_argument("--label-from", metavar="RULE",
-                        help="which points are leaves, e.g. class=3:instance (class 3, one leaf per instance)")
+                        help="which points are leaves, e.g. class=3:instance (class 3, one leaf per instance); "
+                        "'all': the whole file is one leaf (single-leaf data sets)")
     parser.add_argument("--method", choices=METHODS, default="leafgrow", help="plane fitting method")
     parser.add_argument("--format", choices=("table", "json", "csv"), default="table", dest="fmt")
     parser.add_argument("--seed", type=int, default=0, help="random seed of the plane fits")

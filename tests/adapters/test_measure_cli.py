@@ -79,3 +79,19 @@ def test_unlabelled_unorganized_cloud_says_what_is_needed(tmp_path):
     assert "no per-point leaf labels" in r.stderr and "--camera" in r.stderr and "Traceback" not in r.stderr
     r = _cli(str(p), "--columns", "x,y,z,label,extra")
     assert r.returncode == 2 and "columns" in r.stderr
+
+
+def test_single_leaf_files_are_one_leaf_each(tmp_path):
+    """Single-leaf data sets (one segmented leaf per file, no labels): --label-from all."""
+    folder = SHARED / "single_leaves" / "sugarbeet"
+    if not folder.is_dir():
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"shared real data missing at {folder}")
+        pytest.skip("shared real data not found")
+    r = _cli(str(folder), "--label-from", "all", "--format", "csv", "--quiet")
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader(io.StringIO(r.stdout)))
+    assert len(rows) == len(list(folder.glob("*.txt"))) and {row["label"] for row in rows} == {"1"}
+    for row in rows:  # sugar-beet leaves of a few cm, in mm
+        assert 20.0 < float(row["length_mm"]) < 150.0 and float(row["width_mm"]) < float(row["length_mm"])
+        assert float(row["surface_length_mm"]) >= float(row["length_mm"])
