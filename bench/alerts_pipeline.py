@@ -590,7 +590,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--min-visible", type=float, default=0.8, help="recall counts events of leaves this visible"
     )
-    ap.add_argument("--params", default="", help="JSON object of TrackingParams overrides")
+    ap.add_argument("--params", default="", help="JSON object of TrackingParams overrides (by name or by stage)")
     ap.add_argument(
         "--detector-params",
         default="",
@@ -616,7 +616,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import json  # noqa: PLC0415
 
     args.detector_overrides = json.loads(args.detector_params) if args.detector_params else {}
-    params = TrackingParams(**json.loads(args.params)) if args.params else TrackingParams()
+    params = TrackingParams.from_overrides(json.loads(args.params)) if args.params else TrackingParams()
     rules = AlertRules.from_dict(json.loads(args.rules)) if args.rules else AlertRules()
     total = Result()
     t0 = time.perf_counter()

@@ -7,7 +7,7 @@ classical detector with ``--detector classical``) with the robot's pose error, a
 the service runs it (``track_scan`` / ``updated_tracks``). Whenever a track reaches ``disappear_after_scans``
 unseen scans, three rules are judged side by side:
 
-* ``count``: unseen for 2 scans (the rule before; one alert per track until it is seen again);
+* ``count``: unseen for 2 scans (one alert per track until it is seen again);
 * ``+seen twice``: and the track had at least 2 observations (``AlertRules.disappear_min_observations``);
 * ``+no surface`` (the service with ``AlertRules.disappear_if_hidden``): and the camera does not see a
   surface at the track's last place (``service.core.visibility.line_of_sight`` says ``hidden`` or

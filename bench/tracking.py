@@ -49,7 +49,7 @@ import sys
 import time
 from collections import Counter
 from collections.abc import Hashable, Iterable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -246,9 +246,6 @@ def _cause(
     return "other"
 
 
-NAIVE = TrackingParams(estimate_transform=False)
-
-
 # ----------------------------------------------------------------------------------------------------
 # simulator truth -> noisy detections
 
@@ -287,8 +284,7 @@ def _noisy_detections(
         if use_axis and _get(lf, "tip_mm") is not None:
             ax = np.asarray(_get(lf, "tip_mm"), dtype=float) - np.asarray(_get(lf, "base_mm"), dtype=float)
             # a cut-off / hidden leaf's axis is that of its visible part: noisier, and now and then
-            # any in-plane direction (as measured on this bench's measured seasons: clean 3 deg
-            # median; occluded 8 deg, 7 % beyond 50 deg; border 6 deg, 29 % beyond 50 deg)
+            # any in-plane direction (rates in line with this bench's measured seasons)
             p_bad = 0.3 if "border" in flags else (0.08 if flags else 0.0)
             if rng.random() < p_bad:
                 ax = np.cross(n, rng.normal(size=3))
@@ -478,9 +474,9 @@ def search_params(
         kw: dict[str, Any] = {}
         for k in rng.sample(list(SEARCH_SPACE), rng.choice([1, 1, 2, 3])):
             lo, hi = SEARCH_SPACE[k]
-            cur = kw.get(k, getattr(best, k))
+            cur = kw.get(k, best.flat()[k])
             kw[k] = min(hi, max(lo, float(cur) + rng.gauss(0, 0.25) * (hi - lo)))
-        cand = replace(best, **kw)
+        cand = best.with_overrides(**kw)
         acc = _score_all(seasons, cand).link_accuracy
         if acc > best_acc:
             best, best_acc = cand, acc
@@ -524,7 +520,7 @@ def run_search(args: argparse.Namespace) -> None:
     start = args.peers[0][1]
     best, acc = search_params(train, start, args.search, seed=0)
     changed = {
-        k: round(float(getattr(best, k)), 4) for k in SEARCH_SPACE if getattr(best, k) != getattr(start, k)
+        k: round(float(best.flat()[k]), 4) for k in SEARCH_SPACE if best.flat()[k] != start.flat()[k]
     }
     print(f"[search] training {100 * acc:.2f} %; changed: {json.dumps(changed)}")
     test = _sim_seasons(
@@ -693,7 +689,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--no-axis", action="store_true", help="also score simulated detections without the leaf's long axis"
     )
-    ap.add_argument("--params", default="", help="JSON object of TrackingParams overrides for leafgrow")
+    ap.add_argument(
+        "--params", default="", help="JSON object of TrackingParams overrides (by name or by stage) for leafgrow"
+    )
     ap.add_argument("--search", type=int, default=0, help="parameter search steps on the training seeds")
     ap.add_argument("--train-seeds", default="1:8x10,3,4", help="simulated training seasons of --search")
     ap.add_argument("--train-measured", default="1,3", help="measured training seasons of --search")
@@ -706,10 +704,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             "LEAFGROW_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
         )
     )
-    params = TrackingParams.from_dict(json.loads(args.params)) if args.params else TrackingParams()
+    params = TrackingParams.from_overrides(json.loads(args.params)) if args.params else TrackingParams()
     args.peers = [
         ("leafgrow", params),
-        ("naive (no pose correction)", replace(params, estimate_transform=False)),
+        ("naive (no pose correction)", params.with_overrides(estimate_transform=False)),
     ]
     if args.search:
         if args.seed in _seeds(args.train_seeds) + _seeds(args.train_measured):

@@ -13,6 +13,10 @@ import pytest
 
 from service.core.tracking import (
     LeafDetection,
+    LocalMotionParams,
+    PairParams,
+    PoseParams,
+    PositionParams,
     TrackingParams,
     TrackState,
     estimate_rigid_transform,
@@ -281,7 +285,7 @@ def test_confidence_drops_for_ambiguous_leaves() -> None:
         LeafDetection(0, (5.0, 0.0, 100.0), (0.0, 0.0, 1.0), 82.0, 49.0),
         LeafDetection(1, (0.0, 201.0, 100.0), (0.0, 0.0, 1.0), 82.0, 49.0),
     ]
-    res = track_scan(tracks, dets, scan_index=1, params=TrackingParams(estimate_transform=False))
+    res = track_scan(tracks, dets, scan_index=1, params=TrackingParams(pose=PoseParams(estimate_transform=False)))
     conf = {a.detection_index: a for a in res.assignments}
     assert conf[0].track_id == "a" and conf[1].track_id == "c"
     assert conf[1].confidence > 0.9
@@ -294,7 +298,7 @@ def test_a_link_that_rests_on_size_alone_is_ambiguous() -> None:
     # (b shrinking to it is gated out by size), with full confidence, but by position b fits it better
     mk = lambda tid, c, L, W: TrackState(tid, c, (0.0, 0.0, 1.0), L, W, 0)  # noqa: E731
     tracks = [mk("a", (100.0, 0.0, 100.0), 50.0, 30.0), mk("b", (100.0, 35.0, 100.0), 80.0, 48.0)]
-    p = TrackingParams(estimate_transform=False)
+    p = TrackingParams(pose=PoseParams(estimate_transform=False))
 
     def link(y: float, params: TrackingParams = p):  # type: ignore[no-untyped-def]
         det = LeafDetection(0, (100.0, y, 100.0), (0.0, 0.0, 1.0), 50.0, 30.0)
@@ -306,8 +310,8 @@ def test_a_link_that_rests_on_size_alone_is_ambiguous() -> None:
     assert not near_a.ambiguous and near_a.observation_flags(("occluded",)) == ("occluded",)
     assert near_b.ambiguous and near_b.confidence > 0.99
     assert near_b.observation_flags(()) == ("ambiguous",)
-    assert not link(30.0, replace(p, ambiguous_margin=None)).ambiguous
-    assert not link(30.0, replace(p, ambiguous_margin=50.0)).ambiguous  # a wider margin forgives it
+    assert not link(30.0, p.with_overrides(ambiguous_margin=None)).ambiguous
+    assert not link(30.0, p.with_overrides(ambiguous_margin=50.0)).ambiguous  # a wider margin forgives it
 
 
 def test_new_tracks_are_named_by_their_detection() -> None:
@@ -371,7 +375,7 @@ def test_round_trips_and_from_measurement() -> None:
     back = TrackState.from_dict(json.loads(json.dumps(t.to_dict(), allow_nan=False)))
     assert back.track_id == "t1" and back.centroid_mm == (1.0, 2.0, 3.0) and math.isnan(back.width_mm)
     assert back.status == "inactive" and back.last_seen_scan == 4
-    p = TrackingParams(gate_sigmas=3.5, plant_axis_xy=(1.0, 2.0))
+    p = TrackingParams(position=PositionParams(gate_sigmas=3.5), plant_axis_xy=(1.0, 2.0))
     assert TrackingParams.from_dict(json.loads(json.dumps(p.to_dict()))) == p
     m = LeafMeasurement(
         label=7, length_mm=40.0, width_mm=20.0, surface_length_mm=41.0, area_mm2=600.0,
@@ -380,6 +384,27 @@ def test_round_trips_and_from_measurement() -> None:
     )  # fmt: skip
     d = LeafDetection.from_measurement(3, m)
     assert d.index == 3 and d.valid and d.flags == ("border",) and not d.size_reliable
+
+
+def test_settings_by_name_alone_or_by_stage() -> None:
+    # a setting may be given by its name alone (the names are unique across the stages) or in its stage
+    by_name = TrackingParams.from_overrides({"gate_sigmas": 3.5, "droop_motion": False, "up": [0, 1, 0]})
+    by_stage = TrackingParams.from_overrides({"position": {"gate_sigmas": 3.5}, "droop": {"droop_motion": False}})
+    assert by_name.position.gate_sigmas == by_stage.position.gate_sigmas == 3.5
+    assert not by_name.droop.droop_motion and not by_stage.droop.droop_motion
+    assert by_name.up == (0.0, 1.0, 0.0) and by_stage.up == TrackingParams().up
+    assert by_name.pose == TrackingParams().pose  # the other stages keep their defaults
+    q = by_name.with_overrides(droop_penalty=1.0)
+    assert q.droop.droop_penalty == 1.0 and not q.droop.droop_motion and by_name.droop.droop_penalty == 0.5
+    flat = TrackingParams().flat()
+    assert len(flat) == 74 and flat["droop_penalty"] == 0.5 and flat["inactive_after_scans"] == 2
+    assert TrackingParams.from_overrides(flat) == TrackingParams()
+    with pytest.raises(ValueError, match="gap_sigma_exponent"):
+        TrackingParams.from_overrides({"gap_sigma_exponent": 0.03})  # unknown (a removed setting)
+    with pytest.raises(ValueError, match="pose.gate_sigmas"):
+        TrackingParams.from_overrides({"pose": {"gate_sigmas": 3.0}})  # in the wrong stage
+    # stored settings: unknown names are ignored
+    assert TrackingParams.from_dict({"gap_sigma_exponent": 0.03, "droop": {"x": 1}}) == TrackingParams()
 
 
 @pytest.mark.parametrize("pivot", [(0.0, 0.0, 0.0), (0.0, -450.0, 300.0)])
@@ -424,7 +449,7 @@ def test_droop_pass_follows_a_drooping_compound_leaf() -> None:
     # the four drooped leaflets are marked as linked by the droop pass (their sizes then raise no shrink
     # alert: a wilting leaf is seen folded), the six steady leaves are not
     assert [a.drooped for a in res.assignments] == [False] * 6 + [True] * 4
-    off = track_scan(tracks, dets, scan_index=1, params=replace(p, droop_motion=False))
+    off = track_scan(tracks, dets, scan_index=1, params=p.with_overrides(droop_motion=False))
     assert [a.track_id for a in off.assignments][6:] == [None] * 4
     assert not any(a.drooped for a in off.assignments)
     # the normals play no part: the same with the drooped leaflets' normals turned anyhow
@@ -451,12 +476,12 @@ def test_droop_pass_rejects_a_sideways_shift() -> None:
     ]  # fmt: skip
     p = TrackingParams(plant_axis_xy=(0.0, 0.0))
     res = track_scan(tracks, moved, scan_index=1, params=p)
-    off = track_scan(tracks, moved, scan_index=1, params=replace(p, droop_motion=False))
+    off = track_scan(tracks, moved, scan_index=1, params=p.with_overrides(droop_motion=False))
     assert [a.track_id for a in res.assignments] == [a.track_id for a in off.assignments]
     # (two leaflets slid onto a neighbour's place are linked by the first pass, the other two start
     # new tracks); without the droop's plausibility checks the slide would pass for a turn
     assert [a.track_id for a in res.assignments][6:] == ["w1", None, "w3", None]
-    loose = replace(p, droop_pivot_radius_mm=1e9, droop_pivot_height_mm=1e9, droop_max_sideways_mm=1e9)
+    loose = p.with_overrides(droop_pivot_radius_mm=1e9, droop_pivot_height_mm=1e9, droop_max_sideways_mm=1e9)
     res2 = track_scan(tracks, moved, scan_index=1, params=loose)
     assert [a.track_id for a in res2.assignments][6:] == ["w0", "w1", "w2", "w3"]
 
@@ -487,7 +512,7 @@ def test_axis_cue_separates_mirrored_leaflets() -> None:
         LeafDetection(0, (0.0, 4.0, 0.0), (0.0, 0.0, 1.0), 40.0, 20.0, axis=a_l),
         LeafDetection(1, (0.0, 20.0, 0.0), (0.0, 0.0, 1.0), 40.0, 20.0, axis=a_r),
     ]
-    p = TrackingParams(estimate_transform=False, growth_motion=False)
+    p = TrackingParams(pose=PoseParams(estimate_transform=False), position=PositionParams(growth_motion=False))
     res = track_scan(t, d, scan_index=1, params=p)
     assert [a.track_id for a in res.assignments] == ["left", "right"]
     assert min(a.confidence for a in res.assignments) > 0.9
@@ -500,11 +525,11 @@ def test_growth_prior_and_axis_point() -> None:
     from service.core.tracking import expected_log_growth, plant_axis_point
 
     p = TrackingParams()
-    e, sd = expected_log_growth(np.array([8.0, p.growth_mid_mm, 80.0, math.nan]), np.ones(4))
+    e, sd = expected_log_growth(np.array([8.0, p.size.growth_mid_mm, 80.0, math.nan]), np.ones(4))
     # half the maximum growth at the midpoint (and for an unknown size), none for a mature leaf
-    half = p.growth_max_log / 2
+    half = p.size.growth_max_log / 2
     assert e[0] > 1.0 and e[1] == pytest.approx(half) and e[2] < 0.02 and e[3] == pytest.approx(half)
-    assert sd[2] == pytest.approx(p.sigma_log_size, abs=0.01) and sd[0] > sd[2]
+    assert sd[2] == pytest.approx(p.size.sigma_log_size, abs=0.01) and sd[0] > sd[2]
     e2, _ = expected_log_growth(np.array([8.0]), np.array([2.0]))
     assert e[0] < e2[0] < 2 * e[0]  # the second scan's growth is slower (the leaf is bigger)
     pts = np.array([[10.0, 0, 50], [-10, 0, 80], [0, 10, 20], [0, -10, 90], [0, 0, math.nan]])
@@ -515,7 +540,7 @@ def test_growth_prior_and_axis_point() -> None:
 def test_local_motion_is_the_leave_one_out_mean_of_near_neighbours() -> None:
     from service.core.tracking import local_motion
 
-    p = TrackingParams(local_radius_mm=40.0, local_prior_weight=0.5, local_size_log_sigma=0.67)
+    p = TrackingParams(local=LocalMotionParams(local_radius_mm=40.0, local_prior_weight=0.5, local_size_log_sigma=0.67))
     pos = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [500.0, 0.0, 0.0], [0.0, 10.0, 0.0]])
     lengths = np.array([20.0, 20.0, 20.0, 80.0])
     C = np.full((4, 4), 50.0)
@@ -523,7 +548,7 @@ def test_local_motion_is_the_leave_one_out_mean_of_near_neighbours() -> None:
     for i, r in enumerate([(6.0, 0, 0), (2.0, 0, 0), (100.0, 0, 0), (0, 40.0, 0)]):
         C[i, i] = 0.0
         res[i, i] = r
-    C[3, 3] = p.local_max_cost + 1.0  # a costly match is no evidence
+    C[3, 3] = p.local.local_max_cost + 1.0  # a costly match is no evidence
     rows, cols = np.arange(4), np.arange(4)
     shift, support = local_motion(C, res, pos, lengths, rows, cols, params=p)
     w01 = math.exp(-0.5 * 100.0 / 40.0**2)
@@ -543,19 +568,19 @@ def test_local_motion_is_the_leave_one_out_mean_of_near_neighbours() -> None:
 
 
 def test_pair_refine_keeps_the_left_right_order_of_neighbours() -> None:
-    from service.core.tracking import _pair_refine, _solve
+    from service.core.tracking.matching import pair_refine, solve_assignment
 
     # two tracks 10 mm apart; on cost alone the crossed assignment is cheaper (2 + 2 < 3 + 3)
     C = np.array([[3.0, 2.0], [2.0, 3.0]])
     tc = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
     dc = np.array([[1.0, 0.0, 0.0], [11.0, 0.0, 0.0]])
-    r, c = _solve(C, 20.0)
+    r, c = solve_assignment(C, 20.0)
     assert c.tolist() == [1, 0]
-    p = TrackingParams(pair_weight=8.0, pair_radius_mm=30.0)
-    r2, c2 = _pair_refine(C, tc, dc, r, c, p)
+    p = TrackingParams(pair=PairParams(pair_weight=8.0, pair_radius_mm=30.0))
+    r2, c2 = pair_refine(C, tc, dc, r, c, p)
     assert r2.tolist() == [0, 1] and c2.tolist() == [0, 1]  # the order along x is kept
     # a weak pair term does not outweigh the cost difference
-    r3, c3 = _pair_refine(C, tc, dc, r, c, replace(p, pair_weight=1.0))
+    r3, c3 = pair_refine(C, tc, dc, r, c, p.with_overrides(pair_weight=1.0))
     assert c3.tolist() == [1, 0]
 
 
@@ -578,17 +603,17 @@ def test_hidden_leaf_axis_neither_gates_nor_replaces_the_track_axis() -> None:
 
 
 def test_pair_term_counts_more_for_cut_off_or_hidden_detections() -> None:
-    from service.core.tracking import _pair_refine, _solve
+    from service.core.tracking.matching import pair_refine, solve_assignment
 
     # the crossed assignment is cheaper on cost alone, and a weak pair term does not undo it ...
     C = np.array([[3.0, 2.0], [2.0, 3.0]])
     tc = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0]])
     dc = np.array([[1.0, 0.0, 0.0], [11.0, 0.0, 0.0]])
-    r, c = _solve(C, 20.0)
-    p = TrackingParams(pair_weight=1.0, pair_radius_mm=30.0, pair_unreliable_factor=4.0)
-    assert _pair_refine(C, tc, dc, r, c, p, np.array([False, False]))[1].tolist() == [1, 0]
+    r, c = solve_assignment(C, 20.0)
+    p = TrackingParams(pair=PairParams(pair_weight=1.0, pair_radius_mm=30.0, pair_unreliable_factor=4.0))
+    assert pair_refine(C, tc, dc, r, c, p, np.array([False, False]))[1].tolist() == [1, 0]
     # ... unless one of the two detections is cut off / hidden: then the order along x is kept
-    assert _pair_refine(C, tc, dc, r, c, p, np.array([True, False]))[1].tolist() == [0, 1]
+    assert pair_refine(C, tc, dc, r, c, p, np.array([True, False]))[1].tolist() == [0, 1]
     # (pair term: 4 x w x (1 - cos 180 deg) / 2 = 4 w > the cost difference 2)
 
 
@@ -599,10 +624,10 @@ def test_position_sigma_does_not_grow_with_the_gap() -> None:
     d = [LeafDetection(0, (0.0, 30.0, 0.0), (0.0, 0.0, 1.0), math.nan, math.nan)]
     # stem at x = -100: "outward" is +x, so the 30 mm residual is all tangential; a missed track is
     # carried along with its neighbours instead, so its position sigmas stay those of one scan
-    p = TrackingParams(plant_axis_xy=(-100.0, 0.0), estimate_transform=False)
+    p = TrackingParams(plant_axis_xy=(-100.0, 0.0), pose=PoseParams(estimate_transform=False))
     for scan_index in (1, 4):
         C = cost_matrix(t, d, scan_index=scan_index, params=p)
-        assert C[0, 0] == pytest.approx((30.0 / p.sigma_tangential_mm) ** 2)
+        assert C[0, 0] == pytest.approx((30.0 / p.position.sigma_tangential_mm) ** 2)
 
 
 def test_missed_track_is_carried_along_with_its_matched_neighbours() -> None:
@@ -616,15 +641,15 @@ def test_missed_track_is_carried_along_with_its_matched_neighbours() -> None:
         LeafDetection(0, (0.0, 8.0, 0.0), (0.0, 0.0, 1.0), 50.0, 25.0),
         LeafDetection(1, (10.0, 8.0, 0.0), (0.0, 0.0, 1.0), 50.0, 25.0),
     ]
-    p = TrackingParams(estimate_transform=False, plant_axis_xy=(0.0, -200.0))
+    p = TrackingParams(pose=PoseParams(estimate_transform=False), plant_axis_xy=(0.0, -200.0))
     res = track_scan(tracks, dets, scan_index=1, params=p)
     assert [a.track_id for a in res.assignments] == ["t0", "t1"]
     moved = {t.track_id: t.centroid_mm for t in updated_tracks(tracks, dets, res, new_id=lambda _i: "n")}
     # carried by gap_carry_motion x the neighbours' shrunk mean shift (< 8 mm)
-    assert 0.5 < moved["t2"][1] < p.gap_carry_motion * 8.0 + 1e-9
+    assert 0.5 < moved["t2"][1] < p.matching.gap_carry_motion * 8.0 + 1e-9
     assert moved["t2"][0] == pytest.approx(20.0, abs=1e-6) and moved["t2"][2] == pytest.approx(0.0, abs=1e-6)
     assert moved["t3"] == pytest.approx((500.0, 0.0, 0.0), abs=1e-3)  # no neighbours: not carried
-    res0 = track_scan(tracks, dets, scan_index=1, params=replace(p, gap_carry_motion=0.0))
+    res0 = track_scan(tracks, dets, scan_index=1, params=p.with_overrides(gap_carry_motion=0.0))
     moved0 = {t.track_id: t.centroid_mm for t in updated_tracks(tracks, dets, res0, new_id=lambda _i: "n")}
     assert moved0["t2"] == (20.0, 0.0, 0.0)
 
@@ -661,7 +686,7 @@ def test_droop_pass_on_odd_inputs_keeps_a_one_to_one_assignment() -> None:
             )
             for i in range(m)
         ]
-        loose = TrackingParams(
+        loose = TrackingParams().with_overrides(
             droop_pivot_radius_mm=1e9, droop_pivot_height_mm=1e9, droop_max_sideways_mm=1e9
         )
         for p in (TrackingParams(), loose):
@@ -686,5 +711,5 @@ def test_droop_pass_links_a_leaflet_that_curls_off_the_rigid_turn() -> None:
         assert [got[i] for i in range(6, 9)] == ["w0", "w1", "w2"]
         assert got[9] == ("w3" if linked else None)
         if linked:
-            old = track_scan(tracks, dets, scan_index=1, params=replace(p, droop_inlier_mm=30.0))
+            old = track_scan(tracks, dets, scan_index=1, params=p.with_overrides(droop_inlier_mm=30.0))
             assert {a.detection_index: a.track_id for a in old.assignments}[9] is None
