@@ -24,6 +24,9 @@ class Settings(BaseSettings):
     inprocess_workers: int = Field(1, ge=1, le=16, description="background threads for in-process tasks")
 
     max_upload_mb: float = Field(200.0, gt=0, description="largest accepted file per upload field")
+    max_json_bytes: int = Field(
+        1024 * 1024, ge=1024, description="largest accepted request body on every route but the scan uploads "
+        "(JSON); checked before the body is read, 413 over it")
     upload_rate_per_minute: int = Field(120, ge=1, description="uploads per API key per minute")
     rate_limit_url: str | None = Field(
         None, description="Redis holding the upload rate limit shared by all API processes; "

@@ -12,6 +12,7 @@ from fastapi import FastAPI
 from service.adapters.storage import LocalStorage
 from service.api.deps import AppState
 from service.api.errors import document_errors, install_error_handlers
+from service.api.limits import install_body_limits
 from service.api.observability import install_observability
 from service.api.ratelimit import make_rate_limiter
 from service.api.routers import alerts, growth, health, plants, scans, webhooks
@@ -55,6 +56,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     install_error_handlers(app)
     document_errors(app)
+    install_body_limits(app, settings)  # inside the observability layer: a 413 is logged too
     install_observability(app)
     app.include_router(health.router)
     for r in (plants.router, scans.router, growth.router, alerts.router, webhooks.router):

@@ -1,7 +1,9 @@
 """Streaming multipart/form-data receiver: file parts go straight to storage temp files.
 
 Nothing is held in memory beyond one network chunk; each file's size limit is enforced while bytes arrive
-(``TooLarge`` -> HTTP 413), and its sha256 is computed on the way.
+(``TooLarge`` -> HTTP 413), and its sha256 is computed on the way. Text fields are few and small: at most
+``MAX_TEXT_FIELDS`` of at most ``MAX_TEXT_FIELD_BYTES`` each (413 naming the field), so a body of many
+small fields cannot fill the memory either (a part's headers are limited by the parser: 8 of ~4 KiB).
 """
 
 from __future__ import annotations
@@ -12,13 +14,23 @@ from dataclasses import dataclass, field
 from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
 
-from service.adapters.storage import LocalStorage, TempUpload
+from service.adapters.storage import LocalStorage, TempUpload, TooLarge
 
 MAX_TEXT_FIELD_BYTES = 64 * 1024
+MAX_TEXT_FIELDS = 50  # an upload has 6 at most (captured_at, plant_code, units and the cloud options)
 
 
 class MultipartError(ValueError):
     pass
+
+
+class FormTooLarge(TooLarge):
+    """413 naming the field (the API's TooLarge answer): one text field too many, or a text field too long."""
+
+    def __init__(self, field: str, message: str, limit_bytes: int) -> None:
+        ValueError.__init__(self, message)  # TooLarge's own message speaks of files
+        self.field = field
+        self.limit_bytes = limit_bytes
 
 
 @dataclass
@@ -90,6 +102,9 @@ async def receive_form(
             form.content_types[name] = headers.get("content-type", "application/octet-stream")
             state["upload"] = upload
         else:
+            if len(form.fields) >= MAX_TEXT_FIELDS:
+                message = f"{name}: too many form fields (at most {MAX_TEXT_FIELDS} text fields)"
+                raise FormTooLarge(name, message, MAX_TEXT_FIELDS * MAX_TEXT_FIELD_BYTES)
             state["text"] = bytearray()
 
     def on_part_data(data: bytes, start: int, end: int) -> None:
@@ -101,7 +116,12 @@ async def receive_form(
         assert isinstance(text, bytearray)
         text.extend(data[start:end])
         if len(text) > MAX_TEXT_FIELD_BYTES:
-            raise MultipartError(f"{state['name']}: text field too long")
+            name = str(state["name"])
+            raise FormTooLarge(
+                name,
+                f"{name}: text field longer than {MAX_TEXT_FIELD_BYTES // 1024} KiB",
+                MAX_TEXT_FIELD_BYTES,
+            )
 
     def on_part_end() -> None:
         upload = state.get("upload")
