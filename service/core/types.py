@@ -92,7 +92,7 @@ LEAF_FLAGS = (
     "end_filled",  # an end of the length had almost no measured depth (seen edge-on, dropout): usually short
     "soft_end",  # at an end the mask stops inside a continuous surface, not at a depth edge: where the leaf
     # ends there is the detector's guess (a stalk or a neighbour at the same depth, or the leaf going on);
-    # its size is trusted, the alert rules give it more sigma (AlertRules.soft_end_sigma_mm)
+    # its size is trusted: the flag is stored and shown, no rule treats it differently
     "drooped",  # (set by the tracker) its compound leaf swung down or up with its neighbours since the last
     # scan -- wilting or recovering -- so the leaf is seen bent or folded: its size is not its own
     "ambiguous",  # (set by the tracker) by position and orientation another leaf fits this observation

@@ -53,7 +53,7 @@ def test_header_size_mismatch_and_truncation(tmp_path):
         scan_io.validate_cloud(tmp_path / "cut.ply")
     assert ei.value.field == "cloud" and "declares 40 vertices" in str(ei.value)
     (tmp_path / "x.ply").write_text("hello")
-    with pytest.raises(ScanFormatError, match="not a PLY"):
+    with pytest.raises(ScanFormatError, match="not a point file"):
         scan_io.load_scan(tmp_path / "x.ply")
 
 
