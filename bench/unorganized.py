@@ -8,8 +8,9 @@ arched leaves, and the cost of a 3-million-point cloud.
    same points on a 4 mm voxel grid. Length / width RMSE over the leaves (a) trusts (>= 80 % visible, not
    at the border, no untrusted flag), the ratio (b) / (a); area against the true one-sided area on the
    bent leaves (surface length >= 1.02 x length).
-2. Maize-like plants (``service.synthetic.maize``): surface length along the midrib, width and area.
-3. A 3-million-point labelled PLY measured by ``leafgrow measure`` in a child process on one thread:
+2. Three viewpoints of a plant stitched into one cloud with a rigid misalignment (double surfaces).
+3. Maize-like plants (``service.synthetic.maize``): surface length along the midrib, width and area.
+4. A 3-million-point labelled PLY measured by ``leafgrow measure`` in a child process on one thread:
    wall time and peak resident memory.
 """
 
@@ -87,6 +88,45 @@ def compare(seeds: list[int], plants: int, weeks: int, width: int, height: int) 
               f"{wr / _rmse(base['width']):>6.2f} {100 * float(np.median(a)):>21.1f} % {100 * float(np.mean(a <= 0.05)):>8.0f} %")
 
 
+def multiview(seeds: list[int], width: int, height: int, misalign_mm: float = 2.0) -> None:
+    """Three viewpoints of each plant stitched into one labelled cloud, each later view moved by a rigid
+    misalignment of ``misalign_mm`` (double surfaces): sizes against the truth, beside the first view's
+    own points alone."""
+    from service.synthetic.season import make_plants
+    from service.synthetic.unorganized import multiview_points, render_views
+
+    cfg = SimConfig().at_resolution(width, height)
+    views = [(-90.0, 50.0), (-30.0, 50.0), (-150.0, 50.0)]
+    err: dict[str, dict[str, list[float]]] = {k: {"length": [], "width": [], "area": []} for k in ("one view", "stitched")}
+    n_pts = 0
+    for seed in seeds:
+        for plant in make_plants(2, 4, seed=seed, config=cfg):
+            state = plant.state(3)
+            scans = render_views(state, cfg, views, seed=seed * 100 + plant.index)
+            mv = multiview_points(scans, misalign_mm=misalign_mm, seed=seed)
+            n_pts += len(mv.xyz)
+            one_xyz, one_lab = labelled_points(scans[0])
+            t0 = label_truth(scans[0])
+            one = {lf.label: lf for lf in measure_points(one_xyz, one_lab).leaves}
+            both = {lf.label: lf for lf in measure_points(mv.xyz, mv.labels).leaves}
+            leaf_of = {lab: t["leaf_id"] for lab, t in t0.items()}
+            label_mv = {leaf: lab for lab, leaf in mv.label_to_leaf_id.items()}
+            for lab, t in t0.items():
+                if t["visible_fraction"] < 0.8 or t["border"]:
+                    continue
+                for name, m in (("one view", one.get(lab)), ("stitched", both.get(label_mv.get(leaf_of[lab], -1)))):
+                    if m is None or not np.isfinite(m.length_mm):
+                        continue
+                    err[name]["length"].append(m.length_mm - t["length_mm"])
+                    err[name]["width"].append(m.width_mm - t["width_mm"])
+                    err[name]["area"].append(m.area_mm2 / t["area_mm2"] - 1.0)
+    print(f"three stitched views ({misalign_mm} mm misalignment), seeds {seeds}, 2 plants each, week 3 at "
+          f"{width}x{height}: {n_pts:,} points; leaves >= 80 % visible in the first view")
+    for name, e in err.items():
+        print(f"  {name:<9} {len(e['length'])} leaves: length RMSE {_rmse(e['length']):.2f} mm, width RMSE "
+              f"{_rmse(e['width']):.2f} mm, area |err| median {100 * float(np.median(np.abs(e['area']))):.1f} %")
+
+
 def maize(seeds: list[int], n_leaves: int) -> None:
     rows = {"points": [], "voxel4": []}
     for seed in seeds:
@@ -140,9 +180,11 @@ def main() -> None:
     a = ap.parse_args()
     if a.quick:
         compare(a.seeds[:1], 2, 3, 960, 600)
+        multiview(a.seeds[:1], 960, 600)
         maize([a.seeds[0]], 6)
     else:
         compare(a.seeds, 3, 4, 1920, 1200)
+        multiview(a.seeds, 1920, 1200)
         maize(a.seeds + [s + 1000 for s in a.seeds], 8)
     if not a.no_speed:
         speed(3_000_000)

@@ -191,15 +191,25 @@ def local_surface(
     The local planes are fitted on the voxel means of a grid of ``scale`` = max(spacing, merge_mm) mm
     (at most a tenth of the leaf's width), over the means within ``smooth_radius`` x scale: both layers of
     a double surface fall in one neighbourhood, so every point moved onto its nearest mean's plane lies
-    on one mid-surface."""
+    on one mid-surface. Where the points' offsets from those planes are large (depth noise), the scale
+    grows to three times their RMS (same cap) and the planes are fitted again."""
     e = np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(p.T)), 0.0))  # the leaf's spreads, small to large
-    scale = max(spacing, min(merge_mm, 0.4 * float(e[1])))  # 4 std ~ the width: a tenth of it
-    q = voxel_means(p, scale) if scale > 1.5 * spacing else p
-    c, nq = _planes(q, smooth_radius * scale, max_neighbours)
-    j = cKDTree(q).query(p)[1] if q is not p else np.arange(p.shape[0])
-    normal = nq[j]
-    off = np.einsum("nj,nj->n", p - c[j], normal)
-    resid = float(np.sqrt(np.mean(off**2))) if p.shape[0] else 0.0
+    cap = 0.4 * float(e[1])  # 4 std ~ the width: a tenth of it
+    scale = max(spacing, min(merge_mm, cap))
+    for _ in range(2):
+        q = voxel_means(p, scale) if scale > 1.5 * spacing else p
+        c, nq = _planes(q, smooth_radius * scale, max_neighbours)
+        j = cKDTree(q).query(p)[1] if q is not p else np.arange(p.shape[0])
+        normal = nq[j]
+        off = np.einsum("nj,nj->n", p - c[j], normal)
+        resid = float(np.sqrt(np.mean(off**2))) if p.shape[0] else 0.0
+        # noisy points (a camera's depth noise, ~1 mm): planes over neighbourhoods of a few noise sigmas,
+        # so that what is left between neighbouring points is well below their spacing (a rough lifted
+        # surface would add area)
+        wider = max(scale, min(3.0 * resid, cap))
+        if wider <= 1.2 * scale:
+            break
+        scale = wider
     return p - off[:, None] * normal, normal, resid
 
 
