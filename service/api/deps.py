@@ -88,6 +88,12 @@ def _principal(request: Request, uow: UoW) -> Principal:
     farm = uow.session.get(Farm, key.farm_id)
     if farm is None:
         raise ApiError(401, "invalid or revoked API key")
+    # Authentication is a transaction of its own (it may write the key's last_used_at): committing it gives
+    # the connection back to the pool and releases the lock on the key's row (PostgreSQL) or the database
+    # (SQLite) before an upload's body streams, which may take minutes; the endpoint's first query opens the
+    # unit of work's transaction. The key and the farm stay loaded (the session factory does not expire
+    # objects on commit).
+    uow.session.commit()
     request.state.farm_id = farm.id
     return Principal(key=key, farm=farm, uow=uow)
 
