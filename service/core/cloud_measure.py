@@ -106,19 +106,22 @@ def voxel_means(points: np.ndarray, voxel: float) -> np.ndarray:
 
 
 def thin(points: np.ndarray, max_points: int) -> np.ndarray:
-    """Voxel means (M, 3) on a grid sized so that about ``max_points`` (at most 15 % more) remain;
+    """Voxel means (M, 3) on a grid sized so that about ``max_points`` (70-115 %) remain;
     ``points`` (N, 3) unchanged when N <= max_points."""
     if points.shape[0] <= max_points:
         return points
-    # a leaf is a surface: its cells scale with its two largest extents; refine the size to the count
-    e = np.sort(np.maximum(points.max(axis=0) - points.min(axis=0), 1e-9))
+    # a leaf is a surface: its cells scale with its two largest spreads (4 std ~ the extent, robust to a
+    # few strays far off); then the size is refined to the count, either way
+    e = 4.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(np.cov(points.T)), 1e-12))
     voxel = float(np.sqrt(e[1] * e[2] / max_points))
     out = voxel_means(points, voxel)
     for _ in range(8):
-        if out.shape[0] <= 1.15 * max_points:
+        if 0.7 * max_points <= out.shape[0] <= 1.15 * max_points:
             break
         voxel *= float(np.sqrt(out.shape[0] / max_points))
         out = voxel_means(points, voxel)
+        if out.shape[0] >= points.shape[0]:
+            return points
     return out
 
 
