@@ -27,6 +27,11 @@ class Settings(BaseSettings):
     max_json_bytes: int = Field(
         1024 * 1024, ge=1024, description="largest accepted request body on every route but the scan uploads "
         "(JSON); checked before the body is read, 413 over it")
+    max_image_pixels: int = Field(
+        16_000_000, ge=1, description="largest image grid of a scan (image, masks, depth, camera, organized "
+        "cloud: W x H), refused at upload; a 1920 x 1200 camera has 2.3 M")
+    max_cloud_points: int = Field(30_000_000, ge=1, description="largest point cloud accepted at upload")
+    max_leaf_labels: int = Field(5000, ge=1, description="most distinct leaf labels in one labelled cloud")
     upload_rate_per_minute: int = Field(120, ge=1, description="uploads per API key per minute")
     rate_limit_url: str | None = Field(
         None, description="Redis holding the upload rate limit shared by all API processes; "

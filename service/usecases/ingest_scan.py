@@ -106,6 +106,34 @@ def sniff(field: str, path: Path) -> tuple[str, str]:
 
 
 @dataclass(frozen=True)
+class UploadLimits:
+    """Sizes refused at upload, before any work is queued (``Settings.max_image_pixels`` ...): what the
+    worker would have to hold in memory grows with the image grid and the points."""
+
+    max_image_pixels: int = 16_000_000
+    max_cloud_points: int = 30_000_000
+    max_leaf_labels: int = 5000
+
+    @classmethod
+    def from_settings(cls, settings: Any) -> UploadLimits:
+        return cls(settings.max_image_pixels, settings.max_cloud_points, settings.max_leaf_labels)
+
+    def check_grid(self, field: str, size: tuple[int, int] | None) -> None:
+        if size is not None and int(size[0]) * int(size[1]) > self.max_image_pixels:
+            raise UploadError(
+                422, f"{field}: {size[0]}x{size[1]} = {int(size[0]) * int(size[1]):,} pixels is more than this "
+                f"service accepts ({self.max_image_pixels:,}, LEAFGROW_MAX_IMAGE_PIXELS)", field=field,
+            )  # fmt: skip
+
+    def check_points(self, n: int) -> None:
+        if n > self.max_cloud_points:
+            raise UploadError(
+                422, f"cloud: {n:,} points is more than this service accepts ({self.max_cloud_points:,}, "
+                "LEAFGROW_MAX_CLOUD_POINTS)", field="cloud",
+            )  # fmt: skip
+
+
+@dataclass(frozen=True)
 class ValidatedScan:
     camera: dict | None
     units: str  # mm | m | auto (not given: camera clouds are mm, point tables are detected)
@@ -128,8 +156,10 @@ def read_options(form: ReceivedForm) -> dict[str, str]:
     return out
 
 
-def validate(form: ReceivedForm) -> ValidatedScan:
-    """Check every uploaded file with the real readers (cheap header checks). Raises UploadError."""
+def validate(form: ReceivedForm, limits: UploadLimits | None = None) -> ValidatedScan:
+    """Check every uploaded file with the real readers (cheap header checks) and against ``limits``.
+    Raises UploadError."""
+    limits = limits or UploadLimits()
     from service.adapters import scan_io
     from service.adapters.errors import ScanFormatError
 
@@ -146,14 +176,18 @@ def validate(form: ReceivedForm) -> ValidatedScan:
         sniff(field, upload.path)
     try:
         camera = _guard("camera", scan_io.validate_camera, files["camera"].path) if "camera" in files else None
+        limits.check_grid("camera", None if camera is None else (camera.width, camera.height))
         image_size = _guard("image", scan_io.validate_image, files["image"].path) if "image" in files else None
+        limits.check_grid("image", image_size)
         masks_size = _guard("masks", scan_io.validate_masks, files["masks"].path) if "masks" in files else None
+        limits.check_grid("masks", masks_size)
         bare = False
         if "cloud" in files and sniff("cloud", files["cloud"].path)[1] != "ply":
             # PCD or text: unorganized; a camera projects it, else its labels are measured in 3D
             grid = None if camera is None else (camera.width, camera.height)
             bare = camera is None
-            _check_points(files["cloud"].path, units, options, need_labels=bare and masks_size is None, form=form)
+            _check_points(files["cloud"].path, units, options, need_labels=bare and masks_size is None, form=form,
+                          limits=limits)  # fmt: skip
             if image_size is not None and grid is not None and tuple(image_size) != grid:
                 raise UploadError(
                     422, f"image: size {image_size[0]}x{image_size[1]} does not match the camera {grid[0]}x{grid[1]}",
@@ -172,6 +206,8 @@ def validate(form: ReceivedForm) -> ValidatedScan:
             n = info.n_points
             if n == 0:
                 raise UploadError(422, "cloud: the point cloud has no points", field="cloud")
+            limits.check_points(n)
+            limits.check_grid("cloud", (info.width, info.height) if info.organized else None)
             grid: tuple[int, int] | None
             organized = True
             if info.organized and info.width is not None and info.height is not None:
@@ -185,7 +221,8 @@ def validate(form: ReceivedForm) -> ValidatedScan:
             else:
                 # no grid and no camera: the cloud's own per-point leaf labels are measured in 3D
                 grid, organized, bare = None, False, True
-                _check_points(files["cloud"].path, units, options, need_labels=True, form=form, n_points=n)
+                _check_points(files["cloud"].path, units, options, need_labels=True, form=form, n_points=n,
+                              limits=limits)  # fmt: skip
             what = "the organized cloud" if organized else "the camera"
             if image_size and grid is not None and tuple(image_size) != grid:
                 raise UploadError(
@@ -205,6 +242,7 @@ def validate(form: ReceivedForm) -> ValidatedScan:
                 raise UploadError(422, "depth: needs a camera (intrinsics JSON) to become points", field="depth")
             # 16-bit only, as the pipeline reads it; checked without decoding the pixels
             depth_size = tuple(_guard("depth", scan_io.validate_depth, files["depth"].path))
+            limits.check_grid("depth", depth_size)  # type: ignore[arg-type]
             if image_size is not None and depth_size != tuple(image_size):
                 raise UploadError(422, "depth: size does not match the image", field="depth")
             if depth_size != (camera.width, camera.height):
@@ -231,7 +269,7 @@ def validate(form: ReceivedForm) -> ValidatedScan:
 
 def _check_points(
     path: Path, units: str, options: dict[str, str], *, need_labels: bool, form: ReceivedForm,
-    n_points: int | None = None,
+    n_points: int | None = None, limits: UploadLimits | None = None,
 ) -> None:  # fmt: skip
     """Read an unorganized cloud's table as the pipeline will (cheap for binary bodies); with ``need_labels``
     it must carry leaf labels: nothing else can tell its leaves apart."""
@@ -246,6 +284,8 @@ def _check_points(
     info = _guard("cloud", check)
     if info.n_points == 0:
         raise UploadError(422, "cloud: the point cloud has no points", field="cloud")
+    limits = limits or UploadLimits()
+    limits.check_points(info.n_points)
     n_labels = info.n_labels
     if need_labels and info.has_labels and n_labels is None:  # a binary body: count its labels (one fast read)
         from service.adapters.points import read_points
@@ -256,6 +296,12 @@ def _check_points(
             return 0 if t.labels is None else int(np.unique(t.labels[t.labels > 0]).size)
 
         n_labels = _guard("cloud", count)
+    if n_labels is not None and n_labels > limits.max_leaf_labels:
+        raise UploadError(
+            422, f"cloud: {n_labels:,} distinct leaf labels is more than this service accepts "
+            f"({limits.max_leaf_labels:,}, LEAFGROW_MAX_LEAF_LABELS); is the label property a leaf id?",
+            field="cloud",
+        )  # fmt: skip
     if need_labels and (not info.has_labels or n_labels == 0):
         n = info.n_points if n_points is None else n_points
         raise UploadError(
@@ -314,6 +360,7 @@ def create_scan(
     plant: Plant,
     form: ReceivedForm,
     idempotency_key: str | None,
+    limits: UploadLimits | None = None,
 ) -> tuple[Scan, bool]:
     """Returns (scan, created). ``created`` is False for an identical re-upload or a repeated key."""
     captured_at = parse_captured_at(form.fields.get("captured_at"))
@@ -321,7 +368,7 @@ def create_scan(
     existing = find_existing(session, farm, plant, digest, idempotency_key)
     if existing is not None:
         return existing, False
-    validated = validate(form)
+    validated = validate(form, limits)
     scan = Scan(
         farm_id=farm.id,
         plant_id=plant.id,

@@ -122,7 +122,8 @@ def _ingest(p: Principal, plant_id: str | None, form: Any, idem: str | None) -> 
         raise ApiError(422, "Idempotency-Key: at most 200 characters")
     try:
         return ingest_scan.create_scan(s, p.uow.state.storage, p.uow.jobs, farm=p.farm, plant=plant, form=form,
-                                       idempotency_key=idem)
+                                       idempotency_key=idem,
+                                       limits=ingest_scan.UploadLimits.from_settings(p.uow.state.settings))
     except IntegrityError:
         # A concurrent identical upload won the race: answer with its scan.
         s.rollback()
