@@ -67,7 +67,6 @@ class PointsParams:
     low_inlier_ratio: float = 0.5
     graph_k: int = 8  # geodesic kNN graph
     max_edge: float = 4.0  # area: triangles with a 3D edge longer than this many spacings are gaps
-    natural_plane: bool = True  # method leafgrow: the local normals' principal plane
     max_iterations: int = 1000
     confidence: float = 0.999
 
@@ -493,7 +492,7 @@ def measure_labelled_points(
     leaves = [
         measure_leaf_points(
             xyz[idx], fitter=fitters[method], params=params, rng=np.random.default_rng([seed, lab]), label=lab,
-            natural=method == "leafgrow" and params.natural_plane,
+            natural=method == "leafgrow",
         )  # fmt: skip
         for lab, idx in group_labels(labels)
     ]
