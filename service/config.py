@@ -20,6 +20,10 @@ class Settings(BaseSettings):
     data_dir: Path = Field(Path("var"), description="base folder for the embedded database and storage")
     database_url: str | None = Field(None, description="SQLAlchemy URL; default sqlite:///<data_dir>/leafgrow.db")
     storage_dir: Path | None = Field(None, description="where uploaded scan files live; default <data_dir>/scans")
+    storage_url: str | None = Field(
+        None, description="s3://bucket/prefix to keep scan files in an S3-compatible bucket (endpoint, region "
+        "and credentials from the AWS_* variables); storage_dir then only holds uploads being received and "
+        "temporary downloads. Absent: local files under storage_dir")
     broker_url: str | None = Field(None, description="Celery broker (Redis); absent = tasks run in-process")
     inprocess_workers: int = Field(1, ge=1, le=16, description="background threads for in-process tasks")
 
