@@ -881,7 +881,9 @@ def measure_scan(
     if params.plant_height:
         from service.core.height import plant_height
 
-        height = plant_height(cloud, labels > 0, rng=np.random.default_rng([seed, 1 << 30]))
+        # without any leaf mask (a depth-only scan) the plant is what stands above the support plane
+        leaf_mask = labels > 0
+        height = plant_height(cloud, leaf_mask if leaf_mask.any() else None, rng=np.random.default_rng([seed, 1 << 30]))
     record = {**params.to_dict(), "method": method, "seed": int(seed), "fitters": sorted(fitters)}
     return ScanMeasurement(
         leaves=tuple(leaves),

@@ -153,3 +153,23 @@ def test_real_seedling_leaves_keep_their_ids_over_the_week():
     det1 = [LeafDetection.from_measurement(i, m) for i, m in enumerate(results[1].leaves)]
     out = track_scan(tracks, det1, scan_index=1)
     assert {a.detection_index: a.track_id for a in out.assignments} == {0: "leaf-1", 1: "leaf-2"}
+
+
+@sqlite_only
+def test_depth_png_without_image_is_done_with_plant_height(client, farm_key, tmp_path: Path):
+    """A depth camera's 16-bit depth PNG + intrinsics, no colour: stored, processed, plant height measured,
+    0 leaves and the no_colour flag."""
+    from tests.scanfiles import H, W, png_bytes
+
+    xyz, _, _ = make_scan()
+    depth = np.nan_to_num(xyz[..., 2], nan=0.0).round().astype(np.uint16)
+    cam = {"fx": 800.0, "fy": 800.0, "cx": W / 2, "cy": H / 2, "width": W, "height": H}
+    files = {"depth": ("d.png", png_bytes(depth), "image/png"),
+             "camera": ("c.json", json.dumps(cam).encode(), "application/json")}  # fmt: skip
+    plant_id = _plant(client, farm_key)
+    r = client.post(f"/api/v1/plants/{plant_id}/scans", files=files, data={"captured_at": "2026-03-02T08:00:00Z"},
+                    headers=auth(farm_key))  # fmt: skip
+    assert r.status_code == 202, r.text
+    done = wait_for_scan(client, farm_key, r.json()["id"])
+    assert done["status"] == "done" and done["leaf_count"] == 0 and done["flags"] == ["no_colour"], done
+    assert done["plant_height_mm"] is not None and done["plant_height_mm"] > 0
