@@ -12,6 +12,7 @@ from celery.schedules import crontab
 from kombu import Queue
 
 from service.config import get_settings
+from service.usecases.jobs import DIGEST, OVERDUE, QUEUES, SWEEP
 
 settings = get_settings()
 if not settings.broker_url:
@@ -33,14 +34,14 @@ app.conf.update(
     task_ignore_result=True,
     task_default_queue="scans",
     task_queues=(Queue("scans"), Queue("webhooks"), Queue("gpu")),
-    task_routes={"webhooks.*": {"queue": "webhooks"}},
+    task_routes={name: {"queue": queue} for name, queue in QUEUES.items()},
     worker_cancel_long_running_tasks_on_connection_loss=False,
     timezone="UTC",
     beat_schedule={
         # every 5 min by default; more often when scans count as stuck sooner (LEAFGROW_SWEEP_STUCK_AFTER_S)
-        "sweep-stuck-scans": {"task": "maintenance.sweep", "schedule": SWEEP_INTERVAL_S},
-        "overdue-scan-check": {"task": "maintenance.overdue", "schedule": crontab(minute=0, hour=6)},
-        "weekly-digest": {"task": "maintenance.digest", "schedule": crontab(minute=0, hour=7, day_of_week=1)},
+        "sweep-stuck-scans": {"task": SWEEP, "schedule": SWEEP_INTERVAL_S},
+        "overdue-scan-check": {"task": OVERDUE, "schedule": crontab(minute=0, hour=6)},
+        "weekly-digest": {"task": DIGEST, "schedule": crontab(minute=0, hour=7, day_of_week=1)},
     },
 )
 if settings.task_time_limit_s >= settings.visibility_timeout_s:  # not an assert: kept under python -O

@@ -8,25 +8,35 @@ never duplicates observations or leaf tracks. No database session is held while 
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import logging
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from sqlalchemy import func, select, update
-from sqlalchemy.exc import IntegrityError, OperationalError
-from sqlalchemy.orm import Session
+from PIL import Image
+from sqlalchemy import update
 
+from service.adapters import scan_io
+from service.adapters.detectors import get_detector
+from service.adapters.errors import ScanFormatError
+from service.adapters.fitters import measure, measure_points
 from service.adapters.storage import LocalStorage, StorageError
 from service.config import Settings
+from service.core.camera_estimate import scan_camera_center
+from service.core.points_view import render_view
 from service.core.types import PIPELINE_VERSION, ScanMeasurement
+from service.core.visibility import line_of_sight
 from service.db.base import utcnow
 from service.db.models import Scan
 from service.db.session import session_scope
+from service.metrics import observe_scan
+from service.usecases.alerting import Sightline
+from service.usecases.jobs import JobBuffer, is_transient
+from service.usecases.persist import persist_results
 
 log = logging.getLogger("leafgrow.pipeline")
 
@@ -76,8 +86,9 @@ def _set_stage(url: str, scan_id: str, stage: str) -> None:
         )
 
 
-def run(scan_id: str, force: bool = False, *, settings: Settings) -> str:
-    """Process one scan. Returns the final status ('done', 'failed', 'skipped' or 'missing')."""
+def run(scan_id: str, force: bool = False, *, settings: Settings, jobs: JobBuffer) -> str:
+    """Process one scan. Returns the final status ('done', 'failed', 'skipped' or 'missing'). The webhook
+    jobs of the alerts it opened are in ``jobs`` (committed: the caller sends them)."""
     url = settings.resolved_database_url
     storage = LocalStorage(settings.resolved_storage_dir)
     with session_scope(url) as s:
@@ -126,29 +137,22 @@ def run(scan_id: str, force: bool = False, *, settings: Settings) -> str:
         storage.put_bytes(view_key, _png_rgb(view))
         vp = storage.path(view_key)
         extra_files.append(("view", view_key, _sha(vp), vp.stat().st_size))
-    from service.usecases.persist import persist_results
-
     status = persist_results(
         url, scan_id, result, detector_info=detector_info, labels_key=labels_key,
         labels_sha=_sha(storage.path(labels_key)), labels_size=storage.path(labels_key).stat().st_size,
-        timer=timer, settings=settings, sightline=sightline, extra_files=extra_files,
+        timer=timer, jobs=jobs, sightline=sightline, extra_files=extra_files,
     )
     _observe(status, timer.seconds)
     return status
 
 
 def _observe(status: str, stage_seconds: dict[str, float]) -> None:
-    from service.metrics import observe_scan
-
     observe_scan(status, stage_seconds)
 
 
 def _compute(
     scan_id: str, files: dict[str, Any], units: str, camera: dict[str, Any] | None, settings: Settings, timer: Timer
-) -> tuple[ScanMeasurement, np.ndarray, dict[str, Any], Callable[[np.ndarray], list[str]]]:
-    from service.adapters import scan_io
-    from service.adapters.errors import ScanFormatError
-
+) -> tuple[ScanMeasurement, np.ndarray, dict[str, Any], Sightline]:
     url = settings.resolved_database_url
     cam_path = files.get("camera")
     try:
@@ -185,16 +189,11 @@ def _compute(
             labels, detector_info = _detect(cloud, settings)
     timer.start("measuring")
     _set_stage(url, scan_id, "measuring")
-    from service.adapters.fitters import measure
-    from service.core.camera_estimate import scan_camera_center
-
     camera_center_mm = scan_camera_center(cloud)  # once: the measurement and the sight lines both use it
     result = measure(cloud, labels, method=settings.method, seed=settings.seed, camera_center_mm=camera_center_mm)
 
     def sightline(places_mm: np.ndarray) -> list[str]:
         """What the camera sees where unseen leaf tracks were (hidden / surface / clear / unknown)."""
-        from service.core.visibility import line_of_sight
-
         return list(line_of_sight(places_mm, cloud.xyz, camera_center_mm))
 
     return result, labels, detector_info, sightline
@@ -207,9 +206,6 @@ per-point labels); the scan is done with its plant height."""
 
 def _bare_points(files: dict[str, Any], camera: dict[str, Any] | None) -> bool:
     """An unorganized cloud with no camera and no masks: measured from its per-point labels."""
-    from service.adapters import scan_io
-    from service.adapters.errors import ScanFormatError
-
     if files.get("cloud") is None or camera is not None or "masks" in files:
         return False
     try:
@@ -224,10 +220,6 @@ def _compute_points(
     scan_id: str, files: dict[str, Any], units: str, options: dict[str, Any], settings: Settings, timer: Timer
 ) -> tuple[ScanMeasurement, np.ndarray, np.ndarray, dict[str, Any]]:
     """A labelled unorganized cloud: each label measured in 3D; the view replaces the camera image."""
-    from service.adapters import scan_io
-    from service.adapters.errors import ScanFormatError
-    from service.core.points_view import render_view
-
     url = settings.resolved_database_url
     try:
         table = scan_io.read_cloud_points(files["cloud"], units=units, options=options)
@@ -239,8 +231,6 @@ def _compute_points(
         raise BadScan("cloud: an unorganized cloud without a camera needs per-point leaf labels (none found)")
     timer.start("measuring")
     _set_stage(url, scan_id, "measuring")
-    from service.adapters.fitters import measure_points
-
     method = settings.method if settings.method != "paper" else "leafgrow"
     result = measure_points(table.xyz, table.labels, method=method, seed=settings.seed)
     params = {**result.params, "units": table.units + (" (detected)" if table.units_detected else ""),
@@ -271,8 +261,6 @@ _DETECTORS: dict[tuple[str, str, str], Any] = {}
 
 
 def _cached_detector(name: str, weights: str, params: dict[str, Any] | None = None) -> Any:
-    from service.adapters.detectors import get_detector
-
     key = (name, weights, json.dumps(params or {}, sort_keys=True))
     if key not in _DETECTORS:
         _DETECTORS[key] = get_detector(name, weights or None, params=params or None)
@@ -294,65 +282,20 @@ def _fail(url: str, scan_id: str, message: str, *, storage_root: str | None = No
 
 
 def _png16(labels: np.ndarray) -> bytes:
-    from PIL import Image
-
     buf = io.BytesIO()
     Image.fromarray(np.asarray(labels).astype(np.uint16)).save(buf, format="PNG")
     return buf.getvalue()
 
 
 def _png_rgb(rgb: np.ndarray) -> bytes:
-    from PIL import Image
-
     buf = io.BytesIO()
     Image.fromarray(np.asarray(rgb, dtype=np.uint8)).save(buf, format="PNG")
     return buf.getvalue()
 
 
 def _sha(path: Any) -> str:
-    import hashlib
-
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         for chunk in iter(lambda: fh.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
-
-
-def is_transient(exc: BaseException) -> bool:
-    """Worth retrying: the database or storage was unavailable, or a concurrent writer won a uniqueness
-    race (persisting is idempotent, so running it again is safe)."""
-    return isinstance(exc, OperationalError | IntegrityError | StorageError | ConnectionError | TimeoutError)
-
-
-def plant_scan_index(s: Session, plant_id: str, captured_at: Any, visit_minutes: float = 0.0) -> int:
-    """0-based index of a scan in its plant's chronological sequence: the number of its scans before it, or
-    with ``visit_minutes`` > 0 (``AlertRules.visit_minutes``) the index of its visit (scans within that many
-    minutes of a visit's first scan are one visit, :func:`service.core.alerts.visit_index`)."""
-    if visit_minutes <= 0:
-        return int(
-            s.scalar(select(func.count()).select_from(Scan).where(Scan.plant_id == plant_id,
-                                                                  Scan.captured_at < captured_at)) or 0
-        )
-    from service.core.alerts import visit_index
-
-    return visit_index([*_scan_times_before(s, plant_id, captured_at), captured_at], visit_minutes)[-1]
-
-
-def latest_scan_index(s: Session, plant_id: str, visit_minutes: float = 0.0) -> int:
-    """:func:`plant_scan_index` of the plant's latest scan (-1 without scans; scans dated in the future do
-    not count)."""
-    if visit_minutes <= 0:
-        return plant_scan_index(s, plant_id, utcnow()) - 1
-    from service.core.alerts import visit_index
-
-    times = _scan_times_before(s, plant_id, utcnow())
-    return visit_index(times, visit_minutes)[-1] if times else -1
-
-
-def _scan_times_before(s: Session, plant_id: str, before: Any) -> list[Any]:
-    """captured_at of the plant's scans before ``before``, oldest first."""
-    return list(s.scalars(select(Scan.captured_at).where(Scan.plant_id == plant_id, Scan.captured_at < before)
-                          .order_by(Scan.captured_at)))
-
-

@@ -371,8 +371,8 @@ def test_an_observation_linked_by_the_droop_pass_is_flagged_drooped():
     from service.core.alerts import SeriesPoint
     from service.core.tracking import Assignment
     from service.core.types import UNTRUSTED_SIZE_FLAGS, LeafMeasurement, ScanMeasurement
-    from service.usecases.persist import _observation
-    from service.usecases.reports import _good
+    from service.usecases.growth_models import fit_inputs as _good
+    from service.usecases.recording import observation_row as _observation
 
     leaf = LeafMeasurement(
         label=3,
@@ -411,9 +411,9 @@ def test_leaflets_the_droop_pass_linked_raise_one_wilting_alert_and_no_shrink(
     that scan raises no ``leaf_shrink``."""
     from dataclasses import replace
 
-    import service.usecases.persist as persist
+    import service.usecases.tracking as tracking
 
-    real = persist.track_scan
+    real = tracking.track_scan
 
     def tracker(tracks, detections, *, scan_index, params=None):
         res = real(tracks, detections, scan_index=scan_index, params=params)
@@ -421,7 +421,7 @@ def test_leaflets_the_droop_pass_linked_raise_one_wilting_alert_and_no_shrink(
             res = replace(res, assignments=[replace(a, drooped=True) for a in res.assignments])
         return res
 
-    monkeypatch.setattr(persist, "track_scan", tracker)
+    monkeypatch.setattr(tracking, "track_scan", tracker)
     h = auth(farm_key)
     assert client.put("/api/v1/farm/alert-rules", json={"wilt_min_leaflets": 2}, headers=h).status_code == 200
     plant_id = client.post("/api/v1/plants", json={"code": "G5"}, headers=h).json()["id"]
