@@ -2,28 +2,28 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
-from sqlalchemy import text
 
 from service.api.deps import app_state
-from service.db.session import get_engine
+from service.api.schemas import HealthOut, ReadyOut
+from service.db.repositories import health
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz")
+@router.get("/healthz", response_model=HealthOut)
 def healthz() -> dict[str, str]:
     """The process is up."""
     return {"status": "ok"}
 
 
-@router.get("/readyz", responses={503: {"description": "a dependency is unreachable"}})
+@router.get("/readyz", response_model=ReadyOut,
+            responses={503: {"description": "a dependency is unreachable", "model": ReadyOut}})  # fmt: skip
 def readyz(request: Request) -> JSONResponse:
     """Database, storage and (when configured) the broker are reachable."""
     state = app_state(request)
     checks: dict[str, str] = {}
     try:
-        with get_engine(state.settings.resolved_database_url).connect() as conn:
-            conn.execute(text("SELECT 1"))
+        health.ping(state.settings.resolved_database_url)
         checks["database"] = "ok"
     except Exception as exc:  # noqa: BLE001
         checks["database"] = f"error: {type(exc).__name__}"

@@ -14,7 +14,8 @@ from sqlalchemy.exc import IntegrityError
 from service.api.deps import Admin, Principal, Reader, ReaderOrUploader, Uploader
 from service.api.errors import ApiError, not_found
 from service.api.schemas import ObservationList, ObservationOut, ScanAccepted, ScanFileOut, ScanOut
-from service.db.models import Leaf, LeafObservation, Plant, Scan
+from service.db.models import LeafObservation, Plant, Scan
+from service.db.repositories import scans as scans_repo
 from service.usecases import ingest_scan
 from service.usecases.multipart import receive_form
 
@@ -173,13 +174,7 @@ def observation_out(o: LeafObservation, number: int | None) -> ObservationOut:
 @router.get("/scans/{scan_id}/leaves", response_model=ObservationList, responses={404: {"description": "not found"}})
 def scan_leaves(scan_id: str, p: Reader) -> ObservationList:
     scan = get_scan(p, scan_id)
-    rows = p.session.execute(
-        select(LeafObservation, Leaf.number)
-        .outerjoin(Leaf, Leaf.id == LeafObservation.leaf_id)
-        .where(LeafObservation.scan_id == scan.id)
-        .order_by(LeafObservation.label)
-    ).all()
-    return ObservationList(items=[observation_out(o, n) for o, n in rows])
+    return ObservationList(items=[observation_out(o, n) for o, n in scans_repo.scan_observations(p.session, scan.id)])
 
 
 @router.get("/scans/{scan_id}/files/{kind}", responses={404: {"description": "not found"}},
