@@ -15,7 +15,7 @@ from service.api.errors import document_errors, install_error_handlers
 from service.api.limits import install_body_limits
 from service.api.observability import install_observability
 from service.api.ratelimit import make_rate_limiter
-from service.api.routers import alerts, growth, health, plants, scans, webhooks
+from service.api.routers import alerts, growth, health, overlay, plants, scans, webhooks
 from service.config import Settings, get_settings
 from service.usecases.dispatch import get_dispatcher, shutdown_dispatcher
 from service.web import mount_dashboard
@@ -59,7 +59,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_body_limits(app, settings)  # inside the observability layer: a 413 is logged too
     install_observability(app)
     app.include_router(health.router)
-    for r in (plants.router, scans.router, growth.router, alerts.router, webhooks.router):
+    for r in (plants.router, scans.router, growth.router, alerts.router, webhooks.router, overlay.router):
         app.include_router(r, prefix=API_PREFIX)
     mount_dashboard(app)
     return app

@@ -7,8 +7,10 @@ Routes added by :func:`mount_dashboard`:
                                for an API key and keeps it in the browser's localStorage.
 ``GET /static/plotly.min.js``  plotly.js, read from the installed ``plotly`` Python package (not copied here)
 ``GET /static/<file>``         the app's own CSS/JS (static/)
-``/api/v1/...``                :mod:`service.web.overlay` (overlay image, farm-wide recent scans), in the
-                               OpenAPI schema under the tag ``dashboard`` and authenticated like the API.
+
+The page's own API routes (the overlay image, the farm-wide recent scans) are API routes like the others:
+:mod:`service.api.routers.overlay`, drawing with :mod:`service.web.overlay`. This package imports nothing
+from the API.
 """
 
 from __future__ import annotations
@@ -23,7 +25,6 @@ from fastapi.staticfiles import StaticFiles
 HERE = Path(__file__).resolve().parent
 STATIC = HERE / "static"
 TEMPLATES = HERE / "templates"
-API_PREFIX = "/api/v1"
 
 # No inline scripts and nothing from other origins: the page only talks to this server.
 CSP = (
@@ -48,10 +49,7 @@ def _index_html() -> str:
 
 
 def mount_dashboard(app: FastAPI) -> None:
-    """Add the dashboard page, its static files and its API routes to ``app``."""
-    from service.web import overlay
-
-    app.include_router(overlay.router, prefix=API_PREFIX)
+    """Add the dashboard page and its static files to ``app``."""
 
     @app.get("/", include_in_schema=False, response_class=HTMLResponse)
     def dashboard() -> HTMLResponse:

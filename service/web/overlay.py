@@ -1,39 +1,16 @@
-"""Dashboard API routes (under ``/api/v1``, in the OpenAPI schema with the tag ``dashboard``).
-
-``GET /api/v1/scans/{scan_id}/overlay.png``
-    The scan's colour image with the measured leaf masks drawn over it (translucent fill, outline and the
-    leaf's name "L3", or "#label" for an untracked mask). Without a colour image the masks are drawn on a
-    plain background and the response carries ``X-Leafgrow-Background: none``.
-``GET /api/v1/dashboard/scans``
-    The farm's latest scans by capture time (all plants), optionally only those still queued or processing: the overview's
-    "scans in progress" list, without one request per plant.
-
-Both use ``require("read")`` exactly like the API (Bearer key, scope ``read`` or ``admin``) and only ever
-look at rows of the key's farm: another farm's scan answers 404, like ``GET /scans/{id}``.
-"""
+"""The scan overlay picture: a scan's colour image (or a labelled cloud's rendered view, or a plain
+background) with its measured leaf masks drawn over it, in the dashboard's leaf colours. Served by
+:mod:`service.api.routers.overlay`."""
 
 from __future__ import annotations
 
 import io
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import numpy as np
-from fastapi import APIRouter, Depends, Query
-from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import Response
 from PIL import Image, ImageDraw, ImageFont
 from scipy import ndimage
-from sqlalchemy import select
-
-from service.api.deps import Principal, require
-from service.api.errors import not_found
-from service.api.routers.scans import get_scan, scan_out
-from service.api.schemas import ScanList
-from service.db.models import Leaf, LeafObservation, Plant, Scan
-
-router = APIRouter(tags=["dashboard"])
-ReadKey = Annotated[Principal, Depends(require("read"))]
 
 # The same palette as static/app.js (leaf number -> colour), so a leaf has one colour everywhere.
 PALETTE = [
@@ -58,52 +35,6 @@ MAX_WIDTH = 1600
 def leaf_colour(number: int | None, label: int) -> tuple[int, int, int]:
     key = number if number is not None else label
     return PALETTE[(max(key, 1) - 1) % len(PALETTE)]
-
-
-@router.get(
-    "/scans/{scan_id}/overlay.png",
-    response_class=Response,
-    responses={
-        200: {
-            "content": {"image/png": {}},
-            "description": "colour image with the measured leaf masks; header "
-            "X-Leafgrow-Background is 'image', 'view' (a labelled cloud's rendered view) or 'none'",
-        },
-        404: {"description": "scan not found, or not measured yet (no label image)"},
-    },
-)
-async def scan_overlay(scan_id: str, p: ReadKey) -> Response:
-    """The scan's colour image with the detected leaf masks, outlines and leaf names drawn over it."""
-    scan = get_scan(p, scan_id)  # 404 for a scan of another farm
-    files = {f.kind: f for f in scan.files}
-    storage = p.uow.state.storage
-    lab_file = files.get("labels")
-    if lab_file is None or not storage.path(lab_file.storage_key).is_file():
-        raise not_found("label image of this scan (it has not been measured yet)")
-    names: dict[int, tuple[str, int | None]] = {}
-    rows = p.session.execute(
-        select(LeafObservation.label, Leaf.number)
-        .outerjoin(Leaf, Leaf.id == LeafObservation.leaf_id)
-        .where(LeafObservation.scan_id == scan.id, LeafObservation.farm_id == p.farm.id)
-    ).all()
-    for label, number in rows:
-        names[int(label)] = (f"L{number}" if number is not None else f"#{label}", number)
-    image_path: Path | None = None
-    background = "none"
-    for kind in ("image", "view"):  # a labelled cloud without a camera image has its rendered view
-        f = files.get(kind)
-        if f is not None and storage.path(f.storage_key).is_file():
-            image_path, background = storage.path(f.storage_key), kind
-            break
-    png = await run_in_threadpool(render_overlay, storage.path(lab_file.storage_key), image_path, names)
-    return Response(
-        png,
-        media_type="image/png",
-        headers={
-            "Cache-Control": "private, max-age=60",
-            "X-Leafgrow-Background": background,
-        },
-    )
 
 
 def render_overlay(
@@ -204,22 +135,3 @@ def _font(size: int) -> Any:
         except OSError:
             continue
     return ImageFont.load_default(size=size)
-
-
-@router.get("/dashboard/scans", response_model=ScanList)
-def recent_scans(
-    p: ReadKey,
-    active: bool = Query(False, description="only scans still queued or processing"),
-    limit: int = Query(20, ge=1, le=200),
-) -> ScanList:
-    """The farm's newest scans over all plants (latest capture first); ``active=true``: only unfinished ones."""
-    q = (
-        select(Scan, Plant.code)
-        .join(Plant, Plant.id == Scan.plant_id)
-        .where(Scan.farm_id == p.farm.id)
-        .order_by(Scan.captured_at.desc(), Scan.created_at.desc())
-        .limit(limit)
-    )
-    if active:
-        q = q.where(Scan.status.in_(("queued", "processing")))
-    return ScanList(items=[scan_out(s, code) for s, code in p.session.execute(q).all()])
