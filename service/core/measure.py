@@ -1,61 +1,35 @@
 """Per-leaf and per-scan measurement: mask -> 3D points -> clean -> plane -> project -> sizes.
 
-Pipeline for one leaf (``measure_leaf``), after Xing et al. ("Look how they have grown"):
+One leaf (``measure_leaf``), after Xing et al. ("Look how they have grown"):
 
-1. Points of the mask; NaN (missing) pixels dropped. With the pixel grid (organized scans) the mask
-   border is eroded by ``erosion_px`` (Euclidean) for the plane fit and cleaning: border pixels carry
-   mixed depths and detector mask errors.
-2. Cleaning (``cleaning``): depth-jump graph on the pixel grid (or kNN statistics + radius graph for
+1. Points of the mask, NaN (missing) pixels dropped; on organized scans the mask border is eroded by
+   ``erosion_px`` for the plane fit and the cleaning (border pixels carry mixed depths and mask errors).
+2. Cleaning (``cleaning``): depth-jump graph on the pixel grid (kNN statistics + radius graph for
    unorganized points); the main connected part is kept.
-3. Plane: the chosen ``PlaneFitter`` on the cleaned interior points (at most ``max_fit_points``, a
-   random subset). The normal is oriented towards the camera. Method "leafgrow" on organized scans then
-   uses the leaf's natural reference plane: through the centroid, perpendicular to the area-weighted
-   mean surface normal of the denoised surface (the leaf seen face-on). For flat leaves it equals the
-   least-squares plane; for narrow leaves bent more than they are wide (maize) the least-squares plane
-   would turn into the bending plane and swap depth into width, the mean-normal plane does not.
-4. Along-ray denoising (organized only): a local linear fit of the range in a ``denoise_window``
-   window moves every point along its own camera ray. Eroded border pixels whose range agrees with
-   the interior's local fit (window 4 x erosion, within ``ring_accept_sigma`` x the robust range
-   noise) are put back so the outline and pointed tips are not lost; flying pixels' depths are not.
-   The mask decides the outline (``fill_mask``): every mask pixel whose depth is missing or was
-   rejected (flying pixels at the outline, spikes, holes) counts for the areas and the extents at the
-   local fit's range on its ray, where that fit rests on at least ``fill_min_support`` x window^2 kept
-   pixels; mask pixels beyond its reach, when they have no depth (a projector shadow or grazing dropout
-   over a tip) or their own depth agrees within the put-back tolerance (a thin tip)
-   (``fill_missing_depth``), take the point where their camera ray meets the leaf's surface: a
-   quadratic height over the least-squares plane of the kept points (``fill_model="surface"``; a bent
-   leaf's tip curves on where the camera lost it; the earlier rule, ``"range"``, a quadratic of the
-   range in pixel coordinates, stays the fallback where a ray misses that surface). With
-   ``fill_mask=False`` only the eroded interior's pixels are filled, for the areas only. The put-back
-   test runs on every other row and column (the wide fit needs no more) and repeats
-   ``ring_grow_iterations`` times where pixels were just put back, so thin tips beyond the first
-   window's reach grow back (refitting only around the new pixels).
-3b. (Method "leafgrow", organized) the natural plane does not depend on the fitted plane, so the
-   fitter only runs as its fallback (mean normal undefined); degenerate points still fail.
-5. Sizes (``leaf_size``): length/width = extents along/perpendicular to the main axis of the projection
-   (organized: each end from its ``end_pixels`` outermost pixels, ``leaf_size.end_position``: their
-   mean prediction of the outermost pixel centre, corrected towards the measured depths where the
-   denoising's plane fits are significantly biased at a bent or steeply seen end, plus the expected
-   sub-pixel gap to the true outline; unorganized: + half a spacing per end), surface length along
-   the midrib (never below the length; bins weighted by the denoising fit's leverage), areas from
-   pixel footprints with slopes averaged over ``gradient_window`` pixels.
+3. Plane: the method's ``PlaneFitter`` on at most ``max_fit_points`` cleaned points, its normal towards
+   the camera. Method "leafgrow" on organized scans projects instead on the leaf's natural reference
+   plane, perpendicular to the area-weighted mean surface normal (the fitter is then only its fallback):
+   for a narrow leaf bent more than it is wide (maize) a least-squares plane turns into the bending plane
+   and swaps depth into width; the mean-normal plane does not.
+4. Along-ray denoising (organized): a local linear range fit in a ``denoise_window`` window moves each
+   point along its camera ray. Eroded border pixels whose range agrees with the interior's wider fit are
+   put back (``ring_grow_iterations`` passes, so thin tips grow back); flying pixels are not.
+5. Filling (organized): the mask decides the outline. Every mask pixel whose depth is missing or was
+   rejected counts for the areas and extents at the local fit's range, where that fit rests on enough kept
+   pixels (``fill_min_support``); beyond its reach, where its camera ray meets the leaf's quadric surface
+   (``_surface_range``), else a quadratic of the range in pixel coordinates (``_quadratic_range``).
+6. Sizes (``leaf_size``): length / width = extents along / across the projection's main axis (organized:
+   each end from its ``end_pixels`` outermost pixels plus the expected sub-pixel gap to the outline;
+   unorganized: + half a point spacing), surface length along the midrib (never below the length), areas
+   from pixel footprints with slopes averaged over ``gradient_window`` pixels.
 
-Quality values:
-
-* ``inlier_ratio`` = fraction of the cleaned points within ``threshold_mm`` of the final plane (the same
-  definition for every fitter); ``rms_mm`` = RMS distance of the cleaned points to it (noise plus
-  leaf curvature). Flags: see ``types.LEAF_FLAGS``; 'low_inliers' when inlier_ratio < ``low_inlier_ratio``.
-* ``length_sigma_mm`` / ``width_sigma_mm``: 1-sigma uncertainty of the extent from its two end points,
-  each combining (a) pixel quantization of the outline, step/sqrt(12) with step = the in-plane size of
-  one pixel along the axis at that end, (b) outline placement, ``mask_sigma_px`` x step (1.5 px: mask
-  placement and thin tips narrower than a pixel; calibrated on bench/accuracy.py so that ~95% of
-  tomato-leaflet length errors fall within 2 sigma), and (c) residual
-  depth noise after denoising moved into the plane, sigma_range x sqrt(8 / (w (w + 1))) x sin(view angle);
-  sigma_L = sqrt(2 x per-end variance). For unorganized points step = the median point spacing and (c)
-  uses the plane rms. It does not cover occlusion, truncation, or an end placed by the fill where the
-  camera measured no depth ('end_filled': such lengths are usually short; see flags).
-
-Degenerate input (no, too few, collinear or NaN points) gives a LeafMeasurement of NaNs with
+Quality: ``inlier_ratio`` = share of the cleaned points within ``threshold_mm`` of the final plane,
+``rms_mm`` their RMS distance to it; flags in ``types.LEAF_FLAGS``. ``length_sigma_mm`` /
+``width_sigma_mm``: 1 sigma of the extent, sqrt(2 x per-end variance), each end combining pixel
+quantization (step / sqrt(12), step = one pixel's in-plane size along the axis there), outline placement
+(``mask_sigma_px`` x step) and the residual depth noise moved into the plane (sigma_range x
+sqrt(8 / (w (w + 1))) x sin(view angle); unorganized: the plane rms). It does not cover occlusion,
+truncation or an end placed by the fill ('end_filled'). Degenerate input gives NaNs with
 'too_few_points' or 'fit_failed', never an exception.
 """
 
@@ -102,11 +76,9 @@ _FILL_LEVERAGE = 0.05
 # _surface_range extrapolates the quadric only when it explains the kept points better than their plane
 # by at least this F statistic (5 and n - 6 degrees of freedom): noise alone is not bent on into a tip
 _QUADRIC_F = 10.0
-# ... and only when the (denoised) kept points lie within this RMS of their quadric: a single leaf's do
-# (0.06-0.10 mm on the simulator's tuning seasons), a mask over two leaves' does not (1.1 mm), and
-# extending its surface throws its pixels without depth far out (+12 mm on one 505 leaf). Real leaves are
-# wavier than the simulator's quadrics (0.7-4.3 mm on the shared real single leaves): those keep the range
-# rule
+# ... and only when the (denoised) kept points lie within this RMS of their quadric: a single smooth leaf's
+# do, a mask over two leaves' does not, and extending its surface would throw its pixels without depth far
+# out. Leaves wavier than a quadric keep the range rule (docs/decisions/0004-surface-fill.md)
 _SURFACE_MAX_RMS_MM = 0.5
 
 
@@ -121,8 +93,7 @@ class MeasureParams:
     outlier_k: int = 8  # unorganized: kNN statistical outlier removal
     outlier_std_ratio: float = 2.5
     cluster_radius_factor: float = 3.0  # unorganized: radius graph = factor x median NN distance
-    denoise: bool = True  # along-ray local linear range fit (organized only)
-    denoise_window: int = 13
+    denoise_window: int = 13  # along-ray local linear range fit (organized only), pixels
     gradient_window: int = 21  # window of the slope fit used for pixel footprints (areas, pads)
     ring_grow_iterations: int = 3  # passes putting consistent eroded border pixels back (thin tips grow)
     ring_accept_sigma: float = 4.0  # eroded border pixels put back when within this many sigma
@@ -143,36 +114,23 @@ class MeasureParams:
     plant_height: bool = True
     # mask pixels whose depth is missing or was rejected (flying pixels at the outline, spikes, holes)
     # count for the areas and extents at the local fit's range, wherever that fit has at least
-    # fill_min_support x window^2 kept pixels; False: only those of the eroded interior (the earlier rule)
-    fill_mask: bool = True
+    # fill_min_support x window^2 kept pixels (the rest: from the leaf's overall shape, _surface_range)
     fill_min_support: float = 0.1
-    # ... and mask pixels beyond the local fit's reach, those without depth (projector shadows, grazing
-    # dropouts) and those whose own depth agrees with the fill (thin tips), from the leaf's overall shape:
-    fill_missing_depth: bool = True
-    # "surface": where the pixel's ray meets a quadratic surface fitted to the kept points (pipeline
-    # 0.3.3); "range": at a quadratic of the range in pixel coordinates (pipeline <= 0.3.2; it runs short
-    # on bent leaves whose tip the camera lost at grazing incidence; see _surface_range). Where a ray
-    # misses the surface, "range" fills the pixel
-    fill_model: str = "surface"
     # flag "depth_filled" when more than this share of the leaf's area pixels had no measured depth (their
     # geometry comes from the fitted surface, not from the camera)
     depth_filled_share: float = 0.5
     # flag "end_filled" when, at either end of the length, fewer than end_measured_min of the points in
     # the outer end_window share of the length have their own measured depth: that end is placed by the
-    # fill (a leaf seen nearly edge-on, a tip in a dropout), and its length is then usually short (on the
-    # simulator's tuning seasons 303/404/505, 33 of the 34 leaves >= 80 % visible whose length was off by
-    # more than 4 mm with the TRUE mask carry it, 73 of 669 in all)
+    # fill (a leaf seen nearly edge-on, a tip in a dropout), and its length is then usually short
     end_window: float = 0.15
     end_measured_min: float = 0.2
-    natural_plane: bool = True  # method leafgrow: project on the mean-surface-normal plane (organized)
     # organized: each end of the length and width from its end_pixels outermost pixels (noise-averaged,
-    # plus the expected sub-pixel gap to the true outline, leaf_size.end_position); 0: the outermost
-    # point plus half a pixel
+    # plus the expected sub-pixel gap to the true outline, leaf_size.end_position)
     end_pixels: int = 12
 
     def __post_init__(self) -> None:
-        if self.fill_model not in ("surface", "range"):
-            raise ValueError(f"fill_model must be 'surface' or 'range', not {self.fill_model!r}")
+        if self.end_pixels < 1:
+            raise ValueError(f"end_pixels must be at least 1, not {self.end_pixels!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -253,12 +211,12 @@ def _extent(
     pv: np.ndarray | None,
     pix: _Pixels | None = None,
     pts_raw: _RawPoints | None = None,
-    end_pixels: int = 0,
+    end_pixels: int,
 ) -> _Extent:
     """Length/width extents of ``pts`` (N, 3) on ``plane``. Organized scans (``pu``, ``pv`` (N, 3) tangents
-    per column / row step): the pixel steps at the ends; with ``pix`` (the points' pixels) and
-    ``end_pixels`` > 0 each end comes from ``leaf_size.end_position`` over its outermost pixels
-    (``pts_raw``: the measured points), else outermost point + half a step."""
+    per column / row step): the pixel steps at the ends; with ``pix`` (the points' pixels) and more than
+    2 x 3 x ``end_pixels`` points each end comes from ``leaf_size.end_position`` over its ``end_pixels``
+    outermost pixels (``pts_raw``: the measured points), else outermost point + half a step."""
     uv, h, basis = leaf_size.project_on_plane(pts, plane.normal, plane.offset_mm)
     centre, (main, perp) = leaf_size.main_axes(uv)
     q = uv - centre
@@ -267,7 +225,7 @@ def _extent(
     axis3, perp3 = main @ basis, perp @ basis
     k = min(5, s.size)
     m = max(3 * end_pixels, k)
-    use_ends = pix is not None and pu is not None and pv is not None and end_pixels > 0 and s.size > 2 * m
+    use_ends = pix is not None and pu is not None and pv is not None and s.size > 2 * m
     # the m outermost points at each end (sorted outwards), as candidates of both rules
     if s.size > 2 * m:
         cands = [
@@ -394,13 +352,11 @@ def _surface_range(
     where unknown). NaN where a ray misses the surface (grazing, or beyond the fold of the quadric);
     None with fewer than ``min_known`` known points.
 
-    Why not a quadratic of the RANGE in pixel coordinates (the earlier fill, ``_quadratic_range``): even
-    a flat leaf's range is not polynomial in the pixels (its inverse depth is affine), and a leaf that
-    bends away from the camera, so that its tip turns grazing and loses its depth, curves on in 3D, which
-    the surface extrapolates and the range polynomial does not. On the simulator's tuning seasons 303 /
-    404 / 505 / 606 (true masks, leaves at least 80 % visible) this cut the length RMSE of ``end_filled``
-    leaves from 7.2 / 11.7 / 10.5 / 2.6 to 5.0 / 6.8 / 7.1 / 1.8 mm, and of all leaves from 2.45 / 3.56 /
-    3.83 / 1.02 to 1.75 / 2.16 / 2.67 / 0.87 mm.
+    Why the surface before a quadratic of the RANGE in pixel coordinates (``_quadratic_range``, the
+    fallback where a ray misses the surface): even a flat leaf's range is not polynomial in the pixels
+    (its inverse depth is affine), and a leaf that bends away from the camera, so that its tip turns
+    grazing and loses its depth, curves on in 3D, which the surface extrapolates and the range polynomial
+    does not (docs/decisions/0004-surface-fill.md).
     """
     ok = known & np.isfinite(rng_img)
     rr, cc = np.nonzero(ok)
@@ -589,7 +545,7 @@ def measure_leaf(
         diff = grid - cam
         rng_img = _norm3(diff)
         rays = diff / rng_img[..., None]
-        win = int(params.denoise_window) if params.denoise else 3
+        win = int(params.denoise_window)
         # put eroded border pixels back where their range agrees with the local surface of the kept
         # ones; the window reaches 4 x erosion px (a tip loses erosion / sin(half tip angle) pixels)
         reach = max(win, int(2 * np.ceil(4 * params.erosion_px) + 1))
@@ -639,53 +595,47 @@ def measure_leaf(
         fit, gx, gy, support = cleaning.local_range_fit(
             rng_img, ext, window=win, where=mask, out_leverage=lev_img
         )
-        if params.fill_mask:
-            # a mask pixel not kept takes the local fit's range only with enough kept pixels around it
-            # (a handful of pixels at a window's corner extrapolate wildly)
-            weak = mask & ~ext & (support < params.fill_min_support * win * win)
-            if weak.any():
-                fit[weak] = gx[weak] = gy[weak] = np.nan
-        if params.fill_mask and params.fill_missing_depth:
-            # mask pixels beyond the local fit's reach (depth missing over a wide patch: projector
-            # shadow, grazing dropout; or, thin tips, pixels whose own depth agrees with the fill): the
-            # leaf's range there from its smooth overall shape, where the pixel's ray meets the quadric
-            # of the kept points (fill_model "surface"), else from a quadratic in pixel coordinates
-            far = mask & ~np.isfinite(fit) & (~valid | ~ext)
-            # the surface first (fill_model "surface"), then the range rule for the rays that missed it
-            for rule in ("surface", "range") if params.fill_model == "surface" else ("range",):
-                if not far.any():
-                    break
-                if rule == "surface":
-                    # the denoised ranges of the kept pixels (raw ones, noisy along their rays, tilt the
-                    # least-squares plane of an obliquely seen leaf)
-                    q = _surface_range(fit, rays, ext, far)
-                else:
-                    # a quadratic extrapolated over more than the known part of the leaf runs away: a
-                    # plane in pixel coordinates then
-                    q = _quadratic_range(rng_img, ext, far, linear=2 * int(ext.sum()) < int(mask.sum()))
-                if q is None:
-                    continue
-                ok_q = np.isfinite(q[0]) & (~valid[far] | (np.abs(rng_img[far] - q[0]) <= tol))
-                idx = np.flatnonzero(far)[ok_q]
-                fit.flat[idx], gx.flat[idx], gy.flat[idx] = q[0][ok_q], q[1][ok_q], q[2][ok_q]
-                lev_img.flat[idx] = _FILL_LEVERAGE
-                far &= ~np.isfinite(fit)
+        # a mask pixel not kept takes the local fit's range only with enough kept pixels around it
+        # (a handful of pixels at a window's corner extrapolate wildly)
+        weak = mask & ~ext & (support < params.fill_min_support * win * win)
+        if weak.any():
+            fit[weak] = gx[weak] = gy[weak] = np.nan
+        # mask pixels beyond the local fit's reach (depth missing over a wide patch: projector
+        # shadow, grazing dropout; or, thin tips, pixels whose own depth agrees with the fill): the
+        # leaf's range there from its smooth overall shape, where the pixel's ray meets the quadric
+        # of the kept points, else (rays that miss it) from a quadratic in pixel coordinates
+        far = mask & ~np.isfinite(fit) & (~valid | ~ext)
+        for rule in ("surface", "range"):
+            if not far.any():
+                break
+            if rule == "surface":
+                # the denoised ranges of the kept pixels (raw ones, noisy along their rays, tilt the
+                # least-squares plane of an obliquely seen leaf)
+                q = _surface_range(fit, rays, ext, far)
+            else:
+                # a quadratic extrapolated over more than the known part of the leaf runs away: a
+                # plane in pixel coordinates then
+                q = _quadratic_range(rng_img, ext, far, linear=2 * int(ext.sum()) < int(mask.sum()))
+            if q is None:
+                continue
+            ok_q = np.isfinite(q[0]) & (~valid[far] | (np.abs(rng_img[far] - q[0]) <= tol))
+            idx = np.flatnonzero(far)[ok_q]
+            fit.flat[idx], gx.flat[idx], gy.flat[idx] = q[0][ok_q], q[1][ok_q], q[2][ok_q]
+            lev_img.flat[idx] = _FILL_LEVERAGE
+            far &= ~np.isfinite(fit)
         good = ext & np.isfinite(fit)
-        d_hat = np.where(good, fit, rng_img) if params.denoise else rng_img
+        d_hat = np.where(good, fit, rng_img)
         # relative noise variance of each point's range: the fit's leverage (1 for a raw range)
-        if not params.denoise:
-            lev_img = np.ones_like(lev_img)
-        elif not good.all():
+        if not good.all():
             lev_img = np.where(ext & ~good, 1.0, lev_img)
         # area pixels: the kept ones plus mask pixels whose depth was missing or rejected (flying
-        # pixels, spikes, holes; without fill_mask only those of the eroded interior): the mask says
-        # leaf there, the surface fit gives the geometry. With fill_mask they count for the extents too.
-        interior = (mask if params.fill_mask else eroded) & ~ext & np.isfinite(fit)
+        # pixels, spikes, holes): the mask says leaf there, the surface fit gives the geometry. They
+        # count for the extents too.
+        interior = mask & ~ext & np.isfinite(fit)
         area_px = ext | interior
         if int((area_px & ~valid).sum()) > params.depth_filled_share * int(area_px.sum()):
             flags.append("depth_filled")
-        if params.fill_mask:
-            ext = area_px
+        ext = area_px
         d_hat = np.where(interior, fit, d_hat)
         no_ray = interior & ~np.isfinite(rays[..., 0])  # missing depth (rejected ones keep their ray)
         if no_ray.any():
@@ -711,22 +661,17 @@ def measure_leaf(
         r_area = rays[area_px]
         pd_area = cam + d_hat[area_px][:, None] * r_area
         pd_grid[area_px] = pd_area
-        same = ext is area_px  # fill_mask: the extents use every area pixel
-        ext_pts = pd_area if same else pd_grid[ext]
+        ext_pts = pd_area  # the extents use every area pixel
         c_ext = np.ones(ext_pts.shape[0]) @ ext_pts / ext_pts.shape[0]  # BLAS sums (faster than mean(axis=0))
         spacing = cleaning.neighbour_spacing(pd_grid, ext)
         pu_a, pv_a = leaf_size.grid_tangents(rays, d_hat, gx, gy, area_px, at=area_px)
-        if same:
-            pu, pv = pu_a, pv_a
-        else:
-            ext_a = ext[area_px]  # ext is a subset of area_px: its pixels among the area pixels
-            pu, pv = pu_a[ext_a], pv_a[ext_a]
+        pu, pv = pu_a, pv_a
         er, ec = np.nonzero(ext)
         pix_ext = _Pixels(ec, er)
         var_ext = lev_img[ext]
         # the measured points where their own depth was kept (NaN elsewhere): unbiased end positions
         pts_raw = _RawPoints(grid.reshape(-1, 3), er * ww + ec, (good & valid)[ext])
-        noise_scale = win * spacing if params.denoise else None
+        noise_scale = win * spacing
         cr = _cross3(pu_a, pv_a)
         if refine_plane:
             # natural reference plane: perpendicular to the area-weighted mean surface normal
@@ -746,8 +691,8 @@ def measure_leaf(
                 return _nan_leaf(label, n_core, [*flags, "fit_failed"], centroid=centre)
         area = float(_norm3(cr).sum())
         proj_area = float(np.abs(cr @ main.normal).sum())
-        r_ext = r_area if same else rays[ext]
-        lev = float(np.sqrt(8.0 / (win * (win + 1)))) if params.denoise else 1.0
+        r_ext = r_area
+        lev = float(np.sqrt(8.0 / (win * (win + 1))))
         noise_end = sigma_r * lev
         mask_sigma = params.mask_sigma_px
     else:
@@ -768,7 +713,14 @@ def measure_leaf(
     if inlier_ratio < params.low_inlier_ratio:
         flags.append("low_inliers")
     extent = partial(
-        _extent, ext_pts, spacing=spacing, pu=pu, pv=pv, pix=pix_ext, pts_raw=pts_raw, end_pixels=params.end_pixels
+        _extent,
+        ext_pts,
+        spacing=spacing,
+        pu=pu,
+        pv=pv,
+        pix=pix_ext,
+        pts_raw=pts_raw,
+        end_pixels=params.end_pixels,
     )
     ex_main = extent(main)
     ex_len = extent(planes["length"]) if "length" in planes else ex_main
@@ -874,7 +826,7 @@ def measure_scan(
                 camera_center=cam,
                 label=lab,
                 flags=lp.flags,
-                refine_plane=method == "leafgrow" and params.natural_plane,
+                refine_plane=method == "leafgrow",
             )  # fmt: skip
         )
     height = NAN
@@ -883,7 +835,9 @@ def measure_scan(
 
         # without any leaf mask (a depth-only scan) the plant is what stands above the support plane
         leaf_mask = labels > 0
-        height = plant_height(cloud, leaf_mask if leaf_mask.any() else None, rng=np.random.default_rng([seed, 1 << 30]))
+        height = plant_height(
+            cloud, leaf_mask if leaf_mask.any() else None, rng=np.random.default_rng([seed, 1 << 30])
+        )
     record = {**params.to_dict(), "method": method, "seed": int(seed), "fitters": sorted(fitters)}
     return ScanMeasurement(
         leaves=tuple(leaves),

@@ -145,8 +145,6 @@ def test_narrow_leaf_bent_more_than_wide_keeps_its_width():
 
 def test_tip_without_depth_is_measured_from_the_mask():
     # the last 20 % of the leaf (its tip side) has no depth at all, as in a projector shadow
-    from dataclasses import replace
-
     leaf = render(LeafSpec(60, 30, pitch=0.3, distance=450), rng=np.random.default_rng(11))
     m = leaf.labels == 1
     _, cc = np.nonzero(m)
@@ -158,9 +156,6 @@ def test_tip_without_depth_is_measured_from_the_mask():
     lf = measure_scan(shadow, lab, params=P).leaves[0]
     assert abs(lf.length_mm - tr.length_natural) < 1.0 and abs(lf.width_mm - tr.width_natural) < 0.5
     assert abs(lf.area_mm2 - tr.area) / tr.area < 0.02
-    # without the quadratic fill the shadowed part is lost
-    off = measure_scan(shadow, lab, params=replace(P, fill_missing_depth=False)).leaves[0]
-    assert off.length_mm < tr.length_natural - 8
     # a fifth without depth is measured as usual; most of the leaf without depth is said so; an end
     # placed by the fill is said so (its length is an extrapolation, here a good one)
     assert "depth_filled" not in lf.flags and "end_filled" in lf.flags
@@ -175,39 +170,33 @@ def test_tip_without_depth_is_measured_from_the_mask():
 def test_a_bent_leaf_s_lost_tip_curves_on_with_its_surface(side):
     # a leaf bent 60 degrees along its midrib, seen steeply (pitch 1.2 rad), with 45 % of its length
     # without depth at either end, as where a tip bends away and turns grazing: its ray meets the
-    # quadratic surface of the rest of the leaf where the tip is; a quadratic of the range in pixel
-    # coordinates (pipeline 0.3.2, fill_model="range") runs 5-7 mm short
-    from dataclasses import replace
-
+    # quadratic surface of the rest of the leaf where the tip is
     for seed in (0, 1):
-        leaf = render(LeafSpec(60, 30, kb=np.deg2rad(60) / 60, pitch=1.2, distance=450), rng=np.random.default_rng(seed))
+        leaf = render(
+            LeafSpec(60, 30, kb=np.deg2rad(60) / 60, pitch=1.2, distance=450), rng=np.random.default_rng(seed)
+        )
         m = leaf.labels == 1
         _, cc = np.nonzero(m)
         cols = np.arange(m.shape[1])[None, :]
-        lost = cols <= cc.min() + 0.45 * np.ptp(cc) if side == "first" else cols >= cc.max() - 0.45 * np.ptp(cc)
+        lost = (
+            cols <= cc.min() + 0.45 * np.ptp(cc) if side == "first" else cols >= cc.max() - 0.45 * np.ptp(cc)
+        )
         xyz = leaf.xyz.copy()
         xyz[m & lost] = np.nan
         cloud = ScanCloud(xyz=xyz, rgb=None, camera=leaf.camera)
         lab = m.astype(np.int32)
         true_len = leaf.truth.length_natural
         lf = measure_scan(cloud, lab, params=P).leaves[0]
-        old = measure_scan(cloud, lab, params=replace(P, fill_model="range")).leaves[0]
         assert abs(lf.length_mm - true_len) < 1.5, (seed, lf.length_mm, true_len)
-        assert old.length_mm < true_len - 4.0
         assert "end_filled" in lf.flags  # the end is still an extrapolation, and said so
-    with pytest.raises(ValueError, match="fill_model"):
-        MeasureParams(fill_model="spline")
 
 
 def test_flying_pixels_at_the_outline_do_not_shrink_the_area():
-    from dataclasses import replace
-
+    # the outline's flying pixels are rejected as depths but still count as leaf, at the local fit's range
     leaf = render(LeafSpec(60, 30, pitch=0.3, distance=450), rng=np.random.default_rng(11))
     tr = leaf.truth
     a = _measure(leaf)
-    b = _measure(leaf, params=replace(P, fill_mask=False))  # flying outline pixels dropped
     assert abs(a.area_mm2 - tr.area) / tr.area < 0.004
-    assert b.area_mm2 < a.area_mm2 - 5
 
 
 def test_quadratic_range_fill_reproduces_smooth_ranges():
@@ -246,7 +235,7 @@ def test_bent_small_far_leaflets_have_their_surface_length_within_3_percent():
                 errs.append(lf.surface_length_mm / leaf.truth.surface_length - 1)
                 assert lf.surface_length_mm >= lf.length_mm
     e = np.abs(errs)
-    assert e.max() < 0.03 and e.mean() < 0.01  # pipeline 0.2.0: up to 2.5 %, 1.4 % on average
+    assert e.max() < 0.03 and e.mean() < 0.01
 
 
 def test_thin_tip_of_a_long_bent_leaf_grows_back():
@@ -258,21 +247,17 @@ def test_thin_tip_of_a_long_bent_leaf_grows_back():
                     yaw=0.22402, distance=595.8, kind="maize")  # fmt: skip
     leaf = render(spec, rng=np.random.default_rng(1))
     tr = leaf.truth
-    one = _measure(leaf, params=replace(P, ring_grow_iterations=1, fill_model="range"))
+    one = _measure(leaf, params=replace(P, ring_grow_iterations=1))
     lf = _measure(leaf)
     assert abs(lf.length_mm - tr.length_natural) < 6.0  # 0.8 %
-    # one pass with the range fill: the tip is lost (the surface fill would not step in either: this
-    # long leaf is no one quadric, 13.5 mm RMS)
+    # one pass: the tip is lost (the surface fill does not step in: this long leaf is no one quadric)
     assert one.length_mm < tr.length_natural - 12.0
     assert abs(lf.surface_length_mm - tr.surface_length) / tr.surface_length < 0.01
 
 
-def test_end_pixels_zero_keeps_the_half_pixel_rule(flat_clean):
-    from dataclasses import replace
-
-    lf = _measure(flat_clean, params=replace(P, end_pixels=0))
-    assert abs(lf.length_mm - 50) < 0.3 and abs(lf.width_mm - 25) < 0.3
-    assert PIPELINE_VERSION == "0.3.4"
+def test_end_pixels_must_be_positive():
+    with pytest.raises(ValueError, match="end_pixels"):
+        MeasureParams(end_pixels=0)
 
 
 def _pinhole_rays(h, w, f=1700.0):
@@ -296,10 +281,10 @@ def _bent_leaf_ranges(rays, pitch, bend):
     return np.where((r1 > 0) & ((r1 < r2) | ~(r2 > 0)), r1, r2), e1
 
 
-@pytest.mark.parametrize(("pitch", "bend", "max_err_mm", "old_min_err_mm"), [(0.9, 0.0, 0.1, 3.0), (0.6, 0.005, 0.5, 5.0)])
-def test_surface_fill_extends_the_leaf_s_own_shape(pitch, bend, max_err_mm, old_min_err_mm):
+@pytest.mark.parametrize(("pitch", "bend", "max_err_mm"), [(0.9, 0.0, 0.1), (0.6, 0.005, 0.5)])
+def test_surface_fill_extends_the_leaf_s_own_shape(pitch, bend, max_err_mm):
     # 60 % of a leaf without depth (a grazing tip): its rays meet the quadric of the measured 40 %
-    from service.core.measure import _quadratic_range, _surface_range
+    from service.core.measure import _surface_range
 
     h, w = 60, 140
     rays = _pinhole_rays(h, w)
@@ -313,8 +298,6 @@ def test_surface_fill_extends_the_leaf_s_own_shape(pitch, bend, max_err_mm, old_
     assert np.nanmax(along) < max_err_mm
     assert np.allclose(dx, np.gradient(rng, axis=1)[at], atol=0.05)
     assert np.allclose(dy, np.gradient(rng, axis=0)[at], atol=0.05)
-    old, _, _ = _quadratic_range(img, known, at, linear=True)  # the 0.3.2 rule here
-    assert np.max(np.abs((old - rng[at]) * (rays[at] @ e1))) > old_min_err_mm
     # points of two surfaces 12 mm apart (a mask over two leaves) are no surface to extend
     two = np.where(np.arange(w)[None, :] < 0.2 * w, img, img + 12.0)
     assert _surface_range(two, rays, known, at) is None
