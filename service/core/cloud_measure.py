@@ -187,8 +187,9 @@ def _planes(q: np.ndarray, radius: float, max_neighbours: int) -> tuple[np.ndarr
 
 def local_surface(
     p: np.ndarray, spacing: float, *, merge_mm: float, smooth_radius: float, max_neighbours: int
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """(smoothed points (N, 3), unit normals (N, 3) with arbitrary sign, residual rms mm).
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """(smoothed points (N, 3), unit normals (N, 3) with arbitrary sign, residual rms mm, the scale mm of
+    the planes).
 
     The local planes are fitted on the voxel means of a grid of ``scale`` = max(spacing, merge_mm) mm
     (at most a tenth of the leaf's width), over the means within ``smooth_radius`` x scale: both layers of
@@ -212,7 +213,7 @@ def local_surface(
         if wider <= 1.2 * scale:
             break
         scale = wider
-    return p - off[:, None] * normal, normal, resid
+    return p - off[:, None] * normal, normal, resid, scale
 
 
 def natural_normal(normals: np.ndarray) -> np.ndarray | None:
@@ -376,7 +377,7 @@ def measure_leaf_points(
     # sample points lie inside the outline, about half a spacing in from it; cell centres of an occupancy
     # grid do not (a cell is occupied wherever the leaf enters it): no pad, no band for them
     pad = 0.0 if on_lattice(p, spacing) else spacing
-    sm, normals, resid = local_surface(
+    sm, normals, resid, scale = local_surface(
         p, spacing, merge_mm=params.merge_mm, smooth_radius=params.smooth_radius,
         max_neighbours=params.smooth_max_neighbours,
     )  # fmt: skip
@@ -425,11 +426,19 @@ def measure_leaf_points(
             if nrm > 0 and near.any():
                 ext += max(0.0, -float(((sm[near] - end) @ (inward / nrm)).min()))
         surf_len = arc + ext + pad
-    if curve is not None:
-        chart = _unroll(sm, curve, perp3)
+    # the area on the smoothed surface sampled at the planes' scale: finer, neighbouring points sit on
+    # neighbouring planes whose small offsets would add to it
+    if scale > 1.5 * spacing:
+        sa = voxel_means(sm, scale)
+        sa_spacing = _spacing(cKDTree(sa), sa)
     else:
-        chart = np.stack([s, t], axis=1)
-    area, proj_area = surface_area(chart, sm, normal, spacing=spacing, max_edge=params.max_edge, band=pad > 0)
+        sa, sa_spacing = sm, spacing
+    if curve is not None:
+        chart = _unroll(sa, curve, perp3)
+    else:
+        uv_a, _, _ = leaf_size.project_on_plane(sa, normal, offset)
+        chart = (uv_a - c2) @ np.stack([ax, perp]).T
+    area, proj_area = surface_area(chart, sa, normal, spacing=sa_spacing, max_edge=params.max_edge, band=pad > 0)
 
     per_end = spacing**2 / 12.0 + resid**2
     sigma = float(np.sqrt(2.0 * per_end))
