@@ -17,7 +17,7 @@ from service.api.observability import install_observability
 from service.api.ratelimit import make_rate_limiter
 from service.api.routers import alerts, growth, health, overlay, plants, scans, webhooks
 from service.config import Settings, get_settings
-from service.usecases.dispatch import get_dispatcher, shutdown_dispatcher
+from service.usecases.tasks import get_dispatcher, shutdown_dispatcher
 from service.web import mount_dashboard
 
 log = logging.getLogger("leafgrow.api")

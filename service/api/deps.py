@@ -15,8 +15,8 @@ from service.api.ratelimit import MemoryRateLimiter, RateLimiter
 from service.config import Settings
 from service.db.models import ApiKey, Farm
 from service.db.session import get_session_factory
-from service.usecases.dispatch import Dispatcher, JobBuffer
 from service.usecases.farms import authenticate
+from service.usecases.jobs import Dispatcher, JobBuffer
 
 
 @dataclass

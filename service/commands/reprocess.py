@@ -20,9 +20,9 @@ def run(args: argparse.Namespace) -> int:
     from service.db.migrate import upgrade
     from service.db.models import Plant, Scan
     from service.db.session import session_scope
-    from service.usecases.dispatch import JobBuffer, get_dispatcher
+    from service.usecases.jobs import JobBuffer
     from service.usecases.process_scan import mark_for_reprocess
-    from service.usecases.tasks import TASKS
+    from service.usecases.tasks import TASKS, get_dispatcher
 
     settings = get_settings()
     upgrade(settings.resolved_database_url)

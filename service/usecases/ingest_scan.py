@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session
 
 from service.adapters.storage import LocalStorage
 from service.db.models import Farm, Plant, Scan, ScanFile
-from service.usecases.dispatch import JobBuffer
+from service.usecases.jobs import JobBuffer
 from service.usecases.multipart import ReceivedForm
 
 log = logging.getLogger("leafgrow.upload")

@@ -35,7 +35,7 @@ QUEUES = {  # task name -> queue (Celery queue; in-process: the webhooks queue h
 
 
 class Dispatcher(Protocol):
-    """Sends a job by name: to Celery (Redis) or to the in-process pool (:mod:`service.usecases.dispatch`)."""
+    """Sends a job by name: to Celery (Redis) or to the in-process pool (:mod:`service.usecases.tasks`)."""
 
     def send(self, name: str, *args: Any, queue: str | None = None) -> None: ...
 

@@ -45,8 +45,8 @@ def st_env(tmp_path: Path, receiver: str) -> Iterator[tuple[Any, str, Seed]]:
     from service.api.app import create_app
     from service.db.migrate import upgrade
     from service.db.session import dispose_engines, session_scope
-    from service.usecases.dispatch import shutdown_dispatcher
     from service.usecases.farms import create_farm
+    from service.usecases.tasks import shutdown_dispatcher
 
     url = f"sqlite:///{tmp_path / 'st.db'}"
     upgrade(url)

@@ -418,7 +418,7 @@ def _enqueue_twice_to_two_workers(pg_url: str, tmp_path: Path, procs: list[Any],
     for p in procs:
         p.wait_for_log(" ready.", 90)
     sid = api.upload(tmp_path, 0)
-    from service.usecases.dispatch import get_dispatcher
+    from service.usecases.tasks import get_dispatcher
 
     wait_until(lambda: counts(pg_url, sid)["stage"] == "measuring", 60, "the first delivery to be measuring")
     get_dispatcher(api.settings).send("scans.process", sid)  # the duplicate
