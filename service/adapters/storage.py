@@ -170,6 +170,7 @@ class Storage(Protocol):
 
 
 def _new_temp_upload(root: Path, field: str, limit_bytes: int) -> TempUpload:
+    (root / ".incoming").mkdir(parents=True, exist_ok=True)  # a cleaned-up scratch folder comes back
     fd, name = tempfile.mkstemp(dir=root / ".incoming", prefix=f"{field}-")
     os.close(fd)
     return TempUpload(Path(name), field, limit_bytes)
@@ -444,6 +445,7 @@ class S3Storage:
     def open_local(self, key: str) -> Iterator[Path]:
         """A temporary local copy of the object (same file name as the key's last part), removed on exit."""
         obj = self.object_key(key)
+        (self.root / ".downloads").mkdir(parents=True, exist_ok=True)
         tmpdir = Path(tempfile.mkdtemp(dir=self.root / ".downloads"))
         try:
             dest = tmpdir / key.rsplit("/", 1)[-1]
@@ -528,17 +530,31 @@ def parse_storage_url(url: str) -> tuple[str, str, dict[str, str]]:
     return parts.netloc, parts.path.strip("/"), options
 
 
+_S3_STORES: dict[tuple[str, str, str | None], S3Storage] = {}
+_S3_STORES_LOCK = threading.Lock()
+
+
 def make_storage(settings: Settings) -> Storage:
     """The storage the settings name: ``LEAFGROW_STORAGE_URL=s3://bucket/prefix`` for a bucket (the local
     storage folder then only holds uploads being received and temporary downloads), local files under the
-    storage folder otherwise."""
+    storage folder otherwise.
+
+    A bucket's store is made once per process and URL (its boto3 client takes about a second to build;
+    each task asks for the store again), a local one each time (it is only a path)."""
     url = settings.storage_url
     if not url:
         return LocalStorage(settings.resolved_storage_dir)
     bucket, prefix, options = parse_storage_url(url)
-    return S3Storage(
-        bucket,
-        prefix,
-        scratch=settings.resolved_storage_dir,
-        addressing_style=options.get("addressing_style"),
-    )
+    endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+    cache_key = (url, str(settings.resolved_storage_dir), endpoint)
+    with _S3_STORES_LOCK:
+        store = _S3_STORES.get(cache_key)
+        if store is None:
+            store = S3Storage(
+                bucket,
+                prefix,
+                scratch=settings.resolved_storage_dir,
+                addressing_style=options.get("addressing_style"),
+            )
+            _S3_STORES[cache_key] = store
+    return store

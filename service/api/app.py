@@ -9,7 +9,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from service.adapters.storage import LocalStorage
+from service.adapters.storage import make_storage
 from service.api.deps import AppState
 from service.api.errors import document_errors, install_error_handlers
 from service.api.limits import install_body_limits
@@ -50,7 +50,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.leafgrow = AppState(
         settings=settings,
-        storage=LocalStorage(settings.resolved_storage_dir),
+        storage=make_storage(settings),
         dispatcher=get_dispatcher(settings),
         rate_limiter=make_rate_limiter(settings.rate_limit_url or settings.broker_url),
     )

@@ -9,7 +9,7 @@ from typing import Annotated
 from fastapi import Depends, Request
 from sqlalchemy.orm import Session
 
-from service.adapters.storage import LocalStorage
+from service.adapters.storage import Storage
 from service.api.errors import ApiError
 from service.api.ratelimit import MemoryRateLimiter, RateLimiter
 from service.config import Settings
@@ -22,7 +22,7 @@ from service.usecases.jobs import Dispatcher, JobBuffer
 @dataclass
 class AppState:
     settings: Settings
-    storage: LocalStorage
+    storage: Storage
     dispatcher: Dispatcher
     rate_limiter: RateLimiter = field(default_factory=MemoryRateLimiter)
 

@@ -19,7 +19,7 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.adapters.storage import LocalStorage
+from service.adapters.storage import Storage
 from service.db.models import Farm, Plant, Scan, ScanFile
 from service.usecases.jobs import JobBuffer
 from service.usecases.multipart import ReceivedForm
@@ -353,7 +353,7 @@ def find_existing(session: Session, farm: Farm, plant: Plant, digest: str, idemp
 
 def create_scan(
     session: Session,
-    storage: LocalStorage,
+    storage: Storage,
     jobs: JobBuffer,
     *,
     farm: Farm,

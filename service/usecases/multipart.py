@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
 
-from service.adapters.storage import LocalStorage, TempUpload, TooLarge
+from service.adapters.storage import Storage, TempUpload, TooLarge
 
 MAX_TEXT_FIELD_BYTES = 64 * 1024
 MAX_TEXT_FIELDS = 50  # an upload has 6 at most (captured_at, plant_code, units and the cloud options)
@@ -49,7 +49,7 @@ class ReceivedForm:
 async def receive_form(
     content_type: str,
     body: AsyncIterator[bytes],
-    storage: LocalStorage,
+    storage: Storage,
     *,
     file_fields: set[str],
     limit_bytes: int,

@@ -8,12 +8,15 @@ never duplicates observations or leaf tracks. No database session is held while 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
 import logging
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,7 +27,7 @@ from service.adapters import scan_io
 from service.adapters.detectors import get_detector
 from service.adapters.errors import ScanFormatError
 from service.adapters.fitters import measure, measure_points
-from service.adapters.storage import LocalStorage, StorageError
+from service.adapters.storage import Storage, StorageError, make_storage
 from service.config import Settings
 from service.core.camera_estimate import scan_camera_center
 from service.core.points_view import render_view
@@ -35,6 +38,7 @@ from service.db.models import Scan
 from service.db.session import session_scope
 from service.metrics import observe_scan
 from service.usecases.alerting import Sightline
+from service.usecases.ingest_scan import FILE_FIELDS
 from service.usecases.jobs import JobBuffer, is_transient
 from service.usecases.persist import persist_results
 
@@ -90,7 +94,7 @@ def run(scan_id: str, force: bool = False, *, settings: Settings, jobs: JobBuffe
     """Process one scan. Returns the final status ('done', 'failed', 'skipped' or 'missing'). The webhook
     jobs of the alerts it opened are in ``jobs`` (committed: the caller sends them)."""
     url = settings.resolved_database_url
-    storage = LocalStorage(settings.resolved_storage_dir)
+    storage = make_storage(settings)
     with session_scope(url) as s:
         scan = s.get(Scan, scan_id)
         if scan is None:
@@ -106,18 +110,21 @@ def run(scan_id: str, force: bool = False, *, settings: Settings, jobs: JobBuffe
         scan.error = None
         scan.attempts += 1
         scan.started_at = utcnow()
-        files = {f.kind: storage.path(f.storage_key) for f in scan.files}
+        keys = {f.kind: f.storage_key for f in scan.files if f.kind in FILE_FIELDS}  # not earlier outputs
         units, camera, farm_id = scan.units, scan.camera, scan.farm_id
         options = dict(scan.input_options or {})
     timer = Timer()
     timer.start("reading")
     view: np.ndarray | None = None
     try:
-        if _bare_points(files, camera):
-            result, labels, view, detector_info = _compute_points(scan_id, files, units, options, settings, timer)
-            sightline = None
-        else:
-            result, labels, detector_info, sightline = _compute(scan_id, files, units, camera, settings, timer)
+        with _local_files(storage, keys) as files:
+            if _bare_points(files, camera):
+                result, labels, view, detector_info = _compute_points(
+                    scan_id, files, units, options, settings, timer
+                )
+                sightline = None
+            else:
+                result, labels, detector_info, sightline = _compute(scan_id, files, units, camera, settings, timer)
     except BadScan as exc:
         _fail(url, scan_id, str(exc), storage_root=str(storage.root))
         _observe("failed", timer.seconds)
@@ -130,20 +137,30 @@ def run(scan_id: str, force: bool = False, *, settings: Settings, jobs: JobBuffe
     timer.start("tracking")
     _set_stage(url, scan_id, "tracking")
     labels_key = f"{farm_id}/{scan_id}/labels.png"
-    storage.put_bytes(labels_key, _png16(labels))
+    labels_png = _png16(labels)
+    storage.put_bytes(labels_key, labels_png)
     extra_files = []
     if view is not None:  # the picture of a cloud without a colour image (dashboard, overlay)
         view_key = f"{farm_id}/{scan_id}/view.png"
-        storage.put_bytes(view_key, _png_rgb(view))
-        vp = storage.path(view_key)
-        extra_files.append(("view", view_key, _sha(vp), vp.stat().st_size))
+        view_png = _png_rgb(view)
+        storage.put_bytes(view_key, view_png)
+        extra_files.append(("view", view_key, _sha(view_png), len(view_png)))
     status = persist_results(
         url, scan_id, result, detector_info=detector_info, labels_key=labels_key,
-        labels_sha=_sha(storage.path(labels_key)), labels_size=storage.path(labels_key).stat().st_size,
+        labels_sha=_sha(labels_png), labels_size=len(labels_png),
         timer=timer, jobs=jobs, sightline=sightline, extra_files=extra_files,
     )
     _observe(status, timer.seconds)
     return status
+
+
+@contextlib.contextmanager
+def _local_files(storage: Storage, keys: dict[str, str]) -> Iterator[dict[str, Path]]:
+    """A local path per kind for the readers: the stored files themselves, or temporary downloads of a
+    bucket's objects that are removed when the reading is over. A missing file is a ``NotFound`` storage
+    error (retried: the storage may be catching up)."""
+    with contextlib.ExitStack() as stack:
+        yield {kind: stack.enter_context(storage.open_local(key)) for kind, key in keys.items()}
 
 
 def _observe(status: str, stage_seconds: dict[str, float]) -> None:
@@ -293,9 +310,5 @@ def _png_rgb(rgb: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _sha(path: Any) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+def _sha(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()

@@ -15,13 +15,14 @@ look at rows of the key's farm: another farm's scan answers 404, like ``GET /sca
 
 from __future__ import annotations
 
-from pathlib import Path
+import contextlib
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
 
+from service.adapters.storage import NotFound, Storage
 from service.api.deps import Principal, require
 from service.api.errors import not_found
 from service.api.routers.scans import get_scan, scan_out
@@ -49,19 +50,15 @@ async def scan_overlay(scan_id: str, p: ReadKey) -> Response:
     """The scan's colour image with the detected leaf masks, outlines and leaf names drawn over it."""
     scan = get_scan(p, scan_id)  # 404 for a scan of another farm
     files = {f.kind: f for f in scan.files}
-    storage = p.uow.state.storage
     lab_file = files.get("labels")
-    if lab_file is None or not storage.path(lab_file.storage_key).is_file():
+    if lab_file is None:
         raise not_found("label image of this scan (it has not been measured yet)")
     names = scans_repo.leaf_names(p.session, scan.id, p.farm.id)
-    image_path: Path | None = None
-    background = "none"
-    for kind in ("image", "view"):  # a labelled cloud without a camera image has its rendered view
-        f = files.get(kind)
-        if f is not None and storage.path(f.storage_key).is_file():
-            image_path, background = storage.path(f.storage_key), kind
-            break
-    png = await run_in_threadpool(render_overlay, storage.path(lab_file.storage_key), image_path, names)
+    backgrounds = [(kind, files[kind].storage_key) for kind in ("image", "view") if kind in files]
+    drawn = await run_in_threadpool(_draw, p.uow.state.storage, lab_file.storage_key, backgrounds, names)
+    if drawn is None:
+        raise not_found("label image of this scan (it has not been measured yet)")
+    png, background = drawn
     return Response(
         png,
         media_type="image/png",
@@ -70,6 +67,26 @@ async def scan_overlay(scan_id: str, p: ReadKey) -> Response:
             "X-Leafgrow-Background": background,
         },
     )
+
+
+def _draw(
+    storage: Storage, labels_key: str, backgrounds: list[tuple[str, str]], names: dict[int, tuple[str, int | None]]
+) -> tuple[bytes, str] | None:
+    """(PNG, background kind) drawn from the stored files (local paths from ``open_local``: temporary
+    downloads on a bucket), or None when the label image is missing. The first background that exists is
+    used: a labelled cloud without a camera image has its rendered view."""
+    with contextlib.ExitStack() as stack:
+        try:
+            labels_path = stack.enter_context(storage.open_local(labels_key))
+        except NotFound:
+            return None
+        for kind, key in backgrounds:
+            try:
+                image_path = stack.enter_context(storage.open_local(key))
+            except NotFound:
+                continue
+            return render_overlay(labels_path, image_path, names), kind
+        return render_overlay(labels_path, None, names), "none"
 
 
 @router.get("/dashboard/scans", response_model=ScanList)

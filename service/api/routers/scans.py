@@ -7,10 +7,11 @@ from typing import Any
 
 from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.responses import JSONResponse, Response, StreamingResponse
 from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 
+from service.adapters.storage import NotFound
 from service.api.deps import Admin, Principal, Reader, ReaderOrUploader, Uploader
 from service.api.errors import ApiError, not_found
 from service.api.schemas import ObservationList, ObservationOut, ScanAccepted, ScanFileOut, ScanOut
@@ -177,19 +178,23 @@ def scan_leaves(scan_id: str, p: Reader) -> ObservationList:
     return ObservationList(items=[observation_out(o, n) for o, n in scans_repo.scan_observations(p.session, scan.id)])
 
 
-@router.get("/scans/{scan_id}/files/{kind}", responses={404: {"description": "not found"}},
-            response_class=FileResponse)
-def scan_file(scan_id: str, kind: str, p: Reader) -> FileResponse:
+@router.get("/scans/{scan_id}/files/{kind}",
+            responses={200: {"content": {"application/octet-stream": {}}, "description": "the file's bytes"},
+                       404: {"description": "not found"}},
+            response_class=StreamingResponse)
+def scan_file(scan_id: str, kind: str, p: Reader) -> StreamingResponse:
     """Download a stored file of the scan: cloud, image, masks, depth, camera, or the pipeline's
-    ``labels`` (16-bit PNG of the masks that were measured)."""
+    ``labels`` (16-bit PNG of the masks that were measured). Streamed from the storage (local files or
+    the bucket) in chunks, never read whole into memory."""
     scan = get_scan(p, scan_id)
     f = next((f for f in scan.files if f.kind == kind), None)
     if f is None:
         raise not_found(f"file {kind!r} of this scan")
-    path = p.uow.state.storage.path(f.storage_key)
-    if not path.is_file():
-        raise not_found(f"file {kind!r} of this scan")
-    return FileResponse(path, media_type=f.content_type)
+    try:
+        download = p.uow.state.storage.stream(f.storage_key)
+    except NotFound:
+        raise not_found(f"file {kind!r} of this scan") from None
+    return StreamingResponse(download, media_type=f.content_type, headers={"Content-Length": str(download.size)})
 
 
 @router.delete("/scans/{scan_id}", status_code=204, responses={404: {"description": "not found"}})
