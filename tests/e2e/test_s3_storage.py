@@ -133,3 +133,54 @@ def test_upload_process_download_reprocess_delete_on_s3(s3, db_url, tmp_path, mo
         assert not [k for k in left if k.startswith(scan_prefix + "/")]
         assert f"{PREFIX}/unrelated/keep.bin" in left
         assert client.get(f"/api/v1/scans/{scan_id}/files/cloud", headers=auth(key)).status_code == 404
+
+
+@pytest.mark.redis
+@pytest.mark.slow
+def test_a_celery_worker_with_its_own_local_folder_processes_from_the_bucket(s3, db_url, tmp_path):
+    """The scaled-out shape: API and `leafgrow worker` processes with different local folders, sharing only
+    the database, a Redis broker and the bucket."""
+    import shutil
+
+    from fastapi.testclient import TestClient
+
+    from service.api.app import create_app
+    from tests.workers.harness import Env, RedisServer, start_worker
+
+    if shutil.which("redis-server") is None:
+        pytest.skip("redis-server not installed")
+    endpoint, bucket = s3
+    storage_url = f"s3://{bucket}/{PREFIX}"
+    redis_server = RedisServer(tmp_path)
+    redis_server.start()
+    worker = None
+    try:
+        s3_vars = {**s3_env(endpoint), "LEAFGROW_STORAGE_URL": storage_url}
+        api_env = Env(
+            redis_server.url, db_url, tmp_path / "api" / "local", tmp_path / "api" / "data", s3_vars
+        )
+        worker_env = Env(
+            redis_server.url, db_url, tmp_path / "worker" / "local", tmp_path / "worker" / "data", s3_vars
+        )
+        worker = start_worker(worker_env, tmp_path, "s3w")
+        api = api_env.settings(storage_url=storage_url)
+        key = new_farm_key(db_url, "S3 worker farm")
+        files = write_files(tmp_path / "upload")
+        with TestClient(create_app(api)) as client:
+            plant = client.post("/api/v1/plants", json={"code": "P1"}, headers=auth(key)).json()["id"]
+            mp, data = multipart(files, captured_at="2026-03-02T08:00:00Z")
+            r = client.post(f"/api/v1/plants/{plant}/scans", files=mp, data=data, headers=auth(key))
+            assert r.status_code == 202, r.text
+            scan_id = r.json()["id"]
+            body = wait_for_scan(client, key, scan_id, timeout_s=90)
+            assert body["status"] == "done" and body["leaf_count"] == 2, (body, worker.text()[-3000:])
+            labels = client.get(f"/api/v1/scans/{scan_id}/files/labels", headers=auth(key))
+            assert labels.status_code == 200 and labels.content[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"{PREFIX}/" in next(k for k in _objects(endpoint, bucket) if k.endswith("/labels.png"))
+        worker_local = tmp_path / "worker" / "local"
+        assert [p for p in worker_local.rglob("*") if p.is_file()] == []  # read by download, then removed
+        assert _durable_local_files(api) == []
+    finally:
+        if worker is not None:
+            worker.stop()
+        redis_server.stop()
