@@ -2,7 +2,11 @@
 
 Delivery is at-least-once done right: ``acks_late`` + ``task_reject_on_worker_lost`` (a killed worker's
 task goes back to the queue), prefetch 1, time limits below the Redis visibility timeout. Every task is
-idempotent (see service/usecases/process_scan.py), so a redelivery is harmless.
+idempotent (see service/usecases/process_scan.py), so a redelivery is harmless; a scan is taken with a
+lease, so a duplicate never runs beside a live worker. Recovery does not depend on beat: every worker
+process runs the light sweeper (workers/signals.py), and each pool child has the memory ceiling
+(``LEAFGROW_WORKER_MAX_MEMORY_MB``: an address-space limit, and a child grown past half of it is replaced
+after its task).
 """
 
 from __future__ import annotations
@@ -11,15 +15,16 @@ from celery import Celery
 from celery.schedules import crontab
 from kombu import Queue
 
+from service.adapters.storage import make_storage
 from service.config import get_settings
-from service.usecases.jobs import DIGEST, OVERDUE, QUEUES, SWEEP
+from service.usecases.jobs import DIGEST, OVERDUE, QUEUES
 
 settings = get_settings()
 if not settings.broker_url:
     raise RuntimeError("LEAFGROW_BROKER_URL is not set: Celery workers need a Redis broker "
                        "(without one, `leafgrow serve` runs tasks in-process)")
 
-SWEEP_INTERVAL_S = min(300.0, max(2.0, settings.sweep_stuck_after_s / 3))
+make_storage(settings)  # a wrong LEAFGROW_STORAGE_URL stops the worker at start, not every scan it takes
 
 app = Celery("leafgrow", broker=settings.broker_url, include=["workers.tasks"])
 app.conf.update(
@@ -27,6 +32,8 @@ app.conf.update(
     task_reject_on_worker_lost=True,
     task_acks_on_failure_or_timeout=True,
     worker_prefetch_multiplier=1,
+    # KiB; checked after each task: a child that kept more than half the ceiling is replaced
+    worker_max_memory_per_child=(settings.worker_max_memory_mb * 1024 // 2) or None,
     task_soft_time_limit=settings.task_soft_time_limit_s,
     task_time_limit=settings.task_time_limit_s,
     broker_transport_options={"visibility_timeout": settings.visibility_timeout_s},
@@ -38,8 +45,6 @@ app.conf.update(
     worker_cancel_long_running_tasks_on_connection_loss=False,
     timezone="UTC",
     beat_schedule={
-        # every 5 min by default; more often when scans count as stuck sooner (LEAFGROW_SWEEP_STUCK_AFTER_S)
-        "sweep-stuck-scans": {"task": SWEEP, "schedule": SWEEP_INTERVAL_S},
         "overdue-scan-check": {"task": OVERDUE, "schedule": crontab(minute=0, hour=6)},
         "weekly-digest": {"task": DIGEST, "schedule": crontab(minute=0, hour=7, day_of_week=1)},
     },
