@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from service.core.measure import MeasureParams, core_fitters, measure_leaf, measure_scan
+from service.core.measure.fill import quadratic_range, surface_range
 from service.core.types import LEAF_FLAGS, PIPELINE_VERSION, ScanCloud
 from tests.core._synth import LeafSpec, make_scan, render
 
@@ -200,7 +201,6 @@ def test_flying_pixels_at_the_outline_do_not_shrink_the_area():
 
 
 def test_quadratic_range_fill_reproduces_smooth_ranges():
-    from service.core.measure import _quadratic_range
 
     h, w = 40, 50
     rr, cc = np.mgrid[0:h, 0:w].astype(float)
@@ -208,17 +208,17 @@ def test_quadratic_range_fill_reproduces_smooth_ranges():
     known = np.zeros((h, w), bool)
     known[5:30, 5:35] = True
     at = ~known
-    val, dx, dy = _quadratic_range(d, known, at)
+    val, dx, dy = quadratic_range(d, known, at)
     assert np.allclose(val, d[at], atol=1e-6)
     assert np.allclose(dx, (0.3 + 0.02 * cc - 0.004 * rr)[at], atol=1e-8)
     assert np.allclose(dy, (-0.2 - 0.004 * cc + 0.004 * rr)[at], atol=1e-8)
     plane = 450 + 0.3 * cc - 0.2 * rr
-    val, dx, dy = _quadratic_range(plane, known, at, linear=True)
+    val, dx, dy = quadratic_range(plane, known, at, linear=True)
     assert np.allclose(val, plane[at], atol=1e-6) and np.allclose(dx, 0.3) and np.allclose(dy, -0.2)
-    assert _quadratic_range(d, np.zeros((h, w), bool), at) is None  # nothing known
+    assert quadratic_range(d, np.zeros((h, w), bool), at) is None  # nothing known
     one_row = np.zeros((h, w), bool)
     one_row[10, :] = True
-    assert _quadratic_range(d, one_row, at) is None  # degenerate support
+    assert quadratic_range(d, one_row, at) is None  # degenerate support
 
 
 def test_bent_small_far_leaflets_have_their_surface_length_within_3_percent():
@@ -284,7 +284,6 @@ def _bent_leaf_ranges(rays, pitch, bend):
 @pytest.mark.parametrize(("pitch", "bend", "max_err_mm"), [(0.9, 0.0, 0.1), (0.6, 0.005, 0.5)])
 def test_surface_fill_extends_the_leaf_s_own_shape(pitch, bend, max_err_mm):
     # 60 % of a leaf without depth (a grazing tip): its rays meet the quadric of the measured 40 %
-    from service.core.measure import _surface_range
 
     h, w = 60, 140
     rays = _pinhole_rays(h, w)
@@ -293,18 +292,18 @@ def test_surface_fill_extends_the_leaf_s_own_shape(pitch, bend, max_err_mm):
     known[:, : int(0.4 * w)] = True
     at = ~known
     img = np.where(known, rng, np.nan)
-    val, dx, dy = _surface_range(img, np.where(known[..., None], rays, np.nan), known, at)
+    val, dx, dy = surface_range(img, np.where(known[..., None], rays, np.nan), known, at)
     along = np.abs((val - rng[at]) * (rays[at] @ e1))  # the error along the leaf's length
     assert np.nanmax(along) < max_err_mm
     assert np.allclose(dx, np.gradient(rng, axis=1)[at], atol=0.05)
     assert np.allclose(dy, np.gradient(rng, axis=0)[at], atol=0.05)
     # points of two surfaces 12 mm apart (a mask over two leaves) are no surface to extend
     two = np.where(np.arange(w)[None, :] < 0.2 * w, img, img + 12.0)
-    assert _surface_range(two, rays, known, at) is None
+    assert surface_range(two, rays, known, at) is None
     # a strip of two pixel rows spans no surface; too few known pixels give nothing either
     strip = np.zeros((h, w), bool)
     strip[30:32, :56] = True
-    assert _surface_range(np.where(strip, rng, np.nan), rays, strip, at) is None
+    assert surface_range(np.where(strip, rng, np.nan), rays, strip, at) is None
     few = np.zeros((h, w), bool)
     few[30, 50:60] = True
-    assert _surface_range(np.where(few, rng, np.nan), rays, few, at) is None
+    assert surface_range(np.where(few, rng, np.nan), rays, few, at) is None
