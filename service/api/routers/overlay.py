@@ -16,6 +16,7 @@ look at rows of the key's farm: another farm's scan answers 404, like ``GET /sca
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Sequence
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query
@@ -70,7 +71,7 @@ async def scan_overlay(scan_id: str, p: ReadKey) -> Response:
 
 
 def _draw(
-    storage: Storage, labels_key: str, backgrounds: list[tuple[str, str]], names: dict[int, tuple[str, int | None]]
+    storage: Storage, labels_key: str, backgrounds: Sequence[tuple[str, str]], names: dict[int, tuple[str, int | None]]
 ) -> tuple[bytes, str] | None:
     """(PNG, background kind) drawn from the stored files (local paths from ``open_local``: temporary
     downloads on a bucket), or None when the label image is missing. The first background that exists is
