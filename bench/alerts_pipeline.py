@@ -71,10 +71,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from service.core.alerts import (  # noqa: E402
+    AlertCandidate,
     AlertRules,
+    PeerGrowth,
     SeriesPoint,
     evaluate_leaf,
     evaluate_wilting,
+    peer_growth,
     visit_representative,
 )
 from service.core.tracking import LeafDetection, TrackingParams, TrackState, track_scan, updated_tracks  # noqa: E402
@@ -94,6 +97,13 @@ class ScanRecord:
     # true leaf -> its true projected length (mm: what an ideal plane-projection measurement gives)
     true_length: dict[str, float] = field(default_factory=dict)
     view: int = 0  # index of the viewpoint in --views (0: the simulator's camera)
+    # the scan's geometry for the out-of-view test: the camera (CameraModel.to_dict, in the cloud's frame)
+    # and the organized cloud read every 4th pixel ((H/4, W/4, 3) float32, mm)
+    camera: dict[str, Any] | None = None
+    xyz4: np.ndarray | None = None
+    in_image: set[str] = field(default_factory=set)  # true leaves with at least one pixel in the image
+    width_sigmas: list[float] = field(default_factory=list)  # width_sigma_mm per detection
+    areas: list[float] = field(default_factory=list)  # area_mm2 per detection
 
 
 @dataclass
@@ -144,6 +154,23 @@ def view_seed_offset(azimuth_deg: float, elevation_deg: float) -> int:
     return int(1000 * (azimuth_deg + 360) + elevation_deg)
 
 
+FAST = {"growth_rate_factor": 0.2, "tip_loss_per_week": 0.3}
+"""The simulator's options for a fast-growing season with tip losses (``--fast-seeds``): the plant grows about
+10-20 % a week all season, and now and then one leaflet loses 20-30 % of its length and 0-5 % of its width."""
+
+
+def fast_seeds(args: argparse.Namespace) -> set[int]:
+    return {int(x) for x in str(getattr(args, "fast_seeds", "") or "").split(",") if x.strip()}
+
+
+def season_config(seed: int, args: argparse.Namespace) -> Any:
+    """The simulator's configuration of season ``seed`` (``FAST`` for the ``--fast-seeds``)."""
+    from service.synthetic import SimConfig  # noqa: PLC0415
+
+    base = SimConfig(event_rate=args.event_rate, **(FAST if seed in fast_seeds(args) else {}))
+    return base.at_resolution(args.width, round(args.width * base.height / base.width))
+
+
 def measure_season(seed: int, args: argparse.Namespace) -> Season:
     """Simulate, detect and measure one season (the expensive part; cached with ``--cache``).
 
@@ -152,12 +179,10 @@ def measure_season(seed: int, args: argparse.Namespace) -> Season:
     from datetime import timedelta  # noqa: PLC0415
 
     from service.adapters.detectors import get_detector  # noqa: PLC0415
-    from service.synthetic import SimConfig  # noqa: PLC0415
     from service.synthetic.render import render_scan  # noqa: PLC0415
     from service.synthetic.season import make_plants, scan_seed  # noqa: PLC0415
 
-    base = SimConfig(event_rate=args.event_rate)
-    base = base.at_resolution(args.width, round(args.width * base.height / base.width))
+    base = season_config(seed, args)
     views = parse_views(getattr(args, "views", ""))
     cfgs = [replace(base, azimuth_deg=az, elevation_deg=el) for az, el in views]
     detector = (
@@ -219,6 +244,7 @@ def _measured_record(scan: Any, cfg: Any, view: int, args: argparse.Namespace, d
     from service.synthetic.camera import nominal_pose  # noqa: PLC0415
 
     xyz = np.asarray(scan.cloud.xyz, dtype=np.float64)
+    E = np.eye(4)
     if not args.exact_frame:
         E = nominal_pose(cfg) @ np.linalg.inv(np.asarray(scan.camera.pose, dtype=float))
         xyz = xyz @ E[:3, :3].T + E[:3, 3]
@@ -248,6 +274,11 @@ def _measured_record(scan: Any, cfg: Any, view: int, args: argparse.Namespace, d
         },
         true_length={str(lf["leaf_id"]): float(lf["projected_length_mm"]) for lf in scan.truth["leaves"]},
         view=view,
+        camera={**scan.camera.to_dict(), "pose": (E @ np.asarray(scan.camera.pose, dtype=float)).tolist()},
+        xyz4=xyz[::4, ::4].astype(np.float32),
+        in_image={str(lf["leaf_id"]) for lf in scan.truth["leaves"]},
+        width_sigmas=[float(lf.width_sigma_mm) for lf in m.leaves],
+        areas=[float(lf.area_mm2) for lf in m.leaves],
     )
 
 
@@ -256,13 +287,33 @@ class Point:
     sp: SeriesPoint
     week: int
     truth: str | None
+    det: LeafDetection | None = None  # the detection it was (its centroid and axis in its scan's frame)
+    scan: ScanRecord | None = None
 
 
-def track_season(season: Season, params: TrackingParams) -> dict[str, list[Point]]:
+@dataclass
+class ViewVerdict:
+    """The out-of-view test of one track the tracker missed in a scan, and the truth about its leaf."""
+
+    plant: str
+    week: int
+    track: str
+    view: str  # service.core.visibility.view_status: out_of_view / hidden / visible
+    truth: str | None  # the track's true leaf (its observations' most frequent), None: no leaf
+    in_image: bool  # that leaf has at least one pixel in the scan's image
+
+
+def track_season(
+    season: Season, params: TrackingParams, verdicts: list[ViewVerdict] | None = None
+) -> dict[str, list[Point]]:
     """Run the tracker over every plant as the worker does; returns track id -> its observations.
 
     The views of one week are one visit: their scans share the tracker's scan index (the growth prior
-    counts visits, not views)."""
+    counts visits, not views). With ``verdicts`` (a list), each track missed in a scan whose geometry is
+    recorded gets the out-of-view test on its predicted place (``service.core.visibility.view_status``)."""
+    from service.core.types import CameraModel  # noqa: PLC0415
+    from service.core.visibility import view_status  # noqa: PLC0415
+
     series: dict[str, list[Point]] = {}
     for pid, recs in season.plants.items():
         tracks: list[TrackState] = []
@@ -277,19 +328,70 @@ def track_season(season: Season, params: TrackingParams) -> dict[str, list[Point
                 res,
                 lambda i, b=born, p=pid, n=counter: b.setdefault(i, f"{p}-T{next(n):03d}"),
             )
+            seen_now = set()
             for a in res.assignments:
                 tid = a.track_id if a.track_id is not None else born[a.detection_index]
-                d = r.detections[a.detection_index]
+                seen_now.add(tid)
+                k = a.detection_index
+                d = r.detections[k]
                 sp = SeriesPoint(
                     scan_id=f"{pid}-w{r.week}" + (f"v{r.view}" if r.view else ""),
                     captured_at=r.captured_at,
                     value_mm=float(d.length_mm) if d.valid else math.nan,
-                    sigma_mm=r.sigmas[a.detection_index],
+                    sigma_mm=r.sigmas[k],
                     flags=a.observation_flags(d.flags),  # as the service stores them
                     width_mm=float(d.width_mm) if d.valid else math.nan,
+                    width_sigma_mm=r.width_sigmas[k] if k < len(r.width_sigmas) else math.nan,
+                    area_mm2=r.areas[k] if d.valid and k < len(r.areas) else math.nan,
                 )
-                series.setdefault(tid, []).append(Point(sp, r.week, r.truth_ids[a.detection_index]))
+                series.setdefault(tid, []).append(Point(sp, r.week, r.truth_ids[k], d, r))
+            if verdicts is None or r.camera is None or r.xyz4 is None:
+                continue
+            missed = [t for t in tracks if t.track_id not in seen_now and t.track_id in series]
+            if not missed:
+                continue
+            cam = CameraModel.from_dict(r.camera)
+            places = np.array([t.centroid_mm for t in missed], dtype=float)
+            for t, v in zip(missed, view_status(places, r.xyz4, camera=cam), strict=True):
+                ids = [p.truth for p in series[t.track_id] if p.truth is not None]
+                truth = Counter(ids).most_common(1)[0][0] if ids else None
+                verdicts.append(ViewVerdict(pid, r.week, t.track_id, v, truth, truth in r.in_image))
     return series
+
+
+def plant_peers(series: dict[str, list[Point]], rules: AlertRules) -> dict[str, PeerGrowth]:
+    """Each plant's growth between its visits from its tracks' series (``service.core.alerts.peer_growth``)."""
+    by_plant: dict[str, dict[str, list[SeriesPoint]]] = {}
+    for tid, pts in series.items():
+        by_plant.setdefault(tid.rsplit("-T", 1)[0], {})[tid] = [p.sp for p in pts]
+    return {pid: peer_growth(s, rules) for pid, s in by_plant.items()}
+
+
+def alerts_of(series: dict[str, list[Point]], rules: AlertRules) -> dict[str, list[AlertCandidate]]:
+    """Every track's shrink candidates over its whole series, given its plant's peers' growth."""
+    peers = plant_peers(series, rules)
+    out = {}
+    for tid, pts in series.items():
+        pts = sorted(pts, key=lambda p: p.sp.captured_at)
+        pg = peers[tid.rsplit("-T", 1)[0]]
+        out[tid] = evaluate_leaf([p.sp for p in pts], rules, newest_only=False, peers=pg, leaf_id=tid)
+    return out
+
+
+def episodes(cands: Sequence[AlertCandidate], order: dict[str, int]) -> list[list[AlertCandidate]]:
+    """Candidates of one leaf grouped as the service keeps them: one open alert per leaf and kind, so a
+    candidate within two points of the previous one (``order``: scan id -> position in the leaf's series)
+    updates that alert (an upgrade to confirmed, or a repeat) instead of opening another."""
+    out: list[list[AlertCandidate]] = []
+    last = -10
+    for c in sorted(cands, key=lambda c: order[c.scan_id or ""]):
+        k = order[c.scan_id or ""]
+        if out and k - last <= 2:
+            out[-1].append(c)
+        else:
+            out.append([c])
+        last = k
+    return out
 
 
 def one_per_visit(series: dict[str, list[Point]], rules: AlertRules) -> dict[str, list[Point]]:
@@ -326,11 +428,20 @@ def same_visit_alerts(series: dict[str, list[Point]], rules: AlertRules) -> tupl
 
 @dataclass
 class Result:
+    """Counts over alerts (one per leaf episode, see :func:`episodes`) and observable events; ``*_c``: the
+    same for the alerts that were (or became) ``confirmed``."""
+
     tp: int = 0
     fp: Counter[str] = field(default_factory=Counter)
+    tp_c: int = 0
+    fp_c: int = 0
     late: int = 0
     events: int = 0
     found: int = 0
+    found_c: int = 0
+    scans: int = 0  # plant-scans ...
+    scans_out_of_view: int = 0  # ... where some missed track was out_of_view
+    views: Counter[str] = field(default_factory=Counter)  # "verdict:truth" of the missed tracks' tests
     events_all: int = 0
     found_all: int = 0
     # the counted events whose TRUE projected length fell by at least --detectable-fraction between the
@@ -368,6 +479,14 @@ class Result:
         return self.found / self.events if self.events else math.nan
 
     @property
+    def precision_c(self) -> float:
+        return self.tp_c / (self.tp_c + self.fp_c) if self.tp_c + self.fp_c else math.nan
+
+    @property
+    def recall_c(self) -> float:
+        return self.found_c / self.events if self.events else math.nan
+
+    @property
     def detectable_recall(self) -> float:
         return self.found_clear / self.events_clear if self.events_clear else math.nan
 
@@ -378,6 +497,7 @@ def score(
     rules: AlertRules,
     min_visible: float,
     detectable_fraction: float = 0.10,
+    verdicts: list[ViewVerdict] | None = None,
 ) -> Result:
     res = Result()
 
@@ -413,22 +533,29 @@ def score(
         return out
 
     hits: set[tuple[str, int]] = set()
-    for pts in series.values():
+    hits_c: set[tuple[str, int]] = set()
+    cands = alerts_of(series, rules)
+    for tid, pts in series.items():
         pts = sorted(pts, key=lambda p: p.sp.captured_at)
         by_scan = {p.sp.scan_id: k for k, p in enumerate(pts)}
-        for a in evaluate_leaf([p.sp for p in pts], rules, newest_only=False):
+        for ep in episodes(cands[tid], by_scan):
+            a = ep[0]
+            confirmed = any(c.severity == "confirmed" for c in ep)
             k = by_scan[a.scan_id or ""]
             p = pts[k]
             wins = windows(p.truth) if p.truth is not None else []
             inside = [j for j, (s, e) in enumerate(wins) if s <= p.week <= e]
             if inside:
                 res.tp += 1
+                res.tp_c += confirmed
                 hits.update((str(p.truth), j) for j in inside)
+                if confirmed:
+                    hits_c.update((str(p.truth), j) for j in inside)
                 continue
             if any(e < p.week <= e + 2 for _s, e in wins):
                 res.late += 1
                 continue
-            prev = [q for q in pts[:k] if ok(q.sp)]
+            prev = [q for q in pts[:k] if q.sp.usable]
             if p.truth is None:
                 cause = "no leaf"
             elif prev and prev[-1].truth != p.truth:
@@ -438,10 +565,12 @@ def score(
             else:
                 cause = "measured"
             res.fp[cause] += 1
+            res.fp_c += confirmed
             trail = ", ".join(
                 f"w{q.week} {q.truth} {q.sp.value_mm:.1f}{'' if ok(q.sp) else '*'}" for q in pts[: k + 1]
             )
-            res.false_alerts.append(f"{cause}: {p.sp.scan_id} {a.message} [{trail}]")
+            tier = "confirmed" if confirmed else "suspected"
+            res.false_alerts.append(f"{cause} ({tier}): {p.sp.scan_id} {a.message} [{trail}]")
         for j, p in enumerate(pts):
             truth = p.truth
             if (
@@ -465,6 +594,7 @@ def score(
             low = min((true_len.get((lid, w), math.inf) for w in range(s, ev_end + 1)), default=math.inf)
             clear = bool(ref > 0 and ref - low >= detectable_fraction * ref)
             res.events_clear += clear
+            res.found_c += (lid, j) in hits_c
             if (lid, j) in hits:
                 res.found += 1
                 res.found_clear += clear
@@ -492,6 +622,10 @@ def score(
                 )
             res.missed[cause] += 1
     _score_wilting(season, series, rules, res)
+    if verdicts is not None:
+        res.scans = sum(len(recs) for recs in season.plants.values())
+        res.scans_out_of_view = len({(v.plant, v.week) for v in verdicts if v.view == "out_of_view"})
+        res.views.update(f"{v.view}:{'in image' if v.in_image else 'outside'}" for v in verdicts)
     return res
 
 
@@ -541,7 +675,8 @@ def _cached_season(seed: int, args: argparse.Namespace) -> Season:
 
     key = (
         f"alerts_pipeline_s{seed}_p{args.plants}_w{args.weeks}_{args.width}_{args.detector}_r{args.event_rate:g}"
-        f"_{'exact' if args.exact_frame else 'robot'}_{PIPELINE_VERSION}_{CLASSICAL_VERSION}{_params_tag(args)}.pkl"
+        f"_{'exact' if args.exact_frame else 'robot'}_{PIPELINE_VERSION}_{CLASSICAL_VERSION}{_params_tag(args)}"
+        f"{'_fast' if seed in fast_seeds(args) else ''}_g.pkl"
     )
     f = args.cache / key
     if f.exists():  # plain containers (a pickled class of a script would be __main__'s)
@@ -563,17 +698,34 @@ def _cached_season(seed: int, args: argparse.Namespace) -> Season:
 
 def _add_true_lengths(season: Season, args: argparse.Namespace) -> None:
     """Fill each record's ``true_length`` from the simulator's plant states (no rendering needed)."""
-    from service.synthetic import SimConfig  # noqa: PLC0415
     from service.synthetic.season import make_plants  # noqa: PLC0415
     from service.synthetic.truth import leaf_truth  # noqa: PLC0415
 
-    cfg = SimConfig(event_rate=args.event_rate)
-    cfg = cfg.at_resolution(args.width, round(args.width * cfg.height / cfg.width))
+    cfg = season_config(season.seed, args)
     for plant in make_plants(args.plants, args.weeks, seed=season.seed, config=cfg):
         for r in season.plants.get(plant.plant_id, []):
             r.true_length = {
                 lf.leaf_id: float(leaf_truth(lf)["projected_length_mm"]) for lf in plant.state(r.week).leaves
             }
+
+
+def summary(r: Result) -> str:
+    """One line of a result: both tiers' precision and recall over observable events, false alerts per 1000
+    healthy leaf-weeks, the missed events by cause, the unobservable events apart, the out-of-view tests."""
+    n, fp = r.tp + sum(r.fp.values()), sum(r.fp.values())
+    hw = max(r.healthy_leaf_weeks, 1)
+    unobs, unobs_found = r.events_all - r.events, r.found_all - r.found
+    return (
+        f"confirmed+suspected: precision {r.precision:.3f} ({r.tp}/{n}) recall {r.recall:.3f} "
+        f"({r.found}/{r.events})  confirmed: precision {r.precision_c:.3f} ({r.tp_c}/{r.tp_c + r.fp_c}) recall "
+        f"{r.recall_c:.3f} ({r.found_c}/{r.events})  false alerts per 1000 healthy leaf-weeks "
+        f"{1000.0 * fp / hw:.2f} (confirmed {1000.0 * r.fp_c / hw:.2f}; {fp}/{r.healthy_leaf_weeks}: "
+        f"{dict(r.fp)})  missed {dict(r.missed)}  detectable {r.detectable_recall:.3f} "
+        f"({r.found_clear}/{r.events_clear})  unobservable events found {unobs_found}/{unobs}  late repeats "
+        f"{r.late}  scans with a track out_of_view {r.scans_out_of_view}/{r.scans} "
+        f"({r.scans_out_of_view / max(r.scans, 1):.1%}; tests {dict(sorted(r.views.items()))})  "
+        f"leaf_wilting right {r.wilt_right}/{r.wilt_alerts}, onsets found {r.wilt_found}/{r.wilt_onsets}"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -590,7 +742,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--min-visible", type=float, default=0.8, help="recall counts events of leaves this visible"
     )
-    ap.add_argument("--params", default="", help="JSON object of TrackingParams overrides (by name or by stage)")
+    ap.add_argument(
+        "--params", default="", help="JSON object of TrackingParams overrides (by name or by stage)"
+    )
     ap.add_argument(
         "--detector-params",
         default="",
@@ -609,6 +763,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="viewpoints 'AZ:EL,...' in degrees (default: the simulator's camera, -90:50); several: each "
         "plant-week is scanned from each, the alert rules get one size per week (see one_per_visit)",
     )
+    ap.add_argument(
+        "--fast-seeds",
+        default="",
+        help="seasons (comma-separated, also to be listed in --seeds) simulated fast-growing with tip losses "
+        "(FAST: the plant grows about 10-20 %% a week, a leaflet now and then loses 20-30 %% of its length, "
+        "little width)",
+    )
     ap.add_argument("--cache", type=Path, default=None, help="cache the measured seasons here")
     ap.add_argument("--verbose", action="store_true", help="list the missed events and the false alerts")
     ap.add_argument("--no-progress", dest="progress", action="store_false")
@@ -622,8 +783,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     for seed in [int(s) for s in args.seeds.split(",") if s.strip()]:
         season = _cached_season(seed, args)
-        every = track_season(season, params)
-        r = score(season, one_per_visit(every, rules), rules, args.min_visible, args.detectable_fraction)
+        verdicts: list[ViewVerdict] = []
+        every = track_season(season, params, verdicts)
+        r = score(
+            season, one_per_visit(every, rules), rules, args.min_visible, args.detectable_fraction, verdicts
+        )
         total.add(r)
         if len(parse_views(args.views)) > 1:
             n_all, n_same = same_visit_alerts(every, rules)
@@ -631,28 +795,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"[seed {seed}] given every view's size the rules propose {n_all} shrink-alert candidates, "
                 f"{n_same} of them between two views of one visit"
             )
-        print(
-            f"[seed {seed}] precision {r.precision:.3f} ({r.tp}/{r.tp + sum(r.fp.values())}, false: "
-            f"{dict(r.fp)})  recall {r.recall:.3f} ({r.found}/{r.events} events of well-visible leaves; "
-            f"missed: {dict(r.missed)}; detectable {r.detectable_recall:.3f} ({r.found_clear}/{r.events_clear}))  "
-            f"all events {r.found_all}/{r.events_all}  late repeats {r.late}  "
-            f"wilting alerts right {r.wilt_right}/{r.wilt_alerts}, onsets found {r.wilt_found}/{r.wilt_onsets}"
-        )
+        print(f"[seed {seed}{' fast' if seed in fast_seeds(args) else ''}] {summary(r)}")
         if args.verbose and r.missed_drops:
             print("   small drops:", "; ".join(r.missed_drops))
         if args.verbose:
             for line in r.false_alerts:
                 print("   false alert", line)
-    fp = sum(total.fp.values())
-    print(
-        f"[{args.detector}, {args.plants}x{args.weeks}, seeds {args.seeds}] precision {total.precision:.3f} "
-        f"({total.tp}/{total.tp + fp})  recall {total.recall:.3f} ({total.found}/{total.events}), detectable "
-        f"{total.detectable_recall:.3f} ({total.found_clear}/{total.events_clear})  false alerts "
-        f"{1000.0 * fp / max(total.healthy_leaf_weeks, 1):.2f} per 1000 healthy leaf-weeks "
-        f"({fp}/{total.healthy_leaf_weeks}: {dict(total.fp)})  missed {dict(total.missed)}  all events "
-        f"{total.found_all}/{total.events_all}  leaf_wilting alerts: right {total.wilt_right}/{total.wilt_alerts}, "
-        f"onsets found {total.wilt_found}/{total.wilt_onsets}  {time.perf_counter() - t0:.0f} s"
-    )
+    print(f"[{args.detector}, {args.plants}x{args.weeks}, seeds {args.seeds}] {summary(total)}  "
+          f"{time.perf_counter() - t0:.0f} s")  # fmt: skip
     return 0
 
 

@@ -1,137 +1,105 @@
 """Alert rules on leaf and plant series (pure: numpy/scipy via service.core.growth).
 
-Rules (thresholds in :class:`AlertRules`, stored per farm as ``to_dict()`` JSON):
+``leaf_shrink`` judges each leaf size against what the leaf was expected to be by then: the reference size
+(one of the last ``lookback_scans`` usable sizes before it) times the plant's growth since then
+(:class:`PeerGrowth`: the median size ratio of the plant's other co-tracked, trusted leaves, with the
+spread of the ratios below it), or the leaf's own logistic curve when it has ``curve_min_points`` trusted
+sizes before. ``z = (expected - observed) / sigma``, sigma combining both sizes' sigmas and the growth's
+uncertainty. While the plant grows, the size is also judged against the reference itself (a healthy leaf
+does not shrink), so a wide spread of growth never hides a drop below the last size. A drop is
+significant at ``min_drop_fraction`` below the expectation and ``z >= shrink_min_z``; the length alone
+raises it. Severity ``"suspected"``: the first significant drop; ``"confirmed"``: the width or area is
+below its expectation too (``z >= corroborate_min_z``), or the next trusted size stays low (a candidate
+about that scan: the caller upgrades the open alert in place). With ``confirm_scans`` N > 0 a drop is only
+proposed, confirmed, once N later trusted sizes stay low.
 
-``leaf_shrink``
-    Between the two newest VALID observations of a leaf (valid: finite value and none of the flags
-    ``border``, ``occluded``, ``too_few_points``, ``fit_failed``, ``end_filled``; invalid ones in between
-    are skipped),
-    the size dropped by more than ``max(min_drop_fraction * previous, sigma_factor * sqrt(s1^2 + s2^2))``
-    (rule ``"drop"``; with ``lookback_scans`` = N > 1 the newest value is also compared with the mean
-    -- or the largest, ``lookback_mode`` -- of the last N valid values, which catches a shrink spread
-    over two scans; on by default with N = 2 and the mean, which on the simulator raised the recall of
-    >= 10 % shrinks from 0.84 to 0.90 at the same precision; ``lookback_scans=1`` is the strict
-    consecutive-pair rule); or, with ``use_model_band`` and at least ``band_min_points`` earlier valid
-    observations, the newest value lies below the ``sigma_factor`` prediction band of a logistic model
-    fitted to the earlier valid observations AND is lower than the previous valid value by more than
-    ``band_min_drop_sigmas`` combined sigmas (rule ``"below_band"``; the second condition keeps a leaf
-    that merely grows slower than predicted, or stays at an already-alerted low size, from raising).
-    An occluded or truncated (border) observation never raises an alert: a drop whose newer point is
-    flagged is ignored, and a flagged point is never the "previous" value either.
-    An observation flagged ``ambiguous`` by the tracker (another leaf fits it better by position and
-    orientation: the link rests on the size terms, ``service.core.tracking.Assignment.ambiguous``) raises
-    no alert either, unless ``ignore_ambiguous`` is off; it still counts as the previous value and in
-    the growth models. Through the whole pipeline (held-out seeds 0/5/6) this cut false shrink alerts
-    from 22.3 to 13.5 per 1000 healthy leaf-weeks with the classical detector (precision 0.63 -> 0.73,
-    recall 0.40 -> 0.39) and from 1.1 to 0.5 with true masks (precision 0.97 -> 0.99, recall unchanged).
-    Both rules also want the leaf's WIDTH (``SeriesPoint.width_mm``, where both observations have one)
-    to have dropped by at least ``width_drop_ratio`` (0.5) x the length's drop fraction against the same
-    reference: a curling, wilting or damaged leaf gets narrower as it gets shorter, whereas a mask that
-    lost the leaf's tip, or took a piece of a neighbour the week before, changes the length but hardly the
-    width. On simulated seasons through the whole pipeline (``bench/alerts_pipeline.py``, held-out seeds
-    0/5/6) this cut false shrink alerts from 44.0 to 21.7 per 1000 healthy leaf-weeks with the classical
-    detector (precision 0.49 -> 0.64, recall 0.43 -> 0.41) and from 3.7 to 1.1 with true masks
-    (precision 0.91 -> 0.97, recall unchanged). It misses a leaf that only loses its tip (a broken or
-    eaten tip keeps the width): a farm that wants those sets ``width_drop_ratio`` 0 (length alone).
-    With ``confirm_scans`` = N > 0 (off by default) a drop is raised only at the N-th valid scan after
-    it, when those scans stay below the previous value by the rule's margin too: a one-scan dip (a mask
-    error, a wilting leaf that recovers) then raises nothing, at the cost of a week's delay and of the
-    shrinks whose next scans are flagged (``bench/alerts_pipeline.py``, held-out seasons: false alerts
-    29.9 -> 4.9 per 1000 healthy leaf-weeks with the classical detector, recall 0.28 -> 0.14).
-    With ``visit_minutes`` > 0 (off by default) the scans of a plant within that many minutes of a
-    visit's first scan are one visit (a robot that shoots several views per round): the rule takes one size
-    per leaf and visit, of the sizes it trusts the one with the smallest sigma, so two views of one visit
-    are never compared (on the simulator's three-view seasons, 89 of 274 classical candidates would be).
-``height_drop``
-    The plant height dropped between the two newest valid points by more than
-    ``max(height_drop_fraction * previous, sigma_factor * sqrt(s1^2 + s2^2))``.
-``leaf_disappeared``
-    A track has not been seen for ``disappear_after_scans`` scans (matches the tracker's
-    ``inactive_after_scans``).
-``overdue_scan``
-    No scan of the plant for more than ``overdue_days`` days.
-``leaf_wilting``
-    At least ``wilt_min_leaflets`` leaflets of the plant were linked in the newest scan by the tracker's
-    droop pass (their compound leaf swung down, or back up, about the stem with them): wilting or
-    recovering. Those observations carry the flag ``drooped`` and raise no ``leaf_shrink``.
+Sizes flagged ``occluded``, ``border`` or ``end_filled`` are lower bounds of the true size: as a
+reference they may still show a drop, as the current size they make at most a ``suspected`` drop and
+never corroborate. ``drooped``, ``too_few_points`` and ``fit_failed`` sizes are not used; ``ambiguous``
+ones (the tracker's link rests on the size) raise nothing but stay references.
 
-The functions only *propose* candidates about the newest point (``newest_only=True``, the worker's
-use), or about every point of a series (``newest_only=False``, for benchmarks and back-fills). They keep
-no state: flicker control -- at most one OPEN alert per (leaf or plant, kind), a new candidate while one
-is open only updates its evidence, closing when the condition clears -- belongs to the database layer.
+``height_drop``: the plant height fell by ``max(height_drop_fraction, sigma_factor sigmas)``.
+``leaf_disappeared``: a track unseen for ``disappear_after_scans`` scans, unless the scan shows that it
+could not be seen there (:func:`service.core.visibility.view_status`: ``out_of_view`` or ``hidden``).
+``overdue_scan``: no scan for ``overdue_days``. ``leaf_wilting``: ``wilt_min_leaflets`` leaflets linked
+by the tracker's droop pass in one scan.
+
+The functions propose candidates about the newest point (``newest_only``) or every point (benchmarks);
+they keep no state: one open alert per leaf and kind belongs to the database layer.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field, fields, replace
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields
 from datetime import datetime
 from typing import Any, Literal
 
 import numpy as np
 
-from service.core.growth import LogisticModel, as_utc, days_since, fit_logistic
+from service.core.growth import (
+    GrowthFitFailure,
+    LogisticModel,
+    as_utc,
+    days_since,
+    fit_logistic,
+    fit_logistic_many,
+    weekly_growth_rate,
+)
 from service.core.types import UNTRUSTED_SIZE_FLAGS
 
 AlertKind = Literal["leaf_shrink", "height_drop", "leaf_disappeared", "overdue_scan", "leaf_wilting"]
+Severity = Literal["suspected", "confirmed"]
+SEVERITIES: tuple[Severity, ...] = ("suspected", "confirmed")
+
+LOWER_BOUND_FLAGS = frozenset({"occluded", "border", "end_filled"})
+"""Flags under which a length is a lower bound of the leaf's true length (cut off or partly hidden)."""
+
+_Z_P10 = 1.2816  # a normal distribution's 10th percentile, in standard deviations below the median
 
 
 @dataclass(frozen=True)
 class AlertRules:
     """Thresholds of the alert rules (see the module docstring). Stored per farm."""
 
-    min_drop_fraction: float = 0.10
-    sigma_factor: float = 3.0
-    use_model_band: bool = True
+    min_drop_fraction: float = 0.10  # a shrink is at least this far below the expected size ...
+    shrink_min_z: float = 4.0  # ... and this many sigmas below it
+    corroborate_min_z: float = 2.0  # width or area below their expectation, or the next size still low
+    curve_min_points: int = 5  # trusted sizes before a point for the leaf's own curve to give its expectation
+    peer_min_leaves: int = 5  # co-tracked leaves of a like size needed for a growth step of the plant ...
+    peer_size_ratio: float = 1.5  # ... like: their size within this factor of the judged leaf's
+    lookback_scans: int = 2  # references: the last N usable sizes (and the last trusted one)
+    # a drop is proposed only once the next N trusted sizes stay low too (as "confirmed"); 0: at once
+    confirm_scans: int = 0
+    send_suspected: bool = True  # the farm's webhooks also get "suspected" shrinks (else only confirmed)
+    sigma_factor: float = 3.0  # height drop: sigmas
     height_drop_fraction: float = 0.10
     disappear_after_scans: int = 2
     disappear_min_observations: int = 2  # a track seen fewer times is a stray detection, not a leaf to miss
-    # also report a leaf whose last place is now hidden behind nearer leaves (it may still be there):
-    # finds twice the pruned leaves on simulated seasons, at half the precision (bench/disappear.py)
+    # also report a leaf whose last place is now hidden behind nearer leaves (it may still be there)
     disappear_if_hidden: bool = False
     overdue_days: float = 8.0
-    band_min_points: int = 5  # earlier valid observations needed before the model band is used
-    band_min_drop_sigmas: float = 1.0  # a below-band value must also drop by this many sigmas
     min_sigma_mm: float = 0.5  # floor for missing/zero per-observation sigmas
-    lookback_scans: int = 2  # also compare with a reference over the last N valid values (1: off)
-    lookback_mode: str = "mean"  # that reference: "mean" (with the mean's sigma) or "max"
-    # raise a shrink only once the next N valid observations stay below the previous size too (a week
-    # later per scan; mask errors and wilting pass, a shrink stays); 0: raise on the drop itself
-    confirm_scans: int = 0
-    # a length drop (rules "drop" and "below_band") is raised only when the leaf's width, where both
-    # observations have one, dropped too, by at least this share of the length's drop fraction: a curling,
-    # wilting or damaged leaf gets narrower as it gets shorter, while a mask that lost a leaf's tip (or
-    # took a neighbour's piece the week before) changes its length, not its width. 0: length alone
-    width_drop_ratio: float = 0.5
-    # leaf_wilting: at least this many leaflets of a plant linked by the tracker's droop pass in one scan
-    # (they swung down, or back up, together); 0: off
-    wilt_min_leaflets: int = 3  # (2: more wilting onsets found, more false ones; chosen on training seeds)
-    # an observation the tracker linked to its leaf against the geometry (flag "ambiguous": another
-    # leaf fits it better by position and orientation, the link rests on its size) raises no leaf_shrink;
-    # False: it does
-    ignore_ambiguous: bool = True
-    # a robot that shoots several views of a plant per round: scans of a plant at most this many minutes
-    # after the first scan of a visit belong to that visit. The shrink rule then takes one size per leaf and
-    # visit (``visit_representative``) and the tracker counts visits, not scans (its unseen-scan counts,
-    # the leaf_disappeared rule). 0 (the default): every scan is a visit of its own
+    wilt_min_leaflets: int = 3  # leaf_wilting: leaflets linked by the droop pass in one scan; 0: off
+    ignore_ambiguous: bool = True  # an observation flagged "ambiguous" raises no leaf_shrink
+    # scans of a plant at most this many minutes after the first scan of a visit belong to that visit: the
+    # rules take one size per leaf and visit, the tracker counts visits; 0: every scan is a visit of its own
     visit_minutes: float = 0.0
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.min_drop_fraction < 1.0 and 0.0 <= self.height_drop_fraction < 1.0):
             raise ValueError("drop fractions must be in [0, 1)")
-        if self.sigma_factor < 0 or self.band_min_drop_sigmas < 0 or self.min_sigma_mm < 0:
-            raise ValueError("sigma factors must be >= 0")
+        if min(self.sigma_factor, self.shrink_min_z, self.corroborate_min_z, self.min_sigma_mm) < 0:
+            raise ValueError("sigma factors (sigma_factor, shrink_min_z, corroborate_min_z) must be >= 0")
         if self.disappear_min_observations < 1:
             raise ValueError("disappear_min_observations >= 1 required")
-        if self.disappear_after_scans < 1 or self.band_min_points < 4 or self.lookback_scans < 1:
-            raise ValueError("disappear_after_scans >= 1, lookback_scans >= 1, band_min_points >= 4 required")
-        if not 0.0 <= self.width_drop_ratio <= 2.0:
-            raise ValueError("width_drop_ratio must be in [0, 2]")
+        if self.disappear_after_scans < 1 or self.lookback_scans < 1:
+            raise ValueError("disappear_after_scans >= 1 and lookback_scans >= 1 required")
+        if self.curve_min_points < 4 or self.peer_min_leaves < 1 or self.peer_size_ratio < 1:
+            raise ValueError("curve_min_points >= 4, peer_min_leaves >= 1 and peer_size_ratio >= 1 required")
         if self.confirm_scans < 0 or self.wilt_min_leaflets < 0:
             raise ValueError("confirm_scans >= 0 and wilt_min_leaflets >= 0 required")
-        if self.lookback_mode not in ("mean", "max"):
-            raise ValueError("lookback_mode must be 'mean' or 'max'")
         if self.overdue_days <= 0:
             raise ValueError("overdue_days must be > 0")
         if not 0.0 <= self.visit_minutes <= 24 * 60:
@@ -162,18 +130,32 @@ class AlertRules:
 
 @dataclass(frozen=True)
 class SeriesPoint:
-    """One observation of a leaf size or plant height. captured_at: UTC; sigma_mm: 1-sigma uncertainty."""
+    """One observation of a leaf size or plant height. captured_at: UTC; sigmas: 1-sigma, mm (NaN: unknown;
+    a missing width sigma is taken as the length's). width_mm, area_mm2: the same observation's (NaN: none)."""
 
     scan_id: str
     captured_at: datetime
     value_mm: float
     sigma_mm: float
     flags: tuple[str, ...] = ()
-    width_mm: float = math.nan  # the leaf's width in the same observation (leaf series; NaN: unknown)
+    width_mm: float = math.nan
+    width_sigma_mm: float = math.nan
+    area_mm2: float = math.nan
 
     @property
     def valid(self) -> bool:
+        """A trusted size: finite, none of the untrusted flags."""
         return math.isfinite(self.value_mm) and not (UNTRUSTED_SIZE_FLAGS & set(self.flags))
+
+    @property
+    def lower_bound(self) -> bool:
+        """A finite size that is only a lower bound of the true one (cut off or partly hidden)."""
+        bad = UNTRUSTED_SIZE_FLAGS & set(self.flags)
+        return math.isfinite(self.value_mm) and bool(bad) and bad <= LOWER_BOUND_FLAGS
+
+    @property
+    def usable(self) -> bool:
+        return self.valid or self.lower_bound
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -187,12 +169,13 @@ class SeriesPoint:
 
 @dataclass(frozen=True)
 class AlertCandidate:
-    """A proposed alert. ``evidence`` is JSON-ready (values, ISO dates, scan ids, sigmas, threshold)."""
+    """A proposed alert. ``evidence`` is JSON-ready; ``severity`` is set for ``leaf_shrink``."""
 
     kind: AlertKind
     message: str
     evidence: dict[str, Any] = field(default_factory=dict)
     scan_id: str | None = None
+    severity: Severity | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -200,10 +183,11 @@ class AlertCandidate:
             "message": self.message,
             "evidence": self.evidence,
             "scan_id": self.scan_id,
+            "severity": self.severity,
         }
 
 
-# ----------------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------------- visits
 
 
 def _sigma(p: SeriesPoint, rules: AlertRules) -> float:
@@ -231,12 +215,15 @@ def visit_index(times: Sequence[datetime], minutes: float) -> list[int]:
 
 
 def visit_representative(points: Sequence[SeriesPoint], rules: AlertRules) -> SeriesPoint:
-    """The one size of a visit's views (``points``, at least one) that the shrink rule judges: of the valid
-    ones, the one with the smallest sigma; the newest when none is valid."""
+    """The one size of a visit's views (``points``, at least one) that the shrink rule judges: of the trusted
+    ones, the one with the smallest sigma; else the largest lower bound; else the newest."""
     usable = [p for p in points if p.valid]
-    if not usable:
-        return _sorted(points)[-1]
-    return min(usable, key=lambda p: p.sigma_mm if math.isfinite(p.sigma_mm) else math.inf)
+    if usable:
+        return min(usable, key=lambda p: p.sigma_mm if math.isfinite(p.sigma_mm) else math.inf)
+    bounds = [p for p in points if p.lower_bound]
+    if bounds:
+        return max(bounds, key=lambda p: p.value_mm)
+    return _sorted(points)[-1]
 
 
 def one_per_visit(points: Sequence[SeriesPoint], rules: AlertRules) -> list[SeriesPoint]:
@@ -250,8 +237,203 @@ def one_per_visit(points: Sequence[SeriesPoint], rules: AlertRules) -> list[Seri
     return [visit_representative(g, rules) for _v, g in sorted(groups.items())]
 
 
+# ---------------------------------------------------------------------------------------------------- growth
+
+
+@dataclass(frozen=True)
+class GrowthStep:
+    """The plant's growth from one visit (starting at ``start``) to the next (starting at ``end``, UTC):
+    ``ratios`` = (leaf id, its size at ``start`` in mm, its size ratio next / previous) of each leaf trusted in
+    both."""
+
+    start: datetime
+    end: datetime
+    ratios: tuple[tuple[str, float, float], ...]
+
+
+@dataclass(frozen=True)
+class GrowthFactor:
+    """The growth expected of a leaf between two times: ``value`` (ratio), ``spread`` (1-sigma of the ratio,
+    from the peers' lower tail: median to 10th percentile), ``n`` (fewest peers in a step), ``source`` ("peers",
+    "curve", or "none": no step known, no growth assumed)."""
+
+    value: float = 1.0
+    spread: float = 0.0
+    n: int = 0
+    source: str = "none"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "value": round(self.value, 4),
+            "spread": round(self.spread, 4),
+            "n": self.n,
+            "source": self.source,
+        }
+
+
+@dataclass(frozen=True)
+class PeerGrowth:
+    """A plant's growth between its visits, from its co-tracked leaves (the input of the shrink rule's
+    expectation). Build it with :func:`peer_growth`, or from ratios known otherwise.
+
+    min_leaves : peers needed for a step to count; size_ratio : only peers whose size at the step's start is
+    within this factor of the judged leaf's (expected) size count -- leaves of a size grow alike, a young
+    leaf's doubling says nothing of a mature one's."""
+
+    steps: tuple[GrowthStep, ...] = ()
+    min_leaves: int = 5
+    size_ratio: float = 1.5
+
+    def factor(
+        self, start: datetime, end: datetime, *, exclude: str | None = None, size_mm: float | None = None
+    ) -> GrowthFactor:
+        """The growth from ``start`` to ``end`` of a leaf of ``size_mm`` at ``start`` (None: any peer): the
+        product of the steps' median ratios over the steps between (a step ends at a visit after ``start``
+        and at or before ``end``), their relative spreads added in quadrature; ``exclude``: a leaf id left out
+        (the judged leaf). A step with fewer than ``min_leaves`` such peers is left out (no growth assumed)."""
+        a, b = as_utc(start), as_utc(end)
+        g, var, n, known = 1.0, 0.0, 10**9, False
+        for st in self.steps:
+            if not (as_utc(st.start) >= a and as_utc(st.end) <= b and as_utc(st.end) > a):
+                continue
+            size = None if size_mm is None else size_mm * g
+            r = np.array(
+                [
+                    x
+                    for lid, s0, x in st.ratios
+                    if lid != exclude
+                    and math.isfinite(x)
+                    and x > 0
+                    and (size is None or size / self.size_ratio <= s0 <= size * self.size_ratio)
+                ]
+            )
+            if r.size < self.min_leaves:
+                continue
+            med = float(np.median(r))
+            lo = float(np.percentile(r, 10))
+            g *= med
+            var += ((med - lo) / _Z_P10 / med) ** 2
+            n = min(n, int(r.size))
+            known = True
+        if not known:
+            return GrowthFactor()
+        return GrowthFactor(g, g * math.sqrt(var), n, "peers")
+
+
+def peer_growth(series: Mapping[str, Sequence[SeriesPoint]], rules: AlertRules | None = None) -> PeerGrowth:
+    """The plant's :class:`PeerGrowth` from all its leaves' length series (leaf id -> points): for each pair
+    of consecutive visits (``rules.visit_minutes``), the ratio of every leaf with a trusted, unambiguous
+    size in both (one size per leaf and visit, :func:`visit_representative`)."""
+    r = rules or AlertRules()
+    times = sorted({as_utc(p.captured_at) for pts in series.values() for p in pts})
+    if len(times) < 2:
+        return PeerGrowth((), r.peer_min_leaves, r.peer_size_ratio)
+    vis = visit_index(times, r.visit_minutes)
+    starts: dict[int, datetime] = {}
+    for t, v in zip(times, vis, strict=True):
+        starts.setdefault(v, t)
+    of_time = dict(zip(times, vis, strict=True))
+    per_visit: dict[int, dict[str, float]] = {}
+    for lid, pts in series.items():
+        groups: dict[int, list[SeriesPoint]] = {}
+        for p in pts:
+            groups.setdefault(of_time[as_utc(p.captured_at)], []).append(p)
+        for v, g in groups.items():
+            rep = visit_representative(g, r)
+            if rep.valid and "ambiguous" not in rep.flags and rep.value_mm > 0:
+                per_visit.setdefault(v, {})[lid] = rep.value_mm
+    steps = []
+    for v in range(1, vis[-1] + 1):
+        a, b = per_visit.get(v - 1, {}), per_visit.get(v, {})
+        ratios = tuple((lid, a[lid], b[lid] / a[lid]) for lid in sorted(a.keys() & b.keys()))
+        steps.append(GrowthStep(starts[v - 1], starts[v], ratios))
+    return PeerGrowth(tuple(steps), r.peer_min_leaves, r.peer_size_ratio)
+
+
+# ---------------------------------------------------------------------------------------------------- shrink
+
+
+@dataclass(frozen=True)
+class _Test:
+    """One comparison of a size with its expectation."""
+
+    ref: SeriesPoint
+    cur: SeriesPoint
+    expected: float
+    sigma: float
+    growth: GrowthFactor
+    basis: str  # "growth" (peers or curve) or "previous" (the reference itself)
+
+    @property
+    def z(self) -> float:
+        return (self.expected - self.cur.value_mm) / self.sigma if self.sigma > 0 else math.inf
+
+    @property
+    def fraction(self) -> float:
+        return 1.0 - self.cur.value_mm / self.expected if self.expected > 0 else 0.0
+
+    def passes(self, frac: float, z: float) -> bool:
+        return self.fraction >= frac and self.z >= z
+
+
+def _compare(
+    ref: SeriesPoint, cur: SeriesPoint, g: GrowthFactor, curve: tuple[float, float] | None, r: AlertRules
+) -> list[_Test]:
+    """The tests of ``cur`` against ``ref``: against the growth expectation (``curve``: the leaf's own
+    (expected, sd) at ``cur``, else ``g``), and, while that expects growth, against ``ref`` itself."""
+    s_ref, s_cur = _sigma(ref, r), _sigma(cur, r)
+    if curve is not None:
+        exp, sd = curve
+        g = GrowthFactor(
+            exp / ref.value_mm if ref.value_mm > 0 else 1.0, sd / max(ref.value_mm, 1e-9), 0, "curve"
+        )
+        sig = math.hypot(sd, s_cur)
+    else:
+        exp = ref.value_mm * g.value
+        sig = math.sqrt((g.value * s_ref) ** 2 + s_cur**2 + (ref.value_mm * g.spread) ** 2)
+    out = [_Test(ref, cur, exp, sig, g, "growth" if g.source != "none" else "previous")]
+    if exp > ref.value_mm:
+        out.append(_Test(ref, cur, ref.value_mm, math.hypot(s_ref, s_cur), g, "previous"))
+    return out
+
+
+def _corroboration(t: _Test, r: AlertRules) -> dict[str, float]:
+    """z of the width and of the area below their expectations (the length's growth ratio; area squared),
+    where both observations are trusted and have them."""
+    out: dict[str, float] = {}
+    ref, cur, g = t.ref, t.cur, t.growth
+    if not (ref.valid and cur.valid):
+        return out
+    if t.basis == "previous":
+        g = GrowthFactor()  # judged against the reference itself: no growth, no growth spread
+    ratio = t.expected / ref.value_mm if ref.value_mm > 0 else 1.0
+    if math.isfinite(ref.width_mm) and math.isfinite(cur.width_mm) and ref.width_mm > 0:
+        sw = [x.width_sigma_mm if math.isfinite(x.width_sigma_mm) else _sigma(x, r) for x in (ref, cur)]
+        sw = [max(x, r.min_sigma_mm) for x in sw]
+        e = ref.width_mm * ratio
+        s = math.sqrt((ratio * sw[0]) ** 2 + sw[1] ** 2 + (ref.width_mm * g.spread) ** 2)
+        out["width"] = (e - cur.width_mm) / s
+    if math.isfinite(ref.area_mm2) and math.isfinite(cur.area_mm2) and ref.area_mm2 > 0:
+        rel = [
+            math.hypot(
+                _sigma(x, r) / max(x.value_mm, 1e-9),
+                (x.width_sigma_mm if math.isfinite(x.width_sigma_mm) else _sigma(x, r))
+                / max(x.width_mm, 1e-9)
+                if math.isfinite(x.width_mm)
+                else _sigma(x, r) / max(x.value_mm, 1e-9),
+            )
+            for x in (ref, cur)
+        ]
+        e = ref.area_mm2 * ratio**2
+        s = math.sqrt(
+            (e * rel[0]) ** 2 + (cur.area_mm2 * rel[1]) ** 2 + (2 * e * g.spread / max(ratio, 1e-9)) ** 2
+        )
+        out["area"] = (e - cur.area_mm2) / s
+    return out
+
+
 def _point_ev(p: SeriesPoint, rules: AlertRules) -> dict[str, Any]:
-    ev = {
+    ev: dict[str, Any] = {
         "scan_id": p.scan_id,
         "captured_at": as_utc(p.captured_at).isoformat(),
         "value_mm": round(float(p.value_mm), 3),
@@ -260,197 +442,330 @@ def _point_ev(p: SeriesPoint, rules: AlertRules) -> dict[str, Any]:
     }
     if math.isfinite(p.width_mm):
         ev["width_mm"] = round(float(p.width_mm), 3)
+    if math.isfinite(p.area_mm2):
+        ev["area_mm2"] = round(float(p.area_mm2), 1)
     return ev
-
-
-def _width_check(
-    prev: SeriesPoint, cur: SeriesPoint, drop_fraction: float, rules: AlertRules
-) -> tuple[bool, float]:
-    """(the width agrees with the length's drop, the width's drop fraction or NaN). Agrees when the rule is
-    off, when either width is unknown, or when the width dropped by >= ``width_drop_ratio`` x the length's
-    drop fraction."""
-    if not (math.isfinite(prev.width_mm) and math.isfinite(cur.width_mm) and prev.width_mm > 0):
-        return True, math.nan
-    w_drop = (prev.width_mm - cur.width_mm) / prev.width_mm
-    return rules.width_drop_ratio <= 0 or w_drop >= rules.width_drop_ratio * drop_fraction, w_drop
-
-
-def _width_text(prev: SeriesPoint, cur: SeriesPoint) -> str:
-    """``"; width 27.3 -> 23.0 mm"`` for an alert message, or "" when a width is unknown."""
-    if math.isfinite(prev.width_mm) and math.isfinite(cur.width_mm):
-        return f"; width {prev.width_mm:.1f} -> {cur.width_mm:.1f} mm"
-    return ""
-
-
-def _drop_check(
-    prev: SeriesPoint, cur: SeriesPoint, fraction: float, rules: AlertRules
-) -> tuple[bool, float, float, float]:
-    """(raised, drop_mm, threshold_mm, combined_sigma_mm)."""
-    s = math.hypot(_sigma(prev, rules), _sigma(cur, rules))
-    thr = max(fraction * prev.value_mm, rules.sigma_factor * s)
-    drop = prev.value_mm - cur.value_mm
-    return drop > thr, drop, thr, s
-
-
-def _lookback_ref(recent: list[SeriesPoint], rules: AlertRules) -> SeriesPoint:
-    """Reference over the last valid points: the largest (``lookback_mode="max"``) or their mean with
-    the mean's sigma (``"mean"``; unbiased by a single high outlier)."""
-    if rules.lookback_mode == "max":
-        return max(recent, key=lambda p: p.value_mm)
-    sig = math.sqrt(sum(_sigma(p, rules) ** 2 for p in recent)) / len(recent)
-    last = recent[-1]
-    val = float(np.mean([p.value_mm for p in recent]))
-    width = float(np.mean([p.width_mm for p in recent]))  # NaN when one is unknown
-    return SeriesPoint("+".join(p.scan_id for p in recent), last.captured_at, val, sig, (), width)
-
-
-def _iter_targets(pts: list[SeriesPoint], newest_only: bool) -> range:
-    return range(len(pts) - 1, len(pts)) if newest_only else range(len(pts))
-
-
-def _judged(
-    pts: list[SeriesPoint], newest_only: bool
-) -> Iterator[tuple[int, SeriesPoint, list[SeriesPoint]]]:
-    """(index, point, earlier valid points) for each valid point to judge that has a valid predecessor."""
-    for i in _iter_targets(pts, newest_only):
-        cur = pts[i]
-        if not cur.valid:
-            continue
-        earlier = [p for p in pts[:i] if p.valid]
-        if earlier:
-            yield i, cur, earlier
 
 
 def _fmt_date(p: SeriesPoint) -> str:
     return as_utc(p.captured_at).date().isoformat()
 
 
-def evaluate_leaf(
-    points: Sequence[SeriesPoint], rules: AlertRules | None = None, *, newest_only: bool = True
-) -> list[AlertCandidate]:
-    """``leaf_shrink`` candidates for one leaf's size series (any order; sorted by ``captured_at``).
+class _Judge:
+    """The shrink tests of one leaf's points (one per visit, time order)."""
 
-    newest_only : only judge the newest point (the alert is about the latest scan); False judges every
-    point against the points before it (benchmarks). At most one candidate per judged point.
-    With ``rules.confirm_scans`` = N > 0 a drop found at a point is proposed at the N-th valid point
-    after it, and only when those N points all stay below the drop's previous value by the rule's margin
-    (evidence ``confirmed_by``). With ``rules.visit_minutes`` > 0 the points of one visit (several views
-    of the plant in one round) count as one, :func:`visit_representative`: a candidate is then about that
-    point's scan, which need not be the visit's newest.
+    def __init__(
+        self, pts: list[SeriesPoint], r: AlertRules, peers: PeerGrowth | None, leaf_id: str | None
+    ) -> None:
+        self.pts, self.r, self.peers, self.leaf_id = pts, r, peers, leaf_id
+        self.t = days_since([p.captured_at for p in pts])
+        self._curves: dict[int, tuple[float, float] | None] = {}
+        self._drops: dict[int, _Test | None] = {}
+
+    def growth(self, a: SeriesPoint, b: SeriesPoint) -> GrowthFactor:
+        if self.peers is None:
+            return GrowthFactor()
+        return self.peers.factor(a.captured_at, b.captured_at, exclude=self.leaf_id, size_mm=a.value_mm)
+
+    def refs(self, i: int) -> list[int]:
+        """Indices of the references of point ``i``: the last ``lookback_scans`` usable points before it and
+        the last trusted one."""
+        usable = [j for j in range(i) if self.pts[j].usable and self.pts[j].value_mm > 0]
+        out = usable[-self.r.lookback_scans :]
+        trusted = [j for j in usable if self.pts[j].valid]
+        if trusted and trusted[-1] not in out:
+            out.insert(0, trusted[-1])
+        return out
+
+    def curve(self, i: int) -> tuple[float, float] | None:
+        """(expected size, its sd) of point ``i`` by the leaf's own logistic curve fitted to the trusted
+        points before it: with at least ``curve_min_points`` of them, when the point is below the last one
+        times the peers' growth (no curve is needed for a leaf that grew like its peers); else None."""
+        if i not in self._curves:
+            self.prefit([i])
+        return self._curves[i]
+
+    def prefit(self, targets: Sequence[int]) -> None:
+        """Fit, in one batch, the leaf's own curve for each target with enough trusted points before it."""
+        need, series = [], []
+        for i in targets:
+            before = [j for j in range(i) if self.pts[j].valid]
+            cur = self.pts[i]
+            low = (
+                bool(before)
+                and cur.usable
+                and (
+                    cur.value_mm
+                    < self.pts[before[-1]].value_mm * max(1.0, self.growth(self.pts[before[-1]], cur).value)
+                )
+            )
+            if low and len(before) >= self.r.curve_min_points:
+                need.append(i)
+                series.append(
+                    (
+                        self.t[before],
+                        [self.pts[j].value_mm for j in before],
+                        [_sigma(self.pts[j], self.r) for j in before],
+                    )
+                )
+            else:
+                self._curves[i] = None
+        for i, m in zip(need, fit_logistic_many(series) if series else [], strict=True):
+            if isinstance(m, LogisticModel):
+                self._curves[i] = (float(m.predict(self.t[i])[0]), float(m.prediction_sd(self.t[i])[0]))
+            else:
+                self._curves[i] = None
+
+    def tests(self, i: int, refs: Sequence[int] | None = None) -> list[_Test]:
+        cur = self.pts[i]
+        out: list[_Test] = []
+        for j in self.refs(i) if refs is None else refs:
+            ref = self.pts[j]
+            last_trusted = ref.valid and not any(self.pts[k].valid for k in range(j + 1, i))
+            curve = self.curve(i) if last_trusted else None
+            out += _compare(ref, cur, self.growth(ref, cur), curve, self.r)
+        return out
+
+    def drop(self, i: int) -> _Test | None:
+        """The most significant passing test of point ``i`` as a first drop (None: not a drop)."""
+        if i not in self._drops:
+            cur, r = self.pts[i], self.r
+            best = None
+            if cur.usable and not (r.ignore_ambiguous and "ambiguous" in cur.flags):
+                passing = [t for t in self.tests(i) if t.passes(r.min_drop_fraction, r.shrink_min_z)]
+                best = max(passing, key=lambda t: t.z, default=None)
+            self._drops[i] = best
+        return self._drops[i]
+
+    def stays_low(self, drop: _Test, k: int) -> _Test | None:
+        """The test of trusted point ``k`` (after the drop) against the drop's reference, when still low."""
+        cur, r = self.pts[k], self.r
+        if not cur.valid:
+            return None
+        j = self.pts.index(drop.ref)
+        ok = [t for t in self.tests(k, [j]) if t.passes(r.min_drop_fraction, r.corroborate_min_z)]
+        return max(ok, key=lambda t: t.z, default=None)
+
+
+def _message(t: _Test, severity: Severity, extra: str = "") -> str:
+    ref, cur = t.ref, t.cur
+    what = f" expected from {ref.value_mm:.1f} mm" if t.basis == "growth" else ""
+    grow = f", the plant grew x{t.growth.value:.2f}" if t.growth.source == "peers" else ""
+    grow = ", by its own growth curve" if t.growth.source == "curve" else grow
+    w = ""
+    if math.isfinite(ref.width_mm) and math.isfinite(cur.width_mm):
+        w = f"; width {ref.width_mm:.1f} -> {cur.width_mm:.1f} mm"
+    return (
+        f"Leaf {severity} shrinking: {cur.value_mm:.1f} mm on {_fmt_date(cur)} against {t.expected:.1f} mm"
+        f"{what} on {_fmt_date(ref)}{grow} ({100 * t.fraction:.0f} % below, "
+        f"z {t.z:.1f}){w}{extra}"
+    )
+
+
+def _evidence(t: _Test, severity: Severity, corro: dict[str, float], r: AlertRules) -> dict[str, Any]:
+    return {
+        "rule": "expected_size",
+        "severity": severity,
+        "previous": _point_ev(t.ref, r),
+        "current": _point_ev(t.cur, r),
+        "expected_mm": round(t.expected, 3),
+        "observed_mm": round(float(t.cur.value_mm), 3),
+        "drop_fraction": round(t.fraction, 4),
+        "z": round(t.z, 2),
+        "combined_sigma_mm": round(t.sigma, 3),
+        "basis": t.basis,
+        "growth": t.growth.to_dict(),
+        "corroboration_z": {k: round(v, 2) for k, v in corro.items()},
+        "current_is_lower_bound": t.cur.lower_bound,
+        "previous_is_lower_bound": t.ref.lower_bound,
+        "min_drop_fraction": r.min_drop_fraction,
+        "shrink_min_z": r.shrink_min_z,
+    }
+
+
+def evaluate_leaf(
+    points: Sequence[SeriesPoint],
+    rules: AlertRules | None = None,
+    *,
+    newest_only: bool = True,
+    peers: PeerGrowth | None = None,
+    leaf_id: str | None = None,
+) -> list[AlertCandidate]:
+    """``leaf_shrink`` candidates for one leaf's length series (any order; one size per visit).
+
+    peers : the plant's growth between its visits (:func:`peer_growth`); None: no growth assumed.
+    leaf_id : this leaf's id in ``peers`` (its own ratios are left out).
+    newest_only : only candidates about the newest point; False: about every point (benchmarks).
+    A point gets at most one candidate: a first drop (``suspected``, or ``confirmed`` when the width or
+    area corroborates), or the confirmation of a drop at the trusted point before it (``confirmed``,
+    evidence ``confirmed_by``). With ``confirm_scans`` N > 0 only confirmations by N later trusted points.
     """
     r = rules or AlertRules()
-    pts = one_per_visit(points, r)  # sorted; several views of one visit: one size
-    if r.confirm_scans == 0:
-        return [c for i, _cur, earlier in _judged(pts, newest_only) if (c := _judge(pts, i, earlier, r))]
-    valid = [i for i, p in enumerate(pts) if p.valid]
-    rank = {i: k for k, i in enumerate(valid)}
+    pts = one_per_visit(points, r)
+    targets = list(range(len(pts) - 1, len(pts))) if newest_only else list(range(len(pts)))
+    if not pts:
+        return []
+    jd = _Judge(pts, r, peers, leaf_id)
+    trusted = [i for i, p in enumerate(pts) if p.valid]
+    if not newest_only:
+        jd.prefit(range(len(pts)))
     out: list[AlertCandidate] = []
-    for i in _iter_targets(pts, newest_only):
-        k = rank.get(i)
-        if k is None or k < r.confirm_scans + 1:
-            continue
-        d = valid[k - r.confirm_scans]
-        c = _judge(pts, d, [pts[j] for j in valid[: k - r.confirm_scans]], r)
-        if c is None:
-            continue
-        later = [pts[j] for j in valid[k - r.confirm_scans + 1 : k + 1]]
-        ref = float(c.evidence["previous"]["value_mm"])
-        margin = float(c.evidence["confirm_margin_mm"])
-        if all(ref - q.value_mm > margin for q in later):
-            last = later[-1]
-            msg = f"{c.message}; still {last.value_mm:.1f} mm on {_fmt_date(last)}"
-            ev = {**c.evidence, "confirmed_by": [_point_ev(q, r) for q in later]}
-            out.append(replace(c, message=msg, evidence=ev, scan_id=last.scan_id))
+    for i in targets:
+        c = _candidate(jd, i, trusted)
+        if c is not None:
+            out.append(c)
     return out
 
 
-def _judge(
-    pts: list[SeriesPoint], i: int, earlier: list[SeriesPoint], r: AlertRules
-) -> AlertCandidate | None:
-    """The shrink candidate (or None) of the valid point ``pts[i]`` against ``earlier`` (the valid points
-    before it, at least one)."""
+def _candidate(jd: _Judge, i: int, trusted: list[int]) -> AlertCandidate | None:
+    r, pts = jd.r, jd.pts
     cur = pts[i]
-    if r.ignore_ambiguous and "ambiguous" in cur.flags:
-        return None  # the link to this leaf rests on the size itself: no evidence of a shrink
-    prev = earlier[-1]
-    raised, drop, thr, s = _drop_check(prev, cur, r.min_drop_fraction, r)
-    if not raised and r.lookback_scans > 1 and len(earlier) > 1:
-        ref = _lookback_ref(earlier[-r.lookback_scans :], r)
-        raised2, drop2, thr2, s2 = _drop_check(ref, cur, r.min_drop_fraction, r)
-        if raised2:
-            prev, raised, drop, thr, s = ref, raised2, drop2, thr2, s2
-    width_ok, w_drop = _width_check(prev, cur, drop / prev.value_mm if prev.value_mm > 0 else 0.0, r)
-    if not width_ok:
-        return None  # shorter but not narrower: a measurement (mask) change more likely than a shrink
-    skipped = [p.scan_id for p in pts[:i] if not p.valid and as_utc(p.captured_at) > as_utc(prev.captured_at)]
-    base: dict[str, Any] = {
-        "previous": _point_ev(prev, r),
-        "current": _point_ev(cur, r),
-        "drop_mm": round(drop, 3),
-        "drop_fraction": round(drop / prev.value_mm, 4) if prev.value_mm > 0 else None,
-        "threshold_mm": round(thr, 3),
-        "combined_sigma_mm": round(s, 3),
-        "min_drop_fraction": r.min_drop_fraction,
-        "sigma_factor": r.sigma_factor,
-        "skipped_invalid_scans": skipped,
-    }
-    if math.isfinite(w_drop):
-        base["width_drop_fraction"] = round(w_drop, 4)
-        base["width_drop_ratio"] = r.width_drop_ratio
-    if raised:
-        msg = (
-            f"Leaf shrank from {prev.value_mm:.1f} mm ({_fmt_date(prev)}) to {cur.value_mm:.1f} mm "
-            f"({_fmt_date(cur)}): -{drop:.1f} mm ({100 * drop / max(prev.value_mm, 1e-9):.0f} %), "
-            f"threshold {thr:.1f} mm{_width_text(prev, cur)}"
+    if r.confirm_scans == 0:
+        if cur.valid:  # the confirmation of a drop at the point before
+            usable_before = [j for j in range(i) if pts[j].usable]
+            if usable_before:
+                d = jd.drop(usable_before[-1])
+                if d is not None:
+                    still = jd.stays_low(d, i)
+                    if still is not None:
+                        ev = _evidence(d, "confirmed", _corroboration(d, r), r)
+                        ev["confirmed_by"] = [_point_ev(cur, r)]
+                        ev["confirmed_expected_mm"] = round(still.expected, 3)
+                        ev["confirmed_z"] = round(still.z, 2)
+                        msg = _message(d, "confirmed", f"; still {cur.value_mm:.1f} mm on {_fmt_date(cur)}")
+                        return AlertCandidate("leaf_shrink", msg, ev, cur.scan_id, "confirmed")
+                    return None  # a drop that did not last
+        d = jd.drop(i)
+        if d is None or not cur.valid:
+            return None  # a lower bound alone shows no drop: a trusted size after it that stays low does
+        corro = _corroboration(d, r)
+        sev: Severity = (
+            "confirmed"
+            if cur.valid and any(z >= r.corroborate_min_z for z in corro.values())
+            else "suspected"
         )
-        if r.confirm_scans:
-            base["confirm_margin_mm"] = round(thr, 3)
-        return AlertCandidate("leaf_shrink", msg, {"rule": "drop", **base}, cur.scan_id)
-    if not r.use_model_band or len(earlier) < r.band_min_points:
+        return AlertCandidate("leaf_shrink", _message(d, sev), _evidence(d, sev, corro, r), cur.scan_id, sev)
+    # confirm_scans = N: raised at the N-th trusted point after a drop, when all N stay low
+    if not cur.valid:
         return None
-    if drop <= r.band_min_drop_sigmas * s:
+    later = [k for k in trusted if k <= i][-r.confirm_scans :]
+    if len(later) < r.confirm_scans or later[-1] != i:
         return None
-    t = days_since([p.captured_at for p in earlier] + [cur.captured_at])
-    model = fit_logistic(t[:-1], [p.value_mm for p in earlier], sigma=[_sigma(p, r) for p in earlier])
-    if not isinstance(model, LogisticModel):
+    before = [j for j in range(later[0]) if pts[j].usable]
+    if not before:
         return None
-    lo, hi = model.prediction_band(t[-1], k=r.sigma_factor, sigma=_sigma(cur, r))
-    if cur.value_mm >= float(lo[0]):
+    d = jd.drop(before[-1])
+    if d is None:
         return None
-    pred = float(model.predict(t[-1])[0])
-    msg = (
-        f"Leaf measured {cur.value_mm:.1f} mm on {_fmt_date(cur)}, below the growth model's band "
-        f"({float(lo[0]):.1f}-{float(hi[0]):.1f} mm, expected {pred:.1f} mm) and "
-        f"{drop:.1f} mm below the previous scan{_width_text(prev, cur)}"
-    )
-    if r.confirm_scans:
-        base["confirm_margin_mm"] = round(r.band_min_drop_sigmas * s, 3)
-    ev = {
-        "rule": "below_band",
-        **base,
-        "band": {
-            "lo_mm": round(float(lo[0]), 3),
-            "hi_mm": round(float(hi[0]), 3),
-            "predicted_mm": round(pred, 3),
-            "k": r.sigma_factor,
-        },
-        "model": model.to_dict(),
-    }
-    return AlertCandidate("leaf_shrink", msg, ev, cur.scan_id)
+    stills = [jd.stays_low(d, k) for k in later]
+    if any(s is None for s in stills):
+        return None
+    ev = _evidence(d, "confirmed", _corroboration(d, r), r)
+    ev["confirmed_by"] = [_point_ev(pts[k], r) for k in later]
+    msg = _message(d, "confirmed", f"; still {cur.value_mm:.1f} mm on {_fmt_date(cur)}")
+    return AlertCandidate("leaf_shrink", msg, ev, cur.scan_id, "confirmed")
+
+
+# ---------------------------------------------------------------------------------------------------- status
+
+
+LeafStatus = Literal["shrinking", "growing", "stable", "not_enough_data"]
+
+
+@dataclass(frozen=True)
+class LeafGrowthStatus:
+    """What the growth view says about a leaf, consistent with its alerts.
+
+    status : "shrinking" (a confirmed shrink it has not grown back from), "growing", "stable" or
+    "not_enough_data"; model : the logistic fitted on the trusted sizes before the shrink (all trusted sizes
+    without one), or the fit's failure ("model: not enough data"); fitted_until : the newest size the model
+    saw; expected_mm : the model's size at the newest point (NaN without a model); shrink : the confirmed
+    shrink's candidate, or None.
+    """
+
+    status: LeafStatus
+    model: LogisticModel | GrowthFitFailure
+    fitted_until: datetime | None
+    expected_mm: float
+    shrink: AlertCandidate | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "status": self.status,
+            "model": self.model.to_dict(),
+            "fitted_until": as_utc(self.fitted_until).isoformat() if self.fitted_until else None,
+            "expected_mm": round(self.expected_mm, 3) if math.isfinite(self.expected_mm) else None,
+            "shrink": self.shrink.to_dict() if self.shrink else None,
+        }
+
+
+def growth_status(
+    points: Sequence[SeriesPoint],
+    rules: AlertRules | None = None,
+    *,
+    peers: PeerGrowth | None = None,
+    leaf_id: str | None = None,
+    stable_per_week: float = 0.02,
+) -> LeafGrowthStatus:
+    """The leaf's status and growth model, never contradicting its shrink alerts: with a confirmed shrink
+    (:func:`evaluate_leaf` over the whole series) whose leaf has not since come back to the size before it,
+    "shrinking", with the model fitted on the trusted sizes before the drop; else "growing" when the recent
+    robust rate (Theil-Sen, :func:`service.core.growth.weekly_growth_rate`) exceeds ``stable_per_week`` of
+    the newest size per week, "stable" otherwise ("not_enough_data" with fewer than 2 trusted sizes)."""
+    r = rules or AlertRules()
+    pts = one_per_visit(points, r)
+    good = [p for p in pts if p.valid]
+    shrink = None
+    for c in evaluate_leaf(pts, r, newest_only=False, peers=peers, leaf_id=leaf_id):
+        if c.severity == "confirmed":
+            shrink = c
+    if shrink is not None:
+        ref = shrink.evidence["previous"]
+        drop_at = as_utc(datetime.fromisoformat(shrink.evidence["current"]["captured_at"]))
+        after = [p for p in good if as_utc(p.captured_at) > drop_at]
+        if any(p.value_mm >= float(ref["value_mm"]) for p in after):
+            shrink = None  # grown back past its size before the drop
+        else:
+            good = [p for p in good if as_utc(p.captured_at) < drop_at]
+    if len(good) < 2 and shrink is None:
+        return LeafGrowthStatus(
+            "not_enough_data", GrowthFitFailure("too_few_points", len(good)), None, math.nan
+        )
+    t = days_since([p.captured_at for p in pts])
+    idx = {id(p): k for k, p in enumerate(pts)}
+    tg = np.array([t[idx[id(p)]] for p in good])
+    model = fit_logistic(tg, [p.value_mm for p in good], sigma=[_sigma(p, r) for p in good])
+    expected = float(model.predict(t[-1])[0]) if isinstance(model, LogisticModel) else math.nan
+    until = good[-1].captured_at if good else None
+    if shrink is not None:
+        return LeafGrowthStatus("shrinking", model, until, expected, shrink)
+    rate = weekly_growth_rate(tg, [p.value_mm for p in good])
+    grow = math.isfinite(rate) and rate > stable_per_week * good[-1].value_mm
+    return LeafGrowthStatus("growing" if grow else "stable", model, until, expected)
+
+
+# ---------------------------------------------------------------------------------------------------- others
 
 
 def evaluate_height(
     points: Sequence[SeriesPoint], rules: AlertRules | None = None, *, newest_only: bool = True
 ) -> list[AlertCandidate]:
-    """``height_drop`` candidates for a plant-height series (same validity and drop rule as leaves,
-    with ``height_drop_fraction``)."""
+    """``height_drop`` candidates for a plant-height series: between the two newest trusted points, a drop
+    by more than ``max(height_drop_fraction * previous, sigma_factor * sqrt(s1^2 + s2^2))``."""
     r = rules or AlertRules()
     pts = _sorted(points)
     out: list[AlertCandidate] = []
-    for _, cur, earlier in _judged(pts, newest_only):
+    targets = range(len(pts) - 1, len(pts)) if newest_only else range(len(pts))
+    for i in targets:
+        cur = pts[i]
+        earlier = [p for p in pts[:i] if p.valid]
+        if not cur.valid or not earlier:
+            continue
         prev = earlier[-1]
-        raised, drop, thr, s = _drop_check(prev, cur, r.height_drop_fraction, r)
-        if raised:
+        s = math.hypot(_sigma(prev, r), _sigma(cur, r))
+        thr = max(r.height_drop_fraction * prev.value_mm, r.sigma_factor * s)
+        drop = prev.value_mm - cur.value_mm
+        if drop > thr:
             msg = (
                 f"Plant height dropped from {prev.value_mm:.1f} mm ({_fmt_date(prev)}) to "
                 f"{cur.value_mm:.1f} mm ({_fmt_date(cur)}): -{drop:.1f} mm, threshold {thr:.1f} mm"
@@ -506,13 +821,19 @@ def evaluate_disappearance(
     scan_id: str | None = None,
     track_id: str | None = None,
     times_seen: int | None = None,
+    view: str | None = None,
 ) -> list[AlertCandidate]:
     """``leaf_disappeared`` when the track was unseen in the last ``disappear_after_scans`` scans
     (``current - last_seen >= disappear_after_scans``) after being seen at least
     ``disappear_min_observations`` times (``times_seen``; unknown = enough): a track seen once is far more
-    likely a stray detection than a leaf that fell. Indices are positions in the plant's scan sequence;
-    ``scan_id`` (the current scan) and ``track_id`` only go into the evidence."""
+    likely a stray detection than a leaf that fell. ``view``: the current scan's verdict on the track's
+    predicted place (:func:`service.core.visibility.view_status`): ``"out_of_view"`` never raises (the
+    camera could not see it), ``"hidden"`` only with ``disappear_if_hidden``; None or ``"visible"``: the
+    rule alone. Indices are positions in the plant's scan sequence; ``scan_id`` and ``track_id`` only go into
+    the evidence."""
     r = rules or AlertRules()
+    if view == "out_of_view" or (view == "hidden" and not r.disappear_if_hidden):
+        return []
     missed = int(current_scan_index) - int(track_last_seen_scan_index)
     if missed < r.disappear_after_scans:
         return []
@@ -528,6 +849,8 @@ def evaluate_disappearance(
         "threshold_scans": r.disappear_after_scans,
         "times_seen": times_seen,
     }
+    if view is not None:
+        ev["view"] = view
     return [AlertCandidate("leaf_disappeared", msg, ev, scan_id)]
 
 

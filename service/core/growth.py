@@ -2,7 +2,9 @@
 
 ``fit_logistic`` fits size(t) = final_size / (1 + exp(-rate_per_day * (t - inflection_day))) with
 ``scipy.optimize.curve_fit`` (bounded, several starting points) and returns a :class:`LogisticModel`,
-or a falsy :class:`GrowthFitFailure` with fewer than 4 usable points or when no start converges.
+or a falsy :class:`GrowthFitFailure` with fewer than 4 usable points, when no start converges, or when the
+best fit is not a growth curve the data determine (:func:`_guard`: its rate on a bound, or its inflection
+outside the observed times plus a margin; its final size would be an extrapolation, never a measurement).
 ``weekly_growth_rate`` is a robust recent slope (Theil-Sen) in mm per week. Helpers convert UTC
 timestamps to days and build pandas series for the API/CSV layer.
 """
@@ -21,6 +23,8 @@ import pandas as pd
 from scipy.optimize import OptimizeWarning, curve_fit
 
 MIN_POINTS = 4
+RATE_BOUNDS = (1e-3, 5.0)  # rate_per_day
+INFLECTION_MARGIN = 0.5  # the inflection may lie this share of the observed span (at least a week) outside it
 
 
 def logistic(t: np.ndarray, final_size: float, rate_per_day: float, inflection_day: float) -> np.ndarray:
@@ -164,8 +168,8 @@ def _prepare(
         good = np.isfinite(s) & (s > 0)
         fill = float(np.median(s[good])) if good.any() else 1.0
         s = np.where(good, s, fill)
-    lower = [1e-9, 1e-3, float(t.min()) - 3 * span]
-    upper = [20.0 * ymax, 5.0, float(t.max()) + 3 * span]
+    lower = [1e-9, RATE_BOUNDS[0], float(t.min()) - 3 * span]
+    upper = [20.0 * ymax, RATE_BOUNDS[1], float(t.max()) + 3 * span]
     # starting points: plateau near the data max or well above it, inflection at the half-height time
     order = np.argsort(t)
     ts, ys = t[order], y[order]
@@ -191,7 +195,8 @@ def fit_logistic(
     sigma : (N,) per-observation standard deviations (weights; non-finite/<=0 ones are replaced by
     the median). Non-finite points are dropped. Bounds: 0 < final_size <= 20 * max(values),
     1e-3 <= rate <= 5 per day, inflection within 3 spans of the data. Returns GrowthFitFailure
-    ("too_few_points", "no_spread", "not_converged") instead of raising.
+    ("too_few_points", "no_spread", "not_converged", "rate_at_bound", "inflection_outside") instead of
+    raising.
     """
     prob = _prepare(t_days, values, sigma)
     if isinstance(prob, GrowthFitFailure):
@@ -219,7 +224,22 @@ def fit_logistic(
     _, popt, pcov = best
     rmse = float(np.sqrt(np.mean((y - logistic(t, *popt)) ** 2)))
     cov = tuple(tuple(float(x) for x in row) for row in np.asarray(pcov, dtype=float))
-    return LogisticModel(float(popt[0]), float(popt[1]), float(popt[2]), rmse, n, cov)
+    return _guard(LogisticModel(float(popt[0]), float(popt[1]), float(popt[2]), rmse, n, cov), t)
+
+
+def _guard(model: LogisticModel, t: np.ndarray) -> LogisticModel | GrowthFitFailure:
+    """``model``, or a failure when the data do not determine it as a growth curve: its rate within 0.1 % of
+    a bound of :data:`RATE_BOUNDS` ("rate_at_bound": a step or a straight line, whose "final size" is
+    arbitrary), or its inflection more than :data:`INFLECTION_MARGIN` of the observed span (at least 7 days)
+    before the first or after the last observation at ``t`` (days) ("inflection_outside": the plateau, or
+    the rise, was never observed)."""
+    lo, hi = RATE_BOUNDS
+    if model.rate_per_day <= lo * 1.001 or model.rate_per_day >= hi * 0.999:
+        return GrowthFitFailure("rate_at_bound", model.n)
+    margin = max(INFLECTION_MARGIN * float(t.max() - t.min()), 7.0)
+    if not float(t.min()) - margin <= model.inflection_day <= float(t.max()) + margin:
+        return GrowthFitFailure("inflection_outside", model.n)
+    return model
 
 
 Series = tuple[np.ndarray | Sequence[float], np.ndarray | Sequence[float], np.ndarray | Sequence[float] | None]
@@ -342,7 +362,8 @@ def _solve_batch(probs: Sequence[_Problem], max_iter: int) -> list[LogisticModel
         res = pr.y - logistic(pr.t, *pb[b])
         rmse = float(np.sqrt(np.mean(res**2)))
         cov = tuple(tuple(float(x) for x in row) for row in pcov)
-        out.append(LogisticModel(float(pb[b, 0]), float(pb[b, 1]), float(pb[b, 2]), rmse, n, cov))
+        model = LogisticModel(float(pb[b, 0]), float(pb[b, 1]), float(pb[b, 2]), rmse, n, cov)
+        out.append(model if _guard(model, pr.t) else None)
     return out
 
 

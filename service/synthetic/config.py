@@ -43,6 +43,13 @@ class SimConfig:
     # nothing hides (the demo's choice: its shrink is there to be alerted)
     guarantee_shrink_min_visible: float = 0.8
     leaf_motion_deg: float = 3.0  # week-to-week random leaf orientation changes
+    # leaflets grow on a logistic this many times as fast (0.2: slower and longer, the plant grows about
+    # 10-20 % a week all season, its leaflets appear at about 40 % of their final size); 1: the default plant
+    growth_rate_factor: float = 1.0
+    # per plant and week (from week 2), the chance that one leaflet loses 20-30 % of its length and 0-5 % of
+    # its width within that week (a broken or eaten tip: no curling); drawn on its own stream, so the other
+    # events do not change; 0: none
+    tip_loss_per_week: float = 0.0
 
     @property
     def cx(self) -> float:

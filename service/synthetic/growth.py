@@ -139,14 +139,20 @@ class SimPlant:
                         )
                     )
             self.compounds.append(cg)
+        self.growth_rate_factor = float(getattr(camera_config, "growth_rate_factor", 1.0))
         self.events: list[dict[str, Any]] = []
         if force_shrink and n_weeks >= 3:
             self._force_shrink(facing_azimuth_deg, camera_config)
         self._sample_events(rng, event_rate)
+        tip_rate = float(getattr(camera_config, "tip_loss_per_week", 0.0))
+        if tip_rate > 0:
+            self._sample_tip_losses(np.random.default_rng([seed, plant_index, 23]), tip_rate)
 
     # ------------------------------------------------------------------ sizes and events
 
     def _leaflet_growth(self, cg: CompoundGene, g: LeafletGene, t: float) -> float:
+        if self.growth_rate_factor != 1.0:
+            return logistic(t, cg.appear_wk + g.mid_offset_wk, g.rate_per_wk * self.growth_rate_factor)
         return logistic(t, cg.appear_wk + g.mid_offset_wk, g.rate_per_wk)
 
     def leaflet_length(self, cg: CompoundGene, g: LeafletGene, t: float) -> float:
@@ -160,8 +166,19 @@ class SimPlant:
             if ev["type"] == "shrink" and ev["leaf_id"] == leaf_id:
                 prog = float(np.clip((t - (ev["start_week"] - 1)) / ev["duration_weeks"], 0, 1))
                 m *= 1.0 - ev["fraction"] * prog
-                curl = max(curl, prog)
+                if ev.get("kind") != "tip":
+                    curl = max(curl, prog)
         return m, curl
+
+    def _tip_loss(self, leaf_id: str, t: float) -> tuple[float, float]:
+        """(length multiplier, width multiplier) of the tip-loss shrink events of a leaflet (1, 1: none)."""
+        lm, wm = 1.0, 1.0
+        for ev in self.events:
+            if ev["type"] == "shrink" and ev.get("kind") == "tip" and ev["leaf_id"] == leaf_id:
+                prog = float(np.clip((t - (ev["start_week"] - 1)) / ev["duration_weeks"], 0, 1))
+                lm *= 1.0 - ev["fraction"] * prog
+                wm *= 1.0 - ev["width_fraction"] * prog
+        return lm, wm
 
     def _pruned_at(self, compound_id: str) -> float:
         for ev in self.events:
@@ -282,6 +299,39 @@ class SimPlant:
                             }
                         )
 
+    def _sample_tip_losses(self, rng: np.random.Generator, per_week: float) -> None:
+        """With probability ``per_week`` per week (from week 2), one leaflet of a compound leaf at least a week
+        old, at least 30 % grown and with no other shrink, loses 20-30 % of its length and 0-5 % of its width
+        that week (``kind`` "tip": no curling)."""
+        busy = {ev["leaf_id"] for ev in self.events if ev["type"] == "shrink"}
+        for w in range(2, self.n_weeks):
+            if rng.random() >= per_week:
+                continue
+            cands = [
+                (cg, g)
+                for cg in self.compounds
+                if w - 1 - cg.appear_wk >= 1.0 and self._pruned_at(cg.compound_id) > w
+                for g in cg.leaflets
+                if g.leaf_id not in busy and self._leaflet_growth(cg, g, w - 1.0) >= 0.3
+            ]
+            if not cands:
+                continue
+            cg, g = cands[int(rng.integers(len(cands)))]
+            busy.add(g.leaf_id)
+            self.events.append(
+                {
+                    "type": "shrink",
+                    "kind": "tip",
+                    "leaf_id": g.leaf_id,
+                    "compound_id": cg.compound_id,
+                    "start_week": w,
+                    "duration_weeks": 1,
+                    "fraction": float(rng.uniform(0.2, 0.3)),
+                    "width_fraction": float(rng.uniform(0.0, 0.05)),
+                    "forced": False,
+                }
+            )
+
     def events_for_leaf(self, leaf_id: str, compound_id: str, week: int) -> list[dict[str, Any]]:
         out = []
         for ev in self.events:
@@ -394,6 +444,10 @@ class SimPlant:
                 rr = rotation_matrix(ex, roll)
                 frame = np.stack([ex, rr @ ey0, rr @ ez0], 1)
                 width = length * g.width_ratio * (1.0 - 0.3 * (1 - shrink_m))
+                tip_l, tip_w = self._tip_loss(g.leaf_id, t)
+                if tip_l != 1.0 or tip_w != 1.0:  # a lost tip: the width holds (nearly)
+                    width = width / (1.0 - 0.3 * (1 - shrink_m)) * (1.0 - 0.3 * (1 - shrink_m / tip_l))
+                    width = width / tip_l * tip_w
                 geo = LeafletGeometry(
                     length_mm=length,
                     width_mm=width,

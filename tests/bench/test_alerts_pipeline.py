@@ -9,6 +9,8 @@ from datetime import UTC, datetime, timedelta
 from bench.alerts_pipeline import (
     ScanRecord,
     Season,
+    alerts_of,
+    episodes,
     one_per_visit,
     parse_views,
     same_visit_alerts,
@@ -64,21 +66,33 @@ def test_a_true_shrink_a_false_dip_and_a_flagged_shrink_are_scored_as_such():
     series = track_season(season, TrackingParams())
     assert sorted(len(v) for v in series.values()) == [5, 5, 5]  # three tracks, one per leaf
     r = score(season, series, AlertRules(), min_visible=0.8)
-    # A's shrink (at the drop, and again the scan after against the mean of the two before); B's dip
-    assert r.tp == 2 and dict(r.fp) == {"measured": 1}
-    # --verbose lists it with its cause and the track's observations (* = flagged)
-    assert len(r.false_alerts) == 1 and r.false_alerts[0].startswith("measured: P01-w3 ")
+    # A's shrink (its width drops with it: confirmed at once; the scan after updates the same alert) and B's
+    # dip (a healthy leaf measured smaller, width too: a confirmed false alert); C is hidden, then cut off
+    assert (r.tp, r.tp_c, r.fp_c) == (1, 1, 1) and dict(r.fp) == {"measured": 1}
+    assert len(r.false_alerts) == 1 and r.false_alerts[0].startswith("measured (confirmed): P01-w3 ")
     assert r.false_alerts[0].endswith("[w0 B 60.0, w1 B 61.0, w2 B 62.0, w3 B 50.0]")
-    assert (r.events, r.found) == (2, 1) and dict(r.missed) == {"flagged": 1}  # C: hidden, then cut off
-    # both events' true lengths fell by >= 10 %: both are detectable
-    assert (r.events_clear, r.found_clear) == (2, 1)
+    assert (r.events, r.found, r.found_c) == (2, 1, 1) and dict(r.missed) == {"flagged": 1}
+    assert r.precision == 0.5 and r.recall == 0.5 and r.precision_c == 0.5 and r.recall_c == 0.5
+    assert (r.events_clear, r.found_clear) == (2, 1)  # both events' true lengths fell by >= 10 %
     # a shrink that growth hides (A's true length 53 -> 50 mm, 6 %) counts in the recall, not as detectable
     true = {"A": [50, 52, 53, 50, 51], "B": [60, 61, 62, 62, 62], "C": [40, 41, 42, 30, 30]}
     rt = score(_season(measured, flags, events, true=true), series, AlertRules(), min_visible=0.8)
     assert (rt.events, rt.found, rt.events_clear, rt.found_clear) == (2, 1, 1, 0)
     # with confirm_scans the dip raises nothing and A's shrink comes a scan later, still a hit
     r1 = score(season, series, AlertRules(confirm_scans=1), min_visible=0.8)
-    assert r1.tp == 1 and sum(r1.fp.values()) == 0 and r1.found == 1
+    assert r1.tp == r1.tp_c == 1 and sum(r1.fp.values()) == 0 and r1.found == 1
+    # the episodes: candidates of one leaf within two of its points are one alert
+    assert [
+        len(e) for e in episodes(alerts_of(series, AlertRules())[_track_of(series, "A")], _order(series, "A"))
+    ] == [2]
+
+
+def _track_of(series, leaf):
+    return next(t for t, pts in series.items() if pts[0].truth == leaf)
+
+
+def _order(series, leaf):
+    return {p.sp.scan_id: k for k, p in enumerate(series[_track_of(series, leaf)])}
 
 
 def test_the_bench_runs_the_real_pipeline_and_catches_the_guaranteed_shrink(capsys):
@@ -89,7 +103,11 @@ def test_the_bench_runs_the_real_pipeline_and_catches_the_guaranteed_shrink(caps
     argv = ["--seeds", "1", "--plants", "1", "--weeks", "3", "--width", "480", "--detector", "truth"]
     assert main([*argv, "--exact-frame", "--no-progress"]) == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]
-    assert "precision 1.000 (1/1)" in last and "recall 1.000 (1/1), detectable 1.000 (1/1)" in last, last
+    assert "confirmed+suspected: precision 1.000 (1/1) recall 1.000 (1/1)" in last, last
+    assert "confirmed: precision 1.000 (1/1) recall 1.000 (1/1)" in last and "detectable 1.000 (1/1)" in last
+    assert (
+        "scans with a track out_of_view" in last and "false alerts per 1000 healthy leaf-weeks 0.00" in last
+    )
 
 
 def test_several_views_are_one_visit_and_a_leaf_hidden_in_one_is_judged_from_the_other():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from datetime import UTC, datetime, timedelta
 
 import numpy as np
@@ -168,3 +169,30 @@ def test_batch_fit_recovers_known_curves_of_a_plant() -> None:
         assert isinstance(m, LogisticModel)
         assert m.final_size == pytest.approx(K, rel=0.03) and m.rate_per_day == pytest.approx(r, rel=0.15)
         assert m.inflection_day == pytest.approx(t0, abs=2.0) and m.rmse < 1.0
+
+
+def test_a_fit_the_data_do_not_determine_is_no_growth_model() -> None:
+    from service.core.growth import _guard
+
+    t = np.arange(6) * 7.0
+    # only the plateau was observed: the inflection lies long before the season, "not fitted"
+    plateau = [50.1, 49.8, 50.2, 50.0, 49.9, 50.1]
+    # only the steady early rise: the inflection and the final size lie beyond the season, "not fitted"
+    rise = [5.0, 6.0, 7.2, 8.6, 10.3, 12.4]
+    for y in (plateau, rise):
+        for fit in (fit_logistic(t, y), *fit_logistic_many([(t, y, None)])):
+            assert isinstance(fit, GrowthFitFailure) and fit.reason == "inflection_outside" and not fit
+            assert fit.to_dict()["ok"] is False
+    # a rise and its plateau: fitted, its inflection inside the season
+    m = fit_logistic(t, [20.0, 35.0, 45.0, 49.0, 50.0, 50.2])
+    assert (
+        isinstance(m, LogisticModel)
+        and 0 <= m.inflection_day <= 35
+        and m.final_size == pytest.approx(50.5, abs=1)
+    )
+    # a rate on its bound (a step, or a straight line) is no fit either; the margin is half the span, >= 7 days
+    assert _guard(replace(m, rate_per_day=5.0), t).reason == "rate_at_bound"  # type: ignore[union-attr]
+    assert _guard(replace(m, rate_per_day=1e-3), t).reason == "rate_at_bound"  # type: ignore[union-attr]
+    assert isinstance(_guard(replace(m, inflection_day=35.0 + 17.0), t), LogisticModel)
+    assert _guard(replace(m, inflection_day=35.0 + 18.0), t).reason == "inflection_outside"  # type: ignore[union-attr]
+    assert isinstance(_guard(replace(m, inflection_day=-17.0), t), LogisticModel)
