@@ -53,6 +53,25 @@ class Settings(BaseSettings):
     task_time_limit_s: int = Field(600, ge=10)
     visibility_timeout_s: int = Field(3600, ge=60)
     sweep_stuck_after_s: int = Field(900, ge=10, description="re-enqueue scans queued/processing this long")
+    lease_s: int = Field(
+        30, ge=5, le=600, description="a worker's lease on the scan it processes: renewed every lease_s / 3 "
+        "while it computes; a scan whose lease ran out (its worker died) is re-sent by the sweeper")
+    sweep_interval_s: float = Field(
+        20.0, ge=1, le=300, description="how often every API and worker process runs the light sweeper "
+        "(also once at start): expired leases and queued scans without a live message are re-sent")
+    resend_after_s: int = Field(
+        60, ge=5, description="a queued scan that no worker took this long after its last send is sent "
+        "again (the interval doubles with each send, up to an hour)")
+    lease_host: str | None = Field(
+        None, description="this machine's name in lease owners (default: hostname and boot id); a process "
+        "takes over at once the lease of a dead process of its own machine")
+    max_lost_attempts: int = Field(
+        2, ge=1, le=20, description="a scan whose worker died this many times while processing it (killed "
+        "by the kernel or the memory ceiling, a crash, the hard time limit) is failed, not retried")
+    worker_max_memory_mb: int = Field(
+        4096, ge=0, description="memory ceiling of one task: the address-space limit of each worker child "
+        "process and of the memory a scan is estimated to need before it is processed (refused over it); "
+        "0: no ceiling")
     overdue_scan_days: int = Field(8, ge=1)
 
     webhook_allow_private: bool = Field(

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -29,16 +28,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        stop = threading.Event()
-        sweeper = None
-        if not settings.broker_url:
-            # Embedded mode: recover scans left queued/processing by a previous run, then keep sweeping.
-            sweeper = threading.Thread(target=_sweep_loop, args=(settings, stop), daemon=True, name="sweeper")
-            sweeper.start()
+        from service.usecases.maintenance import Sweeper
+
+        # Every mode runs the light sweeper (at start, then every LEAFGROW_SWEEP_INTERVAL_S): scans whose
+        # worker died and queued scans whose enqueue failed (broker down) are sent again. The embedded
+        # pool's queue was in memory, so there everything still queued is sent again at start.
+        sweeper = Sweeper(settings, first_older_than_s=None if settings.broker_url else 0).start()
         try:
             yield
         finally:
-            stop.set()
+            sweeper.stop()
             shutdown_dispatcher(settings)  # graceful: finish running tasks
 
     app = FastAPI(
@@ -63,19 +62,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(r, prefix=API_PREFIX)
     mount_dashboard(app)
     return app
-
-
-def _sweep_loop(settings: Settings, stop: threading.Event) -> None:
-    from service.usecases import maintenance
-
-    first = True
-    while not stop.is_set():
-        try:
-            maintenance.sweep(settings=settings, older_than_s=0 if first else None)
-        except Exception:  # noqa: BLE001
-            log.exception("sweeper failed")
-        first = False
-        stop.wait(60.0)
 
 
 def __getattr__(name: str) -> object:

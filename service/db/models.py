@@ -100,6 +100,14 @@ class Scan(Base):
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow, onupdate=utcnow)
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    # The lease of the worker processing the scan (service.usecases.leases): taken by a conditional UPDATE,
+    # renewed by its heartbeat; a 'processing' scan whose lease expired (or has none) was abandoned.
+    lease_owner: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    lease_expires_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    # The scan row is the outbox of its 'scans.process' message: when the sweeper last sent it, and how
+    # many times since a worker last took it (the re-send interval doubles with each).
+    last_sent_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    send_count: Mapped[int] = mapped_column(Integer, default=0, server_default=text("0"))
 
     files: Mapped[list[ScanFile]] = relationship(
         back_populates="scan", cascade="all, delete-orphan", lazy="selectin"

@@ -9,6 +9,7 @@ sees a row that does not exist yet, and a rolled-back request sends nothing.
 from __future__ import annotations
 
 import logging
+import threading
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -63,11 +64,28 @@ class JobBuffer:
         for name, args in jobs:
             try:
                 dispatcher.send(name, *args)
-            except Exception:  # noqa: BLE001 - the row is committed; the sweeper re-enqueues it
-                log.exception("could not enqueue %s%s; the sweeper will retry", name, args)
+            except Exception as exc:  # noqa: BLE001 - the row is committed; the sweeper re-enqueues it
+                log.error("could not enqueue %s%s (%s: %s); the sweeper will send it", name, args,
+                          type(exc).__name__, exc)  # fmt: skip
+                if name == PROCESS_SCAN and args:
+                    with _unsent_lock:
+                        UNSENT.add(str(args[0]))
 
     def clear(self) -> None:
         self.jobs.clear()
+
+
+UNSENT: set[str] = set()
+"""Scans whose 'scans.process' message this process failed to send (broker down): this process's sweeper
+marks them due at its next run, so they are sent as soon as the broker is back."""
+_unsent_lock = threading.Lock()
+
+
+def drain_unsent() -> list[str]:
+    with _unsent_lock:
+        ids = sorted(UNSENT)
+        UNSENT.clear()
+    return ids
 
 
 class CeleryDispatcher:

@@ -16,6 +16,7 @@ import logging
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
@@ -31,12 +32,14 @@ from service.adapters.storage import Storage, StorageError, make_storage
 from service.config import Settings
 from service.core.camera_estimate import scan_camera_center
 from service.core.points_view import render_view
-from service.core.types import PIPELINE_VERSION, ScanMeasurement
+from service.core.types import ScanMeasurement
 from service.core.visibility import line_of_sight
 from service.db.base import utcnow
 from service.db.models import Scan
+from service.db.repositories import scans as scans_repo
 from service.db.session import session_scope
 from service.metrics import observe_scan
+from service.usecases import leases, memory
 from service.usecases.alerting import Sightline
 from service.usecases.ingest_scan import FILE_FIELDS
 from service.usecases.jobs import JobBuffer, is_transient
@@ -77,6 +80,8 @@ def mark_for_reprocess(scan: Scan) -> None:
     scan.progress = 0.0
     scan.error = None
     scan.attempts = 0  # a fresh run: the crash-loop cap counts from here
+    scan.lease_owner = scan.lease_expires_at = scan.last_sent_at = None
+    scan.send_count = 0
     scan.updated_at = utcnow()
 
 
@@ -90,34 +95,98 @@ def _set_stage(url: str, scan_id: str, stage: str) -> None:
         )
 
 
+OUT_OF_MEMORY = ("out of memory: processing this scan needed more than this worker's memory ceiling of "
+                 "{mb:,} MB (LEAFGROW_WORKER_MAX_MEMORY_MB)")
+
+
+@dataclass(frozen=True)
+class _Inputs:
+    keys: dict[str, str]
+    units: str
+    camera: dict[str, Any] | None
+    farm_id: str
+    options: dict[str, Any]
+
+
 def run(scan_id: str, force: bool = False, *, settings: Settings, jobs: JobBuffer) -> str:
     """Process one scan. Returns the final status ('done', 'failed', 'skipped' or 'missing'). The webhook
-    jobs of the alerts it opened are in ``jobs`` (committed: the caller sends them)."""
+    jobs of the alerts it opened are in ``jobs`` (committed: the caller sends them).
+
+    The scan is taken with a lease (:mod:`service.usecases.leases`): 'skipped' when it is done, failed, or
+    being processed by a live worker. The lease is renewed while it computes and released at the end. A
+    transient error puts the scan back in the queue (the caller retries it); ``MemoryError`` (the
+    worker's address-space ceiling) fails it once."""
     url = settings.resolved_database_url
-    storage = make_storage(settings)
+    owner = leases.new_owner(settings)
     with session_scope(url) as s:
         scan = s.get(Scan, scan_id)
         if scan is None:
             log.info("scan %s no longer exists; nothing to do", scan_id)
             return "missing"
-        if scan.status == "done" and scan.pipeline_version == PIPELINE_VERSION and not force:
+        dead = scan.lease_owner if leases.dead_local_owner(scan.lease_owner, settings) else None
+        now = utcnow()
+        if not scans_repo.take_lease(s, scan_id, owner, now, now + timedelta(seconds=settings.lease_s),
+                                     force=force, dead_owner=dead):  # fmt: skip
+            log.info("scan %s is %s%s; nothing to do", scan_id, scan.status,
+                     " (a live worker holds its lease)" if scan.status == "processing" else "")  # fmt: skip
             return "skipped"
-        if scan.status == "failed" and not force:
-            return "skipped"
-        scan.status = "processing"
-        scan.stage = "reading"
-        scan.progress = STAGES["reading"]
-        scan.error = None
-        scan.attempts += 1
-        scan.started_at = utcnow()
-        keys = {f.kind: f.storage_key for f in scan.files if f.kind in FILE_FIELDS}  # not earlier outputs
-        units, camera, farm_id = scan.units, scan.camera, scan.farm_id
-        options = dict(scan.input_options or {})
+        s.refresh(scan)
+        inputs = _Inputs(keys={f.kind: f.storage_key for f in scan.files if f.kind in FILE_FIELDS},
+                         units=scan.units, camera=scan.camera, farm_id=scan.farm_id,
+                         options=dict(scan.input_options or {}))  # fmt: skip  (not earlier outputs)
+    try:
+        with leases.Heartbeat(settings, scan_id, owner):
+            return _run_taken(scan_id, inputs, settings=settings, jobs=jobs)
+    except MemoryError:
+        _fail(url, scan_id, OUT_OF_MEMORY.format(mb=settings.worker_max_memory_mb))
+        _observe("failed", {})
+        return "failed"
+    except Exception as exc:
+        if is_transient(exc):
+            _back_to_queue(url, scan_id, owner)
+        else:
+            _fail(url, scan_id, f"internal error ({type(exc).__name__}): {exc}")
+        raise
+    finally:
+        _release(url, scan_id, owner)
+
+
+def _back_to_queue(url: str, scan_id: str, owner: str) -> None:
+    """After a transient error: queued again and the attempt not counted (its worker did not die), so the
+    caller's retry takes it at once; left to the lease running out when the database is away too."""
+    try:
+        with session_scope(url) as s:
+            s.execute(
+                update(Scan).where(Scan.id == scan_id, Scan.lease_owner == owner, Scan.status == "processing")
+                .values(status="queued", stage="queued", progress=0.0, attempts=Scan.attempts - 1,
+                        lease_owner=None, lease_expires_at=None, updated_at=utcnow())
+            )  # fmt: skip
+    except Exception as exc:  # noqa: BLE001
+        log.warning("scan %s: could not put it back in the queue (%s); its lease will run out", scan_id, exc)
+
+
+def _release(url: str, scan_id: str, owner: str) -> None:
+    try:
+        with session_scope(url) as s:
+            scans_repo.release_lease(s, scan_id, owner)
+    except Exception as exc:  # noqa: BLE001 - it runs out by itself
+        log.warning("scan %s: could not release its lease (%s)", scan_id, exc)
+
+
+def _run_taken(scan_id: str, inputs: _Inputs, *, settings: Settings, jobs: JobBuffer) -> str:
+    """Process a scan this process holds the lease of."""
+    url = settings.resolved_database_url
+    storage = make_storage(settings)
+    keys, units, camera, farm_id, options = inputs.keys, inputs.units, inputs.camera, inputs.farm_id, inputs.options
     timer = Timer()
     timer.start("reading")
     view: np.ndarray | None = None
     try:
         with _local_files(storage, keys) as files:
+            too_big = memory.over_ceiling(memory.estimate(files, camera, units=units, options=options),
+                                          settings.worker_max_memory_mb)  # fmt: skip
+            if too_big:
+                raise BadScan(too_big)
             if _bare_points(files, camera):
                 result, labels, view, detector_info = _compute_points(
                     scan_id, files, units, options, settings, timer
@@ -129,6 +198,8 @@ def run(scan_id: str, force: bool = False, *, settings: Settings, jobs: JobBuffe
         _fail(url, scan_id, str(exc), storage_root=str(storage.root))
         _observe("failed", timer.seconds)
         return "failed"
+    except MemoryError:
+        raise  # failed by run() with the ceiling in its message
     except Exception as exc:
         if is_transient(exc):
             raise  # retried with backoff by the caller; the sweeper is the last resort

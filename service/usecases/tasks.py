@@ -35,10 +35,11 @@ log = logging.getLogger("leafgrow.dispatch")
 
 
 def _process(scan_id: str, force: bool = False, *, settings: Settings, jobs: JobBuffer) -> str:
-    """Process a scan, unless it is a poison message: ``reject_on_worker_lost`` requeues a task whose process
-    died, so a scan that kills its worker every time (segfault, OOM kill) would loop forever; past
-    ``housekeeping.MAX_ATTEMPTS`` lost attempts it is failed instead. The in-process pool goes through the
-    same guard (a crash loop there spans restarts of the service: the sweeper re-sends the scan)."""
+    """Process a scan, unless its worker already died ``settings.max_lost_attempts`` times on it (killed by
+    the kernel or the memory ceiling, a segfault, the hard time limit): ``reject_on_worker_lost`` and the
+    sweeper would send such a scan again and again, taking every worker down in turn, so it is failed
+    instead. The in-process pool goes through the same guard (a crash loop there spans restarts of the
+    service: the sweeper re-sends the scan)."""
     if housekeeping.give_up_if_exhausted(scan_id, settings=settings):
         return "failed"
     return process_scan.run(scan_id, force, settings=settings, jobs=jobs)

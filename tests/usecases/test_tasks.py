@@ -48,7 +48,7 @@ def test_the_in_process_pool_fails_a_poison_scan_as_the_workers_do(client, setti
     body = wait_for_scan(client, farm_key, scan_id)
     if attempts >= MAX_ATTEMPTS:
         assert body["status"] == "failed", body
-        assert body["error"].startswith(f"gave up after {MAX_ATTEMPTS} attempts"), body["error"]
+        assert body["error"].startswith("worker died twice processing this scan (memory?)"), body["error"]
         assert body["attempts"] == MAX_ATTEMPTS  # not started again
     else:
         assert body["status"] == "done", body

@@ -371,25 +371,20 @@ def test_poison_scans_fail_clearly_and_the_worker_goes_on(pg_url, tmp_path, proc
 
 def test_scan_that_kills_its_worker_every_time_is_failed_not_looped(pg_url, tmp_path, procs, api_factory):
     """A scan whose processing kills the pool process each time (segfault, OOM kill) would be redelivered
-    forever by reject_on_worker_lost; it is failed once it was started maintenance.MAX_ATTEMPTS times without
-    finishing. (Its attempt counter starts at MAX_ATTEMPTS - 2, as after earlier lost attempts, so the test
-    sees two real crash-and-redeliver cycles, about 5 s each, instead of ten.)"""
-    from service.db.models import Scan
-    from service.db.session import session_scope
+    forever by reject_on_worker_lost; it is failed once its worker died on maintenance.MAX_ATTEMPTS (2)
+    attempts. The redelivery to the same worker takes the dead child's lease over at once."""
     from service.usecases.maintenance import MAX_ATTEMPTS
 
     env = _env(_redis_db_url(), pg_url, tmp_path)
     api = api_factory(env)
     sid = api.upload(tmp_path, 0)
-    with session_scope(pg_url) as s:
-        s.get(Scan, sid).attempts = MAX_ATTEMPTS - 2  # type: ignore[union-attr]
     w = start_worker(env, tmp_path, "w1", faults={"LEAFGROW_TEST_CRASH_STAGE": "detecting"})
     procs.append(w)
     t0 = time.monotonic()
     r = api.wait(sid, 90)
     _report(f"crash-looping scan failed at attempt {r['attempts']} after {time.monotonic() - t0:.1f}s")
     assert r["status"] == "failed", r
-    assert r["attempts"] == MAX_ATTEMPTS and "gave up after" in r["error"], r
+    assert r["attempts"] == MAX_ATTEMPTS and r["error"].startswith("worker died twice processing this scan"), r
     assert w.text().count("exited with 'signal 9") == 2  # two real crashes, then no more deliveries ran it
     assert w.p.poll() is None
     c = counts(pg_url, sid)
@@ -398,8 +393,8 @@ def test_scan_that_kills_its_worker_every_time_is_failed_not_looped(pg_url, tmp_
 
 # 5 -------------------------------------------------------------------------------------------------------------
 def _enqueue_twice_to_two_workers(pg_url: str, tmp_path: Path, procs: list[Any], api_factory: Any) -> str:
-    """Two messages for one scan, taken by two worker processes; one holds it in 'measuring' for 8 s, the
-    other for 12 s, so one finishes while the other is still computing. The duplicate is sent once the
+    """Two messages for one scan, taken by two worker processes; the first holds it in 'measuring' for 8 s,
+    and the second, given the duplicate meanwhile, finds its lease held and does nothing. The duplicate is sent once the
     first delivery is being measured: a worker busy with an unacknowledged task takes no other (prefetch
     1), so the idle one gets it. (Sent at once, the Redis transport can let the first worker reserve both,
     and the duplicate would only ever be a plain 'already done'.)"""
@@ -426,8 +421,8 @@ def _enqueue_twice_to_two_workers(pg_url: str, tmp_path: Path, procs: list[Any],
     assert done["status"] == "done", done
     wait_until(lambda: all("succeeded" in p.text() for p in procs), 30, "both tasks to finish")
     outcomes = sorted(m for p in procs for m in re.findall(r"succeeded in [\d.]+s: '(\w+)'", p.text()))
-    assert outcomes == ["done", "skipped"], outcomes  # the second to persist saw the first's result
-    assert counts(pg_url, sid)["attempts"] == 2  # both workers really ran it
+    assert outcomes == ["done", "skipped"], outcomes
+    assert counts(pg_url, sid)["attempts"] == 1  # the duplicate did not run: a live worker held the lease
     return sid
 
 

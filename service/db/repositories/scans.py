@@ -1,13 +1,17 @@
-"""Queries on scans: a scan's place in its plant's sequence, stuck scans, scan lists and a scan's leaves."""
+"""Queries on scans: a scan's place in its plant's sequence, leases and the outbox of their messages (the
+sweeper), scan lists and a scan's leaves."""
 
 from __future__ import annotations
 
-from datetime import datetime
+from collections.abc import Iterable
+from datetime import UTC, datetime
+from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import ColumnElement, and_, func, or_, select, update
 from sqlalchemy.orm import Session
 
 from service.core.alerts import visit_index
+from service.core.types import PIPELINE_VERSION
 from service.db.base import utcnow
 from service.db.models import Leaf, LeafObservation, Plant, Scan
 
@@ -39,10 +43,105 @@ def scan_times_before(s: Session, plant_id: str, before: datetime) -> list[datet
                           .order_by(Scan.captured_at)))  # fmt: skip
 
 
-def stuck_scans(s: Session, updated_before: datetime, limit: int = 500) -> list[Scan]:
-    """Scans still queued or processing that were last updated before ``updated_before``."""
-    return list(s.scalars(select(Scan).where(Scan.status.in_(("queued", "processing")),
-                                             Scan.updated_at < updated_before).limit(limit)))  # fmt: skip
+FAR_PAST = datetime(2000, 1, 1, tzinfo=UTC)
+"""``last_sent_at`` of a scan whose message could not be sent: due for the next sweep."""
+
+
+def _lease_gone(now: datetime, dead_owner: str | None = None) -> ColumnElement[bool]:
+    """A 'processing' scan nobody holds: no lease, an expired one, or ``dead_owner``'s (a process known dead)."""
+    gone = or_(Scan.lease_expires_at.is_(None), Scan.lease_expires_at < now)
+    return or_(gone, Scan.lease_owner == dead_owner) if dead_owner else gone
+
+
+def take_lease(s: Session, scan_id: str, owner: str, now: datetime, expires_at: datetime, *, force: bool = False,
+               dead_owner: str | None = None) -> bool:  # fmt: skip
+    """Take the scan for processing, in one conditional UPDATE: only when it is queued, 'processing' with
+    its lease gone (:func:`_lease_gone`), done at an older pipeline version, or with ``force`` done or
+    failed. True when this caller got it (two callers never both do); its attempt is counted."""
+    takeable = or_(
+        Scan.status == "queued",
+        and_(Scan.status == "processing", _lease_gone(now, dead_owner)),
+        and_(Scan.status == "done", or_(Scan.pipeline_version.is_(None), Scan.pipeline_version != PIPELINE_VERSION)),
+    )
+    if force:
+        takeable = or_(takeable, Scan.status.in_(("done", "failed")))
+    res: Any = s.execute(
+        update(Scan).where(Scan.id == scan_id, takeable)
+        .values(status="processing", stage="reading", progress=5.0, error=None, attempts=Scan.attempts + 1,
+                started_at=now, updated_at=now, lease_owner=owner, lease_expires_at=expires_at,
+                last_sent_at=None, send_count=0)
+    )  # fmt: skip
+    return int(res.rowcount) == 1
+
+
+def renew_lease(s: Session, scan_id: str, owner: str, expires_at: datetime) -> bool:
+    """Extend ``owner``'s lease; False when it no longer holds it (taken over, finished, deleted)."""
+    res: Any = s.execute(
+        update(Scan).where(Scan.id == scan_id, Scan.lease_owner == owner, Scan.status == "processing")
+        .values(lease_expires_at=expires_at)
+    )  # fmt: skip
+    return int(res.rowcount) == 1
+
+
+def release_lease(s: Session, scan_id: str, owner: str) -> None:
+    s.execute(update(Scan).where(Scan.id == scan_id, Scan.lease_owner == owner)
+              .values(lease_owner=None, lease_expires_at=None))  # fmt: skip
+
+
+def fail_abandoned(s: Session, scan_id: str, now: datetime, *, max_attempts: int, message: str,
+                   dead_owner: str | None = None) -> bool:  # fmt: skip
+    """Fail a 'processing' scan nobody holds whose worker was lost on ``max_attempts`` attempts or more."""
+    res: Any = s.execute(
+        update(Scan).where(Scan.id == scan_id, Scan.status == "processing", _lease_gone(now, dead_owner),
+                           Scan.attempts >= max_attempts)
+        .values(status="failed", stage="failed", error=message, finished_at=now, updated_at=now,
+                lease_owner=None, lease_expires_at=None)
+    )  # fmt: skip
+    return int(res.rowcount) == 1
+
+
+def abandoned_scans(s: Session, now: datetime, limit: int = 1000) -> list[Scan]:
+    """Scans 'processing' that nobody holds (their worker died, or they predate leases)."""
+    q = select(Scan).where(Scan.status == "processing", _lease_gone(now)).order_by(Scan.updated_at).limit(limit)
+    return list(s.scalars(q))
+
+
+def leased_scans(s: Session, now: datetime, limit: int = 1000) -> list[Scan]:
+    """Scans 'processing' whose lease is still running (the sweeper checks owners on its own machine)."""
+    q = select(Scan).where(Scan.status == "processing", Scan.lease_expires_at >= now).limit(limit)
+    return list(s.scalars(q))
+
+
+def unsent_queued(s: Session, sent_before: datetime, limit: int = 1000) -> list[Scan]:
+    """Queued scans last sent (or, never sent by the sweeper, last updated) before ``sent_before``."""
+    ref = func.coalesce(Scan.last_sent_at, Scan.updated_at)
+    q = select(Scan).where(Scan.status == "queued", ref < sent_before).order_by(ref).limit(limit)
+    return list(s.scalars(q))
+
+
+def claim_send(s: Session, scan_id: str, send_count: int, now: datetime) -> bool:
+    """Compare-and-set before a sweeper sends a scan's message: only the one sweeper that still sees
+    ``send_count`` sends, so several processes sweeping at once send one message."""
+    res: Any = s.execute(
+        update(Scan).where(Scan.id == scan_id, Scan.send_count == send_count,
+                           or_(Scan.status == "queued", and_(Scan.status == "processing", _lease_gone(now))))
+        .values(last_sent_at=now, send_count=send_count + 1)
+    )  # fmt: skip
+    return int(res.rowcount) == 1
+
+
+def mark_unsent(s: Session, scan_ids: Iterable[str], *, send_count: int | None = None) -> int:
+    """The message of these scans could not be sent (broker down): due again at the next sweep."""
+    ids = list(scan_ids)
+    if not ids:
+        return 0
+    q = update(Scan).where(Scan.id.in_(ids), Scan.status.in_(("queued", "processing")))
+    if send_count is not None:  # the sweeper's own failed send: undo its claim
+        q = q.where(Scan.send_count == send_count + 1).values(last_sent_at=FAR_PAST, send_count=send_count)
+    else:
+        q = q.values(last_sent_at=FAR_PAST)
+    res: Any = s.execute(q.execution_options(synchronize_session=False))
+    return int(res.rowcount)
 
 
 def last_capture_by_plant(s: Session, farm_id: str) -> list[tuple[str, datetime]]:
