@@ -308,6 +308,9 @@ class AlertOut(BaseModel):
     leaf_id: str | None
     scan_id: str | None
     status: str = Field(description="open, acknowledged or resolved")
+    severity: Literal["suspected", "confirmed"] | None = Field(
+        None, description="leaf_shrink: suspected (a first significant drop) or confirmed (the width or area "
+        "corroborates, or the next scan stays low; upgraded in place); null for the other kinds")
     message: str
     evidence: dict[str, Any] = Field(description="the values the rule judged (kind-specific)")
     created_at: IsoDateTime

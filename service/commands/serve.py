@@ -37,7 +37,16 @@ def run(args: argparse.Namespace) -> int:
     if args.workers > 1:  # each process builds its app from the same LEAFGROW_* environment
         uvicorn.run("service.api.app:create_app", factory=True, workers=args.workers, host=args.host,
                     port=args.port, log_level="warning", timeout_graceful_shutdown=30)
-    else:
+        return 0
+    schedule = None
+    if not settings.broker_url:  # no 'leafgrow beat': the overdue check and the digest run here
+        from service.usecases.schedule import EmbeddedSchedule
+
+        schedule = EmbeddedSchedule(settings).start()
+    try:
         uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level="warning",
                     timeout_graceful_shutdown=30)
+    finally:
+        if schedule is not None:
+            schedule.stop()
     return 0

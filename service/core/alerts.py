@@ -187,6 +187,12 @@ class AlertCandidate:
         }
 
 
+def evidence_severity(evidence: Mapping[str, Any] | None) -> Severity | None:
+    """The tier a stored alert's evidence records (``leaf_shrink``), or None."""
+    sev = (evidence or {}).get("severity")
+    return sev if sev in SEVERITIES else None
+
+
 # ---------------------------------------------------------------------------------------------------- visits
 
 
@@ -556,7 +562,7 @@ def _message(t: _Test, severity: Severity, extra: str = "") -> str:
     if math.isfinite(ref.width_mm) and math.isfinite(cur.width_mm):
         w = f"; width {ref.width_mm:.1f} -> {cur.width_mm:.1f} mm"
     return (
-        f"Leaf {severity} shrinking: {cur.value_mm:.1f} mm on {_fmt_date(cur)} against {t.expected:.1f} mm"
+        f"Leaf shrank ({severity}): {cur.value_mm:.1f} mm on {_fmt_date(cur)} against {t.expected:.1f} mm"
         f"{what} on {_fmt_date(ref)}{grow} ({100 * t.fraction:.0f} % below, "
         f"z {t.z:.1f}){w}{extra}"
     )

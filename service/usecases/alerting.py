@@ -1,6 +1,7 @@
 """The alerting step: evaluate the farm's alert rules (:mod:`service.core.alerts`) about a scan, open the
-alerts (one open alert per leaf or plant and kind: no flicker), and write a webhook delivery row per alert
-and receiver, whose sending job goes into the caller's :class:`~service.usecases.jobs.JobBuffer`.
+alerts (one open alert per leaf or plant and kind: no flicker; a suspected shrink is upgraded in place when
+it is confirmed), and write a webhook delivery row per alert to announce and receiver, whose sending job goes
+into the caller's :class:`~service.usecases.jobs.JobBuffer`.
 
 Called inside the caller's transaction, with the plant's row locked."""
 
@@ -17,6 +18,8 @@ from sqlalchemy.orm import Session
 
 from service.core import alerts as alert_rules
 from service.core.growth import as_utc
+from service.core.types import CameraModel
+from service.core.visibility import line_of_sight, view_status
 from service.db.models import Alert, Farm, Leaf, Plant, Scan
 from service.db.repositories import alerts as alerts_repo
 from service.db.repositories import leaves as leaves_repo
@@ -30,6 +33,24 @@ Sightline = Callable[[np.ndarray], list[str]]
 :data:`service.core.visibility.Sight` per place (see :func:`service.core.visibility.line_of_sight`)."""
 
 
+class SceneView:
+    """A scan's geometry for the rules: called, it is a :data:`Sightline`; :meth:`views` tells whether the
+    camera could have seen places at all (:func:`service.core.visibility.view_status`: ``out_of_view``,
+    ``hidden`` or ``visible``).
+
+    xyz : (H, W, 3) float, mm, the organized cloud; camera_center_mm : (3,); camera : the scan's camera
+    (None: the projection is fitted to the cloud's own pixel grid)."""
+
+    def __init__(self, xyz: np.ndarray, camera_center_mm: np.ndarray, camera: CameraModel | None = None) -> None:
+        self.xyz, self.camera_center_mm, self.camera = xyz, camera_center_mm, camera
+
+    def __call__(self, places_mm: np.ndarray) -> list[str]:
+        return list(line_of_sight(places_mm, self.xyz, self.camera_center_mm))
+
+    def views(self, places_mm: np.ndarray) -> list[str]:
+        return list(view_status(places_mm, self.xyz, camera=self.camera, camera_center_mm=self.camera_center_mm))
+
+
 def series_for_leaf(s: Session, leaf_id: str, metric: str = "length_mm") -> list[alert_rules.SeriesPoint]:
     """The leaf's observations of ``metric`` as the alert rules read them, oldest first."""
     sigma_col = "width_sigma_mm" if metric == "width_mm" else "length_sigma_mm"
@@ -39,6 +60,8 @@ def series_for_leaf(s: Session, leaf_id: str, metric: str = "length_mm") -> list
             value_mm=float("nan") if getattr(o, metric) is None else float(getattr(o, metric)),
             sigma_mm=float(getattr(o, sigma_col) or 0.0), flags=tuple(o.flags or ()),
             width_mm=float(o.width_mm) if metric == "length_mm" and o.width_mm is not None else float("nan"),
+            width_sigma_mm=float(o.width_sigma_mm) if metric == "length_mm" and o.width_sigma_mm else float("nan"),
+            area_mm2=float(o.area_mm2) if metric == "length_mm" and o.area_mm2 is not None else float("nan"),
         )
         for o in leaves_repo.observations(s, leaf_id)
     ]  # fmt: skip
@@ -55,13 +78,34 @@ def height_series(s: Session, plant_id: str) -> list[alert_rules.SeriesPoint]:
 
 def open_alert(s: Session, *, farm_id: str, plant_id: str | None, leaf_id: str | None, scan_id: str | None,
                cand: alert_rules.AlertCandidate) -> Alert | None:
-    """Create an alert unless one is already open for the same leaf (or plant) and kind (no flicker)."""
+    """Create an alert unless one is already open for the same leaf (or plant) and kind (no flicker); a
+    ``confirmed`` candidate upgrades an open ``suspected`` one in place (its message, evidence and scan).
+    Returns the alert created or upgraded (to announce), else None."""
     key = f"{cand.kind}:{leaf_id or plant_id or farm_id}"
-    if alerts_repo.open_id(s, farm_id, key) is not None:
-        return None
+    open_id = alerts_repo.open_id(s, farm_id, key)
+    if open_id is not None:
+        alert = s.get(Alert, open_id)
+        if (alert is None or cand.severity != "confirmed"
+                or (alert.evidence or {}).get("severity") != "suspected"):  # fmt: skip
+            return None
+        alert.message, alert.evidence = cand.message, _jsonable(cand.evidence)
+        alert.scan_id = scan_id or cand.scan_id
+        s.flush()
+        return alert
     return alerts_repo.add(s, Alert(
         farm_id=farm_id, plant_id=plant_id, leaf_id=leaf_id, scan_id=scan_id or cand.scan_id, kind=cand.kind,
         dedupe_key=key, status="open", message=cand.message, evidence=_jsonable(cand.evidence)))  # fmt: skip
+
+
+def severity(alert: Alert) -> str | None:
+    """A shrink alert's tier (``suspected`` / ``confirmed``, kept in its evidence); None for other kinds."""
+    return alert_rules.evidence_severity(alert.evidence)
+
+
+def to_announce(alerts: Sequence[Alert], rules: alert_rules.AlertRules) -> list[Alert]:
+    """The alerts whose webhooks go out: all, or without the suspected ones when the farm's rules say
+    ``send_suspected`` false (those are sent once confirmed)."""
+    return [a for a in alerts if rules.send_suspected or severity(a) != "suspected"]
 
 
 def _jsonable(obj: Any) -> Any:
@@ -101,9 +145,12 @@ def judge_by_sight(gone: Sequence[tuple[Leaf, alert_rules.AlertCandidate]], sigh
 def evaluate(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: alert_rules.AlertRules, scan_index: int,
              assignments: dict[int, tuple[str, float]], sightline: Sightline | None = None,
              drooped_leaves: set[str] | None = None) -> list[Alert]:
-    """Open the alerts about this scan: a leaf's shrink (its observation in this scan), wilting (leaflets the
-    tracker's droop pass linked), a height drop, and, when this is the plant's latest scan, leaves gone
-    (with ``sightline``, judged by what the camera sees where they were: :func:`judge_by_sight`)."""
+    """Open (or upgrade) the alerts about this scan: a leaf's shrink (its observation in this scan, judged
+    against the growth of the plant's other co-tracked leaves), wilting (leaflets the tracker's droop pass
+    linked), a height drop, and, when this is the plant's latest scan, leaves gone (with ``sightline``,
+    judged by what the camera sees where they were: :func:`judge_by_sight`; a :class:`SceneView` also says
+    whether the camera could see that place at all: out of view or hidden, no alert). Returns the alerts
+    created or upgraded."""
     created: list[Alert] = []
 
     def keep(a: Alert | None) -> None:
@@ -111,10 +158,16 @@ def evaluate(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: alert_rule
             created.append(a)
 
     touched = {tid for tid, _ in assignments.values()}
-    for leaf_id in sorted(touched):
-        for cand in alert_rules.evaluate_leaf(series_for_leaf(s, leaf_id), rules):
-            if cand.scan_id == scan.id:  # only alerts about this scan's observation
-                keep(open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=leaf_id, scan_id=scan.id, cand=cand))
+    if touched:
+        series = {leaf.id: series_for_leaf(s, leaf.id) for leaf in leaves_repo.tracks(s, plant.id)}
+        for leaf_id in touched - series.keys():
+            series[leaf_id] = series_for_leaf(s, leaf_id)
+        peers = alert_rules.peer_growth(series, rules)
+        for leaf_id in sorted(touched):
+            for cand in alert_rules.evaluate_leaf(series[leaf_id], rules, peers=peers, leaf_id=leaf_id):
+                if cand.scan_id == scan.id:  # only alerts about this scan's observation
+                    keep(open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=leaf_id, scan_id=scan.id,
+                                    cand=cand))  # fmt: skip
     heights = height_series(s, plant.id)
     if drooped_leaves:
         # one plant-level alert; the evidence names the leaves (L<number>) and keeps their ids
@@ -139,7 +192,7 @@ def _gone(s: Session, plant: Plant, scan_index: int, touched: set[str], rules: a
     # one alert per disappearance: none for a leaf already reported gone since it was last seen (even if
     # that alert was acknowledged), and the verdict is looked for in the first few scans of its absence
     reported = alerts_repo.last_disappearance(s, plant.id)
-    gone: list[tuple[Leaf, alert_rules.AlertCandidate]] = []
+    missing: list[Leaf] = []
     for leaf in leaves_repo.tracks(s, plant.id):
         if leaf.id in touched or scan_index - leaf.last_seen_scan_index > rules.disappear_after_scans + 2:
             continue
@@ -147,19 +200,31 @@ def _gone(s: Session, plant: Plant, scan_index: int, touched: set[str], rules: a
         if last_report is not None and (leaf.last_seen_at is None or
                                         as_utc(last_report) >= as_utc(leaf.last_seen_at)):  # fmt: skip
             continue
-        for cand in alert_rules.evaluate_disappearance(leaf.last_seen_scan_index, scan_index, rules,
+        missing.append(leaf)
+    views: list[str | None] = [None] * len(missing)
+    if missing and isinstance(sightline, SceneView):  # the track's predicted place: could it be seen at all?
+        views = list(sightline.views(_places(missing)))
+    gone: list[tuple[Leaf, alert_rules.AlertCandidate]] = []
+    for leaf, view in zip(missing, views, strict=True):
+        for cand in alert_rules.evaluate_disappearance(leaf.last_seen_scan_index, scan_index, rules, view=view,
                                                        track_id=f"L{leaf.number}", times_seen=seen.get(leaf.id, 0)):
             gone.append((leaf, cand))
     if gone and sightline is not None:
-        places = np.array([[float("nan") if c is None else float(c) for c in (leaf.centroid_mm or (None, None, None))]
-                           for leaf, _ in gone])  # fmt: skip
-        gone = judge_by_sight(gone, sightline(places), rules)
+        gone = judge_by_sight(gone, sightline(_places([leaf for leaf, _ in gone])), rules)
     return gone
 
 
-def queue_deliveries(s: Session, farm_id: str, alerts: Sequence[Alert], jobs: JobBuffer) -> None:
-    """A pending webhook delivery per new alert and active receiver of the farm; their sending jobs go into
-    ``jobs``, to be sent after the commit."""
+def _places(leaves: Sequence[Leaf]) -> np.ndarray:
+    """(K, 3) mm: the tracks' places (predicted into the latest scan's frame by the tracker), NaN if unknown."""
+    return np.array([[float("nan") if c is None else float(c) for c in (leaf.centroid_mm or (None, None, None))]
+                     for leaf in leaves], dtype=float).reshape(-1, 3)  # fmt: skip
+
+
+def queue_deliveries(s: Session, farm_id: str, alerts: Sequence[Alert], jobs: JobBuffer,
+                     rules: alert_rules.AlertRules | None = None) -> None:
+    """A pending webhook delivery per alert to announce (:func:`to_announce` with the farm's ``rules``) and
+    active receiver of the farm; their sending jobs go into ``jobs``, to be sent after the commit."""
+    alerts = to_announce(alerts, rules or alert_rules.AlertRules())
     if not alerts:
         return
     hooks = webhooks_repo.active(s, farm_id)

@@ -8,7 +8,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from service.core.alerts import AlertRules
+from service.core.alerts import AlertRules, evidence_severity
 from service.db.base import utcnow
 from service.db.models import Alert, Farm
 from service.db.repositories import alerts as alerts_repo
@@ -21,7 +21,7 @@ class AlreadyResolved(ValueError):
 def alert_dict(a: Alert) -> dict[str, Any]:
     """One alert as the API shows it (:class:`service.api.schemas.AlertOut`)."""
     return {"id": a.id, "kind": a.kind, "plant_id": a.plant_id, "leaf_id": a.leaf_id, "scan_id": a.scan_id,
-            "status": a.status, "message": a.message, "evidence": a.evidence,
+            "status": a.status, "severity": evidence_severity(a.evidence), "message": a.message, "evidence": a.evidence,
             "created_at": a.created_at.isoformat(),
             "acknowledged_at": a.acknowledged_at.isoformat() if a.acknowledged_at else None,
             "resolved_at": a.resolved_at.isoformat() if a.resolved_at else None}  # fmt: skip

@@ -72,7 +72,7 @@ def persist_results(
         timer.start("alerts")
         drooped_leaves = {assignments[i][0] for i, a in matched.items() if a.drooped}
         new_alerts = alerting.evaluate(s, farm, plant, scan, rules, scan_index, assignments, sightline, drooped_leaves)
-        alerting.queue_deliveries(s, farm.id, new_alerts, deliveries)
+        alerting.queue_deliveries(s, farm.id, new_alerts, deliveries, rules)
 
         recording.record_files(scan, [("labels", labels_key, labels_sha, labels_size), *extra_files])
         timer.start("done")

@@ -33,14 +33,13 @@ from service.config import Settings
 from service.core.camera_estimate import scan_camera_center
 from service.core.points_view import render_view
 from service.core.types import ScanMeasurement
-from service.core.visibility import line_of_sight
 from service.db.base import utcnow
 from service.db.models import Scan
 from service.db.repositories import scans as scans_repo
 from service.db.session import session_scope
 from service.metrics import observe_scan
 from service.usecases import leases, memory
-from service.usecases.alerting import Sightline
+from service.usecases.alerting import SceneView, Sightline
 from service.usecases.ingest_scan import FILE_FIELDS
 from service.usecases.jobs import JobBuffer, is_transient
 from service.usecases.persist import persist_results
@@ -280,10 +279,8 @@ def _compute(
     camera_center_mm = scan_camera_center(cloud)  # once: the measurement and the sight lines both use it
     result = measure(cloud, labels, method=settings.method, seed=settings.seed, camera_center_mm=camera_center_mm)
 
-    def sightline(places_mm: np.ndarray) -> list[str]:
-        """What the camera sees where unseen leaf tracks were (hidden / surface / clear / unknown)."""
-        return list(line_of_sight(places_mm, cloud.xyz, camera_center_mm))
-
+    # what the camera sees where unseen leaf tracks were, and whether it could see their places at all
+    sightline = SceneView(cloud.xyz, camera_center_mm, cloud.camera)
     return result, labels, detector_info, sightline
 
 

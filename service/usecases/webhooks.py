@@ -26,6 +26,7 @@ from urllib.parse import urlparse
 import httpx
 
 from service.config import Settings
+from service.core.alerts import evidence_severity
 from service.db.base import utcnow
 from service.db.models import Alert, Webhook, WebhookDelivery
 from service.db.session import session_scope
@@ -164,7 +165,8 @@ def sign(secret: str, body: bytes) -> str:
 def alert_payload(alert: Alert) -> dict[str, object]:
     return {
         "id": alert.id, "kind": alert.kind, "plant_id": alert.plant_id, "leaf_id": alert.leaf_id,
-        "scan_id": alert.scan_id, "status": alert.status, "message": alert.message, "evidence": alert.evidence,
+        "scan_id": alert.scan_id, "status": alert.status, "severity": evidence_severity(alert.evidence), "message": alert.message,
+        "evidence": alert.evidence,
         "created_at": alert.created_at.isoformat(),
     }
 

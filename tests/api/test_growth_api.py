@@ -337,29 +337,48 @@ def test_stored_rules_with_removed_switches_still_load_and_putting_them_is_refus
     assert client.get("/api/v1/farm/alert-rules", headers=h).json()["confirm_scans"] == 1  # unchanged
 
 
-@pytest.mark.parametrize("width_drop_ratio", [None, 0.0])
-def test_a_leaf_that_gets_shorter_but_not_narrower_raises_no_shrink_unless_the_farm_says_so(
-    client, farm_key, tmp_path: Path, width_drop_ratio
+def test_a_leaf_that_gets_shorter_but_not_narrower_raises_a_suspected_shrink_the_next_scan_confirms(
+    client, farm_key, tmp_path: Path
 ):
-    """Leaf 1 loses a quarter of its length in week 3 but keeps its width (what a mask that lost the leaf's
-    tip looks like): the default rules raise nothing; a farm that judges the length alone
-    (``width_drop_ratio`` 0) gets the alert."""
+    """Leaf 1 loses a quarter of its length in week 3 while it gets wider, so that its area holds: the length
+    alone raises the alert (no width veto), ``suspected`` (neither width nor area corroborates it); when the
+    next scan stays low the same alert is upgraded in place to ``confirmed`` (#32). The width rule that
+    vetoed such drops is gone: its key is unknown now."""
     h = auth(farm_key)
-    if width_drop_ratio is not None:
-        r = client.put("/api/v1/farm/alert-rules", json={"width_drop_ratio": width_drop_ratio}, headers=h)
-        assert r.status_code == 200 and r.json()["width_drop_ratio"] == width_drop_ratio
     plant_id = client.post("/api/v1/plants", json={"code": "G6"}, headers=h).json()["id"]
+    wider = (1.3 / 0.95, 1.0)  # leaf 1's area stays as it was
     for week, (at, scales) in enumerate(zip(WEEKS, SCALES, strict=True)):
-        _scan(client, farm_key, plant_id, tmp_path / f"w{week}", at, scales)
-    items = client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
-    shrinks = [a for a in items if a["kind"] == "leaf_shrink"]
-    if width_drop_ratio is None:
-        assert shrinks == []
-        r = client.put("/api/v1/farm/alert-rules", json={"width_drop_ratio": 3}, headers=h)
-        assert r.status_code == 422 and "width_drop_ratio" in r.text
-    else:
-        (a,) = shrinks
-        assert a["evidence"]["width_drop_fraction"] == pytest.approx(0.0, abs=0.05)
+        _scan(
+            client,
+            farm_key,
+            plant_id,
+            tmp_path / f"w{week}",
+            at,
+            scales,
+            width_scale=wider if week == 3 else 1.0,
+        )
+
+    def shrinks() -> list[dict]:
+        items = client.get("/api/v1/alerts", params={"plant_id": plant_id}, headers=h).json()["items"]
+        return [a for a in items if a["kind"] == "leaf_shrink"]
+
+    (a,) = shrinks()
+    assert a["severity"] == "suspected" and a["evidence"]["severity"] == "suspected", {
+        k: a["evidence"][k] for k in ("previous", "current", "corroboration_z")
+    }
+    assert a["evidence"]["drop_fraction"] == pytest.approx(1 - 0.95 / 1.3, abs=0.05)
+    assert a["evidence"]["corroboration_z"]["width"] < 2 and a["evidence"]["corroboration_z"]["area"] < 2
+    later = _scan(
+        client, farm_key, plant_id, tmp_path / "w4", "2026-03-30T08:00:00Z", (0.96, 1.3), width_scale=wider
+    )
+    (b,) = shrinks()
+    assert b["id"] == a["id"] and b["severity"] == "confirmed" and b["scan_id"] == later
+    assert (
+        b["evidence"]["current"]["scan_id"] == a["scan_id"]
+        and b["evidence"]["confirmed_by"][0]["scan_id"] == later
+    )
+    r = client.put("/api/v1/farm/alert-rules", json={"width_drop_ratio": 0.5}, headers=h)
+    assert r.status_code == 422 and "width_drop_ratio" in r.text
 
 
 def test_an_observation_linked_by_the_droop_pass_is_flagged_drooped():
