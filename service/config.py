@@ -52,7 +52,6 @@ class Settings(BaseSettings):
     task_soft_time_limit_s: int = Field(540, ge=10)
     task_time_limit_s: int = Field(600, ge=10)
     visibility_timeout_s: int = Field(3600, ge=60)
-    sweep_stuck_after_s: int = Field(900, ge=10, description="re-enqueue scans queued/processing this long")
     lease_s: int = Field(
         30, ge=5, le=600, description="a worker's lease on the scan it processes: renewed every lease_s / 3 "
         "while it computes; a scan whose lease ran out (its worker died) is re-sent by the sweeper")

@@ -43,7 +43,10 @@ def _preload_pipeline(**_: object) -> None:
 
 @worker_process_init.connect
 def _dispose_after_fork(**_: object) -> None:
+    from service.usecases.tasks import forget_dispatchers_after_fork
+
     dispose_engines()
+    forget_dispatchers_after_fork()
     _memory_ceiling()
 
 

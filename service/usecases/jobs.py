@@ -81,6 +81,13 @@ marks them due at its next run, so they are sent as soon as the broker is back."
 _unsent_lock = threading.Lock()
 
 
+def reset_unsent_after_fork() -> None:
+    """In a forked child: the parent's list is the parent's to send, and its lock may have been held."""
+    global _unsent_lock
+    _unsent_lock = threading.Lock()
+    UNSENT.clear()
+
+
 def drain_unsent() -> list[str]:
     with _unsent_lock:
         ids = sorted(UNSENT)

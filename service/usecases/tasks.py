@@ -29,6 +29,7 @@ from service.usecases.jobs import (
     Dispatcher,
     JobBuffer,
     is_transient,
+    reset_unsent_after_fork,
 )
 
 log = logging.getLogger("leafgrow.dispatch")
@@ -148,6 +149,15 @@ def get_dispatcher(settings: Settings) -> Dispatcher:
             entry = (settings, CeleryDispatcher(settings) if settings.broker_url else InProcessDispatcher(settings))
             _dispatchers[key] = entry
         return entry[1]
+
+
+def forget_dispatchers_after_fork() -> None:
+    """In a forked worker child: drop the dispatchers inherited from the parent (their broker connections
+    are the parent's, used by its sweeper thread) and the lock, which that thread may have held at the fork."""
+    global _dlock
+    _dlock = threading.Lock()
+    _dispatchers.clear()
+    reset_unsent_after_fork()
 
 
 def shutdown_dispatcher(settings: Settings) -> None:

@@ -201,9 +201,9 @@ def test_prefork_child_killed_mid_task_is_redelivered_by_its_worker(pg_url, tmp_
 
 def test_worker_killed_mid_task_is_recovered_exactly_once(pg_url, tmp_path, procs, api_factory):
     """kill -9 the whole worker (parent and child) inside a stage, three times on three weekly scans of one
-    plant; another worker plus `leafgrow beat` (the sweeper, stuck after 10 s) finish each one with exactly
-    one set of observations, and the plant keeps one leaf track per leaf."""
-    env = _env(_redis_db_url(), pg_url, tmp_path, LEAFGROW_SWEEP_STUCK_AFTER_S="10")
+    plant; another worker (its sweeper sees the dead process's lease; beat runs but no longer sweeps)
+    finishes each one with exactly one set of observations, and the plant keeps one leaf track per leaf."""
+    env = _env(_redis_db_url(), pg_url, tmp_path, LEAFGROW_RESEND_AFTER_S="10")
     api = api_factory(env)
     beat = start_beat(env, tmp_path)
     procs.append(beat)
@@ -226,7 +226,7 @@ def test_worker_killed_mid_task_is_recovered_exactly_once(pg_url, tmp_path, proc
         times.append(time.monotonic() - t_kill)
         _report(
             f"worker kill -9 in {stage!r} -> done in {times[-1]:.1f}s "
-            f"(new worker + sweeper stuck_after=10s), attempts={done['attempts']}"
+            f"(new worker and its sweeper), attempts={done['attempts']}"
         )
         assert done["status"] == "done" and done["attempts"] == 2, done
         rescuer.stop()
@@ -273,7 +273,7 @@ def test_redis_restart_loses_queue_but_no_scan_is_lost(pg_url, tmp_path, procs, 
     redis_srv = RedisServer(tmp_path)
     redis_srv.start()
     try:
-        env = _env(redis_srv.url, pg_url, tmp_path, LEAFGROW_SWEEP_STUCK_AFTER_S="10")
+        env = _env(redis_srv.url, pg_url, tmp_path, LEAFGROW_RESEND_AFTER_S="10")
         api = api_factory(env)
         w = start_worker(
             env,
