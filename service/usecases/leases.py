@@ -64,10 +64,25 @@ def pid_alive(pid: int) -> bool:
         return True
 
 
+_RELINQUISHED: set[str] = set()
+_relinquished_lock = threading.Lock()
+
+
+def relinquish(owner: str) -> None:
+    """This process gave up ``owner``'s lease without being able to release it in the database (a transient
+    error with the database away): its own next attempt, or its sweeper, may take it over at once."""
+    with _relinquished_lock:
+        _RELINQUISHED.add(owner)
+
+
 def dead_local_owner(owner: str | None, settings: Settings) -> bool:
-    """``owner`` is a process of this machine that no longer runs (its lease can be taken over now)."""
+    """``owner`` is a process of this machine that no longer runs, or a lease this process relinquished
+    (its lease can be taken over now)."""
     if not owner:
         return False
+    with _relinquished_lock:
+        if owner in _RELINQUISHED:
+            return True
     parts = owner.rsplit("/", 2)
     if len(parts) != 3 or parts[0] != this_machine(settings):
         return False

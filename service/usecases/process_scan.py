@@ -161,7 +161,8 @@ def _back_to_queue(url: str, scan_id: str, owner: str) -> None:
                         lease_owner=None, lease_expires_at=None, updated_at=utcnow())
             )  # fmt: skip
     except Exception as exc:  # noqa: BLE001
-        log.warning("scan %s: could not put it back in the queue (%s); its lease will run out", scan_id, exc)
+        leases.relinquish(owner)  # this process's retry or sweeper takes it over without waiting
+        log.warning("scan %s: could not put it back in the queue (%s); its lease is given up", scan_id, exc)
 
 
 def _release(url: str, scan_id: str, owner: str) -> None:
