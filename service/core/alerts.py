@@ -627,11 +627,11 @@ def _candidate(jd: _Judge, i: int, trusted: list[int]) -> AlertCandidate | None:
     r, pts = jd.r, jd.pts
     cur = pts[i]
     if r.confirm_scans == 0:
-        if cur.valid:  # the confirmation of a drop at the point before
+        if cur.valid:  # the confirmation of a drop at the point before (judged against a trusted size)
             usable_before = [j for j in range(i) if pts[j].usable]
             if usable_before:
                 d = jd.drop(usable_before[-1])
-                if d is not None:
+                if d is not None and d.ref.valid:
                     still = jd.stays_low(d, i)
                     if still is not None:
                         ev = _evidence(d, "confirmed", _corroboration(d, r), r)
@@ -661,7 +661,7 @@ def _candidate(jd: _Judge, i: int, trusted: list[int]) -> AlertCandidate | None:
     if not before:
         return None
     d = jd.drop(before[-1])
-    if d is None:
+    if d is None or not d.ref.valid:
         return None
     stills = [jd.stays_low(d, k) for k in later]
     if any(s is None for s in stills):
