@@ -51,4 +51,4 @@ def test_demo_alerts_its_guaranteed_shrink_with_the_default_detector(tmp_path: P
     assert "P01: leaflet P01-L006 shrinks 30 % in the week to 2026-03-16" in out
     assert "open alerts: 1 (leaf_shrink: 1)" in out, out[-3000:]
     alert = next(line for line in out.splitlines() if "[leaf_shrink] plant P01" in line)
-    assert "to 31.3 mm (2026-03-16)" in alert and "width" in alert  # classical 1.6 (1.5: 33.9 mm)
+    assert "31.3 mm on 2026-03-16" in alert and "width" in alert  # classical 1.6 (1.5: 33.9 mm)
