@@ -5,7 +5,8 @@ estimate in its error, instead of growing its worker until the kernel or the add
 The rates are peaks measured on the pipeline (``ru_maxrss`` growth while reading, detecting and measuring):
 an image grid costs about 560 bytes a pixel (a solid 2000 x 2000 image through the classical detector:
 562 B/px; 1000 x 1000: 592 B/px); an unorganized labelled cloud 100-350 bytes a point (1 M points: 97 B,
-200 k points: 352 B); a worker process starts at about 250 MB.
+200 k points: 352 B); a worker process starts at about 250 MB. A 2500 x 2500 solid image under a 4096 MB
+address-space limit: estimate 3,826 MB, peak address space 3,769 MB, peak RSS 3,498 MB.
 """
 
 from __future__ import annotations

@@ -133,6 +133,29 @@ def test_the_sweeper_sends_a_due_scan_once_and_backs_off(settings, farm_key, tmp
     assert housekeeping.requeue_stuck(settings=settings, jobs=JobBuffer()) == []  # a live lease
 
 
+def test_processes_sweeping_at_once_send_one_message(settings, farm_key, tmp_path):
+    """Eight sweepers at the same moment (threads, each with its own sessions) over ten due scans."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    url = settings.resolved_database_url
+    sids = [_queued_scan(settings, farm_key, tmp_path / "s0")]
+    with session_scope(url) as s:
+        base = s.get(Scan, sids[0])
+        assert base is not None
+        for i in range(9):  # more queued scans of the same plant (rows only: nobody processes them)
+            clone = Scan(farm_id=base.farm_id, plant_id=base.plant_id, captured_at=base.captured_at
+                         + timedelta(days=i + 1), content_sha256=f"{i:064d}", status="queued")  # fmt: skip
+            s.add(clone)
+            s.flush()
+            sids.append(clone.id)
+        for sid in sids:
+            s.get(Scan, sid).updated_at = utcnow() - timedelta(seconds=61)  # type: ignore[union-attr]
+    with ThreadPoolExecutor(8) as pool:
+        sent = list(pool.map(lambda _: housekeeping.requeue_stuck(settings=settings, jobs=JobBuffer()), range(8)))
+    assert sorted(sid for ids in sent for sid in ids) == sorted(sids)  # each once, over all sweepers
+    assert all(_row(url, sid).send_count == 1 for sid in sids)
+
+
 class _BrokerDown:
     def send(self, name: str, *args: Any, queue: str | None = None) -> None:
         raise ConnectionError("Error 111 connecting to 127.0.0.1:1. Connection refused.")
