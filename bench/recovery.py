@@ -93,8 +93,11 @@ def main() -> int:
             try:
                 t0 = time.monotonic()
                 seconds, upload_s, _ = redis_outage_trial(svc, redis_srv, url, 10)
-                print(f"redis outage: 10 uploads (202) in {upload_s:.1f} s with Redis down; all 10 done "
-                      f"{seconds:.1f} s after Redis returned ({time.monotonic() - t0:.1f} s in all)", flush=True)
+                print(
+                    f"redis outage: 10 uploads (202) in {upload_s:.1f} s with Redis down; all 10 done "
+                    f"{seconds:.1f} s after Redis returned ({time.monotonic() - t0:.1f} s in all)",
+                    flush=True,
+                )
             finally:
                 worker.stop()
     finally:

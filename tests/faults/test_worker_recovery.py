@@ -74,5 +74,7 @@ def test_uploads_while_redis_is_down_are_done_within_a_minute_of_its_return(stac
         seconds, upload_s, ids = redis_outage_trial(svc, redis_srv, env.database_url, 10, timeout_s=60)
     finally:
         worker.stop()
-    _report(f"Redis down: 10 uploads (202) took {upload_s:.1f}s; all 10 done {seconds:.1f}s after Redis returned")
+    _report(
+        f"Redis down: 10 uploads (202) took {upload_s:.1f}s; all 10 done {seconds:.1f}s after Redis returned"
+    )
     assert len(set(ids)) == 10

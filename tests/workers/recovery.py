@@ -98,7 +98,10 @@ def one_result(url: str, scan_id: str) -> dict[str, Any]:
 def kill_trial(svc: Service, env: Env, tmp: Path, n: int, *, other_machine: bool = False,
                timeout_s: float = 180.0) -> tuple[float, dict[str, Any]]:  # fmt: skip
     """One SIGKILL of a worker's whole process group mid-scan; (recovery seconds, the scan's counts)."""
-    faults = {"LEAFGROW_TEST_SLOW_STAGE": "measuring=120", "LEAFGROW_TEST_SLOW_ONCE_DIR": str(tmp / "slow-once")}
+    faults = {
+        "LEAFGROW_TEST_SLOW_STAGE": "measuring=120",
+        "LEAFGROW_TEST_SLOW_ONCE_DIR": str(tmp / "slow-once"),
+    }
     if other_machine:
         faults["LEAFGROW_LEASE_HOST"] = "victim-machine"
     victim = start_worker(env, tmp, f"victim{n}", faults=faults)
@@ -113,7 +116,9 @@ def kill_trial(svc: Service, env: Env, tmp: Path, n: int, *, other_machine: bool
         more = {"LEAFGROW_LEASE_HOST": svc.machine} if svc.machine else {}
         rescuer = start_worker(Env(env.broker_url, env.database_url, env.storage_dir, env.data_dir,
                                    {**env.extra, **more}), tmp, f"rescuer{n}", wait_ready=False)  # fmt: skip
-        wait_until(lambda: counts(url, sid)["status"] in ("done", "failed"), timeout_s, "the scan to finish", 0.1)
+        wait_until(
+            lambda: counts(url, sid)["status"] in ("done", "failed"), timeout_s, "the scan to finish", 0.1
+        )
         seconds = time.monotonic() - t_kill
         return seconds, one_result(url, sid)
     finally:

@@ -151,7 +151,9 @@ def test_processes_sweeping_at_once_send_one_message(settings, farm_key, tmp_pat
         for sid in sids:
             s.get(Scan, sid).updated_at = utcnow() - timedelta(seconds=61)  # type: ignore[union-attr]
     with ThreadPoolExecutor(8) as pool:
-        sent = list(pool.map(lambda _: housekeeping.requeue_stuck(settings=settings, jobs=JobBuffer()), range(8)))
+        sent = list(
+            pool.map(lambda _: housekeeping.requeue_stuck(settings=settings, jobs=JobBuffer()), range(8))
+        )
     assert sorted(sid for ids in sent for sid in ids) == sorted(sids)  # each once, over all sweepers
     assert all(_row(url, sid).send_count == 1 for sid in sids)
 
@@ -218,6 +220,7 @@ def test_a_scan_over_the_memory_ceiling_fails_once_and_its_sibling_is_done(db_ur
         big, ok = (wait_for_scan(client, key, i) for i in ids)
     assert big["status"] == "failed" and big["attempts"] == 1, big
     assert big["error"].startswith(
-        "too large to process: a 2000x2000 grid and 1,000 points would need about 2,539 MB"), big["error"]
+        "too large to process: a 2000x2000 grid and 1,000 points would need about 2,539 MB"
+    ), big["error"]
     assert "LEAFGROW_WORKER_MAX_MEMORY_MB" in big["error"]
     assert ok["status"] == "done" and ok["leaf_count"] == 2, ok

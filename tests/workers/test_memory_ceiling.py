@@ -36,7 +36,13 @@ def _address_space_limit(pid: int) -> int:
 def test_a_scan_over_the_ceiling_fails_once_and_the_next_is_done(pg_url, tmp_path):
     redis_srv = RedisServer(tmp_path)
     redis_srv.start()
-    env = Env(redis_srv.url, pg_url, tmp_path / "scans", tmp_path / "data", {"LEAFGROW_WORKER_MAX_MEMORY_MB": "2048"})
+    env = Env(
+        redis_srv.url,
+        pg_url,
+        tmp_path / "scans",
+        tmp_path / "data",
+        {"LEAFGROW_WORKER_MAX_MEMORY_MB": "2048"},
+    )
     svc = Service(env, tmp_path).start()
     worker = None
     try:
@@ -45,11 +51,15 @@ def test_a_scan_over_the_ceiling_fails_once_and_the_next_is_done(pg_url, tmp_pat
         assert _address_space_limit(child) == 2048 * 1024 * 1024
         big = svc.upload(big_scan_files(tmp_path / "big", 2000))
         sibling = svc.upload()
-        wait_until(lambda: counts(pg_url, sibling)["status"] in ("done", "failed"), 90, "the sibling scan", 0.2)
+        wait_until(
+            lambda: counts(pg_url, sibling)["status"] in ("done", "failed"), 90, "the sibling scan", 0.2
+        )
         c = counts(pg_url, big)
         assert (c["status"], c["attempts"], c["observations"]) == ("failed", 1, 0), c
-        assert c["error"].startswith("too large to process: a 2000x2000 grid and 1,000 points would need about "
-                                     "2,539 MB, more than this worker's memory ceiling of 2,048 MB"), c["error"]
+        assert c["error"].startswith(
+            "too large to process: a 2000x2000 grid and 1,000 points would need about "
+            "2,539 MB, more than this worker's memory ceiling of 2,048 MB"
+        ), c["error"]
         one_result(pg_url, sibling)
         assert worker.children() == [child]  # the same pool process did both
         assert worker.text().count(big) >= 1 and "Retry in" not in worker.text()  # never retried
