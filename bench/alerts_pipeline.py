@@ -7,48 +7,54 @@ one runs what the service runs on every scan, in the same order, on every plant 
     labels   <- the classical detector (``--detector classical``) or the simulator's true masks (``truth``)
     measure  <- service.adapters.fitters.measure (the scan's camera centre estimated once, as the worker)
     tracks   <- service.core.tracking.track_scan / updated_tracks (the track state a database would keep)
-    alerts   <- service.core.alerts.evaluate_leaf on each track's length series, with its widths (every
-                point, as if the scans had arrived one by one)
+    alerts   <- service.core.alerts.evaluate_leaf on each track's length series, with its widths and areas
+                and its plant's growth (peer_growth over the plant's tracks), every point as if the scans
+                had arrived one by one
+    views    <- service.core.visibility.view_status on the predicted place of every track missed in a scan
 
 Clouds are moved into the frame of a robot that trusts its nominal pose (the simulator's default pose
 jitter, as in ``bench/tracking.py --source measured``); ``--exact-frame`` keeps the exact world frame
-(like ``leafgrow demo``, which uploads the simulator's files as they are).
+(like ``leafgrow demo``, which uploads the simulator's files as they are). ``--fast-seeds``: those seasons
+grow fast (about 10-20 % a week) with tip losses (``FAST``).
 
 Truth: a measured leaf is the true leaf whose mask it overlaps with IoU >= 0.5 (else it is "no leaf":
-a partial, merged or non-leaf detection). Scoring as in ``bench/alerts.py``: an alert at week w is a true
-positive when its observation's true leaf has a shrink event with start_week <= w <= end_week + 1 (or
-the first week the pipeline saw that leaf valid after the start); repeats up to two weeks after the
-window are counted apart ("late repeats", they merge into the still open alert); the rest are false
-alerts, split by cause: ``no leaf`` (the observation matched no true leaf), ``switch`` (the track's
-previous valid observation was another true leaf: an identity error), ``wilting`` (the leaf's compound
-leaf wilts that week: it droops and bends, so less of it is seen, though its true length holds),
-``measured`` (the same healthy leaf measured smaller).
+a partial, merged or non-leaf detection). A track's candidates within two points of each other are one
+alert (:func:`episodes`: the service keeps one open alert per leaf and kind and upgrades it); it is
+``confirmed`` when one of them is. An alert is right when its first candidate's observation's true leaf
+has a shrink event with start_week <= w <= end_week + 1 (or the first week the pipeline saw that leaf
+trusted after the start); one up to two weeks after the window is counted apart ("late repeats"); the
+rest are false alerts, split by cause: ``no leaf`` (the observation matched no true leaf), ``switch`` (the
+reference size the alert was judged against was another true leaf's: an identity error), ``wilting`` (the
+leaf's compound leaf wilts that week: it droops and bends, so less of it is seen, though its true length
+holds), ``measured`` (the same healthy leaf measured smaller). False alerts are also given per 1000
+healthy leaf-weeks (trusted observations outside any event window).
 
-Recall is reported over the events of leaves the camera saw well: at least ``--min-visible`` visible
-(truth) and not cut by the border in the week before the event and in a week of its window. Each missed
-one is put down to the first cause that applies: ``undetected`` (no observation of the leaf in one of
-those weeks), ``flagged`` (observed, but every observation before or inside flagged: its size is not
-trusted), ``split`` (valid observations before and inside, but in different tracks), ``small`` (one
-track, but the measured drop did not pass the rule; with --verbose the drop is printed, with both sizes,
-sigmas and widths). The "detectable" recall counts only the events whose TRUE projected length (what an
-ideal plane-projection measurement gives) fell by at least ``--detectable-fraction`` (10 %, the rule's
-floor) between the week before and the event's weeks: a 10-40 % shrink of a leaf that is still growing
-can leave its length nearly unchanged, and no 10 % rule can see that (``bench/alerts.py`` counts the
-same way).
+Recall is reported over OBSERVABLE events: the leaf at least ``--min-visible`` (0.8) visible (truth) and
+not cut by the border in the week before the event and in a week of its window; the others are reported
+apart ("unobservable events found"). Each missed one is put down to the first cause that applies:
+``undetected`` (no observation of the leaf in one of those weeks), ``flagged`` (observed, but every
+observation before or inside flagged: its size is not trusted), ``split`` (trusted observations before
+and inside, but in different tracks), ``small`` (one track, but the measured drop did not pass the rule;
+with --verbose the drop is printed, with both sizes, sigmas and widths). The "detectable" recall counts
+only the events whose TRUE projected length fell by at least ``--detectable-fraction`` (10 %, the rule's
+floor) between the week before and the event's weeks.
+
+The out-of-view test: the share of plant-scans in which some missed track was ``out_of_view``, and each
+verdict against the truth (whether the track's leaf had a pixel in the image).
 
 ``--views AZ:EL,...`` scans every plant-week from several viewpoints (azimuth: where the camera stands
 seen from the plant, -90 is the simulator's; elevation above the horizontal, 50 is its), as a robot that
 takes several shots per visit would: each view is one scan of the plant (20 minutes apart, each with its
 own pose error), the tracker links them all, the views of a week count as one visit for its growth prior,
-and the rules get one size per track and week (``one_per_visit``: of the views' sizes the rule takes,
-the one with the smallest sigma). A leaf is then counted as visible by its best view.
+and the rules get one size per track and week (``one_per_visit``). A leaf is then counted as visible by
+its best view.
 
 Also scored: ``leaf_wilting`` alerts (``evaluate_wilting`` on the leaflets the tracker's droop pass linked
 in a scan), per plant and week: right when the plant has a wilting compound leaf that week or the week
-before (the leaflets swing back up when it recovers); onsets found = weeks where a compound leaf starts
-to wilt that have one.
+before; onsets found = weeks where a compound leaf starts to wilt that have one.
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/alerts_pipeline.py --seeds 0,5 --plants 8 --weeks 10
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/alerts_pipeline.py --seeds 1001,1006 --fast-seeds 1006 \
+        --plants 4 --weeks 8 --detector truth
 """
 
 from __future__ import annotations
@@ -555,11 +561,12 @@ def score(
             if any(e < p.week <= e + 2 for _s, e in wins):
                 res.late += 1
                 continue
-            prev = [q for q in pts[:k] if q.sp.usable]
+            ref = by_scan.get(str(a.evidence.get("previous", {}).get("scan_id")))
+            prev = [pts[ref]] if ref is not None else [q for q in pts[:k] if q.sp.usable]
             if p.truth is None:
                 cause = "no leaf"
             elif prev and prev[-1].truth != p.truth:
-                cause = "switch"
+                cause = "switch"  # the reference size the alert was judged against is another leaf's
             elif (p.truth, p.week) in wilting:
                 cause = "wilting"
             else:
