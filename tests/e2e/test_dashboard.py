@@ -336,6 +336,8 @@ def test_overview_lists_plants_scans_and_alerts(tab: Tab, live: Live) -> None:
 
 
 def set_scan_state(live: Live, scan_id: str, status: str, stage: str, progress: float) -> None:
+    from datetime import UTC, datetime, timedelta
+
     from service.db.models import Scan
     from service.db.session import session_scope
 
@@ -343,6 +345,9 @@ def set_scan_state(live: Live, scan_id: str, status: str, stage: str, progress: 
         scan = s.get(Scan, scan_id)
         assert scan is not None
         scan.status, scan.stage, scan.progress = status, stage, progress
+        if status == "processing":  # a live worker holds it: the service's sweeper leaves it alone
+            scan.lease_owner = "test-worker"
+            scan.lease_expires_at = datetime.now(UTC) + timedelta(hours=1)
 
 
 @pytest.mark.browser
