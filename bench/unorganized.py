@@ -160,16 +160,19 @@ def speed(n_points: int) -> None:
         write_labelled_ply(path, big, big_l, None)
         env = dict(os.environ, OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1", MKL_NUM_THREADS="1")
         before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+        ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         r = subprocess.run([sys.executable, "-m", "service.cli", "measure", str(path), "--format", "csv"],
                            cwd=ROOT, env=env, capture_output=True, text=True)  # fmt: skip
         wall = time.perf_counter() - t0
-        peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+        ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu = (ru1.ru_utime - ru0.ru_utime) + (ru1.ru_stime - ru0.ru_stime)
+        peak = ru1.ru_maxrss
     assert r.returncode == 0, r.stderr[-2000:]
     rows = len(r.stdout.strip().splitlines()) - 1
     print(f"{n_points:,} labelled points ({int((big_l > 0).sum()):,} on {rows} leaves), one thread, "
-          f"`leafgrow measure` end to end: {wall:.1f} s wall, peak RSS {max(peak, before) / 1024:.0f} MB "
-          f"(targets: 10 s, 2048 MB)")
+          f"`leafgrow measure` end to end: {cpu:.1f} s CPU ({wall:.1f} s wall on this machine now), peak RSS "
+          f"{max(peak, before) / 1024:.0f} MB (targets: 10 s on one core, 2048 MB)")
 
 
 def main() -> None:
