@@ -499,35 +499,131 @@ def _shadow_factor(
 
 
 # ----------------------------------------------------------------------------------------------
-# main entry point
+# render stages (each consumes its random streams in a fixed order: the bytes of a scan depend on it)
 # ----------------------------------------------------------------------------------------------
 
 
-def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, seed: int) -> SimScan:
-    """Render ``plant_state`` as one scan (see module docstring for frames and conventions).
+@dataclass(frozen=True)
+class _Scene:
+    """All meshes of one plant state concatenated, plus the analytic background planes.
 
-    seed : drives the camera jitter, lighting, noise, dropouts, flying pixels and the label order.
+    V : (NV, 3) float world mm. UV : (NV, 2) float leaf (u, v) coordinates. F : (NF, 3) int64 vertex
+    indices. tri_obj : (NF,) int64 mesh index of each face. obj_mat, obj_leaf : (NM,) int64 material
+    code and leaf index (-1 when not a leaf) of each mesh. lpar : (n_leaves, 7) float per-leaf
+    parameters (teeth, tooth depth, length mm, width mm, tint, texture offset, tooth seed).
     """
-    from .truth import leaf_truth
 
-    cfg = config or SimConfig()
-    # independent streams: switching noise off keeps the pose, lighting and label order
-    rng_pose, rng_light, rng_label, rng = (
-        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
-    )
-    W, H = int(cfg.width), int(cfg.height)
-    P = W * H
-    f32 = np.float32
-    pose, jitter = jittered_pose(cfg, rng_pose)
-    cam = camera_model(cfg, pose)
-    R, t = pose[:3, :3], pose[:3, 3]
-    fx, fy, cx, cy = cfg.fx, cfg.fy, cfg.cx, cfg.cy
+    V: np.ndarray
+    UV: np.ndarray
+    F: np.ndarray
+    tri_obj: np.ndarray
+    obj_mat: np.ndarray
+    obj_leaf: np.ndarray
+    lpar: np.ndarray
+    planes: list[_Plane]
+    n_leaves: int
 
+
+@dataclass(frozen=True)
+class _Projection:
+    """The scene's vertices in screen space and the faces wholly in front of the camera.
+
+    sx, sy : (NV,) float pixel coordinates; iz : (NV,) float 1/z in 1/mm (-1 behind the camera).
+    F_used : (NT, 3) int64 faces kept; uvz : (NV, 2) float UV * iz (perspective-correct
+    interpolation). tri_o, tri_leaf : (NT,) int64 mesh index and leaf index (-1: not a leaf) per kept
+    face.
+    """
+
+    sx: np.ndarray
+    sy: np.ndarray
+    iz: np.ndarray
+    F_used: np.ndarray
+    uvz: np.ndarray
+    tri_o: np.ndarray
+    tri_leaf: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Fragments:
+    """Triangle fragments on the padded canvas (image plus half its size on every side).
+
+    px, py : (K,) int pixel coordinates; zf : (K,) float camera z mm; trl : (K,) int kept-face index;
+    bb : (2, K) float barycentric coordinates; inimg : (K,) bool inside the W x H image.
+    unocc : (n_leaves,) int pixels each leaf would cover unoccluded (padded canvas); outside :
+    (n_leaves,) bool the leaf reaches beyond the image.
+    """
+
+    px: np.ndarray
+    py: np.ndarray
+    zf: np.ndarray
+    trl: np.ndarray
+    bb: np.ndarray
+    inimg: np.ndarray
+    unocc: np.ndarray
+    outside: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Rays:
+    """Per-pixel rays: camera direction r = (rx, ry, 1), world direction dw = R r (not normalized).
+
+    rx : (1, W) float32, ry : (H, 1) float32; dw : three (P,) float32 arrays (world x, y, z per unit
+    camera z); inv_len : (P,) float32 1 / |r|. P = W * H, row-major.
+    """
+
+    rx: np.ndarray
+    ry: np.ndarray
+    dw: list[np.ndarray]
+    inv_len: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Surfaces:
+    """What each pixel sees after the z-buffer (all (P,) unless noted, row-major).
+
+    sid : int64 surface id (kept-face index, n_tri + plane index, -1 empty); bbuf : (2, P) float32
+    barycentrics of the winning fragment; valid : bool; mat : int64 material code; leafpix : int64 leaf
+    index (-1: none); z : float32 camera z mm (1.0 where empty); nx, ny, nz : float32 world normal
+    (leaves oriented to the adaxial side); cos_inc : float32 |cos| of the incidence angle; seen_back :
+    bool the ray sees the surface's back; pwx, pwy, pwz : float32 world point mm; li_idx : (L,) int
+    indices of leaf pixels.
+    """
+
+    sid: np.ndarray
+    bbuf: np.ndarray
+    valid: np.ndarray
+    mat: np.ndarray
+    leafpix: np.ndarray
+    z: np.ndarray
+    nx: np.ndarray
+    ny: np.ndarray
+    nz: np.ndarray
+    cos_inc: np.ndarray
+    seen_back: np.ndarray
+    pwx: np.ndarray
+    pwy: np.ndarray
+    pwz: np.ndarray
+    li_idx: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Labels:
+    """Shuffled instance labels.
+
+    labels : (H, W) uint16 (0 background); label_of : (n_leaves + 1,) int64 label per leaf index;
+    vis_count : (n_leaves,) int visible pixels per leaf; visible : (V,) int leaf indices with a label.
+    """
+
+    labels: np.ndarray
+    label_of: np.ndarray
+    vis_count: np.ndarray
+    visible: np.ndarray
+
+
+def _build_scene(plant_state: PlantState) -> _Scene:
+    """Concatenate the plant, pot and bench meshes of ``plant_state`` and list its background planes."""
     meshes = build_meshes(plant_state)
     planes = _background_planes(plant_state)
-    n_leaves = len(plant_state.leaves)
-
-    # --- concatenate meshes
     if meshes:
         offs = np.cumsum([0] + [len(m.vertices) for m in meshes])
         V = np.concatenate([m.vertices for m in meshes])
@@ -557,20 +653,35 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
             for i, lf in enumerate(plant_state.leaves)
         ]
     ).reshape(-1, 7)
+    return _Scene(V, UV, F, tri_obj, obj_mat, obj_leaf, lpar, planes, len(plant_state.leaves))
 
-    Vc = (V - t) @ R  # world -> camera
+
+def _project(scene: _Scene, cfg: SimConfig, R: np.ndarray, t: np.ndarray) -> _Projection:
+    """Project the scene's vertices through the pinhole camera (pose R : (3, 3), t : (3,) mm)."""
+    Vc = (scene.V - t) @ R  # world -> camera
     zc = Vc[:, 2]
     front = zc > 1.0
     zsafe = np.where(front, zc, 1.0)
-    sx = fx * Vc[:, 0] / zsafe + cx
-    sy = fy * Vc[:, 1] / zsafe + cy
+    sx = cfg.fx * Vc[:, 0] / zsafe + cfg.cx
+    sy = cfg.fy * Vc[:, 1] / zsafe + cfg.cy
     iz = np.where(front, 1.0 / zsafe, -1.0)
-    faces_ok = front[F].all(axis=1)
-    F_used = F[faces_ok]
+    faces_ok = front[scene.F].all(axis=1)
+    F_used = scene.F[faces_ok]
     tri_used = np.nonzero(faces_ok)[0]
-    uvz = UV * iz[:, None]
-    tri_o = tri_obj[tri_used] if len(tri_used) else np.zeros(0, np.int64)
-    tri_leaf = obj_leaf[tri_o] if len(tri_o) else np.zeros(0, np.int64)
+    uvz = scene.UV * iz[:, None]
+    tri_o = scene.tri_obj[tri_used] if len(tri_used) else np.zeros(0, np.int64)
+    tri_leaf = scene.obj_leaf[tri_o] if len(tri_o) else np.zeros(0, np.int64)
+    return _Projection(sx, sy, iz, F_used, uvz, tri_o, tri_leaf)
+
+
+def _rasterize_scene(scene: _Scene, proj: _Projection, W: int, H: int) -> _Fragments:
+    """Rasterize the kept faces on a padded canvas; leaf fragments outside the serrated outline are cut.
+
+    The padding (half the image on every side) measures each leaf's unoccluded coverage and whether it
+    extends beyond the W x H image.
+    """
+    tri_leaf, lpar, F_used, uvz = proj.tri_leaf, scene.lpar, proj.F_used, proj.uvz
+    n_leaves = scene.n_leaves
 
     def alpha(tri_local: np.ndarray, b1: np.ndarray, b2: np.ndarray, izf: np.ndarray) -> np.ndarray:
         li = tri_leaf[tri_local]
@@ -582,7 +693,9 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
         return keep
 
     padx, pady = W // 2, H // 2
-    px, py, zf, trl, bb = _rasterize(sx, sy, iz, F_used, -padx, W - 1 + padx, -pady, H - 1 + pady, alpha)
+    px, py, zf, trl, bb = _rasterize(
+        proj.sx, proj.sy, proj.iz, F_used, -padx, W - 1 + padx, -pady, H - 1 + pady, alpha
+    )
     inimg = (px >= 0) & (px < W) & (py >= 0) & (py < H)
 
     # unoccluded coverage per leaf (padded canvas) and "extends beyond the image"
@@ -591,18 +704,34 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
     PW, PH = W + 2 * padx, H + 2 * pady
     unocc = _unique_pixels_per_leaf(fl[lm], (py[lm] + pady) * PW + (px[lm] + padx), n_leaves, PW * PH)
     outside = np.bincount(fl[lm & ~inimg], minlength=n_leaves) > 0
+    return _Fragments(px, py, zf, trl, bb, inimg, unocc, outside)
 
-    # --- per-pixel rays (camera: r = (rx, ry, 1); world direction dw = R r)
-    rx = ((np.arange(W) - cx) / fx).astype(f32)[None, :]
-    ry = ((np.arange(H) - cy) / fy).astype(f32)[:, None]
+
+def _pixel_rays(cfg: SimConfig, R: np.ndarray) -> _Rays:
+    """Per-pixel ray directions for the camera rotation R : (3, 3) (camera -> world)."""
+    W, H = int(cfg.width), int(cfg.height)
+    f32 = np.float32
+    rx = ((np.arange(W) - cfg.cx) / cfg.fx).astype(f32)[None, :]
+    ry = ((np.arange(H) - cfg.cy) / cfg.fy).astype(f32)[:, None]
     dw = [(R[k, 0] * rx + R[k, 1] * ry + R[k, 2]).astype(f32).ravel() for k in range(3)]
     inv_len = (1.0 / np.sqrt(rx * rx + ry * ry + 1.0)).astype(f32).ravel()
+    return _Rays(rx, ry, dw, inv_len)
 
-    # --- z-buffer: analytic background planes first
-    n_tri = len(F_used)
+
+def _zbuffer(
+    planes: list[_Plane], proj: _Projection, frags: _Fragments, rays: _Rays, t: np.ndarray, W: int, H: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Z-buffer the analytic background planes, then the triangle fragments.
+
+    Returns zbuf : (P,) float32 camera z mm (inf where empty), sid : (P,) int64 surface id (kept-face
+    index, or n_tri + plane index; -1 empty), bbuf : (2, P) float32 barycentrics of the winning fragment.
+    """
+    f32 = np.float32
+    P = W * H
+    dw = rays.dw
+    n_tri = len(proj.F_used)
     zbuf = np.full(P, np.inf, dtype=f32)
-    sid = np.full(P, -1, dtype=np.int64)  # surface id: triangle index, or n_tri + plane index
-    t32 = t.astype(f32)
+    sid = np.full(P, -1, dtype=np.int64)
     for k, pl in enumerate(planes):
         n_w = np.cross(pl.a1, pl.a2)
         # world point p = t + z dw on the plane n.(p - o) = 0
@@ -621,23 +750,39 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
         zbuf[idx] = zq[hit]
         sid[idx] = n_tri + k
 
-    # --- triangles
-    pix = py[inimg] * W + px[inimg]
-    zi = zf[inimg].astype(f32)
+    inimg = frags.inimg
+    pix = frags.py[inimg] * W + frags.px[inimg]
+    zi = frags.zf[inimg].astype(f32)
     np.minimum.at(zbuf, pix, zi)
     win = zi == zbuf[pix]
     wp = pix[win]
-    sid[wp] = trl[inimg][win]
-    bsel = bb[:, inimg][:, win].astype(f32)
+    sid[wp] = frags.trl[inimg][win]
+    bsel = frags.bb[:, inimg][:, win].astype(f32)
     bbuf = np.zeros((2, P), dtype=f32)
     bbuf[:, wp] = bsel
+    return zbuf, sid, bbuf
 
+
+def _surfaces(
+    plant_state: PlantState,
+    scene: _Scene,
+    proj: _Projection,
+    rays: _Rays,
+    t: np.ndarray,
+    zbuf: np.ndarray,
+    sid: np.ndarray,
+    bbuf: np.ndarray,
+) -> _Surfaces:
+    """Look up each pixel's surface (normal, material, leaf), its incidence and its world point."""
+    f32 = np.float32
+    planes, dw, tri_leaf = scene.planes, rays.dw, proj.tri_leaf
+    n_tri = len(proj.F_used)
     # surface tables: normal (oriented: leaves to the adaxial side), material, leaf index
     if n_tri:
-        fv = V[F_used]
+        fv = scene.V[proj.F_used]
         fn = np.cross(fv[:, 1] - fv[:, 0], fv[:, 2] - fv[:, 0])
         fn /= np.linalg.norm(fn, axis=1, keepdims=True) + 1e-12
-        if n_leaves:
+        if scene.n_leaves:
             frames_z = np.array([lf.geometry.frame[:, 2] for lf in plant_state.leaves])
             isl = tri_leaf >= 0
             s = (fn[isl] * frames_z[tri_leaf[isl]]).sum(1)
@@ -647,7 +792,7 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
     pn = np.array([np.cross(p.a1, p.a2) for p in planes]).reshape(-1, 3)
     NT = np.concatenate([fn, pn, np.zeros((1, 3))]).astype(f32)  # last row: empty pixel
     MT = np.concatenate(
-        [obj_mat[tri_o] if n_tri else np.zeros(0, np.int64), [p.material for p in planes], [0]]
+        [scene.obj_mat[proj.tri_o] if n_tri else np.zeros(0, np.int64), [p.material for p in planes], [0]]
     ).astype(np.int64)
     LT = np.concatenate([tri_leaf, np.full(len(planes) + 1, -1)]).astype(np.int64)
     sidx = np.where(sid >= 0, sid, len(NT) - 1)
@@ -656,29 +801,36 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
     leafpix = LT[sidx]
     z = np.where(valid, zbuf, f32(1.0))
     nx, ny, nz = NT[sidx, 0], NT[sidx, 1], NT[sidx, 2]
-    ndotd = (nx * dw[0] + ny * dw[1] + nz * dw[2]) * inv_len
+    ndotd = (nx * dw[0] + ny * dw[1] + nz * dw[2]) * rays.inv_len
     cos_inc = np.abs(ndotd)
     seen_back = ndotd > 0  # the ray runs along the normal: we see the surface's back
+    t32 = t.astype(f32)
     pwx, pwy, pwz = (t32[k] + z * dw[k] for k in range(3))
+    li_idx = np.nonzero(leafpix >= 0)[0]
+    return _Surfaces(sid, bbuf, valid, mat, leafpix, z, nx, ny, nz, cos_inc, seen_back, pwx, pwy, pwz, li_idx)
 
-    # --- colour
+
+def _albedo(scene: _Scene, proj: _Projection, surf: _Surfaces) -> np.ndarray:
+    """Per-pixel albedo : (P, 3) float32 in [0, 1]: material colour, leaf texture, soil/stem/bench detail."""
+    f32 = np.float32
+    mat, li_idx, z = surf.mat, surf.li_idx, surf.z
+    pwx, pwy, pwz = surf.pwx, surf.pwy, surf.pwz
     table = np.zeros((max(_BASE_COLOUR) + 1, 3), dtype=f32)
     for mcode, colr in _BASE_COLOUR.items():
         table[mcode] = colr
     alb = table[mat]
-    li_idx = np.nonzero(leafpix >= 0)[0]
     if len(li_idx):
-        tl = sid[li_idx]
+        tl = surf.sid[li_idx]
         u, v = _interp_uv(
             tl,
-            bbuf[0, li_idx].astype(float),
-            bbuf[1, li_idx].astype(float),
+            surf.bbuf[0, li_idx].astype(float),
+            surf.bbuf[1, li_idx].astype(float),
             1.0 / z[li_idx].astype(float),
-            F_used,
-            uvz,
+            proj.F_used,
+            proj.uvz,
         )
-        par = lpar[leafpix[li_idx]][:, [2, 3, 4, 5]]
-        alb[li_idx] = _leaf_albedo(u, v, par, seen_back[li_idx])
+        par = scene.lpar[surf.leafpix[li_idx]][:, [2, 3, 4, 5]]
+        alb[li_idx] = _leaf_albedo(u, v, par, surf.seen_back[li_idx])
     for mcode in (MAT_SOIL, MAT_STEM, MAT_BENCH):
         ix = np.nonzero(mat == mcode)[0]
         if not len(ix):
@@ -701,6 +853,32 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
             slat = np.mod(y + 80.0, 60.0) < 3.0
             grain = 0.96 + 0.04 * _value_noise(pwx[ix] / 60.0, y / 6.0)
             alb[ix] *= np.where(slat, 0.45, grain)[:, None]
+    return alb
+
+
+def _colour_image(
+    cfg: SimConfig,
+    scene: _Scene,
+    proj: _Projection,
+    rays: _Rays,
+    surf: _Surfaces,
+    R: np.ndarray,
+    t: np.ndarray,
+    rng_light: np.random.Generator,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Shade the albedo: jittered light, translucency, cast shadows, vignetting, sensor noise, gloss.
+
+    Draws from ``rng_light`` (light direction, then brightness) and, with ``cfg.noise``, one (P,)
+    standard normal from ``rng`` (before the 3D artefacts draw theirs).
+    Returns image : (H, W, 3) uint8 (0 where empty), light : (3,) unit world direction, brightness factor.
+    """
+    f32 = np.float32
+    W, H = int(cfg.width), int(cfg.height)
+    P = W * H
+    rx, ry, dw, inv_len = rays.rx, rays.ry, rays.dw, rays.inv_len
+    nx, ny, nz, seen_back, li_idx, valid = surf.nx, surf.ny, surf.nz, surf.seen_back, surf.li_idx, surf.valid
+    alb = _albedo(scene, proj, surf)
     light = np.array([0.35, -0.55, 1.0]) + rng_light.normal(0, 0.08, 3)
     light /= np.linalg.norm(light)
     bright = 1.0 + rng_light.uniform(-1, 1) * cfg.brightness_jitter
@@ -709,10 +887,10 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
     direct = np.maximum(nL, 0)
     if len(li_idx):
         direct[li_idx] += 0.45 * np.maximum(-nL[li_idx], 0)  # light through the leaf
-    if cfg.shadows and n_tri:
-        direct *= _shadow_factor(light, V, F_used, z, R, t, rx, ry, valid)
-    shade = 0.28 + 0.55 * direct + 0.35 * cos_inc
-    vig = (1.0 - 0.25 * ((rx / (W / fx)) ** 2 + (ry / (H / fy)) ** 2)).astype(f32).ravel()
+    if cfg.shadows and len(proj.F_used):
+        direct *= _shadow_factor(light, scene.V, proj.F_used, surf.z, R, t, rx, ry, valid)
+    shade = 0.28 + 0.55 * direct + 0.35 * surf.cos_inc
+    vig = (1.0 - 0.25 * ((rx / (W / cfg.fx)) ** 2 + (ry / (H / cfg.fy)) ** 2)).astype(f32).ravel()
     shade *= f32(255.0 * bright) * vig  # in 8-bit units
     if cfg.noise:
         shade *= 1.0 + rng.standard_normal(P, dtype=f32) * f32(0.02)
@@ -727,58 +905,135 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
     np.minimum(col, f32(255.0), out=col)  # albedo, shading and highlights are never negative
     img = col.astype(np.uint8)
     img[~valid] = 0
-    image = img.reshape(H, W, 3)
+    return img.reshape(H, W, 3), light, bright
 
-    # --- labels (shuffled per scan)
+
+def _shuffled_labels(
+    surf: _Surfaces, n_leaves: int, W: int, H: int, rng_label: np.random.Generator
+) -> _Labels:
+    """Give every visible leaf a label 1..V in a random order (one permutation from ``rng_label``)."""
+    li_idx, leafpix = surf.li_idx, surf.leafpix
     vis_count = np.bincount(leafpix[li_idx], minlength=n_leaves)
     visible = np.nonzero(vis_count > 0)[0]
     perm = rng_label.permutation(len(visible)) + 1
     label_of = np.zeros(n_leaves + 1, dtype=np.int64)
     label_of[visible] = perm
-    labels_flat = np.zeros(P, dtype=np.uint16)
+    labels_flat = np.zeros(W * H, dtype=np.uint16)
     labels_flat[li_idx] = label_of[leafpix[li_idx]]
-    labels = labels_flat.reshape(H, W)
+    return _Labels(labels_flat.reshape(H, W), label_of, vis_count, visible)
 
-    # --- 3D artefacts
-    keep = valid.copy()
-    zn = z.copy()
+
+def _dropouts(cfg: SimConfig, surf: _Surfaces, rng: np.random.Generator) -> np.ndarray:
+    """Keep mask : (P,) bool: valid pixels minus grazing/random dropouts (one (P,) uniform from ``rng``)
+    and pixels the structured-light projector cannot see."""
+    f32 = np.float32
+    P = len(surf.z)
+    cos_inc, mat = surf.cos_inc, surf.mat
+    keep = surf.valid.copy()
+    g0 = cfg.grazing_cos
+    p_drop = np.maximum((f32(g0 + 0.15) - cos_inc) * f32(1 / 0.15), f32(cfg.dropout_rate))  # > 1: always
+    p_drop[mat == MAT_POT] = np.maximum(p_drop[mat == MAT_POT], 0.03)
+    keep &= rng.random(P, dtype=f32) >= p_drop
+    if cfg.projector_baseline_mm > 0:
+        keep &= _projector_sees(surf.z, surf.valid, cfg)
+    return keep
+
+
+def _range_noise(cfg: SimConfig, surf: _Surfaces, rays: _Rays, rng: np.random.Generator) -> np.ndarray:
+    """Noisy camera z : (P,) float32 mm: depth-dependent range noise along the ray (one (P,) normal)."""
+    f32 = np.float32
+    z = surf.z
+    expo = f32(np.log2(cfg.noise_sigma_600_mm / cfg.noise_sigma_300_mm))
+    sig = f32(cfg.noise_sigma_300_mm) * np.exp(expo * np.log(z * f32(1 / 300.0)))  # = noise_sigma_mm(z)
+    return z + rng.standard_normal(len(z), dtype=f32) * sig * rays.inv_len  # along the ray
+
+
+def _flying_pixels(
+    cfg: SimConfig,
+    surf: _Surfaces,
+    keep: np.ndarray,
+    zn: np.ndarray,
+    W: int,
+    H: int,
+    rng: np.random.Generator,
+) -> None:
+    """Flying pixels at depth edges, in place: a random share of edge pixels is dropped (the far side is
+    empty) or moved part-way towards the neighbour's depth. Draws one uniform per edge pixel, then one
+    uniform in [0.15, 0.85) per moved pixel, from ``rng``."""
+    f32 = np.float32
+    z, valid = surf.z, surf.valid
+    zfar = np.where(valid, z, f32(1e5)).reshape(H, W)
+    best_d, best_z = _flying_neighbour(zfar)
+    edge = best_d.ravel() > cfg.depth_edge_mm
+    ie = np.nonzero(edge & valid)[0]
+    fly = ie[rng.random(len(ie)) < cfg.flying_pixel_rate]
+    other = best_z.ravel()[fly]
+    far = other > 5e4
+    keep[fly[far]] = False
+    mix = fly[~far]
+    a = rng.uniform(0.15, 0.85, len(mix)).astype(f32)
+    zn[mix] = zn[mix] + a * (other[~far] - z[mix])
+
+
+def _sensor_points(
+    cfg: SimConfig, surf: _Surfaces, rays: _Rays, t: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The 3D sensor model: dropouts and projector shadows, range noise, flying pixels (with
+    ``cfg.noise``; otherwise the exact surface points).
+
+    Returns xyz : (H, W, 3) float32 world mm (NaN where missing), depth : (H, W) float32 camera z mm
+    (NaN where missing), keep : (P,) bool.
+    """
+    f32 = np.float32
+    W, H = int(cfg.width), int(cfg.height)
+    P = W * H
+    keep = surf.valid.copy()
+    zn = surf.z.copy()
     if cfg.noise:
-        g0 = cfg.grazing_cos
-        p_drop = np.maximum((f32(g0 + 0.15) - cos_inc) * f32(1 / 0.15), f32(cfg.dropout_rate))  # > 1: always
-        p_drop[mat == MAT_POT] = np.maximum(p_drop[mat == MAT_POT], 0.03)
-        keep &= rng.random(P, dtype=f32) >= p_drop
-        if cfg.projector_baseline_mm > 0:
-            keep &= _projector_sees(z, valid, cfg)
-        expo = f32(np.log2(cfg.noise_sigma_600_mm / cfg.noise_sigma_300_mm))
-        sig = f32(cfg.noise_sigma_300_mm) * np.exp(expo * np.log(z * f32(1 / 300.0)))  # = noise_sigma_mm(z)
-        zn = z + rng.standard_normal(P, dtype=f32) * sig * inv_len  # range noise along the ray
-        zfar = np.where(valid, z, f32(1e5)).reshape(H, W)
-        best_d, best_z = _flying_neighbour(zfar)
-        edge = best_d.ravel() > cfg.depth_edge_mm
-        ie = np.nonzero(edge & valid)[0]
-        fly = ie[rng.random(len(ie)) < cfg.flying_pixel_rate]
-        other = best_z.ravel()[fly]
-        far = other > 5e4
-        keep[fly[far]] = False
-        mix = fly[~far]
-        a = rng.uniform(0.15, 0.85, len(mix)).astype(f32)
-        zn[mix] = zn[mix] + a * (other[~far] - z[mix])
+        keep = _dropouts(cfg, surf, rng)
+        zn = _range_noise(cfg, surf, rays, rng)
+        _flying_pixels(cfg, surf, keep, zn, W, H, rng)
+    t32 = t.astype(f32)
     xyz_flat = np.empty((P, 3), dtype=f32)
     for k in range(3):
-        xyz_flat[:, k] = t32[k] + zn * dw[k]
+        xyz_flat[:, k] = t32[k] + zn * rays.dw[k]
     xyz_flat[~keep] = np.nan
-    xyz = xyz_flat.reshape(H, W, 3)
     depth = np.where(keep, zn, np.nan).astype(f32).reshape(H, W)
+    return xyz_flat.reshape(H, W, 3), depth, keep
 
-    # --- ground truth
-    lp = leafpix[li_idx]
+
+def _ground_truth(
+    plant_state: PlantState,
+    cfg: SimConfig,
+    cam: CameraModel,
+    jitter: Any,
+    light: np.ndarray,
+    bright: float,
+    surf: _Surfaces,
+    frags: _Fragments,
+    lab: _Labels,
+    keep: np.ndarray,
+) -> dict[str, Any]:
+    """The scan's truth dict: per visible leaf (sorted by label) its geometry truth plus visibility
+    (pixels, unoccluded pixels, valid points, truncation, visible centroid in world mm); plant, camera,
+    lighting and noise settings; hidden leaves and events."""
+    from .truth import leaf_truth
+
+    W, H = int(cfg.width), int(cfg.height)
+    n_leaves = len(plant_state.leaves)
+    li_idx = surf.li_idx
+    vis_count, label_of, unocc = lab.vis_count, lab.label_of, frags.unocc
+    lp = surf.leafpix[li_idx]
     nvalid = np.bincount(lp, weights=keep[li_idx], minlength=n_leaves)
     rows, cols = li_idx // W, li_idx % W
     border = (rows == 0) | (rows == H - 1) | (cols == 0) | (cols == W - 1)
     touches = np.bincount(lp, weights=border, minlength=n_leaves) > 0
-    csum = [np.bincount(lp, weights=c[li_idx].astype(float), minlength=n_leaves) for c in (pwx, pwy, pwz)]
+    csum = [
+        np.bincount(lp, weights=c[li_idx].astype(float), minlength=n_leaves)
+        for c in (surf.pwx, surf.pwy, surf.pwz)
+    ]
     truth_leaves = []
-    for li in visible:
+    for li in lab.visible:
         lf = plant_state.leaves[li]
         d = leaf_truth(lf)
         d.update(
@@ -789,13 +1044,13 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
                 "unoccluded_pixels": int(unocc[li]),
                 "visible_fraction": round(float(vis_count[li] / max(unocc[li], 1)), 5),
                 "n_valid_points": int(nvalid[li]),
-                "truncated": bool(touches[li] or outside[li]),
+                "truncated": bool(touches[li] or frags.outside[li]),
                 "visible_centroid_mm": [round(float(c[li] / vis_count[li]), 3) for c in csum],
             }
         )
         truth_leaves.append(d)
     truth_leaves.sort(key=lambda d: d["label"])
-    truth: dict[str, Any] = {
+    return {
         "plant_id": plant_state.plant_id,
         "plant_code": plant_state.plant_code,
         "week": int(plant_state.week),
@@ -821,13 +1076,46 @@ def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, see
         "label_to_leaf_id": {str(d["label"]): d["leaf_id"] for d in truth_leaves},
         "events": plant_state.events,
     }
+
+
+# ----------------------------------------------------------------------------------------------
+# main entry point
+# ----------------------------------------------------------------------------------------------
+
+
+def render_scan(plant_state: PlantState, config: SimConfig | None = None, *, seed: int) -> SimScan:
+    """Render ``plant_state`` as one scan (see module docstring for frames and conventions).
+
+    seed : drives the camera jitter, lighting, noise, dropouts, flying pixels and the label order.
+    """
+    cfg = config or SimConfig()
+    # independent streams: switching noise off keeps the pose, lighting and label order
+    rng_pose, rng_light, rng_label, rng = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(4)
+    )
+    W, H = int(cfg.width), int(cfg.height)
+    pose, jitter = jittered_pose(cfg, rng_pose)
+    cam = camera_model(cfg, pose)
+    R, t = pose[:3, :3], pose[:3, 3]
+
+    scene = _build_scene(plant_state)
+    proj = _project(scene, cfg, R, t)
+    frags = _rasterize_scene(scene, proj, W, H)
+    rays = _pixel_rays(cfg, R)
+    zbuf, sid, bbuf = _zbuffer(scene.planes, proj, frags, rays, t, W, H)
+    surf = _surfaces(plant_state, scene, proj, rays, t, zbuf, sid, bbuf)
+    # ``rng`` order: image noise (in _colour_image), then dropouts, range noise, flying pixels
+    image, light, bright = _colour_image(cfg, scene, proj, rays, surf, R, t, rng_light, rng)
+    lab = _shuffled_labels(surf, scene.n_leaves, W, H, rng_label)
+    xyz, depth, keep = _sensor_points(cfg, surf, rays, t, rng)
+    truth = _ground_truth(plant_state, cfg, cam, jitter, light, bright, surf, frags, lab, keep)
     return SimScan(
         plant_id=plant_state.plant_id,
         week=int(plant_state.week),
         captured_at=plant_state.captured_at,
         cloud=ScanCloud(xyz=xyz, rgb=image, camera=cam),
         image=image,
-        labels=labels,
+        labels=lab.labels,
         camera=cam,
         truth=truth,
         depth_mm=depth,
