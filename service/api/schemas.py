@@ -182,6 +182,15 @@ class LeafAlertRef(BaseModel):
     created_at: IsoDateTime
 
 
+class LeafViewOut(BaseModel):
+    """A scan that could not see the leaf: ``out_of_view`` (its predicted place outside the image) or
+    ``hidden`` (behind a nearer surface). No size was measured; no shrink or disappearance was judged."""
+
+    scan_id: str
+    captured_at: IsoDateTime
+    view: Literal["out_of_view", "hidden"]
+
+
 class GrowthLeaf(BaseModel):
     leaf_id: str
     number: int | None
@@ -190,6 +199,7 @@ class GrowthLeaf(BaseModel):
     observations: list[LeafObservationOut]
     model: GrowthModelOut
     alerts: list[LeafAlertRef]
+    out_of_view: list[LeafViewOut] = Field(default_factory=list, description="scans that could not see the leaf")
 
 
 class HeightPoint(BaseModel):
@@ -247,6 +257,7 @@ class LeafDetail(LeafSummary):
     observations: list[LeafObservationOut]
     model: GrowthModelOut
     manual: list[ManualOut]
+    out_of_view: list[LeafViewOut] = Field(default_factory=list, description="scans that could not see the leaf")
 
 
 class SplitOut(BaseModel):

@@ -202,6 +202,24 @@ class PlantObservation(Base):
     pipeline_version: Mapped[str] = mapped_column(String(32))
 
 
+class LeafView(Base):
+    """A leaf track the scan did not see because the camera could not: its predicted place outside the image,
+    or behind a nearer surface (``service.core.visibility.view_status``). Not an observation: no size."""
+
+    __tablename__ = "leaf_views"
+    __table_args__ = (
+        UniqueConstraint("scan_id", "leaf_id"),
+        Index("ix_leaf_views_leaf_captured", "leaf_id", "captured_at"),
+    )
+    id: Mapped[str] = _id()
+    farm_id: Mapped[str] = mapped_column(ForeignKey("farms.id", ondelete="CASCADE"), index=True)
+    plant_id: Mapped[str] = mapped_column(ForeignKey("plants.id", ondelete="CASCADE"))
+    scan_id: Mapped[str] = mapped_column(ForeignKey("scans.id", ondelete="CASCADE"))
+    leaf_id: Mapped[str] = mapped_column(ForeignKey("leaves.id", ondelete="CASCADE"))
+    captured_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    view: Mapped[str] = mapped_column(String(16))  # out_of_view (outside the image) | hidden (behind a surface)
+
+
 class Alert(Base):
     __tablename__ = "alerts"
     __table_args__ = (

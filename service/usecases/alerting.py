@@ -14,13 +14,14 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
+from sqlalchemy import delete
 from sqlalchemy.orm import Session
 
 from service.core import alerts as alert_rules
 from service.core.growth import as_utc
 from service.core.types import CameraModel
 from service.core.visibility import line_of_sight, view_status
-from service.db.models import Alert, Farm, Leaf, Plant, Scan
+from service.db.models import Alert, Farm, Leaf, LeafView, Plant, Scan
 from service.db.repositories import alerts as alerts_repo
 from service.db.repositories import leaves as leaves_repo
 from service.db.repositories import observations as observations_repo
@@ -179,14 +180,35 @@ def evaluate(s: Session, farm: Farm, plant: Plant, scan: Scan, rules: alert_rule
     for cand in alert_rules.evaluate_height(heights, rules):
         if cand.scan_id == scan.id:
             keep(open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=None, scan_id=scan.id, cand=cand))
+    views = record_views(s, plant, scan, touched, sightline)
     if scan_index >= scans_repo.latest_scan_index(s, plant.id, rules.visit_minutes):
-        for leaf, cand in _gone(s, plant, scan_index, touched, rules, sightline):
+        for leaf, cand in _gone(s, plant, scan_index, touched, rules, sightline, views):
             keep(open_alert(s, farm_id=farm.id, plant_id=plant.id, leaf_id=leaf.id, scan_id=scan.id, cand=cand))
     return created
 
 
+def record_views(s: Session, plant: Plant, scan: Scan, touched: set[str],
+                 sightline: Sightline | None) -> dict[str, str]:
+    """Leaf id -> what this scan's camera could see of each track of the plant it did not match (seen before
+    this scan): ``out_of_view`` / ``hidden`` ones are stored (:class:`~service.db.models.LeafView`, replacing
+    the scan's earlier ones), ``visible`` ones are not. Needs a :class:`SceneView`; else nothing is known."""
+    s.execute(delete(LeafView).where(LeafView.scan_id == scan.id))
+    if not isinstance(sightline, SceneView):
+        return {}
+    missed = [leaf for leaf in leaves_repo.tracks(s, plant.id) if leaf.id not in touched
+              and leaf.last_seen_at is not None and as_utc(leaf.last_seen_at) < as_utc(scan.captured_at)]  # fmt: skip
+    if not missed:
+        return {}
+    out = dict(zip([leaf.id for leaf in missed], sightline.views(_places(missed)), strict=True))
+    for leaf in missed:
+        if out[leaf.id] != "visible":
+            s.add(LeafView(farm_id=scan.farm_id, plant_id=plant.id, scan_id=scan.id, leaf_id=leaf.id,
+                           captured_at=scan.captured_at, view=out[leaf.id]))  # fmt: skip
+    return out
+
+
 def _gone(s: Session, plant: Plant, scan_index: int, touched: set[str], rules: alert_rules.AlertRules,
-          sightline: Sightline | None) -> list[tuple[Leaf, alert_rules.AlertCandidate]]:
+          sightline: Sightline | None, views: dict[str, str] | None = None) -> list[tuple[Leaf, alert_rules.AlertCandidate]]:
     """The plant's tracks this scan missed that the disappearance rule reports."""
     seen = leaves_repo.times_seen(s, plant.id)
     # one alert per disappearance: none for a leaf already reported gone since it was last seen (even if
@@ -201,11 +223,9 @@ def _gone(s: Session, plant: Plant, scan_index: int, touched: set[str], rules: a
                                         as_utc(last_report) >= as_utc(leaf.last_seen_at)):  # fmt: skip
             continue
         missing.append(leaf)
-    views: list[str | None] = [None] * len(missing)
-    if missing and isinstance(sightline, SceneView):  # the track's predicted place: could it be seen at all?
-        views = list(sightline.views(_places(missing)))
     gone: list[tuple[Leaf, alert_rules.AlertCandidate]] = []
-    for leaf, view in zip(missing, views, strict=True):
+    for leaf in missing:  # its predicted place: could the camera see it at all? (record_views)
+        view = (views or {}).get(leaf.id)
         for cand in alert_rules.evaluate_disappearance(leaf.last_seen_scan_index, scan_index, rules, view=view,
                                                        track_id=f"L{leaf.number}", times_seen=seen.get(leaf.id, 0)):
             gone.append((leaf, cand))

@@ -65,6 +65,7 @@ def detail(s: Session, leaf: Leaf) -> dict[str, Any]:
     out["observations"] = [obs_dict(o) for o in obs]
     out["model"] = cached_leaf_model(leaf, obs, "length_mm")
     out["manual"] = [_manual(m) for m in leaves_repo.manual(s, leaf.id)]
+    out["out_of_view"] = leaves_repo.views_of(s, [leaf.id]).get(leaf.id, [])
     return out
 
 

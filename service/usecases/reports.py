@@ -87,6 +87,7 @@ def plant_growth(s: Session, plant: Plant, metric: str, start: datetime | None, 
             models[leaf_id] = model
             if leaf_id in rows:
                 store(rows[leaf_id], metric, key, model)
+    unseen = leaves_repo.views_of(s, [leaf_id for leaf_id, _ in ordered if leaf_id], start, end)
     out_leaves = []
     for leaf_id, obs in ordered:
         lf = leaves.get(leaf_id)
@@ -94,6 +95,7 @@ def plant_growth(s: Session, plant: Plant, metric: str, start: datetime | None, 
             "leaf_id": leaf_id, "number": lf[0] if lf else None, "name": f"L{lf[0]}" if lf else None,
             "status": lf[1] if lf else "unknown", "observations": obs,
             "model": models[leaf_id], "alerts": alerts_by_leaf.get(leaf_id, []),
+            "out_of_view": unseen.get(leaf_id, []),
         })  # fmt: skip
     heights, h_times, h_values = [], [], []
     for scan, at, height, count in height_rows:

@@ -497,3 +497,42 @@ def test_views_of_one_visit_are_compared_only_when_the_farm_says_they_are_one_vi
         assert status == ["active", "active"]
     r = client.put("/api/v1/farm/alert-rules", json={"visit_minutes": -5}, headers=h)
     assert r.status_code == 422 and "visit_minutes" in r.text
+
+
+def test_a_scan_that_could_not_see_a_leaf_records_it_out_of_view_and_the_api_shows_the_gap(client, season, settings):
+    """The alerting step asks of every track a scan missed whether the camera could see its place at all
+    (``view_status``): out of the image, or hidden, is stored per scan and leaf and shown with the leaf's
+    series (leaf detail and growth report), where the dashboard draws a hollow gap (#32)."""
+    from datetime import timedelta
+
+    import numpy as np
+
+    from service.core.types import CameraModel
+    from service.db.models import Plant, Scan
+    from service.db.session import session_scope
+    from service.usecases.alerting import SceneView, record_views
+
+    h, plant_id = season["h"], season["plant_id"]
+    turned = np.diag([-1.0, 1.0, -1.0, 1.0])  # the camera turned away from the plant: every place behind it
+    cam = CameraModel(fx=800.0, fy=800.0, cx=320.0, cy=240.0, width=640, height=480, pose=turned)
+    wall = np.zeros((48, 64, 3))
+    with session_scope(settings.resolved_database_url) as s:
+        plant = s.get(Plant, plant_id)
+        last = s.get(Scan, season["scans"][-1])
+        scan = Scan(farm_id=plant.farm_id, plant_id=plant_id, captured_at=last.captured_at + timedelta(days=7),
+                    status="done", content_sha256="1" * 64)  # fmt: skip
+        s.add(scan)
+        s.flush()
+        views = record_views(s, plant, scan, set(), SceneView(wall, np.zeros(3), cam))
+        assert sorted(views.values()) == ["out_of_view", "out_of_view"]
+        scan_id = scan.id
+    leaf = client.get(f"/api/v1/leaves/{season['leaf_ids'][0]}", headers=h).json()
+    assert leaf["out_of_view"] == [{"scan_id": scan_id, "captured_at": leaf["out_of_view"][0]["captured_at"],
+                                    "view": "out_of_view"}]  # fmt: skip
+    report = client.get(f"/api/v1/plants/{plant_id}/growth", headers=h).json()
+    assert all(lf["out_of_view"][0]["scan_id"] == scan_id for lf in report["leaves"])
+    # a scan processed again replaces its verdicts: a camera that sees everything records none
+    with session_scope(settings.resolved_database_url) as s:
+        seeing = CameraModel(fx=800.0, fy=800.0, cx=320.0, cy=240.0, width=640, height=480, pose=np.eye(4))
+        record_views(s, s.get(Plant, plant_id), s.get(Scan, scan_id), set(), SceneView(wall, np.zeros(3), seeing))
+    assert client.get(f"/api/v1/leaves/{season['leaf_ids'][0]}", headers=h).json()["out_of_view"] in ([], None)

@@ -99,6 +99,7 @@ def _reference(url: str, plant_id: str, metric: str) -> dict:
                 "fit": fit,
                 "alerts": [{"id": a.id, "kind": a.kind, "status": a.status, "scan_id": a.scan_id,
                             "created_at": a.created_at.isoformat()} for a in alerts if a.leaf_id == lf.id],
+                "out_of_view": [],  # these scans saw every leaf
             })  # fmt: skip
         return {"plant_id": plant.id, "plant_code": plant.code, "metric": metric, "leaves": out,
                 "height": [{"scan_id": h.scan_id, "captured_at": h.captured_at.isoformat(), "height_mm": h.height_mm,
@@ -117,7 +118,7 @@ def _check(got: dict, ref: dict) -> None:
         assert g == r
         assert model["metric"] == ref["metric"] and model["ok"] is bool(fit)
         if not fit:
-            assert model["reason"] == fit.reason == "too_few_points"
+            assert model["reason"] == fit.reason
             continue
         assert model["n"] == fit.n
         for k in ("final_size", "rate_per_day", "inflection_day", "rmse"):
@@ -172,7 +173,9 @@ def test_models_are_cached_refitted_on_change_and_conditional_get(client, settin
     assert changed.status_code == 200 and changed.headers["etag"] != first.headers["etag"]
     got = changed.json()
     _check(got, _reference(url, plant["plant_id"], "length_mm"))
-    assert got["leaves"][0]["model"]["final_size"] > 1.3 * TRUTH[1][0]
+    # a last size of 200 mm makes no growth curve the sizes determine (its inflection would lie past the
+    # season): reported as not fitted, never as a final size (#32)
+    assert got["leaves"][0]["model"]["ok"] is False and got["leaves"][0]["model"]["reason"] == "inflection_outside"
     assert got["leaves"][1]["model"] == first.json()["leaves"][1]["model"]
     with session_scope(url) as s:
         lf1 = s.get(Leaf, plant["leaf_ids"][1])

@@ -8,7 +8,7 @@ from datetime import datetime
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, aliased
 
-from service.db.models import Leaf, LeafObservation, ManualMeasurement, Plant
+from service.db.models import Leaf, LeafObservation, LeafView, ManualMeasurement, Plant
 
 
 def get(s: Session, farm_id: str, leaf_id: str) -> Leaf | None:
@@ -125,3 +125,21 @@ def manual(s: Session, leaf_id: str) -> list[ManualMeasurement]:
     """The leaf's caliper measurements, oldest first."""
     return list(s.scalars(select(ManualMeasurement).where(ManualMeasurement.leaf_id == leaf_id)
                           .order_by(ManualMeasurement.measured_at)))  # fmt: skip
+
+
+def views_of(s: Session, leaf_ids: Iterable[str], start: datetime | None = None,
+             end: datetime | None = None) -> dict[str, list[dict[str, str]]]:
+    """Leaf id -> the scans that could not see it (:class:`LeafView`: ``out_of_view`` / ``hidden``), oldest
+    first, as ``{"scan_id", "captured_at", "view"}``; ``start``/``end`` bound captured_at."""
+    ids = list(leaf_ids)
+    if not ids:
+        return {}
+    q = select(LeafView.leaf_id, LeafView.scan_id, LeafView.captured_at, LeafView.view).where(LeafView.leaf_id.in_(ids))
+    if start is not None:
+        q = q.where(LeafView.captured_at >= start)
+    if end is not None:
+        q = q.where(LeafView.captured_at <= end)
+    out: dict[str, list[dict[str, str]]] = {}
+    for lid, scan, at, view in s.execute(q.order_by(LeafView.captured_at)).tuples():
+        out.setdefault(lid, []).append({"scan_id": scan, "captured_at": at.isoformat(), "view": view})
+    return out

@@ -364,14 +364,33 @@ function leafTraces(g, metric, plantAlerts) {
       traces.push({ x, y: lo, type: "scatter", mode: "lines", line: { width: 0, color: colour }, fill: "tonexty", fillcolor: hexToRgba(colour, 0.16), hoverinfo: "skip", showlegend: false, legendgroup: group, meta: { kind: "band", leaf_id: leaf.leaf_id } });
     }
     const flagged = obs.map((o) => (o.flags || []).some((f) => UNRELIABLE.has(f)));
+    // scans that could not see the leaf (out of the image, or hidden): the curve breaks there (a null point)
+    // and a hollow grey circle marks the gap, at the size between its neighbours
+    const gaps = (leaf.out_of_view || []).map((v) => ({ t: parseDate(v.captured_at).getTime(), v }));
+    const rows = obs.map((o, i) => ({ t: parseDate(o.captured_at).getTime(), i })).concat(gaps).sort((a, b) => a.t - b.t);
     traces.push({
-      x, y, type: "scatter", mode: "lines+markers", name: leaf.name || "leaf", legendgroup: group,
+      x: rows.map((r) => (r.v ? plotDate(r.v.captured_at) : x[r.i])), y: rows.map((r) => (r.v ? null : y[r.i])),
+      type: "scatter", mode: "lines+markers", name: leaf.name || "leaf", legendgroup: group, connectgaps: false,
       line: { color: colour, width: 2.5 },
-      marker: { color: flagged.map((f) => (f ? "#fff" : colour)), size: 8, line: { color: colour, width: 2 } },
-      customdata: obs.map((o, i) => [s[i] == null ? "" : ` ± ${fmtNum(s[i], "")}`, o.flags && o.flags.length ? `<br>${flagText(o.flags)}` : ""]),
+      marker: { color: rows.map((r) => (r.v || flagged[r.i] ? "#fff" : colour)), size: 8, line: { color: colour, width: 2 } },
+      customdata: rows.map((r) => (r.v ? ["", ""] : [s[r.i] == null ? "" : ` ± ${fmtNum(s[r.i], "")}`, obs[r.i].flags && obs[r.i].flags.length ? `<br>${flagText(obs[r.i].flags)}` : ""])),
       hovertemplate: `<b>${leaf.name}</b> %{x|%d %b %Y}<br>${def.label}: %{y:.1f}%{customdata[0]} ${def.unit}%{customdata[1]}<extra></extra>`,
       meta: { kind: "leaf", leaf_id: leaf.leaf_id },
     });
+    if (gaps.length) {
+      const at = (t) => {
+        const before = rows.filter((r) => !r.v && r.t <= t).pop(), after = rows.find((r) => !r.v && r.t >= t);
+        const a = before || after, b = after || before;
+        return a.t === b.t ? y[a.i] : y[a.i] + (y[b.i] - y[a.i]) * (t - a.t) / (b.t - a.t);
+      };
+      traces.push({
+        x: gaps.map((g) => plotDate(g.v.captured_at)), y: gaps.map((g) => at(g.t)), type: "scatter", mode: "markers",
+        legendgroup: group, showlegend: false, marker: { symbol: "circle-open", size: 11, color: "#8a8a8a", line: { width: 2, dash: "dot" } },
+        text: gaps.map((g) => (g.v.view === "hidden" ? "hidden behind nearer leaves" : "out of the camera's view")),
+        hovertemplate: `<b>${leaf.name}</b> %{x|%d %b %Y}<br>not seen: %{text}<extra></extra>`,
+        meta: { kind: "out_of_view", leaf_id: leaf.leaf_id },
+      });
+    }
     const m = leaf.model;
     if (m && m.ok && m.inflection_date && isFinite(m.rate_per_day) && isFinite(m.final_size)) {
       const t0 = parseDate(obs[0].captured_at).getTime(), t1 = parseDate(obs[obs.length - 1].captured_at).getTime() + 7 * 86400000;
@@ -398,7 +417,8 @@ function leafTraces(g, metric, plantAlerts) {
       marker: { symbol: "circle-open", size: 20, color: "#b3261e", line: { color: "#b3261e", width: 3 } }, meta: { kind: "alerts" } });
   }
   const note = `Shaded band: measurement uncertainty (± 1σ)${metric === "area_mm2" ? ", from the length and width uncertainty" : ""}. ` +
-    "Dotted: fitted growth curve, one week ahead. Red rings: alerts. Hollow points are less reliable (leaf at the image edge or partly hidden).";
+    "Dotted: fitted growth curve, one week ahead. Red rings: alerts. Hollow points are less reliable (leaf at the image edge or partly hidden). " +
+    "Grey rings in a gap: scans that could not see the leaf (out of view, or hidden behind nearer leaves).";
   return { traces, note };
 }
 
